@@ -1,0 +1,1 @@
+"""Kinematics of the cruciform continuum robot: model, inverse kinematics, planning and the Zenoh service."""
