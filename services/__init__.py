@@ -1,0 +1,1 @@
+"""cruciswab: Zenoh microservices that run a cruciform continuum robot through a throat-swab procedure."""

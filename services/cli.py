@@ -1,0 +1,51 @@
+"""The `swab` command: run a service, or talk to the running stack."""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+# Each service: (config module, default config). `swab <name>` runs it like `python -m services.<name>`.
+SERVICE_CONFIGS = {
+    "kinematics": "configs/kinematics.toml",
+}
+
+USAGE = """usage: swab <command> [args]
+
+services (run one in the foreground):
+  kinematics   FK / IK / plan queryables and the estimated robot state
+
+tools:
+  demo         bring up the kinematics service and query it (what `make demo` runs)
+  workspace    sample the workspace and write PNG plots
+
+`swab <command> --help` for a command's options.
+"""
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = sys.argv[1:] if argv is None else argv
+    if not args or args[0] in ("-h", "--help"):
+        sys.stdout.write(USAGE)
+        return 0 if args else 2
+    cmd, rest = args[0], args[1:]
+    if cmd in SERVICE_CONFIGS:
+        from services.common.config import run_service_cli
+
+        cfg_mod = importlib.import_module(f"services.{cmd}.config")
+        svc_mod = importlib.import_module(f"services.{cmd}.service")
+        return run_service_cli(cmd, SERVICE_CONFIGS[cmd], cfg_mod.load_config, svc_mod.main, rest)
+    if cmd == "demo":
+        from services.demo import main as demo_main
+
+        return demo_main(rest)
+    if cmd == "workspace":
+        from services.kinematics.workspace import main as ws_main
+
+        return int(ws_main(rest) or 0)
+    sys.stderr.write(f"swab: unknown command {cmd!r}\n\n{USAGE}")
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

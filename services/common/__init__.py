@@ -1,0 +1,1 @@
+"""Shared foundation of every service: clock, messages, key expressions, bus and configuration."""

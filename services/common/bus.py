@@ -1,0 +1,288 @@
+"""Zenoh sessions from config files, liveliness, and a service node whose callbacks only enqueue."""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, TypeVar
+
+import msgspec
+import zenoh
+
+from .clock import Clock, WallClock
+from .keys import Keys
+from .messages import CodecError, ErrorBody, ErrorReply, Reply, Request, Sequencer, decode, encode, peek_id
+
+log = logging.getLogger(__name__)
+
+MAX_LEASE_MS = 1000
+T = TypeVar("T")
+
+
+class BusConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """The `[bus]` table of every service config."""
+
+    prefix: str = "swab"
+    zenoh: str = "configs/zenoh/client.json5"
+    # Overrides of the file's endpoints (tests pass a free port per test; `swab up` passes its router's).
+    connect: list[str] = msgspec.field(default_factory=list)
+    listen: list[str] = msgspec.field(default_factory=list)
+
+
+class BusError(RuntimeError):
+    pass
+
+
+def zenoh_config(path: str | Path, connect: list[str] | None = None, listen: list[str] | None = None) -> zenoh.Config:
+    """Load a JSON5 Zenoh config, apply endpoint overrides, and enforce the project's safety settings."""
+    p = Path(path)
+    if not p.is_file():
+        raise BusError(f"zenoh config {p} does not exist")
+    try:
+        cfg = zenoh.Config.from_file(str(p))
+    except Exception as exc:  # zenoh raises its own ZError with the parser's text
+        raise BusError(f"zenoh config {p} is invalid: {exc}") from exc
+    if connect:
+        cfg.insert_json5("connect/endpoints", json.dumps(connect))
+    if listen:
+        cfg.insert_json5("listen/endpoints", json.dumps(listen))
+    lease = json.loads(cfg.get_json("transport/link/tx/lease"))
+    if not isinstance(lease, int) or lease > MAX_LEASE_MS:
+        raise BusError(f"zenoh config {p}: transport/link/tx/lease is {lease} ms, must be <= {MAX_LEASE_MS} ms")
+    if json.loads(cfg.get_json("scouting/multicast/enabled")):
+        raise BusError(f"zenoh config {p}: scouting/multicast/enabled must be false (explicit endpoints only)")
+    return cfg
+
+
+def open_session(bus: BusConfig) -> zenoh.Session:
+    cfg = zenoh_config(bus.zenoh, bus.connect or None, bus.listen or None)
+    try:
+        return zenoh.open(cfg)
+    except Exception as exc:
+        raise BusError(f"cannot open zenoh session ({bus.zenoh}, connect={bus.connect}): {exc}") from exc
+
+
+@dataclass
+class Inbound:
+    """One thing a callback handed to the service thread."""
+
+    tag: str
+    item: Any
+
+
+class Node:
+    """A service's presence on the bus.
+
+    Zenoh callbacks run on Zenoh's threads and must not do work (exceptions there are only printed),
+    so every callback here only puts into `inbox`; the service thread takes from it. `close()` undeclares
+    everything in reverse order and closes the session; use it as a context manager.
+    """
+
+    def __init__(self, name: str, bus: BusConfig, clock: Clock | None = None, inbox_size: int = 10_000) -> None:
+        self.name = name
+        self.keys = Keys(bus.prefix)
+        self.clock = clock or WallClock()
+        self.session = open_session(bus)
+        self.inbox: queue.Queue[Inbound] = queue.Queue(maxsize=inbox_size)
+        self.dropped = 0
+        self._declared: list[Any] = []
+        self._seqs: dict[str, Sequencer] = {}
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._closed = False
+        self._lock = threading.Lock()
+
+    # --- declarations -------------------------------------------------------------------------------
+    def announce(self) -> None:
+        """Declare `<prefix>/alive/<name>`: done last, once the service is ready to serve."""
+        self._declared.append(self.session.liveliness().declare_token(self.keys.alive(self.name)))
+
+    def _enqueue(self, tag: str, item: Any) -> None:
+        try:
+            self.inbox.put_nowait(Inbound(tag, item))
+        except queue.Full:
+            # Never block a Zenoh thread; the loss is counted and logged by the service loop.
+            self.dropped += 1
+
+    def queryable(self, key: str, tag: str | None = None) -> None:
+        t = tag or key
+        self._declared.append(self.session.declare_queryable(key, lambda q: self._enqueue(t, q)))
+
+    def subscribe(self, key: str, tag: str | None = None) -> None:
+        t = tag or key
+        self._declared.append(self.session.declare_subscriber(key, lambda s: self._enqueue(t, s)))
+
+    def watch_alive(self, key: str, tag: str = "alive") -> None:
+        """Liveliness changes under `key` (PUT when a token appears, DELETE when it goes), with history."""
+        self._declared.append(
+            self.session.liveliness().declare_subscriber(key, lambda s: self._enqueue(tag, s), history=True)
+        )
+
+    def on_sample(self, key: str, callback: Callable[[zenoh.Sample], None]) -> None:
+        """Raw callback for a hot path that must not wait behind the inbox (e.g. e-stop): keep it tiny."""
+        self._declared.append(self.session.declare_subscriber(key, callback))
+
+    # --- output -------------------------------------------------------------------------------------
+    def seq(self, key: str) -> int:
+        s = self._seqs.get(key)
+        if s is None:
+            s = self._seqs[key] = Sequencer()
+        return s.next()
+
+    def publish(self, key: str, msg: msgspec.Struct) -> None:
+        pub = self._publishers.get(key)
+        if pub is None:
+            pub = self._publishers[key] = self.session.declare_publisher(key)
+            self._declared.append(pub)
+        pub.put(encode(msg))
+
+    def publish_raw(self, key: str, payload: bytes) -> None:
+        pub = self._publishers.get(key)
+        if pub is None:
+            pub = self._publishers[key] = self.session.declare_publisher(key)
+            self._declared.append(pub)
+        pub.put(payload)
+
+    def reply(self, query: zenoh.Query, msg: msgspec.Struct) -> None:
+        query.reply(query.key_expr, encode(msg))
+
+    def reply_error(self, query: zenoh.Query, rid: str | None, code: str, message: str) -> None:
+        log.warning("%s: request %s on %s rejected: %s: %s", self.name, rid, query.key_expr, code, message)
+        err = ErrorReply(
+            id=rid, error=ErrorBody(code=code, message=message[:1024]),
+            stamp_ns=self.clock.now_ns(), seq=self.seq(f"{query.key_expr}#err"),
+        )
+        query.reply_err(msgspec.json.encode(err))
+
+    def serve(self, query: zenoh.Query, req_type: type[T], handler: Callable[[T], msgspec.Struct]) -> None:
+        """Decode a request, run `handler`, reply; any failure becomes an error reply naming the problem."""
+        try:
+            self._serve(query, req_type, handler)
+        finally:
+            # The final reply goes out only when the query is dropped; holding it would stall the caller.
+            query.drop()
+
+    def _serve(self, query: zenoh.Query, req_type: type[T], handler: Callable[[T], msgspec.Struct]) -> None:
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        try:
+            req = decode(payload, req_type)
+        except CodecError as exc:
+            self.reply_error(query, peek_id(payload), exc.code, str(exc))
+            return
+        rid = getattr(req, "id", None)
+        try:
+            rep = handler(req)
+        except RequestFailed as exc:
+            self.reply_error(query, rid, exc.code, str(exc))
+            return
+        except Exception as exc:  # a bug must cost one request, never the service
+            log.exception("%s: handler for %s failed", self.name, query.key_expr)
+            self.reply_error(query, rid, "internal", f"{type(exc).__name__}: {exc}")
+            return
+        try:
+            self.reply(query, rep)
+        except CodecError as exc:
+            log.error("%s: reply to %s is invalid: %s", self.name, rid, exc)
+            self.reply_error(query, rid, exc.code, str(exc))
+
+    # --- teardown -----------------------------------------------------------------------------------
+    def close(self) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+        for ent in reversed(self._declared):
+            try:
+                ent.undeclare()
+            except Exception as exc:
+                log.debug("undeclare failed: %s", exc)
+        self._declared.clear()
+        self._publishers.clear()
+        try:
+            self.session.close()
+        except Exception as exc:
+            log.debug("session close failed: %s", exc)
+
+    def __enter__(self) -> Node:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class RequestFailed(Exception):
+    """Raised by a handler to reject a request with a code and a message (becomes an ErrorReply)."""
+
+    def __init__(self, code: str, message: str) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+class RequestError(RuntimeError):
+    """A client-side failed request: an error reply, no reply, or an undecodable reply."""
+
+    def __init__(self, code: str, message: str, rid: str | None = None) -> None:
+        super().__init__(f"{code}: {message}")
+        self.code = code
+        self.message = message
+        self.rid = rid
+
+
+def request(
+    session: zenoh.Session, key: str, req: Request, reply_type: type[T], timeout_s: float = 2.0
+) -> T:
+    """Query `key` with `req` and return the decoded reply, or raise RequestError (never returns None)."""
+    replies = session.get(
+        key, payload=encode(req), timeout=timeout_s, consolidation=zenoh.ConsolidationMode.NONE
+    )
+    for rep in replies:
+        if rep.ok is not None:
+            data = rep.ok.payload.to_bytes()
+            try:
+                out = decode(data, reply_type)
+            except CodecError as exc:
+                raise RequestError(exc.code, f"reply from {key}: {exc}", req.id) from exc
+            rid = getattr(out, "id", None)
+            if rid is not None and rid != req.id:
+                raise RequestError("id_mismatch", f"reply id {rid!r} != request id {req.id!r}", req.id)
+            return out
+        err = rep.err
+        assert err is not None
+        try:
+            e = decode(err.payload.to_bytes(), ErrorReply)
+        except CodecError:
+            raise RequestError("error", err.payload.to_string(), req.id) from None
+        raise RequestError(e.error.code, e.error.message, e.id)
+    raise RequestError("timeout", f"no reply from {key} within {timeout_s} s (is the service running?)", req.id)
+
+
+def wait_alive(session: zenoh.Session, keys: list[str], timeout_s: float) -> list[str]:
+    """Block until every liveliness key is present or the timeout passes; returns the missing ones."""
+    missing = set(keys)
+    cv = threading.Condition()
+
+    def on_token(sample: zenoh.Sample) -> None:
+        with cv:
+            k = str(sample.key_expr)
+            if sample.kind == zenoh.SampleKind.PUT:
+                missing.discard(k)
+            cv.notify_all()
+
+    subs = [session.liveliness().declare_subscriber(k, on_token, history=True) for k in keys]
+    try:
+        with cv:
+            cv.wait_for(lambda: not missing, timeout=timeout_s)
+            return sorted(missing)
+    finally:
+        for s in subs:
+            s.undeclare()
+
+
+__all__ = [
+    "BusConfig", "BusError", "Inbound", "Node", "Reply", "Request", "RequestError", "RequestFailed",
+    "open_session", "request", "wait_alive", "zenoh_config",
+]

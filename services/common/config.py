@@ -1,0 +1,83 @@
+"""Typed TOML configuration: a broken file fails at start-up with the file and field named."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, TypeVar
+
+import msgspec
+
+T = TypeVar("T")
+
+
+class ConfigError(ValueError):
+    pass
+
+
+def load_toml(path: str | Path, typ: type[T]) -> T:
+    """Decode a TOML file into `typ` (a msgspec Struct); unknown keys, wrong types and bounds are errors."""
+    p = Path(path)
+    try:
+        data = p.read_bytes()
+    except OSError as exc:
+        raise ConfigError(f"cannot read config {p}: {exc.strerror}") from exc
+    try:
+        return msgspec.toml.decode(data, type=typ)
+    except msgspec.ValidationError as exc:
+        raise ConfigError(f"config {p}: {exc}") from exc
+    except msgspec.DecodeError as exc:
+        raise ConfigError(f"config {p} is not valid TOML: {exc}") from exc
+
+
+def resolve(base: str | Path, rel: str) -> Path:
+    """A path from a config, relative to the working directory if it exists there, else to the config."""
+    p = Path(rel)
+    if p.is_absolute() or p.exists():
+        return p
+    return Path(base).parent / p
+
+
+def service_argparser(name: str, default_config: str) -> argparse.ArgumentParser:
+    """The command line every service shares (`python -m services.<name>` and `swab <name>`)."""
+    ap = argparse.ArgumentParser(prog=f"swab {name}", description=f"Run the {name} service.")
+    ap.add_argument("--config", default=default_config, help=f"service config (default {default_config})")
+    ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                    help="zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (overrides the zenoh file)")
+    ap.add_argument("--prefix", default=None, help="key-expression prefix (overrides [bus].prefix)")
+    ap.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    return ap
+
+
+def setup_logging(level: str) -> None:
+    logging.basicConfig(
+        level=getattr(logging, level),
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+
+
+def run_service_cli(
+    name: str, default_config: str, load: Callable[[str], Any], main: Callable[[Any, str], None],
+    argv: list[str] | None = None,
+) -> int:
+    """Shared body of every service's `__main__`: parse, load the config, apply overrides, run."""
+    args = service_argparser(name, default_config).parse_args(argv)
+    setup_logging(args.log_level)
+    try:
+        cfg = load(args.config)
+    except (ConfigError, ValueError) as exc:
+        sys.stderr.write(f"swab {name}: {exc}\n")
+        return 2
+    if args.connect:
+        cfg.bus.connect = args.connect
+    if args.prefix:
+        cfg.bus.prefix = args.prefix
+    try:
+        main(cfg, args.config)
+    except (ConfigError, ValueError, RuntimeError) as exc:
+        logging.getLogger(name).error("%s", exc)
+        return 1
+    return 0

@@ -1,0 +1,215 @@
+"""The kinematics service: FK, IK and motion plans over Zenoh, and the robot state from motor states."""
+
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import threading
+import time
+
+import numpy as np
+import zenoh
+
+from services.common.bus import BusConfig, Node, RequestFailed
+from services.common.clock import make_clock
+from services.common.config import resolve
+from services.common.messages import CodecError, decode
+from services.common.runtime import stop_on_signals
+from services.motors.messages import MotorState
+
+from . import ik as ik_mod
+from . import model as m
+from . import plan as plan_mod
+from .config import KinematicsConfig
+from .messages import (
+    FkReply,
+    FkRequest,
+    IkReply,
+    IkRequest,
+    KinematicsState,
+    PlanMode,
+    PlanReply,
+    PlanRequest,
+    Setpoint,
+)
+from .robot import RobotModel, load_model
+
+log = logging.getLogger(__name__)
+
+SERVICE = "kinematics"
+
+
+def _flat(T: np.ndarray) -> list[float]:
+    return [float(v) for v in T.reshape(-1)]
+
+
+class KinematicsService:
+    """Answers FK/IK/plan queries and turns every motor state into a kinematics state, on one thread."""
+
+    def __init__(self, cfg: KinematicsConfig, node: Node, model: RobotModel) -> None:
+        self.cfg = cfg.kinematics
+        self.node = node
+        self.model = model
+        self.keys = node.keys
+        self._alpha = np.zeros(4)  # the latest estimate: default start of IK and plans
+        self._bad_states = 0
+        self._last_bad_log = 0.0
+
+    def declare(self) -> None:
+        k = self.keys
+        self.node.queryable(k.kinematics_fk, "fk")
+        self.node.queryable(k.kinematics_ik, "ik")
+        self.node.queryable(k.kinematics_plan, "plan")
+        self.node.subscribe(k.motors_state, "motor_state")
+
+    def run(self, stop: threading.Event) -> None:
+        while not stop.is_set():
+            try:
+                item = self.node.inbox.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            if item.tag == "motor_state":
+                self.on_motor_state(item.item)
+            elif item.tag == "fk":
+                self.node.serve(item.item, FkRequest, self.fk)
+            elif item.tag == "ik":
+                self.node.serve(item.item, IkRequest, self.ik)
+            elif item.tag == "plan":
+                self.node.serve(item.item, PlanRequest, self.plan)
+
+    # --- queries --------------------------------------------------------------------------------
+    def _stamp(self) -> tuple[int, int]:
+        return self.node.clock.now_ns(), 0
+
+    def fk(self, req: FkRequest) -> FkReply:
+        if (req.alpha_rad is None) == (req.cable_mm is None):
+            raise RequestFailed("bad_request", "give exactly one of alpha_rad or cable_mm")
+        residual = 0.0
+        try:
+            if req.cable_mm is not None:
+                res = m.cable_fk(self.model, req.cable_mm, tol_mm=self.cfg.cable_tol_mm)
+                alpha = res.alpha
+                residual = float(np.max(np.abs(res.residual_mm)))
+                cables = np.asarray(req.cable_mm, dtype=float)
+            else:
+                alpha = m.check_alpha(self.model, req.alpha_rad)
+                cables = m.cable_lengths(self.model, alpha)
+        except m.CableLengthError as exc:
+            raise RequestFailed("inconsistent_cables", str(exc)) from exc
+        except ValueError as exc:
+            raise RequestFailed("out_of_range", str(exc)) from exc
+        pts, idx = m.backbone(self.model, alpha, req.samples_per_section)
+        return FkReply(
+            id=req.id, stamp_ns=self.node.clock.now_ns(), seq=self.node.seq(self.keys.kinematics_fk),
+            alpha_rad=[float(a) for a in alpha], cable_mm=[float(c) for c in cables],
+            tip_pose=_flat(m.fk(self.model, alpha)),
+            tool_pose=_flat(m.tool_pose(self.model, alpha, req.swab_held)),
+            backbone_mm=pts.tolist(), section_end_index=[int(i) for i in idx[1:]],
+            cable_residual_mm=residual,
+        )
+
+    def ik(self, req: IkRequest) -> IkReply:
+        alpha0 = self._alpha if req.alpha0_rad is None else np.asarray(req.alpha0_rad)
+        try:
+            alpha0 = m.check_alpha(self.model, alpha0, "alpha0_rad")
+            res = ik_mod.solve_ik(
+                self.model, req.target_mm, alpha0=alpha0, direction=req.direction,
+                swab_held=req.swab_held, pos_tol_mm=self.cfg.ik_pos_tol_mm,
+                dir_tol_rad=math.radians(self.cfg.ik_dir_tol_deg),
+            )
+        except ValueError as exc:
+            raise RequestFailed("bad_request", str(exc)) from exc
+        if not res.reachable:
+            near = ", ".join(f"{v:.3f}" for v in res.tool_point)
+            raise RequestFailed(
+                "unreachable",
+                f"target {list(req.target_mm)} mm is unreachable ({res.reason}); nearest reachable tool point "
+                f"[{near}] mm, position residual {res.position_residual_mm:.3f} mm, direction residual "
+                f"{math.degrees(res.direction_residual_rad):.2f} deg",
+            )
+        return IkReply(
+            id=req.id, stamp_ns=self.node.clock.now_ns(), seq=self.node.seq(self.keys.kinematics_ik),
+            alpha_rad=[float(a) for a in res.alpha], cable_mm=[float(c) for c in res.cable_lengths],
+            tool_point_mm=[float(v) for v in res.tool_point],
+            position_residual_mm=float(res.position_residual_mm),
+            direction_residual_rad=float(res.direction_residual_rad),
+        )
+
+    def plan(self, req: PlanRequest) -> PlanReply:
+        start = self._alpha if req.start_alpha_rad is None else np.asarray(req.start_alpha_rad)
+        try:
+            start = m.check_alpha(self.model, start, "start_alpha_rad")
+            if req.mode is PlanMode.CARTESIAN:
+                if req.target_mm is None:
+                    raise RequestFailed("bad_request", "a cartesian plan needs target_mm")
+                p = plan_mod.plan_cartesian(
+                    self.model, start, req.target_mm, direction=req.direction,
+                    max_speed=req.max_speed_mm_s, max_accel=req.max_accel_mm_s2,
+                    rate_hz=req.rate_hz, swab_held=req.swab_held,
+                )
+            else:
+                if req.target_alpha_rad is None:
+                    raise RequestFailed("bad_request", "a joint plan needs target_alpha_rad")
+                p = plan_mod.plan_joint(
+                    self.model, start, req.target_alpha_rad,
+                    max_speed=req.max_speed_rad_s, max_accel=req.max_accel_rad_s2,
+                    rate_hz=req.rate_hz, swab_held=req.swab_held,
+                )
+        except plan_mod.PlanError as exc:
+            raise RequestFailed("plan_failed", str(exc)) from exc
+        except ValueError as exc:
+            raise RequestFailed("bad_request", str(exc)) from exc
+        points = [
+            Setpoint(t_s=float(t), cable_mm=[float(c) for c in cab], alpha_rad=[float(a) for a in al])
+            for t, cab, al in zip(p.t_s, p.cable_mm, p.alpha, strict=True)
+        ]
+        return PlanReply(
+            id=req.id, stamp_ns=self.node.clock.now_ns(), seq=self.node.seq(self.keys.kinematics_plan),
+            rate_hz=req.rate_hz, duration_s=float(p.t_s[-1]), points=points,
+            max_cable_speed_mm_s=float(np.max(p.max_cable_speed_mm_s)),
+        )
+
+    # --- state ----------------------------------------------------------------------------------
+    def on_motor_state(self, sample: zenoh.Sample) -> None:
+        try:
+            ms = decode(sample.payload.to_bytes(), MotorState)
+            res = m.cable_fk(self.model, ms.cable_mm(), tol_mm=self.cfg.cable_tol_mm)
+        except (CodecError, ValueError) as exc:
+            # A bad state is not published as a robot pose; it is counted and logged (rate limited).
+            self._bad_states += 1
+            now = time.monotonic()
+            if now - self._last_bad_log > 1.0:
+                log.error("motor state rejected (%d so far): %s", self._bad_states, exc)
+                self._last_bad_log = now
+            return
+        self._alpha = res.alpha
+        pts, idx = m.backbone(self.model, res.alpha, self.cfg.backbone_samples)
+        state = KinematicsState(
+            stamp_ns=ms.stamp_ns, seq=self.node.seq(self.keys.kinematics_state), source_seq=ms.seq,
+            alpha_rad=[float(a) for a in res.alpha], cable_mm=ms.cable_mm(),
+            tip_pose=_flat(m.fk(self.model, res.alpha)),
+            tool_pose=_flat(m.tool_pose(self.model, res.alpha, False)),
+            backbone_mm=pts.tolist(), section_end_index=[int(i) for i in idx[1:]],
+            cable_residual_mm=float(np.max(np.abs(res.residual_mm))),
+        )
+        self.node.publish(self.keys.kinematics_state, state)
+
+
+def main(cfg: KinematicsConfig, config_path: str = "configs/kinematics.toml") -> None:
+    model = load_model(resolve(config_path, cfg.kinematics.robot))
+    stop = threading.Event()
+    stop_on_signals(stop)
+    node = Node(SERVICE, cfg.bus, make_clock(cfg.kinematics.clock))
+    try:
+        svc = KinematicsService(cfg, node, model)
+        svc.declare()
+        node.announce()
+        log.info("kinematics service up (prefix %s)", cfg.bus.prefix)
+        svc.run(stop)
+    finally:
+        node.close()
+        log.info("kinematics service stopped")
+
+
+__all__ = ["BusConfig", "KinematicsService", "main"]

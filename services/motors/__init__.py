@@ -1,0 +1,1 @@
+"""Motors service: eight cable-drive steppers behind one Zenoh command interface."""

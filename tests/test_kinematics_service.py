@@ -1,0 +1,158 @@
+"""The kinematics service in its own process, queried over Zenoh on loopback, bad inputs included."""
+
+from __future__ import annotations
+
+import math
+import threading
+
+import numpy as np
+import pytest
+import zenoh
+
+from services.common.bus import RequestError, request
+from services.common.messages import ErrorReply, decode, encode
+from services.kinematics import model as m
+from services.kinematics.messages import (
+    FkReply,
+    FkRequest,
+    IkReply,
+    IkRequest,
+    KinematicsState,
+    PlanMode,
+    PlanReply,
+    PlanRequest,
+)
+from services.kinematics.robot import load_model
+from services.motors.messages import MotorReading, MotorState, MotorStatus
+
+from .conftest import ROOT
+
+pytestmark = pytest.mark.integration
+
+MODEL = load_model(ROOT / "configs/robot.toml")
+ALPHA = [0.3, -0.5, 0.7, 0.2]
+
+
+def _fk(session: zenoh.Session, keys, **kw) -> FkReply:
+    return request(session, keys.kinematics_fk, FkRequest(id="fk-1", stamp_ns=1, seq=0, **kw), FkReply)
+
+
+def _raw(session: zenoh.Session, key: str, payload: bytes) -> ErrorReply:
+    replies = list(session.get(key, payload=payload, timeout=5.0))
+    assert len(replies) == 1, replies
+    assert replies[0].err is not None, "expected an error reply"
+    return decode(replies[0].err.payload.to_bytes(), ErrorReply)
+
+
+def test_fk_ik_plan_and_bad_inputs(start_service, session, keys):
+    start_service("kinematics")
+
+    # FK from angles equals the library, and FK from the resulting cables returns the same angles.
+    rep = _fk(session, keys, alpha_rad=ALPHA)
+    assert rep.id == "fk-1"
+    np.testing.assert_allclose(np.reshape(rep.tip_pose, (4, 4)), m.fk(MODEL, ALPHA), atol=1e-9)
+    np.testing.assert_allclose(rep.cable_mm, m.cable_lengths(MODEL, ALPHA), atol=1e-9)
+    back = _fk(session, keys, cable_mm=rep.cable_mm)
+    np.testing.assert_allclose(back.alpha_rad, ALPHA, atol=1e-9)
+    assert len(back.backbone_mm) == rep.section_end_index[-1] + 1
+
+    # IK to the tool point of a known configuration reaches it.
+    target = m.tool_pose(MODEL, ALPHA)[:3, 3].tolist()
+    ik = request(session, keys.kinematics_ik,
+                 IkRequest(id="ik-1", stamp_ns=1, seq=1, target_mm=target, alpha0_rad=[0.2, -0.4, 0.6, 0.1]),
+                 IkReply)
+    assert ik.id == "ik-1"
+    assert ik.position_residual_mm < 1e-6
+    np.testing.assert_allclose(m.tool_pose(MODEL, ik.alpha_rad)[:3, 3], target, atol=1e-6)
+
+    # An unreachable target is an error naming it, with the nearest reachable point.
+    with pytest.raises(RequestError) as ei:
+        request(session, keys.kinematics_ik, IkRequest(id="ik-2", stamp_ns=1, seq=2, target_mm=[0, 0, 900]),
+                IkReply)
+    assert ei.value.code == "unreachable" and ei.value.rid == "ik-2"
+    assert "nearest reachable" in ei.value.message
+
+    # A joint plan: starts at the start, ends at the target, setpoints at the requested rate.
+    plan = request(session, keys.kinematics_plan, PlanRequest(
+        id="p-1", stamp_ns=1, seq=3, mode=PlanMode.JOINT, start_alpha_rad=[0, 0, 0, 0],
+        target_alpha_rad=ALPHA, rate_hz=50.0), PlanReply, timeout_s=10)
+    assert plan.id == "p-1"
+    np.testing.assert_allclose(plan.points[0].alpha_rad, [0, 0, 0, 0], atol=1e-9)
+    np.testing.assert_allclose(plan.points[-1].alpha_rad, ALPHA, atol=1e-9)
+    dt = np.diff([p.t_s for p in plan.points])
+    np.testing.assert_allclose(dt, 1 / 50.0, atol=1e-6)
+    # A cartesian plan from there to a nearby point.
+    goal = (np.array(target) + [5.0, 0.0, -3.0]).tolist()
+    cplan = request(session, keys.kinematics_plan, PlanRequest(
+        id="p-2", stamp_ns=1, seq=4, mode=PlanMode.CARTESIAN, start_alpha_rad=ALPHA, target_mm=goal,
+        max_speed_mm_s=20.0), PlanReply, timeout_s=20)
+    end = m.tool_pose(MODEL, cplan.points[-1].alpha_rad)[:3, 3]
+    np.testing.assert_allclose(end, goal, atol=1e-3)
+    with pytest.raises(RequestError) as ei:
+        request(session, keys.kinematics_plan, PlanRequest(
+            id="p-3", stamp_ns=1, seq=5, mode=PlanMode.CARTESIAN, start_alpha_rad=ALPHA,
+            target_mm=[0, 0, 900]), PlanReply, timeout_s=20)
+    assert ei.value.code in ("plan_failed", "unreachable") and ei.value.rid == "p-3"
+
+    # Bad inputs: each gets an error reply that names the problem and echoes the id when there is one.
+    e = _raw(session, keys.kinematics_fk, b"{not json")
+    assert e.error.code == "malformed" and e.id is None
+    e = _raw(session, keys.kinematics_fk, b'{"id":"b1","stamp_ns":1,"seq":0,"alpha_rad":[0,0,0,0],"bogus":1}')
+    assert e.error.code == "invalid_message" and e.id == "b1" and "bogus" in e.error.message
+    e = _raw(session, keys.kinematics_fk, b'{"id":"b2","stamp_ns":1,"seq":0,"alpha_rad":[0,1e999,0,0]}')
+    assert e.id == "b2" and "alpha_rad" in e.error.message
+    e = _raw(session, keys.kinematics_fk, encode(FkRequest(id="b3", stamp_ns=1, seq=0, alpha_rad=[0, 2.0, 0, 0])))
+    assert e.error.code == "out_of_range" and e.id == "b3"
+    bad_cables = list(rep.cable_mm)
+    bad_cables[0] += 5.0  # section 1's pair no longer agrees on one configuration
+    e = _raw(session, keys.kinematics_fk, encode(FkRequest(id="b4", stamp_ns=1, seq=0, cable_mm=bad_cables)))
+    assert e.error.code == "inconsistent_cables" and e.id == "b4"
+    e = _raw(session, keys.kinematics_fk, encode(FkRequest(id="b5", stamp_ns=1, seq=0)))
+    assert e.error.code == "bad_request"
+
+    # ...and the service keeps serving.
+    assert _fk(session, keys, alpha_rad=[0, 0, 0, 0]).tip_pose[11] == pytest.approx(
+        float(np.sum(MODEL.S) + np.sum(MODEL.d)))
+
+
+def _motor_state(cables: list[float], seq: int, stamp_ns: int) -> MotorState:
+    readings = [
+        MotorReading(name=f"m{i}", cable=f"c{i + 1}", position_steps=0, cable_mm=c, velocity_mm_s=0.0,
+                     target_mm=c, following_error_mm=0.0)
+        for i, c in enumerate(cables)
+    ]
+    return MotorState(stamp_ns=stamp_ns, seq=seq, status=MotorStatus.IDLE, homed=True, motors=readings)
+
+
+def test_state_follows_motor_states(start_service, session, keys):
+    start_service("kinematics")
+    got: list[KinematicsState] = []
+    ev = threading.Event()
+
+    def on_state(s: zenoh.Sample) -> None:
+        got.append(decode(s.payload.to_bytes(), KinematicsState))
+        ev.set()
+
+    sub = session.declare_subscriber(keys.kinematics_state, on_state)
+    pub = session.declare_publisher(keys.motors_state)
+    try:
+        cables = m.cable_lengths(MODEL, ALPHA).tolist()
+        # An inconsistent state first: it must not produce a robot state.
+        bad = list(cables)
+        bad[2] += 4.0
+        pub.put(encode(_motor_state(bad, 0, 1000)))
+        pub.put(b"garbage")
+        # Re-publish until the first good state arrives: the subscription may take a moment to route.
+        for k in range(50):
+            pub.put(encode(_motor_state(cables, k + 1, 2000 + k)))
+            if ev.wait(0.2):
+                break
+        assert got, "no kinematics state for a valid motor state"
+        st = got[0]
+        assert st.stamp_ns >= 2000  # the source stamp of the motor state, not the bad one (1000)
+        np.testing.assert_allclose(st.alpha_rad, ALPHA, atol=1e-9)
+        np.testing.assert_allclose(np.reshape(st.tip_pose, (4, 4)), m.fk(MODEL, ALPHA), atol=1e-9)
+        assert math.isclose(st.cable_residual_mm, 0.0, abs_tol=1e-9)
+    finally:
+        sub.undeclare()
+        pub.undeclare()
