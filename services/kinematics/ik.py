@@ -1,0 +1,396 @@
+"""Inverse kinematics: exact vectorised series-unit solution and bounded least-squares for the full robot."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+from scipy.optimize import least_squares
+
+from services.kinematics import model as m
+from services.kinematics.robot import N_SECTIONS, FloatArray, RobotModel
+
+SERIES_REACH_TOL_MM = 1e-6
+
+
+# ================================================================ series unit (sections 1-2)
+@dataclass(frozen=True)
+class SeriesIkResult:
+    alpha: FloatArray  # (N,2) rad, sections 1 and 2
+    residual_mm: FloatArray  # (N,) distance from the target to the point alpha reaches
+    reachable: npt.NDArray[np.bool_]  # (N,)
+    nearest: FloatArray  # (N,3) point alpha reaches (the target itself when reachable)
+
+
+def _monotone_solve(
+    f: Callable[[FloatArray], FloatArray],
+    df: Callable[[FloatArray], FloatArray],
+    target: FloatArray,
+    lo: FloatArray,
+    hi: FloatArray,
+) -> FloatArray:
+    """Vectorised safeguarded Newton for increasing f on [lo, hi]; targets outside clamp to an end."""
+    a, b = lo.copy(), hi.copy()
+    x = np.clip(target / np.maximum(df(np.zeros_like(target)), 1e-12), a, b)
+    for _ in range(100):
+        fx = f(x) - target
+        neg = fx < 0
+        a = np.where(neg, x, a)
+        b = np.where(neg, b, x)
+        step = fx / df(x)
+        xn = x - step
+        # Newton outside the bracket would diverge near the limits: bisect instead.
+        xn = np.where((xn <= a) | (xn >= b) | ~np.isfinite(xn), 0.5 * (a + b), xn)
+        done = np.abs(xn - x) <= 2e-16 * np.maximum(1.0, np.abs(x))
+        x = xn
+        if done.all():
+            break
+    low, high = target <= f(lo), target >= f(hi)
+    return np.where(low, lo, np.where(high, hi, x))
+
+
+def _series_check(model: RobotModel) -> None:
+    if not (np.isclose(model.theta[0], 0.0) and np.isclose(model.theta[1], np.pi / 2)):
+        raise ValueError(
+            "series-unit IK assumes the paper's layout: section 1 theta 0, section 2 theta 90 deg"
+        )
+
+
+def series_fk(model: RobotModel, alpha: npt.ArrayLike) -> FloatArray:
+    """(N,3) series-unit tip (top of section 2's connector) from (N,2) angles, eqs. (10)-(12)."""
+    a = np.atleast_2d(np.asarray(alpha, dtype=np.float64))
+    return _series_point(model, a[:, 0], a[:, 1])
+
+
+def _series_point(model: RobotModel, a1: FloatArray, a2: FloatArray) -> FloatArray:
+    S1, S2, d1, d2 = model.S[0], model.S[1], model.d[0], model.d[1]
+    y = S2 * m.g1(a2) + d2 * np.sin(a2)
+    L = d1 + S2 * m.g2(a2) + d2 * np.cos(a2)
+    x = S1 * m.g1(a1) + L * np.sin(a1)
+    z = S1 * m.g2(a1) + L * np.cos(a1)
+    return np.stack([x, y, z], axis=-1)
+
+
+def _series_jac(model: RobotModel, a1: FloatArray, a2: FloatArray) -> FloatArray:
+    S1, S2, d1, d2 = model.S[0], model.S[1], model.d[0], model.d[1]
+    L = d1 + S2 * m.g2(a2) + d2 * np.cos(a2)
+    dL = S2 * m.dg2(a2) - d2 * np.sin(a2)
+    s1, c1 = np.sin(a1), np.cos(a1)
+    J = np.zeros((*a1.shape, 3, 2))
+    J[..., 0, 0] = S1 * m.dg1(a1) + L * c1
+    J[..., 2, 0] = S1 * m.dg2(a1) - L * s1
+    J[..., 0, 1] = dL * s1
+    J[..., 1, 1] = S2 * m.dg1(a2) + d2 * np.cos(a2)
+    J[..., 2, 1] = dL * c1
+    return J
+
+
+def ik_series(model: RobotModel, targets: npt.ArrayLike) -> SeriesIkResult:
+    """Exact series-unit IK (paper sec. 3.2) for (N,3) or (3,) tip targets.
+
+    y depends on alpha2 alone (eq. 44) and, with alpha2 fixed, x is strictly increasing in alpha1,
+    so two scalar monotone solves give the angles to machine precision; z is then a check.
+    Targets off the reachable surface get the nearest point found by a bounded Gauss-Newton.
+    """
+    _series_check(model)
+    t = np.asarray(targets, dtype=np.float64)
+    t2 = np.atleast_2d(t)
+    if t2.ndim != 2 or t2.shape[1] != 3:
+        raise ValueError(f"series targets must have shape (3,) or (N, 3), got {t.shape}")
+    if not np.isfinite(t2).all():
+        raise ValueError(f"series target row {int(np.argwhere(~np.isfinite(t2))[0, 0])} is not finite")
+    S1, S2, d1, d2 = model.S[0], model.S[1], model.d[0], model.d[1]
+    lim1, lim2 = np.full(len(t2), model.limit[0]), np.full(len(t2), model.limit[1])
+    a2 = _monotone_solve(
+        lambda a: S2 * m.g1(a) + d2 * np.sin(a),
+        lambda a: S2 * m.dg1(a) + d2 * np.cos(a),
+        t2[:, 1],
+        -lim2,
+        lim2,
+    )
+    L = d1 + S2 * m.g2(a2) + d2 * np.cos(a2)
+    a1 = _monotone_solve(
+        lambda a: S1 * m.g1(a) + L * np.sin(a),
+        lambda a: S1 * m.dg1(a) + L * np.cos(a),
+        t2[:, 0],
+        -lim1,
+        lim1,
+    )
+    p = _series_point(model, a1, a2)
+    res = np.linalg.norm(p - t2, axis=1)
+    far = res > SERIES_REACH_TOL_MM
+    if far.any():
+        a1f, a2f, pf = _series_nearest(model, t2[far], a1[far], a2[far])
+        a1[far], a2[far], p[far] = a1f, a2f, pf
+        res[far] = np.linalg.norm(pf - t2[far], axis=1)
+    reachable = res <= SERIES_REACH_TOL_MM
+    return SeriesIkResult(np.stack([a1, a2], axis=1), res, reachable, p)
+
+
+def _series_nearest(
+    model: RobotModel, t: FloatArray, a1: FloatArray, a2: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Bounded Levenberg-Marquardt from several starts; keeps the closest local minimum."""
+    lim = model.limit[:2]
+    grid = np.linspace(-0.8, 0.8, 3)
+    starts = [(a1, a2)] + [
+        (np.full_like(a1, u * lim[0]), np.full_like(a2, v * lim[1])) for u in grid for v in grid
+    ]
+    best_p, best_a1, best_a2 = _series_point(model, a1, a2), a1, a2
+    best = np.linalg.norm(best_p - t, axis=1)
+    for s1, s2 in starts:
+        x = np.stack([s1, s2], axis=1)
+        mu = np.full(len(t), 1e-3)
+        r = _series_point(model, x[:, 0], x[:, 1]) - t
+        cost = (r * r).sum(axis=1)
+        for _ in range(60):
+            J = _series_jac(model, x[:, 0], x[:, 1])
+            A = np.einsum("nki,nkj->nij", J, J) + mu[:, None, None] * np.eye(2)
+            g = np.einsum("nki,nk->ni", J, r)
+            xn = np.clip(x - np.linalg.solve(A, g[..., None])[..., 0], -lim, lim)
+            rn = _series_point(model, xn[:, 0], xn[:, 1]) - t
+            cn = (rn * rn).sum(axis=1)
+            ok = cn <= cost
+            x = np.where(ok[:, None], xn, x)
+            r = np.where(ok[:, None], rn, r)
+            cost = np.where(ok, cn, cost)
+            mu = np.where(ok, mu * 0.3, mu * 10.0)
+        d = np.sqrt(cost)
+        better = d < best
+        best = np.where(better, d, best)
+        best_a1 = np.where(better, x[:, 0], best_a1)
+        best_a2 = np.where(better, x[:, 1], best_a2)
+    return best_a1, best_a2, _series_point(model, best_a1, best_a2)
+
+
+# ================================================================ full robot
+@dataclass(frozen=True)
+class IkResult:
+    alpha: FloatArray  # (4,) rad; the best configuration found even when unreachable
+    cable_lengths: FloatArray  # (8,) mm for alpha
+    position_residual_mm: float
+    direction_residual_rad: float  # 0 when no direction was requested
+    reachable: bool
+    tool_point: FloatArray  # (3,) tool point alpha reaches: the nearest reachable one if not reachable
+    reason: str  # "ok" or why the target is not reachable
+
+
+def _check_vec3(v: npt.ArrayLike, name: str) -> FloatArray:
+    a = np.asarray(v, dtype=np.float64)
+    if a.shape != (3,):
+        raise ValueError(f"{name} must have shape (3,), got {a.shape}")
+    if not np.isfinite(a).all():
+        raise ValueError(f"{name} is not finite: {a.tolist()}")
+    return a
+
+
+def _check_direction(direction: npt.ArrayLike | None) -> FloatArray | None:
+    if direction is None:
+        return None
+    u = _check_vec3(direction, "direction")
+    n = float(np.linalg.norm(u))
+    if n < 1e-9:
+        raise ValueError("direction must be a nonzero vector (the tool z axis to approach along)")
+    return u / n
+
+
+def _errors(
+    model: RobotModel, alpha: FloatArray, target: FloatArray, u: FloatArray | None, swab: bool
+) -> tuple[FloatArray, float, float]:
+    T = m.tool_pose(model, alpha, swab)
+    pos = float(np.linalg.norm(T[:3, 3] - target))
+    ang = 0.0 if u is None else float(np.arctan2(np.linalg.norm(np.cross(T[:3, 2], u)), T[:3, 2] @ u))
+    return T[:3, 3], pos, ang
+
+
+def _lsq(
+    model: RobotModel,
+    x0: FloatArray,
+    target: FloatArray,
+    u: FloatArray | None,
+    swab: bool,
+    w: float,
+    reg: float,
+    ref: FloatArray,
+    tight: bool,
+) -> FloatArray:
+    """One bounded least_squares solve of [pos, w*(z - u), sqrt(reg)*(alpha - ref)]."""
+    lim = model.limit
+    sq = math.sqrt(reg)
+
+    def fun(a: FloatArray) -> FloatArray:
+        T = m.tool_pose(model, a, swab)
+        parts = [T[:3, 3] - target]
+        if u is not None:
+            parts.append(w * (T[:3, 2] - u))
+        if reg > 0:
+            parts.append(sq * (a - ref))
+        return np.concatenate(parts)
+
+    def jac(a: FloatArray) -> FloatArray:
+        Jp, Jz = m.jacobian(model, a, tool=True, swab_held=swab)
+        parts = [Jp]
+        if u is not None:
+            parts.append(w * Jz)
+        if reg > 0:
+            parts.append(sq * np.eye(N_SECTIONS))
+        return np.vstack(parts)
+
+    # The tight solve only has to get Newton's basin (see _polish): cap its work.
+    tol, nfev = (1e-15, 40) if tight else (1e-8, 200)
+    x0 = np.clip(x0, -lim * (1 - 1e-12), lim * (1 - 1e-12))
+    # trf divides by a zero step norm once the residual is exactly zero; that is harmless.
+    with np.errstate(invalid="ignore", divide="ignore"):
+        sol = least_squares(
+            fun, x0, jac=jac, bounds=(-lim, lim), method="trf", xtol=tol, ftol=tol, gtol=tol, max_nfev=nfev
+        )
+    return np.clip(np.asarray(sol.x, dtype=np.float64), -lim, lim)
+
+
+def _polish(model: RobotModel, a: FloatArray, target: FloatArray, swab: bool) -> FloatArray:
+    """Minimum-norm Newton steps on position only; joints that would cross a limit are pinned there.
+
+    least_squares converges slowly to 1e-9 mm on this redundant (rank-3, 4-unknown) problem,
+    while Newton is quadratic once it is close.
+    """
+    lim = model.limit
+    free = np.abs(a) < lim
+    x = a.copy()
+    best, best_r = a.copy(), float(np.linalg.norm(m.tool_pose(model, a, swab)[:3, 3] - target))
+    # At workspace-boundary targets the Jacobian is singular and Newton is only linear (error /4 per
+    # step), hence the generous iteration count; each step is cheap.
+    for _ in range(40):
+        if best_r < 1e-12 or not free.any():
+            break
+        Jp, _ = m.jacobian(model, x, tool=True, swab_held=swab)
+        r = m.tool_pose(model, x, swab)[:3, 3] - target
+        x = x.copy()
+        x[free] -= np.linalg.lstsq(Jp[:, free], r, rcond=None)[0]
+        free &= np.abs(x) < lim
+        x = np.clip(x, -lim, lim)
+        rn = float(np.linalg.norm(m.tool_pose(model, x, swab)[:3, 3] - target))
+        if rn < best_r:
+            best, best_r = x, rn
+    return best
+
+
+_SEEDS = np.array(
+    [[0, 0, 0, 0], [0.6, 0.6, 0.6, 0.6], [-0.6, -0.6, -0.6, -0.6], [0.6, -0.6, 0.6, -0.6],
+     [-0.6, 0.6, -0.6, 0.6], [1.2, 0, -1.2, 0], [0, 1.2, 0, -1.2], [-1.2, 0, 1.2, 0], [0, -1.2, 0, 1.2]],
+    dtype=np.float64,
+)  # fmt: skip
+
+
+def solve_ik(
+    model: RobotModel,
+    target: npt.ArrayLike,
+    *,
+    alpha0: npt.ArrayLike | None = None,
+    direction: npt.ArrayLike | None = None,
+    swab_held: bool = False,
+    pos_tol_mm: float = 0.01,
+    dir_tol_rad: float = math.radians(1.0),
+    dir_weight_mm: float = 50.0,
+    reg: float = 1e-2,
+) -> IkResult:
+    """Tool-point IK with optional approach direction (tool z axis), continuing from alpha0.
+
+    4 angles against 3 position (+2 direction) equations: without a direction the solutions form a
+    curve and the first solve adds reg*|alpha - alpha0|^2 (mm^2/rad^2) to pick the point of that
+    curve nearest alpha0; a second solve drops it so the position is exact. With a direction the
+    system is over-determined: the solution minimises |pos err|^2 + (dir_weight_mm*|z - u|)^2, i.e.
+    1 deg of direction error costs as much as dir_weight_mm*pi/180 mm of position error.
+    """
+    t = _check_vec3(target, "target")
+    u = _check_direction(direction)
+    a0 = np.zeros(N_SECTIONS) if alpha0 is None else m.check_alpha(model, alpha0, "alpha0")
+    for name, val in (
+        ("pos_tol_mm", pos_tol_mm),
+        ("dir_tol_rad", dir_tol_rad),
+        ("dir_weight_mm", dir_weight_mm),
+    ):
+        if not (math.isfinite(val) and val > 0):
+            raise ValueError(f"{name} must be positive and finite, got {val}")
+    if not (math.isfinite(reg) and reg >= 0):
+        raise ValueError(f"reg must be >= 0 and finite, got {reg}")
+
+    def attempt(start: FloatArray) -> tuple[FloatArray, FloatArray, float, float]:
+        a = _lsq(model, start, t, u, swab_held, dir_weight_mm, reg, a0, tight=False)
+        a = _lsq(model, a, t, u, swab_held, dir_weight_mm, 0.0, a0, tight=True)
+        if u is None:
+            a = _polish(model, a, t, swab_held)
+        p, pe, de = _errors(model, a, t, u, swab_held)
+        return a, p, pe, de
+
+    def score(pe: float, de: float) -> float:
+        return pe * pe + (dir_weight_mm * de) ** 2
+
+    best = attempt(a0)
+    if best[2] > pos_tol_mm or best[3] > dir_tol_rad:
+        # The branch next to alpha0 failed: search others before calling the target unreachable.
+        for seed in _SEEDS * model.limit / np.radians(85.0):
+            cand = attempt(seed)
+            if score(cand[2], cand[3]) < score(best[2], best[3]):
+                best = cand
+            if best[2] <= pos_tol_mm and best[3] <= dir_tol_rad:
+                break
+    a, p, pe, de = best
+    reachable = pe <= pos_tol_mm and de <= dir_tol_rad
+    if reachable:
+        reason = "ok"
+    elif pe > pos_tol_mm:
+        reason = (
+            f"target outside the workspace: position residual {pe:.4g} mm > {pos_tol_mm} mm; "
+            f"nearest reachable tool point {np.round(p, 3).tolist()}"
+        )
+    else:
+        reason = (
+            f"approach direction not achievable at this point: direction residual "
+            f"{math.degrees(de):.3f} deg > {math.degrees(dir_tol_rad):.3f} deg"
+        )
+    return IkResult(a, m.cable_lengths(model, a), pe, de, reachable, p, reason)
+
+
+def track_ik(
+    model: RobotModel,
+    target: npt.ArrayLike,
+    alpha_prev: npt.ArrayLike,
+    *,
+    direction: npt.ArrayLike | None = None,
+    swab_held: bool = False,
+    pos_tol_mm: float = 0.01,
+    dir_tol_rad: float = math.radians(1.0),
+    dir_weight_mm: float = 50.0,
+) -> IkResult:
+    """IK for a target close to the previous solution (path following): minimum-norm Gauss-Newton
+    steps from alpha_prev keep the path continuous; falls back to solve_ik when they do not converge."""
+    t = _check_vec3(target, "target")
+    u = _check_direction(direction)
+    a = m.check_alpha(model, alpha_prev, "alpha_prev").copy()
+    lim = model.limit
+    converged = False
+    for _ in range(25):
+        T = m.tool_pose(model, a, swab_held)
+        Jp, Jz = m.jacobian(model, a, tool=True, swab_held=swab_held)
+        r, J = T[:3, 3] - t, Jp
+        if u is not None:
+            r, J = np.concatenate([r, dir_weight_mm * (T[:3, 2] - u)]), np.vstack([Jp, dir_weight_mm * Jz])
+        step = np.linalg.lstsq(J, r, rcond=None)[0]
+        an = a - step
+        if np.any(np.abs(an) > lim):
+            break
+        a = an
+        if np.abs(step).max() < 1e-11:
+            converged = True
+            break
+    if converged:
+        p, pe, de = _errors(model, a, t, u, swab_held)
+        if pe <= pos_tol_mm and de <= dir_tol_rad:
+            return IkResult(a, m.cable_lengths(model, a), pe, de, True, p, "ok")
+    return solve_ik(
+        model, t, alpha0=alpha_prev, direction=u, swab_held=swab_held,
+        pos_tol_mm=pos_tol_mm, dir_tol_rad=dir_tol_rad, dir_weight_mm=dir_weight_mm,
+    )  # fmt: skip
