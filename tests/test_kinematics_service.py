@@ -82,7 +82,7 @@ def test_fk_ik_plan_and_bad_inputs(start_service, session, keys):
     dt = np.diff([p.t_s for p in plan.points])
     np.testing.assert_allclose(dt, 1 / 50.0, atol=1e-6)
     # A cartesian plan from there to a nearby point.
-    goal = (np.array(target) + [5.0, 0.0, -3.0]).tolist()
+    goal = (np.array(target) + np.array([5.0, 0.0, -3.0])).tolist()
     cplan = request(session, keys.kinematics_plan, PlanRequest(
         id="p-2", stamp_ns=1, seq=4, mode=PlanMode.CARTESIAN, start_alpha_rad=ALPHA, target_mm=goal,
         max_speed_mm_s=20.0), PlanReply, timeout_s=20)

@@ -103,16 +103,18 @@ def decode(data: bytes | bytearray | memoryview, typ: type[T]) -> T:
         raise CodecError("malformed", f"{_name(typ)}: {exc}") from exc
 
 
+class _IdOnly(msgspec.Struct):
+    id: Any = None
+
+
 def peek_id(data: bytes | bytearray | memoryview) -> str | None:
     """Best-effort request id from a payload that failed to decode, so even its error reply can echo it."""
     try:
-        raw: Any = msgspec.json.decode(bytes(data))
-    except msgspec.DecodeError:
+        rid = msgspec.json.decode(bytes(data), type=_IdOnly).id
+    except (msgspec.DecodeError, msgspec.ValidationError):
         return None
-    if isinstance(raw, dict):
-        rid = raw.get("id")
-        if isinstance(rid, str) and 0 < len(rid) <= 128:
-            return rid
+    if isinstance(rid, str) and 0 < len(rid) <= 128:
+        return rid
     return None
 
 

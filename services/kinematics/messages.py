@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from enum import Enum
+from enum import StrEnum
 from typing import Annotated
 
 import msgspec
@@ -71,7 +71,7 @@ class IkReply(Reply, kw_only=True):
     direction_residual_rad: SmallRad
 
 
-class PlanMode(str, Enum):
+class PlanMode(StrEnum):
     CARTESIAN = "cartesian"
     JOINT = "joint"
 

@@ -93,6 +93,7 @@ class KinematicsService:
                 residual = float(np.max(np.abs(res.residual_mm)))
                 cables = np.asarray(req.cable_mm, dtype=float)
             else:
+                assert req.alpha_rad is not None
                 alpha = m.check_alpha(self.model, req.alpha_rad)
                 cables = m.cable_lengths(self.model, alpha)
         except m.CableLengthError as exc:

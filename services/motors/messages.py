@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from enum import Enum
+from enum import StrEnum
 from typing import Annotated
 
 import msgspec
@@ -13,7 +13,7 @@ Steps = Annotated[int, msgspec.Meta(ge=-(2**40), le=2**40)]
 VelocityMmS = Annotated[float, msgspec.Meta(ge=-1_000.0, le=1_000.0)]
 
 
-class MotorStatus(str, Enum):
+class MotorStatus(StrEnum):
     DISABLED = "disabled"
     IDLE = "idle"
     MOVING = "moving"
