@@ -54,9 +54,7 @@ def _monotone_solve(
 
 def _series_check(model: RobotModel) -> None:
     if not (np.isclose(model.theta[0], 0.0) and np.isclose(model.theta[1], np.pi / 2)):
-        raise ValueError(
-            "series-unit IK assumes the paper's layout: section 1 theta 0, section 2 theta 90 deg"
-        )
+        raise ValueError("series-unit IK assumes the paper's layout: section 1 theta 0, section 2 theta 90 deg")
 
 
 def series_fk(model: RobotModel, alpha: npt.ArrayLike) -> FloatArray:
@@ -136,9 +134,7 @@ def _series_nearest(
     """Bounded Levenberg-Marquardt from several starts; keeps the closest local minimum."""
     lim = model.limit[:2]
     grid = np.linspace(-0.8, 0.8, 3)
-    starts = [(a1, a2)] + [
-        (np.full_like(a1, u * lim[0]), np.full_like(a2, v * lim[1])) for u in grid for v in grid
-    ]
+    starts = [(a1, a2)] + [(np.full_like(a1, u * lim[0]), np.full_like(a2, v * lim[1])) for u in grid for v in grid]
     best_p, best_a1, best_a2 = _series_point(model, a1, a2), a1, a2
     best = np.linalg.norm(best_p - t, axis=1)
     for s1, s2 in starts:
@@ -319,9 +315,14 @@ def solve_ik(
 
     def attempt(start: FloatArray) -> tuple[FloatArray, FloatArray, float, float]:
         a = _lsq(model, start, t, u, swab_held, dir_weight_mm, reg, a0, tight=False)
-        a = _lsq(model, a, t, u, swab_held, dir_weight_mm, 0.0, a0, tight=True)
         if u is None:
+            # Unregularised refinement: Newton first (quadratic, cheap); the tight least_squares
+            # solve only when Newton cannot finish (limits, singular boundary points).
             a = _polish(model, a, t, swab_held)
+            if _errors(model, a, t, u, swab_held)[1] > 1e-10:
+                a = _polish(model, _lsq(model, a, t, u, swab_held, dir_weight_mm, 0.0, a0, tight=True), t, swab_held)
+        else:
+            a = _lsq(model, a, t, u, swab_held, dir_weight_mm, 0.0, a0, tight=True)
         p, pe, de = _errors(model, a, t, u, swab_held)
         return a, p, pe, de
 
@@ -338,20 +339,60 @@ def solve_ik(
             if best[2] <= pos_tol_mm and best[3] <= dir_tol_rad:
                 break
     a, p, pe, de = best
-    reachable = pe <= pos_tol_mm and de <= dir_tol_rad
+    return _result(model, a, p, pe, de, pos_tol_mm, dir_tol_rad)
+
+
+def _result(
+    model: RobotModel, a: FloatArray, p: FloatArray, pe: float, de: float, pos_tol: float, dir_tol: float
+) -> IkResult:
+    reachable = pe <= pos_tol and de <= dir_tol
     if reachable:
         reason = "ok"
-    elif pe > pos_tol_mm:
+    elif pe > pos_tol:
         reason = (
-            f"target outside the workspace: position residual {pe:.4g} mm > {pos_tol_mm} mm; "
+            f"target outside the workspace: position residual {pe:.4g} mm > {pos_tol} mm; "
             f"nearest reachable tool point {np.round(p, 3).tolist()}"
         )
     else:
         reason = (
             f"approach direction not achievable at this point: direction residual "
-            f"{math.degrees(de):.3f} deg > {math.degrees(dir_tol_rad):.3f} deg"
+            f"{math.degrees(de):.3f} deg > {math.degrees(dir_tol):.3f} deg"
         )
     return IkResult(a, m.cable_lengths(model, a), pe, de, reachable, p, reason)
+
+
+def _constrained_newton(
+    model: RobotModel, a: FloatArray, t: FloatArray, u: FloatArray | None, swab: bool, iters: int = 30
+) -> FloatArray | None:
+    """Newton on position; with a direction, also turn the tool axis toward u inside the redundancy.
+
+    Each step solves min |Jz d + (z - u)|^2 subject to Jp d = -(p - t) (KKT system), so the position
+    constraint is met exactly while the spare degree of freedom serves the direction.
+    Returns None if a step would leave the joint limits (caller falls back to the global solver).
+    """
+    lim = model.limit
+    for _ in range(iters):
+        T = m.tool_pose(model, a, swab)
+        Jp, Jz = m.jacobian(model, a, tool=True, swab_held=swab)
+        rp = T[:3, 3] - t
+        if u is None:
+            step = -np.linalg.lstsq(Jp, rp, rcond=None)[0]
+        else:
+            K = np.zeros((7, 7))
+            K[:4, :4] = Jz.T @ Jz + 1e-9 * np.eye(4)
+            K[:4, 4:], K[4:, :4] = Jp.T, Jp
+            rhs = np.concatenate([-Jz.T @ (T[:3, 2] - u), -rp])
+            step = np.linalg.lstsq(K, rhs, rcond=None)[0][:4]
+        big = float(np.abs(step).max())
+        if big > 0.2:  # keep steps local: a long step would hop to another branch
+            step *= 0.2 / big
+        an = a + step
+        if np.any(np.abs(an) > lim):
+            return None
+        a = an
+        if big < 1e-11:
+            break
+    return a
 
 
 def track_ik(
@@ -363,34 +404,22 @@ def track_ik(
     swab_held: bool = False,
     pos_tol_mm: float = 0.01,
     dir_tol_rad: float = math.radians(1.0),
-    dir_weight_mm: float = 50.0,
 ) -> IkResult:
-    """IK for a target close to the previous solution (path following): minimum-norm Gauss-Newton
-    steps from alpha_prev keep the path continuous; falls back to solve_ik when they do not converge."""
+    """IK for a target close to alpha_prev (path following), continuous along a path.
+
+    Position is a hard constraint; a direction is served by the spare degree of freedom as well as
+    it can be (see _constrained_newton) and must end within dir_tol_rad to count as reachable.
+    Falls back to solve_ik (position only, from alpha_prev) when the local Newton fails.
+    """
     t = _check_vec3(target, "target")
     u = _check_direction(direction)
-    a = m.check_alpha(model, alpha_prev, "alpha_prev").copy()
-    lim = model.limit
-    converged = False
-    for _ in range(25):
-        T = m.tool_pose(model, a, swab_held)
-        Jp, Jz = m.jacobian(model, a, tool=True, swab_held=swab_held)
-        r, J = T[:3, 3] - t, Jp
-        if u is not None:
-            r, J = np.concatenate([r, dir_weight_mm * (T[:3, 2] - u)]), np.vstack([Jp, dir_weight_mm * Jz])
-        step = np.linalg.lstsq(J, r, rcond=None)[0]
-        an = a - step
-        if np.any(np.abs(an) > lim):
-            break
-        a = an
-        if np.abs(step).max() < 1e-11:
-            converged = True
-            break
-    if converged:
-        p, pe, de = _errors(model, a, t, u, swab_held)
-        if pe <= pos_tol_mm and de <= dir_tol_rad:
-            return IkResult(a, m.cable_lengths(model, a), pe, de, True, p, "ok")
-    return solve_ik(
-        model, t, alpha0=alpha_prev, direction=u, swab_held=swab_held,
-        pos_tol_mm=pos_tol_mm, dir_tol_rad=dir_tol_rad, dir_weight_mm=dir_weight_mm,
-    )  # fmt: skip
+    a0 = m.check_alpha(model, alpha_prev, "alpha_prev")
+    a = _constrained_newton(model, a0.copy(), t, u, swab_held)
+    if a is None or _errors(model, a, t, u, swab_held)[1] > min(pos_tol_mm, 1e-6):
+        base = solve_ik(model, t, alpha0=a0, swab_held=swab_held, pos_tol_mm=pos_tol_mm)
+        a = base.alpha
+        if base.reachable and u is not None:
+            turned = _constrained_newton(model, a, t, u, swab_held)
+            a = base.alpha if turned is None else turned
+    p, pe, de = _errors(model, a, t, u, swab_held)
+    return _result(model, a, p, pe, de, pos_tol_mm, dir_tol_rad)
