@@ -16,6 +16,7 @@ services (run one in the foreground):
   kinematics   FK / IK / plan queryables and the estimated robot state
 
 tools:
+  up           start the router and every service (`swab up --backend sim|real --config DIR`)
   demo         bring up the kinematics service and query it (what `make demo` runs)
   workspace    sample the workspace and write PNG plots
 
@@ -35,6 +36,10 @@ def main(argv: list[str] | None = None) -> int:
         cfg_mod = importlib.import_module(f"services.{cmd}.config")
         svc_mod = importlib.import_module(f"services.{cmd}.service")
         return run_service_cli(cmd, SERVICE_CONFIGS[cmd], cfg_mod.load_config, svc_mod.main, rest)
+    if cmd == "up":
+        from services.stack.up import cli as up_cli
+
+        return up_cli(rest)
     if cmd == "demo":
         from services.demo import main as demo_main
 

@@ -1,0 +1,1 @@
+"""`swab up`: the whole service stack on one machine, on an embedded Zenoh router."""

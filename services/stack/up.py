@@ -1,0 +1,70 @@
+"""`swab up`: run the stack in the foreground with a live status line until Ctrl-C or SIGTERM."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import threading
+import time
+from pathlib import Path
+
+from services.common.config import ConfigError, setup_logging
+from services.common.runtime import stop_on_signals
+
+from .config import load_stack
+from .launcher import Stack, StackError
+
+log = logging.getLogger("swab.up")
+
+
+def status_line(stack: Stack) -> str:
+    marks = " ".join(f"{n}:{'up' if n in stack.alive else 'DOWN'}" for n in stack.names)
+    return f"[{time.strftime('%H:%M:%S')}] {marks}"
+
+
+def cli(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="swab up", description="Start the router and every service.")
+    ap.add_argument("--backend", choices=["sim", "real"], default="sim", help="simulated or real hardware")
+    ap.add_argument("--config", default="configs", metavar="DIR", help="configuration set (default configs)")
+    ap.add_argument("--endpoint", default=None, help="router endpoint (default from stack.toml)")
+    ap.add_argument("--log-dir", default=None, help="service logs (default runs/up-<time>)")
+    ap.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    args = ap.parse_args(argv)
+    setup_logging(args.log_level)
+    try:
+        cfg = load_stack(args.config)
+    except ConfigError as exc:
+        sys.stderr.write(f"swab up: {exc}\n")
+        return 2
+    log_dir = Path(args.log_dir or f"runs/up-{time.strftime('%Y%m%d-%H%M%S')}")
+    stop = threading.Event()
+    stop_on_signals(stop)
+    stack = Stack(cfg, args.config, args.backend, log_dir, args.endpoint)
+    rc = 0
+    try:
+        stack.start()
+        log.info("stack up on %s: %s (logs in %s); Ctrl-C stops it", stack.endpoint, ", ".join(stack.names), log_dir)
+        last = ""
+        while not stop.wait(1.0):
+            line = status_line(stack)
+            if line.split("] ", 1)[1] != last:
+                log.info("%s", line)
+                last = line.split("] ", 1)[1]
+            dead = stack.dead()
+            if dead:
+                # A dead service cannot be trusted to restart into a safe state on its own: stop everything.
+                log.error("service %s exited (code %s): stopping the stack", dead[0],
+                          stack.procs[dead[0]].proc.returncode)
+                rc = 1
+                break
+    except StackError as exc:
+        log.error("%s", exc)
+        rc = 1
+    finally:
+        codes = stack.stop()
+        bad = {n: c for n, c in codes.items() if c not in (0, None)}
+        if bad and rc == 0:
+            log.warning("services exited with non-zero codes: %s", bad)
+        log.info("stack stopped")
+    return rc
