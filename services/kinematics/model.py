@@ -297,8 +297,7 @@ def cable_fk(model: RobotModel, lengths: npt.ArrayLike, tol_mm: float = 0.5) -> 
         aj = 2.0 * float(np.arcsin(sin_half))
         if abs(aj) > model.limit[j] + LIMIT_TOL_RAD:
             raise CableLengthError(
-                f"{head} bend {np.degrees(aj):.3f} deg beyond the limit "
-                f"+/-{np.degrees(model.limit[j]):.3f} deg"
+                f"{head} bend {np.degrees(aj):.3f} deg beyond the limit +/-{np.degrees(model.limit[j]):.3f} deg"
             )
         alpha[j] = aj
         own = _contrib(model, alpha[None, :])[0][:, j]
