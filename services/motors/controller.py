@@ -1,0 +1,402 @@
+"""The motors state machine: checks commands, runs profiles each cycle, detects faults (I/O only via the backend)."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from services.common.bus import RequestFailed
+from services.common.clock import Clock
+
+from . import profile as prof
+from .backends import BackendState, MotorBackend
+from .config import Axis, MotorsParams
+from .messages import (
+    ClearFault,
+    Disable,
+    DoneReason,
+    Enable,
+    EventKind,
+    Hold,
+    Home,
+    MotorCommand,
+    MotorEvent,
+    MotorReading,
+    MotorReply,
+    MotorState,
+    MotorStatus,
+    Move,
+    Profile,
+    Stop,
+    Trajectory,
+)
+
+log = logging.getLogger(__name__)
+MOTION_CMDS = (Move, Trajectory)
+
+
+@dataclass
+class Motion:
+    """An active motion: `sample(t)` gives float steps at motion time t (one period per cycle)."""
+
+    kind: str
+    cmd_id: str
+    client: str | None
+    sample: Callable[[float], np.ndarray]
+    duration: float
+    target_steps: list[int]
+    reason: DoneReason = DoneReason.COMPLETED  # what the done event will say
+    detail: str = ""
+    t: float = 0.0
+    sent_final: bool = False
+
+
+@dataclass
+class Prepared:
+    """A command checked against everything but the live state, from the position it was planned from."""
+
+    cmd: MotorCommand
+    start: tuple[int, ...] | None = None
+    motion: Motion | None = None
+    rounding_mm: list[float] = field(default_factory=list)
+
+
+class Controller:
+    """Owns the status, the active motion and the backend; all methods but `prepare` run on the control thread."""
+
+    def __init__(self, params: MotorsParams, axes: list[Axis], backend: MotorBackend, clock: Clock) -> None:
+        self.p = params
+        self.axes = axes
+        self.backend = backend
+        self.clock = clock
+        self.period = 1.0 / params.rate_hz
+        self.names = [a.name for a in axes]
+        self.vmax = np.array([a.vmax for a in axes])
+        self.amax = np.array([a.amax for a in axes])
+        self.jmax = np.array([a.jmax for a in axes])
+        self.mps = np.array([a.mm_per_step for a in axes])
+        self.status = MotorStatus.DISABLED
+        self.fault: str | None = None
+        self.estop_ns: int | None = None
+        self.motion: Motion | None = None
+        self.reading: BackendState = backend.read_state()
+        self.hold: tuple[int, ...] = tuple(self.reading.position_steps)  # read by `prepare` on any thread
+        self.setpoint: list[int] | None = None
+        self.prev_setpoint: list[int] | None = None
+        self.target_rounding = [0.0] * len(axes)
+        self.events: list[MotorEvent] = []
+
+    # --- helpers ----------------------------------------------------------------------------------
+    def _event(
+        self, kind: EventKind, motion: Motion | None = None, reason: DoneReason | None = None, detail: str = "",
+    ) -> None:
+        self.events.append(MotorEvent(
+            stamp_ns=self.clock.now_ns(), seq=0, kind=kind, position_steps=list(self.reading.position_steps),
+            cmd_id=motion.cmd_id if motion else None, cmd=motion.kind if motion else None, reason=reason,
+            detail=detail,
+        ))
+
+    def _end_motion(self, reason: DoneReason, detail: str = "") -> None:
+        m = self.motion
+        if m is None:
+            return
+        self.motion = None
+        self._event(EventKind.DONE, m, reason=reason, detail=detail or m.detail)
+        log.info("%s %s done: %s %s", m.kind, m.cmd_id, reason.value, detail or m.detail)
+
+    def _resync_hold(self, position: list[int]) -> None:
+        self.hold = tuple(position)
+        self.setpoint = None
+        self.prev_setpoint = None
+        self.backend.resync()
+
+    def _rounded(self, mm: list[float]) -> tuple[list[int], list[float]]:
+        steps, rounding = [], []
+        for ax, v in zip(self.axes, mm, strict=True):
+            s = min(max(round(ax.steps_of(v)), ax.min_steps), ax.max_steps)
+            steps.append(s)
+            rounding.append(v - ax.mm_of(s))
+        return steps, rounding
+
+    def _check_limits(self, mm: list[float], what: str) -> None:
+        for m, v in zip(self.p.motors, mm, strict=True):
+            if not m.min_mm <= v <= m.max_mm:
+                raise RequestFailed(
+                    "limit", f"{what}: cable {m.cable} ({m.name}) {v:.3f} mm is outside its soft limits "
+                    f"[{m.min_mm}, {m.max_mm}] mm",
+                )
+
+    # --- commands ---------------------------------------------------------------------------------
+    def prepare(self, cmd: MotorCommand) -> Prepared:
+        """State-free checks and planning (limits, profile, setpoint feasibility); raises RequestFailed."""
+        if isinstance(cmd, Move):
+            return self._prepare_move(cmd)
+        if isinstance(cmd, Trajectory):
+            return self._prepare_trajectory(cmd)
+        return Prepared(cmd)
+
+    def _prepare_move(self, cmd: Move) -> Prepared:
+        if cmd.duration_s is not None and cmd.speed_mm_s is not None:
+            raise RequestFailed("bad_request", "give at most one of duration_s and speed_mm_s")
+        self._check_limits(cmd.target_mm, "target")
+        start = self.hold
+        target, rounding = self._rounded(cmd.target_mm)
+        vmax = self.vmax if cmd.speed_mm_s is None else np.minimum(self.vmax, cmd.speed_mm_s / self.mps)
+        try:
+            pr = prof.plan_sync(start, target, vmax, self.amax, self.jmax, cmd.profile is Profile.SCURVE,
+                                cmd.duration_s, self.names)
+        except prof.ProfileError as exc:
+            raise RequestFailed("too_fast", str(exc)) from exc
+        motion = Motion("move", cmd.id, cmd.client, lambda t: pr.sample(t)[0], pr.T, target)
+        return Prepared(cmd, start, motion, rounding)
+
+    def _prepare_trajectory(self, cmd: Trajectory) -> Prepared:
+        start = self.hold
+        pts = cmd.points
+        for k, sp in enumerate(pts):
+            self._check_limits(sp.cable_mm, f"setpoint {k} (t_s={sp.t_s})")
+        t = np.array([sp.t_s for sp in pts])
+        x = np.array([[ax.steps_of(v) for ax, v in zip(self.axes, sp.cable_mm, strict=True)] for sp in pts])
+        here = np.array(start, dtype=np.float64)
+        if t[0] <= 0.0:
+            jump_mm = np.abs(x[0] - here) * self.mps
+            if jump_mm.max() > self.p.trajectory_start_tol_mm:
+                i = int(np.argmax(jump_mm))
+                raise RequestFailed(
+                    "too_fast", f"setpoint 0 at t_s=0: cable {self.axes[i].cable} would jump {jump_mm[i]:.3f} mm "
+                    f"from where it is (tolerance {self.p.trajectory_start_tol_mm} mm)",
+                )
+            x[0] = here  # start exactly where the motors are
+        else:
+            t = np.concatenate([[0.0], t])
+            x = np.vstack([here, x])
+        try:
+            prof.check_track(t, x, self.vmax, self.amax, self.p.trajectory_limit_slack, self.names, self.mps)
+        except prof.ProfileError as exc:
+            raise RequestFailed("too_fast", str(exc)) from exc
+        target, rounding = self._rounded(pts[-1].cable_mm)
+        x[-1] = target
+        track = prof.Track(t, x)
+        motion = Motion("trajectory", cmd.id, cmd.client, track.sample, track.T, target)
+        return Prepared(cmd, start, motion, rounding)
+
+    def _require(self, *, enabled: bool = True, idle: bool = True) -> None:
+        if self.status is MotorStatus.ESTOP:
+            raise RequestFailed("estop", "e-stop latched: send clear_fault first")
+        if self.status is MotorStatus.FAULT:
+            raise RequestFailed("fault", f"fault latched ({self.fault}): send clear_fault first")
+        if enabled and self.status is MotorStatus.DISABLED:
+            raise RequestFailed("disabled", "motors are disabled: send enable first")
+        if idle and self.status is MotorStatus.MOVING and self.motion is not None:
+            raise RequestFailed(
+                "busy", f"{self.motion.kind} {self.motion.cmd_id} is running: send stop or hold first")
+        if idle and self.status is MotorStatus.HOMING:
+            raise RequestFailed("busy", "homing is running: send stop or hold first")
+
+    def _reply(self, cmd: MotorCommand, **kw: object) -> MotorReply:
+        return MotorReply(id=cmd.id, stamp_ns=self.clock.now_ns(), seq=0, cmd=type(cmd).__struct_config__.tag,  # type: ignore[arg-type]
+                          status=self.status, **kw)  # type: ignore[arg-type]
+
+    def apply(self, prep: Prepared) -> MotorReply:
+        """Accept or reject against the live state; an accepted motion starts in this very cycle."""
+        cmd = prep.cmd
+        if isinstance(cmd, MOTION_CMDS):
+            self._require()
+            if self.p.require_homing and not self.reading.homed:
+                raise RequestFailed("not_homed", "motors are not homed: send home first")
+            if prep.start != self.hold:  # the motors moved since planning: plan again from here
+                prep = self.prepare(cmd)
+            assert prep.motion is not None
+            self.motion = prep.motion
+            self.status = MotorStatus.MOVING
+            self.target_rounding = prep.rounding_mm
+            log.info("%s %s from %s accepted: %.3f s", prep.motion.kind, cmd.id, cmd.client, prep.motion.duration)
+            tgt = prep.motion.target_steps
+            mm = [a.mm_of(s) for a, s in zip(self.axes, tgt, strict=True)]
+            return self._reply(cmd, target_steps=tgt, target_mm=mm, rounding_mm=prep.rounding_mm,
+                               duration_s=prep.motion.duration)
+        if isinstance(cmd, Enable):
+            self._require(enabled=False, idle=False)
+            if self.status is MotorStatus.DISABLED:
+                self.backend.enable()
+                self.reading = self.backend.read_state()
+                self._resync_hold(self.reading.position_steps)
+                self.status = MotorStatus.IDLE
+        elif isinstance(cmd, Disable):
+            self._end_motion(DoneReason.DISABLED, "disable command")
+            self.backend.disable()
+            if self.status not in (MotorStatus.ESTOP, MotorStatus.FAULT):
+                self.status = MotorStatus.DISABLED
+        elif isinstance(cmd, Home):
+            self._require()
+            self.backend.home()
+            self.status = MotorStatus.HOMING
+            n = len(self.axes)
+            self.motion = Motion("home", cmd.id, cmd.client, lambda t: np.zeros(n), 0.0, [0] * n)
+        elif isinstance(cmd, Hold):
+            self._hold("hold command")
+        elif isinstance(cmd, Stop):
+            return self._stop(cmd)
+        elif isinstance(cmd, ClearFault):
+            self._clear()
+        return self._reply(cmd)
+
+    def _hold(self, why: str) -> None:
+        if self.status is MotorStatus.HOMING:
+            self.backend.estop()
+            self.motion = None
+            self.status = MotorStatus.IDLE
+            self.reading = self.backend.read_state()
+            self._resync_hold(self.reading.position_steps)
+        elif self.status is MotorStatus.MOVING:
+            self.hold = tuple(self.setpoint) if self.setpoint is not None else self.hold
+            self._end_motion(DoneReason.HELD, why)
+            self.status = MotorStatus.IDLE
+
+    def _stop(self, cmd: Stop) -> MotorReply:
+        m = self.motion
+        if self.status is not MotorStatus.MOVING or m is None or self.setpoint is None:
+            self._hold("stop command")
+            return self._reply(cmd)
+        self._decelerate(DoneReason.STOPPED, "stop command")
+        assert self.motion is not None
+        return self._reply(cmd, target_steps=self.motion.target_steps, duration_s=self.motion.duration)
+
+    def _decelerate(self, reason: DoneReason, detail: str) -> None:
+        """Replace the active motion by a synchronised ramp to rest from the current commanded velocity."""
+        m = self.motion
+        assert m is not None
+        if self.setpoint is None:
+            self._hold(detail)
+            return
+        here = np.array(self.setpoint, dtype=np.float64)
+        prev = np.array(self.prev_setpoint if self.prev_setpoint is not None else self.setpoint, dtype=np.float64)
+        ramp = prof.Decel.plan(here, (here - prev) / self.period, self.amax)
+        lo = np.array([a.min_steps for a in self.axes])
+        hi = np.array([a.max_steps for a in self.axes])
+        end = [int(v) for v in np.clip(np.round(ramp.target), lo, hi)]
+        self.motion = Motion(m.kind, m.cmd_id, m.client, lambda t: ramp.sample(t)[0], ramp.T, end,
+                             reason=reason, detail=detail)
+        log.warning("%s %s: decelerating to rest in %.3f s (%s)", m.kind, m.cmd_id, ramp.T, detail)
+
+    def _clear(self) -> None:
+        if self.status not in (MotorStatus.FAULT, MotorStatus.ESTOP):
+            return
+        self.backend.clear_fault()
+        self.reading = self.backend.read_state()
+        if self.reading.fault:
+            raise RequestFailed("fault", f"the fault persists: {self.reading.fault}")
+        self.status = MotorStatus.IDLE if self.reading.enabled else MotorStatus.DISABLED
+        self.fault = None
+        self.estop_ns = None
+        self._resync_hold(self.reading.position_steps)
+        self._event(EventKind.CLEARED)
+
+    # --- safety -----------------------------------------------------------------------------------
+    def estop(self, rx_ns: int, source: str = "") -> None:
+        if self.status is MotorStatus.ESTOP:
+            return
+        self.backend.estop()
+        self.status = MotorStatus.ESTOP
+        self.estop_ns = rx_ns
+        self._end_motion(DoneReason.ESTOP, f"e-stop {source}".strip())
+        self.reading = self.backend.read_state()
+        self._resync_hold(self.reading.position_steps)
+        self._event(EventKind.ESTOP, detail=source)
+        log.error("E-STOP latched (%s)", source or "unknown source")
+
+    def set_fault(self, text: str) -> None:
+        if self.status in (MotorStatus.FAULT, MotorStatus.ESTOP):
+            return
+        try:
+            self.backend.estop()
+        except Exception as exc:  # the fault may be the backend itself
+            log.error("stopping after a fault failed: %s", exc)
+        self.status = MotorStatus.FAULT
+        self.fault = text[:1000]
+        self._end_motion(DoneReason.FAULT, text[:1000])
+        try:
+            self.reading = self.backend.read_state()
+        except Exception as exc:
+            log.error("reading the motors after a fault failed: %s", exc)
+        self._resync_hold(self.reading.position_steps)
+        self._event(EventKind.FAULT, detail=text[:1000])
+        log.error("FAULT: %s", text)
+
+    def watchdog(self, check: Callable[[str], str | None]) -> None:
+        m = self.motion
+        if self.status is not MotorStatus.MOVING or m is None or m.client is None:
+            return
+        if m.reason is not DoneReason.COMPLETED:
+            return  # already stopping
+        why = check(m.client)
+        if why is not None:
+            self._decelerate(DoneReason.WATCHDOG, why)
+
+    # --- the cycle --------------------------------------------------------------------------------
+    def cycle(self, stamp_ns: int, seq: int, overruns: int = 0) -> MotorState:
+        """Advance the active motion one period, command the backend, read it back, check, report."""
+        m = self.motion
+        if m is not None and m.sent_final and self.status is MotorStatus.MOVING:
+            self.hold = tuple(m.target_steps)
+            self._end_motion(m.reason)
+            self.status = MotorStatus.IDLE
+        commanding = self.status in (MotorStatus.IDLE, MotorStatus.MOVING) and self.reading.enabled
+        if commanding:
+            target = self._next_target()
+            self.prev_setpoint = self.setpoint
+            self.setpoint = self.backend.send_command(target, self.period, self.reading.position_steps)
+        self.reading = r = self.backend.read_state()
+        if r.fault:
+            self.set_fault(r.fault)
+        elif commanding and not r.enabled:
+            self.set_fault("the drives disabled themselves")
+        elif commanding and self.prev_setpoint is not None:
+            err = (np.array(self.prev_setpoint) - np.array(r.position_steps)) * self.mps
+            i = int(np.argmax(np.abs(err)))
+            if abs(err[i]) > self.p.max_following_error_mm:
+                self.set_fault(f"following error on {self.names[i]}: {err[i]:+.3f} mm exceeds "
+                               f"{self.p.max_following_error_mm} mm (stall or step loss)")
+        if self.status is MotorStatus.HOMING and r.homed and not r.homing:
+            hm = self.motion
+            self.motion = None
+            self.status = MotorStatus.IDLE
+            self._resync_hold(r.position_steps)
+            self._event(EventKind.HOMED, hm)
+        return self._state(stamp_ns, seq, overruns)
+
+    def _next_target(self) -> list[int]:
+        m = self.motion
+        if self.status is not MotorStatus.MOVING or m is None:
+            return list(self.hold)
+        m.t += self.period
+        if m.t >= m.duration:
+            m.sent_final = True
+            return list(m.target_steps)
+        return [round(float(v)) for v in m.sample(m.t)]
+
+    def _state(self, stamp_ns: int, seq: int, overruns: int) -> MotorState:
+        r = self.reading
+        m = self.motion
+        target = m.target_steps if m is not None and self.status is MotorStatus.MOVING else list(self.hold)
+        ref = self.prev_setpoint if self.prev_setpoint is not None else r.position_steps
+        readings = []
+        for i, ax in enumerate(self.axes):
+            sign = ax.direction * ax.mm_per_step
+            readings.append(MotorReading(
+                name=ax.name, cable=ax.cable, position_steps=r.position_steps[i],
+                cable_mm=ax.mm_of(r.position_steps[i]), velocity_mm_s=r.velocity_steps_s[i] * sign,
+                target_mm=ax.mm_of(target[i]), following_error_mm=(ref[i] - r.position_steps[i]) * sign,
+                setpoint_steps=self.setpoint[i] if self.setpoint is not None else None,
+                target_steps=target[i],
+                target_rounding_mm=self.target_rounding[i] if m is not None else 0.0,
+            ))
+        return MotorState(
+            stamp_ns=stamp_ns, seq=seq, status=self.status, homed=r.homed, motors=readings,
+            active_cmd_id=m.cmd_id if m is not None else None, fault=self.fault, enabled=r.enabled,
+            active_client=m.client if m is not None else None, estop_ns=self.estop_ns,
+            rate_hz=self.p.rate_hz, overruns=overruns,
+        )

@@ -1,0 +1,220 @@
+"""The motors state machine on the sim backend, cycle by cycle: rejections, faults, stops (no bus)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.common.bus import RequestFailed
+from services.common.clock import SimClock
+from services.kinematics import model as kin
+from services.kinematics.messages import Setpoint
+from services.kinematics.robot import load_model
+from services.motors.backends.sim import SimBackend
+from services.motors.config import FaultSpec, SimBackendConfig, axes, load_config
+from services.motors.controller import Controller
+from services.motors.messages import (
+    ClearFault,
+    DoneReason,
+    Enable,
+    EventKind,
+    Hold,
+    Home,
+    MotorCommand,
+    MotorStatus,
+    Move,
+    Profile,
+    Stop,
+    Trajectory,
+)
+
+from .conftest import ROOT
+
+CFG = load_config(str(ROOT / "configs/motors.toml"))
+MODEL = load_model(ROOT / "configs/robot.toml")
+HOME = [m.home_mm for m in CFG.motors.motors]
+B = {"stamp_ns": 1, "seq": 0, "client": "t"}
+
+
+class Rig:
+    def __init__(self, sim: SimBackendConfig | None = None, rate_hz: float = 100.0) -> None:
+        params = CFG.motors
+        params.rate_hz = rate_hz
+        self.axes = axes(params)
+        self.sim = SimBackend(sim or SimBackendConfig(), self.axes)
+        self.sim.connect()
+        self.ctl = Controller(params, self.axes, self.sim, SimClock(1))
+        self.states: list = []
+        self.n = 0
+
+    def cmd(self, c: MotorCommand):
+        return self.ctl.apply(self.ctl.prepare(c))
+
+    def run(self, cycles: int) -> None:
+        for _ in range(cycles):
+            self.states.append(self.ctl.cycle(self.n, self.n))
+            self.n += 1
+
+    def until(self, pred, limit: int = 2000) -> None:
+        for _ in range(limit):
+            self.run(1)
+            if pred(self.states[-1]):
+                return
+        raise AssertionError(f"condition not reached in {limit} cycles: {self.states[-1]}")
+
+    def ready(self) -> Rig:
+        self.cmd(Enable(id="e", **B))
+        self.cmd(Home(id="h", **B))
+        self.until(lambda s: s.status is MotorStatus.IDLE and s.homed)
+        return self
+
+    def positions(self) -> list[int]:
+        return [m.position_steps for m in self.states[-1].motors]
+
+    def events(self, kind: EventKind) -> list:
+        return [e for e in self.ctl.events if e.kind is kind]
+
+
+def _target(alpha: list[float]) -> list[float]:
+    return [float(v) for v in kin.cable_lengths(MODEL, alpha)]
+
+
+def test_move_arrives_together_and_reports_rounding():
+    r = Rig().ready()
+    tgt = _target([0.2, -0.1, 0.3, 0.0])
+    rep = r.cmd(Move(id="m1", target_mm=tgt, duration_s=0.5, profile=Profile.SCURVE, **B))
+    assert rep.duration_s == pytest.approx(0.5) and rep.target_steps is not None and rep.rounding_mm is not None
+    assert max(abs(x) for x in rep.rounding_mm) <= 0.5 * r.axes[0].mm_per_step + 1e-12
+    np.testing.assert_allclose(np.array(rep.target_mm) + rep.rounding_mm, tgt, atol=1e-9)
+    r.until(lambda s: s.status is MotorStatus.IDLE)
+    assert r.positions() == rep.target_steps
+    done = r.events(EventKind.DONE)[-1]
+    assert done.cmd_id == "m1" and done.reason is DoneReason.COMPLETED
+    # Took the planned time, give or take one cycle; every motor was moving until near the end.
+    moving = [s for s in r.states if s.status is MotorStatus.MOVING]
+    assert abs(len(moving) * 0.01 - 0.5) <= 0.021
+    assert r.sim.clamped == 0
+
+
+@pytest.mark.parametrize("case", ["limit", "too_fast", "disabled", "not_homed", "busy", "fault", "estop", "jump"])
+def test_rejected_commands_leave_every_motor_still(case):
+    """A rejected command changes nothing: a twin rig that never got it sees exactly the same motion."""
+    tgt = _target([0.1, 0.1, 0.1, 0.1])
+    rigs = [Rig(), Rig()]
+    for r in rigs:
+        if case not in ("disabled", "not_homed"):
+            r.ready()
+        if case == "not_homed":
+            r.cmd(Enable(id="e", **B))
+        if case == "busy":
+            r.cmd(Move(id="first", target_mm=tgt, duration_s=2.0, **B))
+        if case == "fault":
+            r.ctl.set_fault("test fault")
+        if case == "estop":
+            r.ctl.estop(1, "test")
+        r.run(3)
+    code = case
+    if case == "limit":
+        bad = list(tgt)
+        bad[4] = CFG.motors.motors[4].max_mm + 0.5
+        c: MotorCommand = Move(id="x", target_mm=bad, **B)
+    elif case == "jump":
+        pts = [Setpoint(t_s=0.0, cable_mm=tgt, alpha_rad=[0.1] * 4)]
+        c, code = Trajectory(id="x", points=pts, **B), "too_fast"
+    else:
+        c = Move(id="x", target_mm=HOME if case == "busy" else tgt,
+                 duration_s=0.01 if case == "too_fast" else None, **B)
+    with pytest.raises(RequestFailed) as ei:
+        rigs[0].cmd(c)
+    assert ei.value.code == code, ei.value
+    for r in rigs:
+        r.run(30)
+    a, b = ([[m.position_steps for m in s.motors] for s in r.states] for r in rigs)
+    assert a == b
+    if case != "busy":
+        assert len({tuple(p) for p in a}) == 1
+        assert all(m.velocity_mm_s == 0.0 for s in rigs[0].states for m in s.motors)
+
+
+@pytest.mark.parametrize("kind", ["stall", "step_loss", "driver_fault"])
+def test_injected_faults_end_in_fault_with_nothing_moving(kind):
+    r = Rig(SimBackendConfig(faults=[FaultSpec(kind=kind, motor=2, after_s=0.1, steps=80)])).ready()
+    r.cmd(Move(id="m", target_mm=_target([0.0, 0.6, 0.0, 0.0]), **B))
+    r.until(lambda s: s.status is MotorStatus.FAULT, 200)
+    st = r.states[-1]
+    assert st.fault and ("following error on m3" in st.fault or "driver fault on m3" in st.fault)
+    assert [e.reason for e in r.events(EventKind.DONE)] == [DoneReason.FAULT]
+    r.run(10)
+    assert all(m.velocity_mm_s == 0.0 for s in r.states[-10:] for m in s.motors)
+    assert len({tuple(m.position_steps for m in s.motors) for s in r.states[-10:]}) == 1
+    with pytest.raises(RequestFailed):
+        r.cmd(Move(id="again", target_mm=HOME, **B))
+    r.cmd(ClearFault(id="c", **B))
+    r.run(5)
+    assert r.states[-1].status is MotorStatus.IDLE and r.states[-1].fault is None
+    assert all(m.velocity_mm_s == 0.0 for m in r.states[-1].motors)  # clearing never moves anything
+
+
+def test_stop_decelerates_within_limits_and_estop_stops_at_once():
+    r = Rig().ready()
+    r.cmd(Move(id="m", target_mm=_target([0.0, 0.0, 0.0, 1.2]), **B))
+    r.run(15)
+    r.cmd(Stop(id="s", **B))
+    r.until(lambda s: s.status is MotorStatus.IDLE)
+    sp = np.array([[m.setpoint_steps for m in s.motors] for s in r.states[-30:]
+                   if s.motors[0].setpoint_steps is not None], dtype=float)
+    acc = np.abs(np.diff(sp, 2, axis=0)) / 0.01**2
+    amax = np.array([a.amax for a in r.axes])
+    assert (acc <= amax * 1.05 + 2 / 0.01**2).all()  # two steps of rounding
+    assert r.events(EventKind.DONE)[-1].reason is DoneReason.STOPPED
+    # E-stop: the very next state is still, and it latches.
+    r.cmd(Move(id="m2", target_mm=HOME, **B))
+    r.run(10)
+    assert any(m.velocity_mm_s != 0 for m in r.states[-1].motors)
+    r.ctl.estop(123, "test")
+    r.run(1)
+    st = r.states[-1]
+    assert st.status is MotorStatus.ESTOP and st.estop_ns == 123
+    assert all(m.velocity_mm_s == 0.0 for m in st.motors)
+    r.run(5)
+    assert r.states[-1].status is MotorStatus.ESTOP and r.positions() == [m.position_steps for m in st.motors]
+    # Hold: cleared, moving again, then frozen in the next cycle (not latched).
+    r.cmd(ClearFault(id="c", **B))
+    r.cmd(Move(id="m3", target_mm=_target([0.0, 0.0, 0.0, 1.2]), **B))
+    r.run(10)
+    r.cmd(Hold(id="h", **B))
+    r.run(1)
+    assert r.states[-1].status is MotorStatus.IDLE
+    assert all(m.velocity_mm_s == 0.0 for m in r.states[-1].motors)
+    assert r.events(EventKind.DONE)[-1].reason is DoneReason.HELD
+
+
+def test_trajectory_follows_setpoints_from_where_the_motors_are():
+    r = Rig().ready()
+    a = np.linspace(0, 1, 51)[:, None] * np.array([0.3, -0.2, 0.25, 0.1])[None, :]
+    pts = [Setpoint(t_s=0.04 * k, cable_mm=_target(list(al)), alpha_rad=list(al)) for k, al in enumerate(a)]
+    rep = r.cmd(Trajectory(id="tr", points=pts, **B))
+    assert rep.duration_s == pytest.approx(2.0)
+    r.until(lambda s: s.status is MotorStatus.IDLE)
+    np.testing.assert_allclose([m.cable_mm for m in r.states[-1].motors], pts[-1].cable_mm,
+                               atol=r.axes[0].mm_per_step)
+    mid = r.states[-101]  # 1 s before the end, half way along
+    np.testing.assert_allclose([m.cable_mm for m in mid.motors], _target(list(a[25])), atol=0.1)
+    # A trajectory faster than a motor can follow is refused whole.
+    fast = [Setpoint(t_s=0.001 * k, cable_mm=p.cable_mm, alpha_rad=p.alpha_rad) for k, p in enumerate(reversed(pts))]
+    fast[0] = Setpoint(t_s=0.0, cable_mm=pts[-1].cable_mm, alpha_rad=pts[-1].alpha_rad)
+    with pytest.raises(RequestFailed, match="would move at"):
+        r.cmd(Trajectory(id="fast", points=fast, **B))
+
+
+def test_watchdog_stops_the_commanding_clients_motion():
+    r = Rig().ready()
+    r.cmd(Move(id="m", target_mm=_target([0.5, 0.5, 0.0, 0.0]), **B))
+    r.run(10)
+    r.ctl.watchdog(lambda client: None)
+    r.run(1)
+    assert r.states[-1].status is MotorStatus.MOVING
+    r.ctl.watchdog(lambda client: f"client {client!r}: liveliness token disappeared")
+    r.until(lambda s: s.status is MotorStatus.IDLE, 100)
+    done = r.events(EventKind.DONE)[-1]
+    assert done.reason is DoneReason.WATCHDOG and "liveliness" in done.detail

@@ -1,0 +1,282 @@
+"""The motors service as a process over Zenoh: commands, rejections, e-stop within one cycle, watchdog."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+
+import numpy as np
+import pytest
+import zenoh
+
+from services.common.bus import RequestError, request
+from services.common.keys import Keys
+from services.common.messages import ErrorReply, decode, encode
+from services.kinematics import model as kin
+from services.kinematics.robot import load_model
+from services.motors.messages import (
+    ClearFault,
+    DoneReason,
+    Enable,
+    EStop,
+    EventKind,
+    Heartbeat,
+    Home,
+    MotorCommand,
+    MotorEvent,
+    MotorReply,
+    MotorState,
+    MotorStatus,
+    Move,
+)
+
+from .conftest import ROOT
+
+pytestmark = pytest.mark.integration
+
+MODEL = load_model(ROOT / "configs/robot.toml")
+HOME = [float(v) for v in kin.cable_lengths(MODEL, np.zeros(4))]
+PERIOD_S = 0.01
+
+
+def target(alpha: list[float]) -> list[float]:
+    return [float(v) for v in kin.cable_lengths(MODEL, alpha)]
+
+
+class Watch:
+    """Every motor state and event, with waits on predicates (no sleeps)."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys) -> None:
+        self.states: list[MotorState] = []
+        self.events: list[MotorEvent] = []
+        self.cv = threading.Condition()
+        self._subs = [
+            session.declare_subscriber(keys.motors_state, lambda s: self._add(self.states, s, MotorState)),
+            session.declare_subscriber(keys.motors_events, lambda s: self._add(self.events, s, MotorEvent)),
+        ]
+
+    def _add(self, into: list, sample: zenoh.Sample, typ: type) -> None:
+        msg = decode(sample.payload.to_bytes(), typ)
+        with self.cv:
+            into.append(msg)
+            self.cv.notify_all()
+
+    def state(self, pred: Callable[[MotorState], bool], timeout: float = 5.0, after: int = 0) -> MotorState:
+        with self.cv:
+            ok = self.cv.wait_for(lambda: any(pred(s) for s in self.states[after:]), timeout)
+            assert ok, f"no such state within {timeout} s; last: {self.states[-1] if self.states else None}"
+            return next(s for s in self.states[after:] if pred(s))
+
+    def event(self, pred: Callable[[MotorEvent], bool], timeout: float = 5.0) -> MotorEvent:
+        with self.cv:
+            assert self.cv.wait_for(lambda: any(pred(e) for e in self.events), timeout), self.events
+            return next(e for e in self.events if pred(e))
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+
+
+@contextmanager
+def client(session: zenoh.Session, keys: Keys, name: str, heartbeat: bool = True) -> Iterator[None]:
+    """A commanding client: its liveliness token, and heartbeats at 20 Hz until the block ends."""
+    token = session.liveliness().declare_token(keys.alive(name))
+    stop = threading.Event()
+
+    def beat() -> None:
+        pub = session.declare_publisher(keys.motors_heartbeat)
+        n = 0
+        while not stop.wait(0.05):
+            pub.put(encode(Heartbeat(stamp_ns=time.time_ns(), seq=n, client=name)))
+            n += 1
+        pub.undeclare()
+
+    th = threading.Thread(target=beat, daemon=True)
+    if heartbeat:
+        th.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        if heartbeat:
+            th.join()
+        token.undeclare()
+
+
+class Cmd:
+    def __init__(self, session: zenoh.Session, keys: Keys, name: str) -> None:
+        self.session, self.keys, self.name, self.n = session, keys, name, 0
+
+    def __call__(self, typ: type, **kw: object) -> MotorReply:
+        self.n += 1
+        c: MotorCommand = typ(id=f"{self.name}-{self.n}", stamp_ns=time.time_ns(), seq=self.n, client=self.name, **kw)
+        return request(self.session, self.keys.motors_cmd, c, MotorReply, timeout_s=5.0)
+
+    def reject(self, typ: type, code: str, **kw: object) -> RequestError:
+        with pytest.raises(RequestError) as ei:
+            self(typ, **kw)
+        assert ei.value.code == code, ei.value
+        assert ei.value.rid == f"{self.name}-{self.n}"
+        return ei.value
+
+
+def still_since(w: Watch, k: int) -> None:
+    """Every state from index k on: zero velocity and the same positions."""
+    with w.cv:
+        states = list(w.states[k:])
+    assert states
+    assert all(m.velocity_mm_s == 0.0 for s in states for m in s.motors)
+    assert len({tuple(m.position_steps for m in s.motors) for s in states}) == 1
+
+
+def test_commands_rejections_motion_and_estop(start_service, session, keys):
+    start_service("motors")
+    w = Watch(session, keys)
+    cmd = Cmd(session, keys, "tester")
+    try:
+        with client(session, keys, "tester"):
+            first = w.state(lambda s: True)
+            assert first.status is MotorStatus.DISABLED and not first.enabled and not first.homed
+            k0 = len(w.states)
+            cmd.reject(Move, "disabled", target_mm=HOME)
+            cmd(Enable)
+            cmd.reject(Move, "not_homed", target_mm=HOME)
+            cmd(Home)
+            w.event(lambda e: e.kind is EventKind.HOMED)
+            bad = target([0.2, 0.0, 0.0, 0.0])
+            bad[3] = 500.0
+            e = cmd.reject(Move, "limit", target_mm=bad)
+            assert "c4" in e.message and "soft limits" in e.message
+            e = cmd.reject(Move, "too_fast", target_mm=target([0.0, 0.0, 0.0, 1.4]), duration_s=0.05)
+            assert "too short" in e.message
+            nobody = Cmd(session, keys, "nobody")
+            nobody.reject(Move, "no_client", target_mm=HOME)
+            # NaN and unknown commands never reach the service logic.
+            head = b'"stamp_ns":1,"seq":0,"client":"tester"'
+            for raw in (b'{"cmd":"move","id":"n1",' + head + b',"target_mm":[NaN,0,0,0,0,0,0,0]}',
+                        b'{"cmd":"fly","id":"n2",' + head + b"}"):
+                reps = list(session.get(keys.motors_cmd, payload=raw, timeout=5.0))
+                assert len(reps) == 1 and reps[0].err is not None
+                assert decode(reps[0].err.payload.to_bytes(), ErrorReply).error.code in ("malformed", "invalid_message")
+            w.state(lambda s: s.status is MotorStatus.IDLE, after=len(w.states))
+            still_since(w, k0)
+
+            # A real move: all motors arrive together, at the applied (rounded) target.
+            goal = target([0.3, -0.3, 0.2, 0.4])
+            rep = cmd(Move, target_mm=goal, duration_s=0.6)
+            assert rep.accepted and rep.status is MotorStatus.MOVING and rep.target_steps is not None
+            assert rep.rounding_mm is not None and max(map(abs, rep.rounding_mm)) < 0.01
+            cmd.reject(Move, "busy", target_mm=HOME)
+            done = w.event(lambda e: e.kind is EventKind.DONE and e.cmd_id == rep.id)
+            assert done.reason is DoneReason.COMPLETED and done.position_steps == rep.target_steps
+            end = w.state(lambda s: s.status is MotorStatus.IDLE and s.seq > 0, after=len(w.states))
+            assert [m.position_steps for m in end.motors] == rep.target_steps
+
+            # E-stop during a move: no state stamped after its arrival shows motion, and it latches.
+            rep = cmd(Move, target_mm=HOME, duration_s=2.0)
+            w.state(lambda s: s.status is MotorStatus.MOVING and any(m.velocity_mm_s != 0 for m in s.motors),
+                    after=len(w.states))
+            session.put(keys.safety_estop, encode(EStop(stamp_ns=time.time_ns(), seq=0, source="test", reason="t")))
+            hit = w.state(lambda s: s.status is MotorStatus.ESTOP)
+            k = len(w.states)
+            w.state(lambda s: True, after=k + 5)
+            with w.cv:
+                states = list(w.states)
+            rx = hit.estop_ns
+            assert rx is not None
+            after_rx = [s for s in states if s.stamp_ns >= rx]
+            assert after_rx and all(s.status is MotorStatus.ESTOP for s in after_rx)
+            assert all(m.velocity_mm_s == 0.0 for s in after_rx for m in s.motors)
+            # The stop came in the first cycle after the e-stop arrived: the state just before it (one seq
+            # earlier) started before the e-stop arrived, and at most one period plus scheduling slack passed.
+            i = states.index(hit)
+            assert states[i - 1].seq == hit.seq - 1 and states[i - 1].status is MotorStatus.MOVING
+            assert states[i - 1].stamp_ns <= rx
+            assert hit.stamp_ns - rx <= (PERIOD_S + 0.02) * 1e9
+            ev = w.event(lambda e: e.kind is EventKind.DONE and e.cmd_id == rep.id)
+            assert ev.reason is DoneReason.ESTOP
+            cmd.reject(Move, "estop", target_mm=HOME)
+            cmd.reject(Enable, "estop")
+            k1 = len(w.states)
+            cmd(ClearFault)
+            w.state(lambda s: s.status is MotorStatus.IDLE, after=k1)
+            w.state(lambda s: True, after=len(w.states) + 3)
+            still_since(w, k1)
+    finally:
+        w.close()
+
+
+VICTIM = textwrap.dedent("""
+    import sys, threading, time
+    import zenoh
+    from services.common.bus import request, zenoh_config
+    from services.common.keys import Keys
+    from services.common.messages import encode
+    from services.motors.messages import Heartbeat, Move, MotorReply
+    endpoint, goal = sys.argv[1], [float(v) for v in sys.argv[2].split(",")]
+    keys = Keys("swab")
+    s = zenoh.open(zenoh_config("configs/zenoh/client.json5", connect=[endpoint]))
+    token = s.liveliness().declare_token(keys.alive("victim"))
+    pub = s.declare_publisher(keys.motors_heartbeat)
+    def beat():
+        n = 0
+        while True:
+            pub.put(encode(Heartbeat(stamp_ns=time.time_ns(), seq=n, client="victim")))
+            n += 1
+            time.sleep(0.05)
+    threading.Thread(target=beat, daemon=True).start()
+    time.sleep(0.2)
+    rep = request(s, keys.motors_cmd, Move(id="v1", stamp_ns=time.time_ns(), seq=0, client="victim",
+                  target_mm=goal, duration_s=5.0), MotorReply, timeout_s=5.0)
+    print("MOVING", rep.id, flush=True)
+    time.sleep(60)
+""")
+
+
+def test_watchdog_stops_motion_when_the_client_dies_or_goes_quiet(start_service, session, keys, endpoint):
+    start_service("motors")
+    w = Watch(session, keys)
+    cmd = Cmd(session, keys, "operator")
+    goal = target([0.0, 0.0, 0.0, 1.2])
+    try:
+        with client(session, keys, "operator"):
+            cmd(Enable)
+            cmd(Home)
+            w.event(lambda e: e.kind is EventKind.HOMED)
+        # A client process sends a 5 s move, then is killed (SIGKILL: no goodbye, its token times out).
+        proc = subprocess.Popen([sys.executable, "-c", VICTIM, endpoint, ",".join(map(str, goal))],
+                                cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        try:
+            assert proc.stdout is not None
+            line = proc.stdout.readline()
+            assert line.startswith("MOVING"), line + proc.stdout.read()
+            w.state(lambda s: s.status is MotorStatus.MOVING and s.active_client == "victim"
+                    and abs(s.motors[6].cable_mm - HOME[6]) > 1.0)
+        finally:
+            proc.kill()
+            proc.wait()
+        killed = time.monotonic()
+        done = w.event(lambda e: e.kind is EventKind.DONE and e.cmd_id == "v1", timeout=5.0)
+        assert done.reason is DoneReason.WATCHDOG and "victim" in done.detail
+        assert time.monotonic() - killed < 4.0
+        rest = w.state(lambda s: s.status is MotorStatus.IDLE, after=len(w.states))
+        assert [m.cable_mm for m in rest.motors] != pytest.approx(goal, abs=0.1)  # cut short, not finished
+        k = len(w.states)
+        w.state(lambda s: True, after=k + 10)
+        still_since(w, k)
+
+        # A client that stays alive but stops sending heartbeats is stopped after heartbeat_timeout_s.
+        quiet = Cmd(session, keys, "quiet")
+        with client(session, keys, "quiet", heartbeat=False):
+            rep = quiet(Move, target_mm=goal, duration_s=5.0)
+            t0 = time.monotonic()
+            done = w.event(lambda e: e.kind is EventKind.DONE and e.cmd_id == rep.id, timeout=5.0)
+            assert done.reason is DoneReason.WATCHDOG and "heartbeat" in done.detail
+            assert 0.4 < time.monotonic() - t0 < 2.0
+    finally:
+        w.close()
