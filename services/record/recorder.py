@@ -1,0 +1,334 @@
+"""Record every sample, liveliness change and query under a prefix into an MCAP file, in small chunks."""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import socket
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, BinaryIO
+
+import msgspec
+import zenoh
+from mcap.writer import CompressionType, Writer
+
+from services.common.keys import Keys
+
+from . import schemas
+from .schemas import LIVELINESS, QUERY, SAMPLE, LivelinessEvent
+
+log = logging.getLogger(__name__)
+
+CHUNK_SIZE = 64 * 1024
+FLUSH_INTERVAL_S = 0.25
+RECORDER_META = "cruciswab.recorder"
+RECORDER_END_META = "cruciswab.recorder.end"
+CHANNEL_META = "cruciswab.channel"  # a copy of every channel, outside chunks, so a lost chunk loses no channel
+
+
+class _Stamp(msgspec.Struct):
+    stamp_ns: Any = None
+
+
+_stamp_decoder = msgspec.json.Decoder(_Stamp)
+_live_encoder = msgspec.json.Encoder()
+
+
+@dataclass
+class RecordStats:
+    """Counts of one recording: everything received was written unless `dropped` says otherwise."""
+
+    path: str
+    received: int = 0
+    written: int = 0
+    dropped: int = 0
+    chunks: int = 0
+    bytes: int = 0
+    per_topic: dict[str, int] = field(default_factory=dict)
+
+
+def _source_stamp(data: bytes, fallback: int) -> int:
+    try:
+        s = _stamp_decoder.decode(data).stamp_ns
+    except (msgspec.DecodeError, msgspec.ValidationError):
+        return fallback
+    return s if isinstance(s, int) and 0 <= s < 2**63 else fallback
+
+
+class McapSink:
+    """The MCAP file of a recording: one channel per (kind, key), chunks closed and flushed on demand.
+
+    Used by the Recorder's writer thread, and directly by tests and scripts that build recordings
+    without a bus. `write()` returns the bytes added to the open chunk; `flush()` closes the chunk.
+    """
+
+    def __init__(self, path: str | Path, prefix: str = "swab", meta: dict[str, str] | None = None,
+                 compression: str = "zstd") -> None:
+        self.path = Path(path)
+        self.prefix = prefix
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file: BinaryIO = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+        comp = CompressionType.ZSTD if compression == "zstd" else CompressionType.NONE
+        self._writer = Writer(self._file, chunk_size=2**62, compression=comp)
+        self._writer.start(profile="", library="cruciswab-recorder")
+        self._writer.add_metadata(RECORDER_META, {"start_ns": str(time.time_ns()), "prefix": prefix, **(meta or {})})
+        self._file.flush()
+        self._channels: dict[tuple[str, str], int] = {}
+        self._schemas: dict[str, int] = {}
+        self._seq: dict[int, int] = {}
+        self.pending = 0
+        self.chunks = 0
+        self.closed = False
+
+    def _channel(self, kind: str, topic: str, payload: bytes, zenc: str) -> int:
+        spec = schemas.spec_for(topic, self.prefix, kind, payload)
+        if spec.note:
+            log.info("record: %s: %s", topic, spec.note)
+        schema_id = 0
+        if spec.schema_encoding:
+            schema_id = self._schemas.get(spec.schema_name, 0)
+            if not schema_id:
+                schema_id = self._writer.register_schema(spec.schema_name, spec.schema_encoding, spec.schema_data)
+                self._schemas[spec.schema_name] = schema_id
+        meta = {"kind": kind, "zenoh_encoding": zenc, "prefix": self.prefix}
+        if spec.note:
+            meta["note"] = spec.note
+        cid = self._writer.register_channel(topic, spec.message_encoding, schema_id, meta)
+        self._writer.add_metadata(CHANNEL_META, {
+            "id": str(cid), "topic": topic, "message_encoding": spec.message_encoding,
+            "schema_name": spec.schema_name, "schema_encoding": spec.schema_encoding,
+            "metadata": json.dumps(meta)})
+        self._channels[(kind, topic)] = cid
+        return cid
+
+    def write(self, kind: str, topic: str, payload: bytes, zenc: str = "", recv_ns: int | None = None,
+              publish_ns: int | None = None) -> int:
+        """Add one message; publish time is the payload's `stamp_ns` (else the receive time)."""
+        recv = time.time_ns() if recv_ns is None else recv_ns
+        cid = self._channels.get((kind, topic))
+        if cid is None:
+            cid = self._channel(kind, topic, payload, zenc)
+        if publish_ns is None:
+            publish_ns = recv if kind == LIVELINESS or payload[:1] != b"{" else _source_stamp(payload, recv)
+        seq = self._seq.get(cid, 0)
+        self._seq[cid] = seq + 1
+        self._writer.add_message(cid, log_time=recv, data=payload, publish_time=publish_ns,
+                                 sequence=seq & 0xFFFFFFFF)
+        n = len(payload) + 31
+        self.pending += n
+        return n
+
+    def flush(self) -> None:
+        """Close the open chunk, write its message index and hand everything to the OS."""
+        if self.pending:
+            self._writer.flush()
+            self.chunks += 1
+            self.pending = 0
+
+    def metadata(self, name: str, data: dict[str, str]) -> None:
+        self._writer.add_metadata(name, data)
+
+    def close(self, meta: dict[str, str] | None = None) -> None:
+        """Write the end metadata, the summary and the footer."""
+        if self.closed:
+            return
+        self.closed = True
+        try:
+            self.flush()
+            self._writer.add_metadata(RECORDER_END_META, {"stop_ns": str(time.time_ns()), **(meta or {})})
+            self._writer.finish()
+        finally:
+            self._file.close()
+
+
+class Recorder:
+    """Subscribes to `keys` (default `<prefix>/**`), the liveliness tokens and (optionally) queries.
+
+    Zenoh callbacks only append to an unbounded queue (nothing is ever dropped; a warning is logged when
+    the backlog grows); one writer thread writes MCAP. A chunk is closed and flushed to the OS every
+    `chunk_size` bytes or `flush_interval_s`, so a kill -9 loses at most the chunk being filled.
+    `start()` declares `<prefix>/alive/recorder` once every subscription is in place.
+    Queries are recorded by a queryable that never replies (declared `complete=False`, dropped at once).
+    """
+
+    def __init__(
+        self, session: zenoh.Session, path: str | Path, prefix: str = "swab", keys: list[str] | None = None,
+        chunk_size: int = CHUNK_SIZE, flush_interval_s: float = FLUSH_INTERVAL_S, queries: bool = True,
+        liveliness: bool = True, compression: str = "zstd", token: bool = True,
+    ) -> None:
+        self.session = session
+        self.path = Path(path)
+        self.keys = Keys(prefix)
+        self.exprs = list(keys) if keys else [self.keys.everything]
+        self.chunk_size = chunk_size
+        self.flush_interval_s = flush_interval_s
+        self.queries = queries
+        self.liveliness = liveliness
+        self.compression = compression
+        self.token_key = self.keys.alive("recorder")
+        # Not in Keys yet: the recorder's status queryable (`?received=N&timeout=S` waits for N written).
+        self.status_key = f"{self.keys.prefix}/record/status"
+        self._status: list[tuple[zenoh.Query, int, float]] = []
+        self._token_wanted = token
+        self.stats = RecordStats(str(self.path))
+        self._q: queue.SimpleQueue[tuple[str, str, bytes, str, int] | zenoh.Query | None] = queue.SimpleQueue()
+        self._declared: list[Any] = []
+        self._token: zenoh.LivelinessToken | None = None
+        self._thread: threading.Thread | None = None
+        self._sink: McapSink | None = None
+        self._error: BaseException | None = None
+
+    # --- life cycle ---------------------------------------------------------------------------------
+    def start(self) -> Recorder:
+        self._sink = McapSink(self.path, self.keys.prefix, {
+            "keys": json.dumps(self.exprs), "host": socket.gethostname(), "chunk_size": str(self.chunk_size),
+            "flush_interval_s": str(self.flush_interval_s), "queries": str(self.queries).lower(),
+            "liveliness": str(self.liveliness).lower()}, self.compression)
+        self._thread = threading.Thread(target=self._run, name="recorder-writer", daemon=True)
+        self._thread.start()
+        try:
+            self._declared.append(self.session.declare_queryable(self.status_key, self._q.put))
+            for expr in self.exprs:
+                self._declared.append(self.session.declare_subscriber(expr, self._on_sample))
+                if self.queries:
+                    self._declared.append(self.session.declare_queryable(expr, self._on_query, complete=False))
+            if self.liveliness:
+                self._declared.append(self.session.liveliness().declare_subscriber(
+                    self.keys.alive_all, self._on_alive, history=True))
+            if self._token_wanted:
+                self._token = self.session.liveliness().declare_token(self.token_key)
+        except BaseException:
+            self.stop()
+            raise
+        log.info("recording %s to %s", ", ".join(self.exprs), self.path)
+        return self
+
+    def stop(self) -> RecordStats:
+        """Undeclare everything, write what is queued, finish the file (summary and footer)."""
+        if self._token is not None:
+            self._token.undeclare()
+            self._token = None
+        for d in reversed(self._declared):
+            try:
+                d.undeclare()
+            except Exception as exc:
+                log.debug("undeclare failed: %s", exc)
+        self._declared.clear()
+        if self._thread is not None:
+            self._q.put(None)
+            self._thread.join()
+            self._thread = None
+        if self._sink is not None:
+            self._sink.close({"received": str(self.stats.received), "written": str(self.stats.written),
+                              "dropped": str(self.stats.dropped)})
+            self.stats.chunks = self._sink.chunks
+            self._sink = None
+        self.stats.bytes = self.path.stat().st_size if self.path.exists() else 0
+        if self._error is not None:
+            raise RuntimeError(f"recorder writer failed: {self._error}") from self._error
+        return self.stats
+
+    def __enter__(self) -> Recorder:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # --- Zenoh callbacks: copy and enqueue, nothing else ---------------------------------------------
+    def _on_sample(self, s: zenoh.Sample) -> None:
+        if s.kind == zenoh.SampleKind.PUT:
+            self._q.put((SAMPLE, str(s.key_expr), s.payload.to_bytes(), str(s.encoding), time.time_ns()))
+
+    def _on_query(self, q: zenoh.Query) -> None:
+        try:
+            if str(q.key_expr) == self.status_key:
+                return
+            payload = q.payload.to_bytes() if q.payload is not None else b""
+            enc = str(q.encoding) if q.encoding is not None else ""
+            self._q.put((QUERY, str(q.key_expr), payload, enc, time.time_ns()))
+        finally:
+            q.drop()  # never answer and never hold the query: the querier waits for every queryable
+
+    def _on_alive(self, s: zenoh.Sample) -> None:
+        key = str(s.key_expr)
+        if key == self.token_key:
+            return
+        kind = "put" if s.kind == zenoh.SampleKind.PUT else "delete"
+        self._q.put((LIVELINESS, key, _live_encoder.encode(LivelinessEvent(key=key, kind=kind)), "", time.time_ns()))
+
+    # --- writer thread ------------------------------------------------------------------------------
+    def _run(self) -> None:
+        sink = self._sink
+        assert sink is not None
+        first_pending = 0.0
+        warned = 0
+        try:
+            while True:
+                timeout = max(0.0, first_pending + self.flush_interval_s - time.monotonic()) if sink.pending else None
+                if self._status:
+                    wait = max(0.0, min(d for _, _, d in self._status) - time.monotonic())
+                    timeout = wait if timeout is None else min(timeout, wait)
+                try:
+                    item = self._q.get(timeout=timeout)
+                except queue.Empty:
+                    item = ("", "", b"", "", 0)
+                if item is None:
+                    break
+                if isinstance(item, zenoh.Query):
+                    self._status_query(item)
+                elif item[0]:
+                    sink.write(*item)
+                    self.stats.received += 1
+                    self.stats.written += 1
+                    self.stats.per_topic[item[1]] = self.stats.per_topic.get(item[1], 0) + 1
+                    if first_pending == 0.0:
+                        first_pending = time.monotonic()
+                    backlog = self._q.qsize()
+                    if backlog > 100_000 and backlog > 2 * warned:
+                        warned = backlog
+                        log.warning("recorder backlog %d samples (writing is slower than the bus)", backlog)
+                if sink.pending and (sink.pending >= self.chunk_size
+                                     or time.monotonic() - first_pending >= self.flush_interval_s):
+                    sink.flush()
+                    first_pending = 0.0
+                if self._status:
+                    self._answer_status()
+            self._answer_status(final=True)
+        except BaseException as exc:  # counted as dropped; stop() raises it
+            self._error = exc
+            log.exception("recorder writer failed")
+            while (rest := self._q.get()) is not None:
+                if isinstance(rest, zenoh.Query):
+                    rest.drop()
+                else:
+                    self.stats.dropped += 1
+
+    # --- status queries (answered by the writer thread, so "written" means in the file's current chunk) ---
+    def _status_query(self, q: zenoh.Query) -> None:
+        try:
+            need = int(q.parameters.get("received", "0") or 0)
+            timeout = float(q.parameters.get("timeout", "10") or 10)
+        except ValueError:
+            need, timeout = 0, 0.0
+        self._status.append((q, need, time.monotonic() + timeout))
+
+    def _answer_status(self, final: bool = False) -> None:
+        now, keep = time.monotonic(), []
+        for q, need, deadline in self._status:
+            if final or self.stats.written >= need or now >= deadline:
+                try:
+                    body = {"path": str(self.path), "received": self.stats.received, "written": self.stats.written,
+                            "dropped": self.stats.dropped, "chunks": self._sink.chunks if self._sink else 0}
+                    q.reply(self.status_key, json.dumps(body))
+                finally:
+                    q.drop()
+            else:
+                keep.append((q, need, deadline))
+        self._status = keep
+
+
+__all__ = ["CHUNK_SIZE", "McapSink", "RecordStats", "Recorder"]
