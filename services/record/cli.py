@@ -110,12 +110,96 @@ def main(argv: list[str] | None = None) -> int:
     return replay_main(args[1:])
 
 
+def replay_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="swab replay", description=(
+        "Republish a recording with its original timing (scaled by --speed) or as fast as possible "
+        "(--fast). Publishers block rather than drop, so every message arrives, in order. Liveliness "
+        "tokens are declared and undeclared as recorded. A truncated or corrupted file is replayed as far "
+        "as it can be recovered, and the exit code is 1."))
+    ap.add_argument("file", metavar="FILE.mcap")
+    speed = ap.add_mutually_exclusive_group()
+    speed.add_argument("--speed", type=float, default=1.0, metavar="X", help="time scale (2 = twice as fast)")
+    speed.add_argument("--fast", action="store_true", help="no waits: as fast as flow control allows")
+    ap.add_argument("--only", nargs="+", action="extend", default=[], metavar="KEYS",
+                    help="replay only these key expressions (absolute, or relative to the recorded prefix)")
+    ap.add_argument("--exclude", nargs="+", action="extend", default=[], metavar="KEYS",
+                    help="do not replay these key expressions")
+    ap.add_argument("--to-rerun", metavar="OUT.rrd", help="convert to a Rerun recording instead of publishing")
+    ap.add_argument("--check", action="store_true", help="only read the file and report (no bus)")
+    ap.add_argument("--json", action="store_true", help="with --check: print the report as JSON")
+    ap.add_argument("--queries", action="store_true",
+                    help="also replay recorded queries (commands: motors/cmd moves motors!) and await replies")
+    ap.add_argument("--no-liveliness", action="store_true", help="do not replay liveliness tokens")
+    ap.add_argument("--skip-invalid", action="store_true", help="skip messages that do not decode into their type")
+    ap.add_argument("--prefix", default=None, help="replay under this prefix instead of the recorded one")
+    ap.add_argument("--timebase", choices=["log", "publish"], default="log",
+                    help="timing from receive times (log, default) or from source stamps (publish)")
+    ap.add_argument("--wait-subscribers", type=float, default=2.0, metavar="S",
+                    help="wait up to S s for every key to have a subscriber before starting (default 2)")
+    _bus_args(ap)
+    return ap
+
+
 def replay_main(argv: list[str]) -> int:
-    if "--check" in argv:
-        rest = [a for a in argv if a not in ("--check", "--json")]
-        return check_main(rest[0], "--json" in argv)
-    sys.stderr.write("swab replay: not implemented yet\n")
-    return 2
+    args = replay_parser().parse_args(argv)
+    setup_logging(args.log_level)
+    if args.check:
+        return check_main(args.file, args.json)
+    from .reader import read_recording
+
+    res = read_recording(args.file)
+    for e in res.errors:
+        sys.stderr.write(f"swab replay: {args.file}: {e}\n")
+    if res.not_mcap or not res.messages:
+        sys.stderr.write(f"swab replay: {args.file}: nothing to replay\n")
+        return 2
+    if args.to_rerun:
+        return to_rerun(res, args)
+    import zenoh
+
+    from .replay import Replayer
+
+    try:
+        session = zenoh.open(zenoh_config(args.zenoh, args.connect or None))
+    except Exception as exc:  # BusError, or zenoh.ZError when it cannot connect
+        sys.stderr.write(f"swab replay: cannot open zenoh session: {exc}\n")
+        return 2
+    stop = threading.Event()
+    stop_on_signals(stop)
+    try:
+        with Replayer(res, session, speed=args.speed, fast=args.fast, only=args.only, exclude=args.exclude,
+                      prefix=args.prefix, timebase=args.timebase, liveliness=not args.no_liveliness,
+                      queries=args.queries, skip_invalid=args.skip_invalid) as rp:
+            missing = rp.wait_matching(args.wait_subscribers)
+            if missing:
+                sys.stderr.write(f"swab replay: no subscriber yet on {', '.join(missing)} (replaying anyway)\n")
+            st = rp.run(stop)
+            time.sleep(0.2)  # let the last samples leave the session before it closes
+    except ValueError as exc:
+        sys.stderr.write(f"swab replay: {exc}\n")
+        return 2
+    finally:
+        session.close()
+    t = st.timing()
+    sys.stdout.write(
+        f"replayed {st.published} samples, {st.tokens_declared} tokens, {st.queries} queries "
+        f"({st.query_replies} replies) in {st.duration_s:.3f} s; lateness mean {t['mean_ms']:.3f} ms, "
+        f"p99 {t['p99_ms']:.3f} ms, max {t['max_ms']:.3f} ms\n")
+    return 0 if res.ok else 1
+
+
+def to_rerun(res: object, args: argparse.Namespace) -> int:
+    """`--to-rerun OUT.rrd`: log every message through the live monitor's function, into a file."""
+    try:
+        import importlib
+
+        monitor = importlib.import_module("services.monitor")
+    except ImportError:
+        monitor = None
+    if monitor is None or not hasattr(monitor, "log_sample"):
+        sys.stderr.write("swab replay: --to-rerun needs services.monitor.log_sample (not written yet)\n")
+        return 2
+    raise NotImplementedError
 
 
 if __name__ == "__main__":
