@@ -145,12 +145,14 @@ def test_liveliness_tokens_and_queries_are_replayed(tmp_path: Path, session: zen
             st = rp.run()
             with cv:
                 assert cv.wait_for(lambda: len(seen) >= 3, 5.0), seen
-            assert st.queries == 1 and st.query_replies == 1 and asked == [b'{"cmd":"status","id":"q1","stamp_ns":1,"seq":0}']
-            assert seen[:3] == [("motors", "SampleKind.PUT"), ("vision", "SampleKind.PUT"), ("motors", "SampleKind.DELETE")]
+            assert st.queries == 1 and st.query_replies == 1
+            assert asked == [b'{"cmd":"status","id":"q1","stamp_ns":1,"seq":0}']
+            put, delete = "SampleKind.PUT", "SampleKind.DELETE"
+            assert seen[:3] == [("motors", put), ("vision", put), ("motors", delete)]
         # vision was still alive at the end of the recording: its token goes with close()
         with cv:
             assert cv.wait_for(lambda: len(seen) >= 4, 5.0), seen
-        assert seen[3] == ("vision", "SampleKind.DELETE")
+        assert seen[3] == ("vision", delete)
     finally:
         sub.undeclare()
         q.undeclare()
