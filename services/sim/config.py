@@ -1,0 +1,33 @@
+"""Configuration of the world simulator (`configs/sim.toml`)."""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+import msgspec
+
+from services.common.bus import BusConfig
+from services.common.config import load_toml
+
+from .stage import StageParams
+from .truth import ModelError
+
+
+class SimParams(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    robot: str = "configs/robot.toml"
+    station: str = "configs/station.toml"
+    clock: Literal["wall", "sim"] = "wall"
+    rate_hz: Annotated[float, msgspec.Meta(ge=10.0, le=2_000.0)] = 200.0  # physics steps
+    publish_hz: Annotated[float, msgspec.Meta(gt=0.0, le=500.0)] = 50.0  # sim/world
+    start_station: str = "home"
+    model_error: ModelError = msgspec.field(default_factory=ModelError)
+    stage: StageParams = msgspec.field(default_factory=StageParams)
+
+
+class SimConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    bus: BusConfig = msgspec.field(default_factory=BusConfig)
+    sim: SimParams = msgspec.field(default_factory=SimParams)
+
+
+def load_config(path: str) -> SimConfig:
+    return load_toml(path, SimConfig)

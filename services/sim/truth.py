@@ -1,0 +1,81 @@
+"""The simulated robot's true shape: the kinematic model plus a configurable, paper-sized model error."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import msgspec
+import numpy as np
+import numpy.typing as npt
+
+from services.kinematics import model as m
+from services.kinematics.robot import N_CABLES, RobotModel
+
+from . import geometry as g
+from .geometry import FloatArray
+
+# Gravity in the robot base frame: base y points down (configs/station.toml, [stage]).
+GRAVITY_BASE = np.array([0.0, 1.0, 0.0])
+
+
+class ModelError(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """How reality departs from the constant-curvature model (paper sec. 4.1: up to about 1 mm).
+
+    pretension_mm: each cable's effective length offset from pretension (the sheets deform before
+    any command, paper sec. 4.1). bend_gain: the sheets bend this fraction more than the model says
+    (the paper's x, y come out larger than theory). sag_rad_per_m: the whole arm droops about the
+    base by this angle per metre of horizontal lever of the backbone's centroid (gravity).
+    """
+
+    pretension_mm: Annotated[list[Annotated[float, msgspec.Meta(ge=-2.0, le=2.0)]],
+                             msgspec.Meta(min_length=N_CABLES, max_length=N_CABLES)] = msgspec.field(
+        default_factory=lambda: [0.01, -0.01, 0.01, -0.01, -0.01, 0.01, -0.01, 0.01]
+    )
+    bend_gain: Annotated[float, msgspec.Meta(ge=-0.1, le=0.1)] = 0.004
+    sag_rad_per_m: Annotated[float, msgspec.Meta(ge=0.0, le=0.5)] = 0.012
+
+
+class TrueRobot:
+    """Cable lengths in, true tip pose (robot base frame) out; the model's own answer alongside."""
+
+    def __init__(self, model: RobotModel, err: ModelError) -> None:
+        self.model = model
+        self.err = err
+        self._pre = np.asarray(err.pretension_mm, dtype=np.float64)
+
+    def true_alpha(self, cable_mm: npt.ArrayLike) -> FloatArray:
+        """Angles the real sheets take: cable FK of the pretension-shifted lengths, scaled by the gain.
+
+        Raises CableLengthError for lengths no configuration produces (the caller keeps the old shape).
+        """
+        L = np.asarray(cable_mm, dtype=np.float64) + self._pre
+        # The offsets make each pair disagree slightly by design, hence the looser consistency check.
+        a = m.cable_fk(self.model, L, tol_mm=2.0).alpha * (1.0 + self.err.bend_gain)
+        return np.asarray(np.clip(a, -self.model.limit, self.model.limit))
+
+    def sag(self, alpha: FloatArray) -> FloatArray:
+        """Rotation (3x3) about the base from gravity acting on the backbone's centroid."""
+        if self.err.sag_rad_per_m == 0.0:
+            return np.eye(3)
+        pts, _ = m.backbone(self.model, alpha, 4)
+        moment = np.cross(pts.mean(axis=0), GRAVITY_BASE)  # mm; its direction is the droop axis
+        lever = float(np.linalg.norm(moment))
+        return g.rot_axis(moment, self.err.sag_rad_per_m * lever * 1e-3)
+
+    def tip(self, alpha_true: FloatArray) -> FloatArray:
+        """True tip pose in the base frame for the true angles."""
+        T = m.fk(self.model, alpha_true)
+        R = self.sag(alpha_true)
+        out = np.eye(4)
+        out[:3, :3] = R @ T[:3, :3]
+        out[:3, 3] = R @ T[:3, 3]
+        return out
+
+    def tip_from_cables(self, cable_mm: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
+        """(true alpha, true tip pose in the base frame) for measured cable lengths."""
+        a = self.true_alpha(cable_mm)
+        return a, self.tip(a)
+
+    def tool_offset(self, length_mm: float) -> FloatArray:
+        """Tip -> point `length_mm` beyond the cup end along the tip z axis."""
+        return g.transform(np.eye(3), [0.0, 0.0, self.model.cup_mm + length_mm])

@@ -1,0 +1,317 @@
+"""World physics: the true robot on its stage, the suction seal, swab contact, insertion and break-off."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+from services.kinematics import model as m
+from services.kinematics.robot import RobotModel
+
+from . import geometry as g
+from .geometry import FloatArray
+from .messages import (
+    BaseTruth,
+    HeadPiece,
+    MarkerPose,
+    RobotTruth,
+    SwabStatus,
+    SwabTruth,
+    ToolTruth,
+    WorldState,
+)
+from .stage import BaseStage, StageParams
+from .station import Station
+from .truth import ModelError, TrueRobot
+
+# A released swab whose head is at least this deep in a tube stays in it.
+STAYS_IN_TUBE_MM = 20.0
+
+
+@dataclass
+class Swab:
+    id: str
+    slot: int
+    pose: FloatArray  # world, handle-end frame, z toward the head
+    length: float
+    status: SwabStatus = SwabStatus.IN_HOLDER
+    broken: bool = False
+    head: HeadPiece | None = None
+    tube: str | None = None
+    insertion: float = 0.0
+    bend_deg: float = 0.0
+    sampled: bool = False
+    contact_s: float = 0.0
+    peak_force: float = 0.0
+    grip: FloatArray | None = None  # cup -> swab while held
+
+    def tip(self) -> FloatArray:
+        return g.apply(self.pose, [0.0, 0.0, self.length])
+
+
+@dataclass
+class Contacts:
+    force: dict[str, float] = field(default_factory=dict)  # axial force per source, N
+    collisions: set[str] = field(default_factory=set)
+
+
+class World:
+    """Deterministic physics stepped by the caller; `snapshot` turns it into a `WorldState`."""
+
+    def __init__(
+        self, station: Station, model: RobotModel, error: ModelError, stage: StageParams, start: str
+    ) -> None:
+        self.st = station
+        self.model = model
+        self.robot = TrueRobot(model, error)
+        self.stage = BaseStage(station, stage, start)
+        self.cables = m.cable_lengths(model, np.zeros(4))
+        self.alpha_model = np.zeros(4)
+        self.alpha_true, self.tip_base = self.robot.tip_from_cables(self.cables)
+        self.motor_stamp_ns = 0
+        self.motor_seq = 0
+        self.pump_on = False
+        self.vent_open = False
+        self.pressure = 0.0
+        self.sealed = False
+        self.force = 0.0
+        self.contact: str | None = None
+        self.swabs = [Swab(f"s{i + 1}", i, p.copy(), station.cfg.swab.length_mm) for i, p in enumerate(station.slots)]
+        self.collisions = 0
+        self.last_collision: str | None = None
+        self._colliding: set[str] = set()
+        self.events: list[str] = []
+
+    # --- inputs ---------------------------------------------------------------------------------
+    def set_cables(self, cable_mm: npt.ArrayLike, stamp_ns: int = 0, seq: int = 0) -> None:
+        """A new motor state; raises CableLengthError (the shape stays) for impossible lengths."""
+        L = np.asarray(cable_mm, dtype=np.float64)
+        a_true, tip = self.robot.tip_from_cables(L)
+        self.alpha_model = m.cable_fk(self.model, L, tol_mm=2.0).alpha
+        self.cables, self.alpha_true, self.tip_base = L, a_true, tip
+        self.motor_stamp_ns, self.motor_seq = stamp_ns, seq
+
+    def set_pneumatics(self, pump_on: bool, vent_open: bool) -> None:
+        self.pump_on, self.vent_open = pump_on, vent_open
+
+    # --- poses ----------------------------------------------------------------------------------
+    def tip_world(self) -> FloatArray:
+        return self.stage.base_pose() @ self.tip_base
+
+    def cup_world(self) -> FloatArray:
+        """The cup end (tool point without a swab), z along the tool axis."""
+        return self.tip_world() @ self.robot.tool_offset(0.0)
+
+    def held(self) -> Swab | None:
+        return next((s for s in self.swabs if s.status is SwabStatus.HELD), None)
+
+    def swab(self, sid: str) -> Swab:
+        return next(s for s in self.swabs if s.id == sid)
+
+    # --- stepping -------------------------------------------------------------------------------
+    def step(self, dt: float) -> list[str]:
+        """Advance dt seconds; returns the events of this step (also kept in `events`)."""
+        ev: list[str] = []
+        if self.stage.step(dt):
+            ev.append(f"stage arrived at {self.stage.name} offset {self.stage.offset().round(2).tolist()}")
+        cup = self.cup_world()
+        held = self.held()
+        c = Contacts()
+        if held is not None:
+            held.pose = cup @ held.grip  # type: ignore[operator]
+            candidate: Swab | None = held
+        else:
+            candidate = self._seal_candidate(cup, c)
+        self.sealed = candidate is not None
+        self._pressure(dt)
+        if held is None and candidate is not None and self.pressure <= self.st.cfg.cup.hold_kpa:
+            candidate.status, candidate.grip, candidate.tube = SwabStatus.HELD, g.inv(cup) @ candidate.pose, None
+            candidate.insertion = 0.0
+            held = candidate
+            ev.append(f"picked up {held.id}")
+        elif held is not None and self.pressure > self.st.cfg.cup.release_kpa:
+            ev.append(self._release(held))
+            held = None
+        if held is not None and not held.broken:
+            self._swab_contacts(held, dt, c, ev)
+        self._mouth(cup, held, c)
+        self.force = float(sum(c.force.values()))
+        self.contact = max(c.force, key=lambda k: c.force[k]) if c.force else None
+        if held is not None:
+            held.peak_force = max(held.peak_force, self.force)
+        for kind in sorted(c.collisions - self._colliding):
+            self.collisions += 1
+            self.last_collision = kind
+            ev.append(f"collision: {kind}")
+        self._colliding = c.collisions
+        self.events = (self.events + ev)[-32:]
+        return ev
+
+    def _pressure(self, dt: float) -> None:
+        cup = self.st.cfg.cup
+        if self.vent_open:
+            target, tau = 0.0, cup.vent_tau_s
+        elif self.pump_on:
+            target, tau = (cup.vacuum_kpa, cup.pump_tau_s) if self.sealed else (cup.open_kpa, cup.vent_tau_s)
+        else:
+            # Pump off, valve closed: a sealed cup leaks back slowly; an open one equalises at once.
+            target, tau = 0.0, (cup.leak_tau_s if self.sealed else cup.vent_tau_s)
+        self.pressure += (target - self.pressure) * (1.0 - math.exp(-dt / tau))
+
+    def _seal_candidate(self, cup: FloatArray, c: Contacts) -> Swab | None:
+        """A free standing swab whose handle end the cup sits on within tolerance; adds the press force."""
+        cfg, sw = self.st.cfg.cup, self.st.cfg.swab
+        found = None
+        for s in self.swabs:
+            if s.broken or s.status not in (SwabStatus.IN_HOLDER, SwabStatus.IN_TUBE):
+                continue
+            z = s.pose[:3, 2]
+            r = cup[:3, 3] - s.pose[:3, 3]
+            axial = float(r @ z)  # > 0: the cup is pressed onto the handle (bellows compressed)
+            lateral = float(np.linalg.norm(r - axial * z))
+            if axial > 0 and lateral <= cfg.radius_mm + sw.shaft_diameter_mm / 2:
+                c.force["handle"] = c.force.get("handle", 0.0) + cfg.stiffness_n_per_mm * axial
+            angle = math.degrees(g.angle_between(cup[:3, 2], z))
+            if lateral <= cfg.seal_lateral_mm and axial >= -cfg.seal_gap_mm and angle <= cfg.seal_angle_deg:
+                found = s
+        return found
+
+    def _release(self, s: Swab) -> str:
+        s.grip = None
+        rk = self.st.cfg.rack
+        if s.broken:
+            s.status = SwabStatus.DROPPED
+            return f"released broken {s.id}"
+        if s.tube is not None and s.insertion >= STAYS_IN_TUBE_MM:
+            # It slides down until the head rests on the tube bottom, the handle sticking out.
+            rim, up = self.st.tube_rims[s.tube], self.st.rack[:3, 2]
+            R = g.frame_from_normal_up(-up, self.st.rack[:3, 1])
+            s.pose = g.transform(R, rim + up * (s.length - rk.inner_depth_mm))
+            s.status, s.insertion, s.bend_deg = SwabStatus.IN_TUBE, rk.inner_depth_mm, 0.0
+            return f"released {s.id} into tube {s.tube}"
+        if self._near_slot(s):
+            s.pose, s.status = self.st.slots[s.slot].copy(), SwabStatus.IN_HOLDER
+            return f"released {s.id} back into the holder"
+        s.status, s.tube = SwabStatus.DROPPED, None
+        return f"dropped {s.id}"
+
+    def _near_slot(self, s: Swab) -> bool:
+        """The head is still inside its own sleeve (lifted less than the sleeve depth, not moved aside)."""
+        slot = self.st.slots[s.slot]
+        z = slot[:3, 2]
+        d = s.tip() - g.apply(slot, [0.0, 0.0, s.length])
+        lift = -float(d @ z)
+        lateral = float(np.linalg.norm(d + lift * z))
+        return lateral < 3.0 and lift < self.st.cfg.holder.sleeve_depth_mm
+
+    def _swab_contacts(self, s: Swab, dt: float, c: Contacts, ev: list[str]) -> None:
+        """Throat contact, tube insertion, tube bottom and break-off for the held, unbroken swab."""
+        tip, z = s.tip(), s.pose[:3, 2]
+        p = self.st.cfg.patient
+        P0, n = self.st.target()
+        d = tip - P0
+        pen = -float(d @ n)
+        lateral = float(np.linalg.norm(d + pen * n))
+        if pen > 0 and lateral <= p.surface_radius_mm and pen < 50.0:
+            fn = p.stiffness_n_per_mm * pen
+            c.force["throat"] = fn * max(0.0, -float(n @ z))
+            if lateral <= p.target_radius_mm and fn >= p.sample_force_n:
+                s.contact_s += dt
+                if not s.sampled and s.contact_s >= p.sample_time_s:
+                    s.sampled = True
+                    ev.append(f"{s.id} sampled")
+        rk = self.st.cfg.rack
+        up = self.st.rack[:3, 2]
+        s.tube, s.insertion, s.bend_deg = None, 0.0, 0.0
+        for name, rim in self.st.tube_rims.items():
+            depth = float((rim - tip) @ up)
+            zu = float(z @ up)
+            if depth <= 0 or zu >= -1e-6:
+                continue
+            sc = float((rim - s.pose[:3, 3]) @ up) / zu  # distance along the swab to the rim plane
+            cross = s.pose[:3, 3] + sc * z
+            if not (0.0 <= sc <= s.length) or np.linalg.norm(cross - rim) > rk.inner_radius_mm + 0.5:
+                continue
+            s.tube, s.insertion = name, s.length - sc
+            s.bend_deg = math.degrees(g.angle_between(z, -up))
+            if depth > rk.inner_depth_mm:
+                c.force["tube_bottom"] = rk.bottom_stiffness_n_per_mm * (depth - rk.inner_depth_mm) * -zu
+            if s.insertion >= self.st.cfg.swab.breakpoint_mm and s.bend_deg >= rk.break_angle_deg:
+                ev.append(self._break(s, name))
+            return
+        local = g.apply(g.inv(self.st.rack), tip)
+        half = np.asarray(rk.size_mm) / 2
+        if abs(local[0]) <= half[0] and abs(local[1]) <= half[1] and local[2] < rk.rim_height_mm:
+            c.collisions.add("tube_rack")
+
+    def _break(self, s: Swab, tube: str) -> str:
+        bp = self.st.cfg.swab.breakpoint_mm
+        rk = self.st.cfg.rack
+        rim, up = self.st.tube_rims[tube], self.st.rack[:3, 2]
+        # The head piece drops to the tube bottom; the handle part stays on the cup.
+        pose = g.transform(g.frame_from_normal_up(-up, self.st.rack[:3, 1]), rim - up * (rk.inner_depth_mm - bp))
+        s.head = HeadPiece(tube=tube, pose_world=g.flat(pose), length_mm=bp)
+        s.length -= bp
+        s.broken, s.insertion = True, 0.0
+        return f"{s.id} broke at the rim of {tube} ({s.bend_deg:.1f} deg)"
+
+    def _mouth(self, cup: FloatArray, held: Swab | None, c: Contacts) -> None:
+        """Collisions with the bite block, the oral cavity and the face (ground truth for evaluation)."""
+        p = self.st.cfg.patient
+        to_local = g.inv(self.st.patient)
+        cl = g.apply(to_local, cup[:3, 3])
+        if cl[0] > -1.0 and abs(cl[1]) < p.flange_mm[0] and abs(cl[2]) < p.flange_mm[1]:
+            c.collisions.add("robot_face")
+        if held is None:
+            return
+        h, t = g.apply(to_local, held.pose[:3, 3]), g.apply(to_local, held.tip())
+        r = self.st.cfg.swab.head_diameter_mm / 2
+        if h[0] < 0.0 < t[0]:
+            f = -h[0] / (t[0] - h[0])
+            y, zz = h[1:] + f * (t[1:] - h[1:])
+            inside = abs(y) <= p.opening_mm[0] / 2 - r and abs(zz) <= p.opening_mm[1] / 2 - r
+            near = abs(y) < 3 * p.flange_mm[0] and abs(zz) < 3 * p.flange_mm[1]
+            if near and not inside:
+                c.collisions.add("bite_block")
+        if p.lips_mm < t[0] < p.lips_mm + p.target_depth_mm and (
+            abs(t[1]) > p.cavity_mm[0] / 2 - r or abs(t[2]) > p.cavity_mm[1] / 2 - r
+        ):
+            c.collisions.add("oral_cavity")
+
+    # --- output ---------------------------------------------------------------------------------
+    def snapshot(self, stamp_ns: int, seq: int) -> WorldState:
+        base = self.stage.base_pose()
+        tip_w = base @ self.tip_base
+        model_tip = m.fk(self.model, self.alpha_model)
+        held = self.held()
+        robot = RobotTruth(
+            motor_stamp_ns=self.motor_stamp_ns, motor_seq=self.motor_seq,
+            alpha_model_rad=[float(a) for a in self.alpha_model], alpha_true_rad=[float(a) for a in self.alpha_true],
+            tip_pose_base=g.flat(self.tip_base), tip_pose_world=g.flat(tip_w),
+            camera_pose_world=g.flat(tip_w @ self.model.camera),
+            model_tip_error_mm=float(np.linalg.norm(self.tip_base[:3, 3] - model_tip[:3, 3])),
+        )
+        return WorldState(
+            stamp_ns=stamp_ns, seq=seq, robot=robot,
+            base=BaseTruth(station=self.stage.name, pose_world=g.flat(base),
+                           offset_mm=[float(v) for v in self.stage.offset()], moving=self.stage.moving),
+            tool=ToolTruth(pump_on=self.pump_on, vent_open=self.vent_open, pressure_kpa=float(self.pressure),
+                           sealed=self.sealed, holding=None if held is None else held.id,
+                           force_n=float(np.clip(self.force, -1000.0, 1000.0)), contact=self.contact),
+            swabs=[self._swab_truth(s) for s in self.swabs],
+            markers=[MarkerPose(id=mk.id, object=mk.object, size_mm=mk.size_mm, pose_world=g.flat(mk.pose))
+                     for mk in self.st.markers],
+            collisions=self.collisions, last_collision=self.last_collision, events=list(self.events),
+        )
+
+    @staticmethod
+    def _swab_truth(s: Swab) -> SwabTruth:
+        return SwabTruth(
+            id=s.id, status=s.status, pose_world=g.flat(s.pose), length_mm=s.length, broken=s.broken,
+            head=s.head, tube=s.head.tube if s.head is not None else s.tube, insertion_mm=s.insertion,
+            bend_deg=s.bend_deg, sampled=s.sampled, sample_contact_s=min(s.contact_s, 86_400.0),
+            peak_force_n=float(min(s.peak_force, 1000.0)),
+        )
