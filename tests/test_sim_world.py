@@ -127,7 +127,7 @@ def test_contact_force_on_the_throat_and_sampling():
 def test_bite_block_collision():
     w = world("patient")
     hold_swab(w)
-    target, n = STATION.target()
+    _, n = STATION.target()
     # Swab tip 30 mm deep but 20 mm to the side: the shaft crosses the bite block outside its opening.
     place(w, g.apply(STATION.patient, [30.0, 20.0, 0.0]), -n, True, np.zeros(4))
     w.step(0.005)
