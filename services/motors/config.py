@@ -141,15 +141,17 @@ def cable_ranges(model: RobotModel, samples: int = 4001) -> tuple[np.ndarray, np
     A section's share of a cable's length depends only on that section's angle, so the extremes over the
     box are sums of per-section extremes, each found on a fine 1-D sweep (plus both limits and 0).
     """
+    zero = np.zeros(len(model.limit))
+    base = kin.cable_lengths(model, zero)
+    share0 = kin.cable_contributions(model, zero)
     lo = np.zeros(N_CABLES)
     hi = np.zeros(N_CABLES)
     for j in range(len(model.limit)):
         sweep = np.unique(np.concatenate([np.linspace(-model.limit[j], model.limit[j], samples), [0.0]]))
-        shares = np.empty((sweep.size, N_CABLES))
-        for k, a in enumerate(sweep):
-            alpha = np.zeros(len(model.limit))
-            alpha[j] = a
-            shares[k] = kin.cable_contributions(model, alpha)[:, j]
+        alpha = np.zeros((sweep.size, len(model.limit)))
+        alpha[:, j] = sweep
+        # Only section j bends, so the change of every length is the change of section j's share.
+        shares = kin.cable_lengths_batch(model, alpha) - base + share0[:, j]
         lo += shares.min(axis=0)
         hi += shares.max(axis=0)
     return lo, hi

@@ -246,7 +246,7 @@ class Controller:
 
     def _hold(self, why: str) -> None:
         if self.status is MotorStatus.HOMING:
-            self.backend.estop()
+            self.backend.halt()
             self.motion = None
             self.status = MotorStatus.IDLE
             self.reading = self.backend.read_state()

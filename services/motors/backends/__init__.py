@@ -69,8 +69,12 @@ class MotorBackend(ABC):
         """Start the homing routine; `read_state().homing` is true until it ends."""
 
     @abstractmethod
+    def halt(self) -> None:
+        """Stop every motor now (aborting homing) and hold; not latched in the drives."""
+
+    @abstractmethod
     def estop(self) -> None:
-        """Stop every motor now, without a ramp, and hold."""
+        """Stop every motor now, without a ramp, and hold; the drives latch it until `clear_fault`."""
 
     @abstractmethod
     def clear_fault(self) -> None: ...

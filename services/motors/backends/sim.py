@@ -145,6 +145,9 @@ class SimBackend(MotorBackend):
         self.homed = False
         self._last_read = time.monotonic()
 
+    def halt(self) -> None:
+        self.estop()
+
     def estop(self) -> None:
         # The segment commanded last cycle has just ended (ideal motors); nothing moves from now on.
         self._complete_segment()

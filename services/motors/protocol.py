@@ -1,0 +1,128 @@
+"""The motor controller's line protocol (docs/motor-protocol.md): framing, checksum, state replies. Pure."""
+
+from __future__ import annotations
+
+import binascii
+import re
+from dataclasses import dataclass
+
+VERSION = 1
+MAX_LINE = 255  # bytes, newline included
+SEQ_MOD = 65536
+
+# State flags (hex bitfield in every ST reply).
+ENABLED = 0x01
+MOVING = 0x02
+HOMING = 0x04
+HOMED = 0x08
+FAULT = 0x10
+ESTOP = 0x20
+
+SHAPES = ("L", "T", "S")  # linear (constant speed), trapezoid, S-curve: see services/motors/profile.py
+_TOKEN = re.compile(rb"^[A-Za-z0-9_.+\-]+$")
+_CMD = re.compile(r"^[A-Z]{1,8}$")
+
+FAULT_TEXT = {
+    "DRV": "driver fault (overcurrent or overtemperature) on motor {m}",
+    "STALL": "stall detected on motor {m}",
+    "WDT": "controller watchdog: no valid command from the host in time",
+    "LIM": "hard limit switch on motor {m}",
+    "RESET": "controller restarted",
+}
+
+
+class ProtocolError(ValueError):
+    """A line that is not a valid protocol line; the text says why (garbage, checksum, syntax)."""
+
+
+def crc16(data: bytes) -> int:
+    """CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF): binascii's crc_hqx."""
+    return binascii.crc_hqx(data, 0xFFFF)
+
+
+@dataclass(frozen=True)
+class Line:
+    seq: int
+    cmd: str
+    args: tuple[str, ...]
+
+
+def encode_line(seq: int, cmd: str, *args: object) -> bytes:
+    """`<seq> <CMD> <args...> *<CRC16 hex>\\n`; the CRC covers everything before the `*`."""
+    if not 0 <= seq < SEQ_MOD:
+        raise ValueError(f"seq {seq} outside 0..{SEQ_MOD - 1}")
+    if not _CMD.match(cmd):
+        raise ValueError(f"invalid command {cmd!r}: 1-8 upper-case letters")
+    body = " ".join([str(seq), cmd, *(str(a) for a in args)]).encode("ascii") + b" "
+    for tok in body.split():
+        if not _TOKEN.match(tok):
+            raise ValueError(f"invalid token {tok!r}")
+    line = body + b"*%04X\n" % crc16(body)
+    if len(line) > MAX_LINE:
+        raise ValueError(f"line of {len(line)} bytes exceeds {MAX_LINE}")
+    return line
+
+
+def decode_line(raw: bytes) -> Line:
+    """Parse and verify one line (with or without its newline); ProtocolError says what is wrong."""
+    data = raw.rstrip(b"\r\n")
+    if len(data) >= MAX_LINE:
+        raise ProtocolError(f"line too long ({len(data)} bytes)")
+    star = data.rfind(b" *")
+    if star < 0 or len(data) != star + 6:
+        raise ProtocolError("no checksum field")
+    body, cs = data[: star + 1], data[star + 2 :]
+    try:
+        got = int(cs, 16)
+    except ValueError:
+        raise ProtocolError(f"bad checksum field {cs!r}") from None
+    if got != crc16(body):
+        raise ProtocolError(f"checksum mismatch ({cs.decode('ascii', 'replace')} != {crc16(body):04X})")
+    toks = body.split()
+    if len(toks) < 2 or not all(_TOKEN.match(t) for t in toks) or not _CMD.match(toks[1].decode("ascii")):
+        raise ProtocolError("syntax: expected '<seq> <CMD> [args]'")
+    try:
+        seq = int(toks[0])
+    except ValueError:
+        raise ProtocolError(f"bad sequence number {toks[0]!r}") from None
+    if not 0 <= seq < SEQ_MOD:
+        raise ProtocolError(f"sequence number {seq} out of range")
+    return Line(seq, toks[1].decode("ascii"), tuple(t.decode("ascii") for t in toks[2:]))
+
+
+@dataclass(frozen=True)
+class ControllerState:
+    """An `ST` reply: flags, fault code (`0` = none, else e.g. `DRV3`), positions (steps), velocities (steps/s)."""
+
+    flags: int
+    fault: str
+    positions: tuple[int, ...]
+    velocities: tuple[int, ...]
+
+    def has(self, flag: int) -> bool:
+        return bool(self.flags & flag)
+
+    def fault_text(self) -> str | None:
+        if self.fault == "0":
+            return None
+        m = re.match(r"^([A-Z]+)(\d*)$", self.fault)
+        if not m or m.group(1) not in FAULT_TEXT:
+            return f"controller fault {self.fault}"
+        motor = f"m{int(m.group(2)) + 1}" if m.group(2) else "?"
+        return f"controller fault {self.fault}: " + FAULT_TEXT[m.group(1)].format(m=motor)
+
+    def args(self) -> tuple[object, ...]:
+        return (f"{self.flags:02X}", self.fault, *self.positions, *self.velocities)
+
+
+def parse_state(line: Line, n_motors: int) -> ControllerState:
+    if line.cmd != "ST":
+        raise ProtocolError(f"expected an ST reply, got {line.cmd}")
+    if len(line.args) != 2 + 2 * n_motors:
+        raise ProtocolError(f"ST reply has {len(line.args)} fields, expected {2 + 2 * n_motors}")
+    try:
+        flags = int(line.args[0], 16)
+        nums = [int(a) for a in line.args[2:]]
+    except ValueError as exc:
+        raise ProtocolError(f"ST reply: {exc}") from None
+    return ControllerState(flags, line.args[1], tuple(nums[:n_motors]), tuple(nums[n_motors:]))
