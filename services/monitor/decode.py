@@ -1,0 +1,103 @@
+"""Decoding bus payloads for the monitor: the sender's own type when it exists, else plain JSON."""
+
+from __future__ import annotations
+
+import base64
+import importlib
+import logging
+from collections.abc import Iterator
+from functools import cache
+from typing import Any
+
+import msgspec
+
+from services.common.messages import CodecError, decode
+
+log = logging.getLogger(__name__)
+
+
+@cache
+def resolve_type(module: str, names: tuple[str, ...]) -> type | None:
+    """The first of `names` defined in `module`, or None when the module or the types do not exist (yet)."""
+    try:
+        mod = importlib.import_module(module)
+    except ImportError as exc:
+        log.debug("monitor: %s not importable (%s): its keys are decoded as plain JSON", module, exc)
+        return None
+    for n in names:
+        typ = getattr(mod, n, None)
+        if isinstance(typ, type):
+            return typ
+    log.debug("monitor: none of %s in %s: decoded as plain JSON", names, module)
+    return None
+
+
+def decode_any(payload: bytes, module: str, names: tuple[str, ...]) -> Any:
+    """Typed decode when the type exists (validation errors raise CodecError); otherwise a JSON dict."""
+    typ = resolve_type(module, names)
+    if typ is not None:
+        return decode(payload, typ)
+    try:
+        return msgspec.json.decode(payload)
+    except msgspec.DecodeError as exc:
+        raise CodecError("malformed", f"{module}.{names[0]}: {exc}") from exc
+
+
+def field(obj: Any, *names: str, default: Any = None) -> Any:
+    """The first present field of a Struct or a dict."""
+    for n in names:
+        if isinstance(obj, dict):
+            if n in obj:
+                return obj[n]
+        elif hasattr(obj, n):
+            return getattr(obj, n)
+    return default
+
+
+def as_bytes(value: Any) -> bytes | None:
+    """Bytes from a bytes field (a typed decode) or its base64 JSON text (a plain decode)."""
+    if isinstance(value, bytes | bytearray | memoryview):
+        return bytes(value)
+    if isinstance(value, str):
+        try:
+            return base64.b64decode(value, validate=True)
+        except ValueError:
+            return None
+    return None
+
+
+def is_pose(value: Any) -> bool:
+    return isinstance(value, list | tuple) and len(value) == 16 and all(isinstance(v, int | float) for v in value)
+
+
+def is_vec3(value: Any) -> bool:
+    return isinstance(value, list | tuple) and len(value) == 3 and all(isinstance(v, int | float) for v in value)
+
+
+def _children(obj: Any) -> Iterator[tuple[str, Any]]:
+    if isinstance(obj, dict):
+        yield from ((str(k), v) for k, v in obj.items())
+    elif isinstance(obj, msgspec.Struct):
+        yield from ((f, getattr(obj, f)) for f in obj.__struct_fields__)
+
+
+def find_poses(obj: Any, path: str = "", limit: int = 64) -> list[tuple[str, list[float]]]:
+    """Every 4x4 pose (16 numbers in a field whose name contains "pose") anywhere in a message."""
+    out: list[tuple[str, list[float]]] = []
+
+    def walk(o: Any, p: str) -> None:
+        if len(out) >= limit:
+            return
+        if isinstance(o, list | tuple) and not is_pose(o):
+            for i, item in enumerate(o):
+                name = field(item, "name", "id", "object_id", "object")
+                walk(item, f"{p}/{name if name is not None else i}")
+            return
+        for k, v in _children(o):
+            if "pose" in k and is_pose(v):
+                out.append((f"{p}/{k}".strip("/"), [float(x) for x in v]))
+            elif isinstance(v, dict | list | tuple | msgspec.Struct):
+                walk(v, f"{p}/{k}")
+
+    walk(obj, path)
+    return out

@@ -1,0 +1,262 @@
+"""One small logging function per key: decode a bus sample and log it to Rerun in the monitor's layout."""
+
+from __future__ import annotations
+
+import logging
+import math
+import weakref
+from collections import Counter
+from collections.abc import Callable
+from typing import Any
+
+import msgspec
+import numpy as np
+import rerun as rr
+
+from services.common.messages import CodecError, decode
+
+from .decode import as_bytes, decode_any, field, find_poses, is_pose, is_vec3
+
+log = logging.getLogger(__name__)
+
+VISION = "services.vision.messages"
+SIM = "services.sim.messages"
+JPEG_MAGIC = b"\xff\xd8\xff"
+SECTION_NAMES = ("s1", "s2", "s3", "s4")
+
+
+def _pose(flat: list[float]) -> np.ndarray:
+    return np.asarray(flat, dtype=float).reshape(4, 4)
+
+
+def _transform(flat: list[float]) -> rr.Transform3D:
+    T = _pose(flat)
+    return rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3])
+
+
+class MonitorLogger:
+    """Logs decoded samples to one RecordingStream and counts every row it logs, per entity path.
+
+    The same object serves the live monitor and the replay converter, so both produce the same layout.
+    """
+
+    def __init__(self, rec: rr.RecordingStream) -> None:
+        self.rec = rec
+        self.rows: Counter[str] = Counter()  # entity path -> rows logged
+        self.samples: Counter[str] = Counter()  # key suffix -> samples logged
+        self.invalid: Counter[str] = Counter()  # key suffix -> samples that did not decode
+        self.unhandled: Counter[str] = Counter()
+        self._task_state: str | None = None
+        self._motor_status: str | None = None
+        self._swab_shown = False
+
+    # --- helpers used by the handlers ---------------------------------------------------------
+    def time(self, stamp_ns: int) -> None:
+        """The `source` timeline: the message's own stamp (Rerun adds its `log_time` by itself)."""
+        self.rec.set_time("source", timestamp=stamp_ns * 1e-9)
+
+    def log(self, path: str, *archetypes: Any) -> None:
+        self.rec.log(path, *archetypes)
+        self.rows[path] += 1
+
+    def scalar(self, path: str, value: Any) -> None:
+        if isinstance(value, bool):
+            value = float(value)
+        if isinstance(value, int | float) and math.isfinite(value):
+            self.log(path, rr.Scalars(float(value)))
+
+    # --- entry point ----------------------------------------------------------------------------
+    def log_sample(self, key_suffix: str, payload: bytes, stamp_ns: int) -> bool:
+        """Log one sample of `<prefix>/<key_suffix>`; `stamp_ns` (receive time) is used when the message has none.
+
+        Returns False for a key without a handler or a payload that does not decode (counted, never raised).
+        """
+        handler = HANDLERS.get(key_suffix)
+        if handler is None:
+            self.unhandled[key_suffix] += 1
+            return False
+        try:
+            handler(self, payload, stamp_ns)
+        except (CodecError, ValueError, TypeError, KeyError, IndexError) as exc:
+            self.invalid[key_suffix] += 1
+            if self.invalid[key_suffix] in (1, 10, 100, 1000):
+                log.warning("monitor: %s sample not logged (%d so far): %s", key_suffix, self.invalid[key_suffix], exc)
+            return False
+        self.samples[key_suffix] += 1
+        return True
+
+
+# --- handlers: one per key suffix ----------------------------------------------------------------
+def kinematics_state(lg: MonitorLogger, payload: bytes, stamp_ns: int) -> None:
+    from services.kinematics.messages import KinematicsState
+
+    st = decode(payload, KinematicsState)
+    lg.time(st.stamp_ns)
+    pts = np.asarray(st.backbone_mm, dtype=float)
+    lg.log("world/robot/backbone", rr.LineStrips3D([pts], radii=1.5, colors=[[230, 160, 40]]))
+    ends = [i for i in st.section_end_index if 0 <= i < len(pts)]
+    lg.log("world/robot/sections", rr.Points3D(pts[[0, *ends]], radii=3.0, colors=[[60, 120, 230]],
+                                               labels=["base", *SECTION_NAMES[: len(ends)]]))
+    lg.log("world/robot/tip", _transform(st.tip_pose))
+    lg.log("world/robot/tool", _transform(st.tool_pose))
+    if st.swab_held:
+        tip, tool = _pose(st.tip_pose)[:3, 3], _pose(st.tool_pose)[:3, 3]
+        lg.log("world/robot/swab", rr.LineStrips3D([[tip, tool]], radii=1.0, colors=[[245, 245, 235]]))
+        lg._swab_shown = True
+    elif lg._swab_shown:
+        lg.log("world/robot/swab", rr.Clear(recursive=False))
+        lg._swab_shown = False
+    for name, a in zip(SECTION_NAMES, st.alpha_rad, strict=True):
+        lg.scalar(f"plots/alpha_deg/{name}", math.degrees(a))
+
+
+def motors_state(lg: MonitorLogger, payload: bytes, stamp_ns: int) -> None:
+    from services.motors.messages import MotorState
+
+    st = decode(payload, MotorState)
+    lg.time(st.stamp_ns)
+    for m in st.motors:
+        lg.scalar(f"plots/cable_mm/{m.cable}", m.cable_mm)
+        lg.scalar(f"plots/following_error_mm/{m.cable}", m.following_error_mm)
+    status = str(st.status)
+    if status != lg._motor_status:
+        lg.log("motors/status", rr.StateChange(state=status))
+        lg._motor_status = status
+
+
+def motors_events(lg: MonitorLogger, payload: bytes, stamp_ns: int) -> None:
+    from services.motors.messages import MotorEvent
+
+    ev = decode(payload, MotorEvent)
+    lg.time(ev.stamp_ns)
+    level = "WARN" if str(ev.kind) in ("fault", "estop") else "INFO"
+    reason = f" ({ev.reason})" if ev.reason else ""
+    lg.log("motors/events", rr.TextLog(f"{ev.kind}{reason} {ev.cmd or ''} {ev.detail}".strip(), level=level))
+
+
+def task_state(lg: MonitorLogger, payload: bytes, stamp_ns: int) -> None:
+    from services.task.messages import TaskState, TaskStateName
+
+    st = decode(payload, TaskState)
+    lg.time(st.stamp_ns)
+    names = list(TaskStateName)
+    lg.scalar("task/state_index", names.index(st.state))
+    lg.scalar("task/progress", st.progress)
+    if str(st.state) != lg._task_state:
+        lg.log("task/state", rr.StateChange(state=str(st.state)))
+        lg._task_state = str(st.state)
+
+
+def task_events(lg: MonitorLogger, payload: bytes, stamp_ns: int) -> None:
+    from services.task.messages import TaskEvent
+
+    ev = decode(payload, TaskEvent)
+    lg.time(ev.stamp_ns)
+    kind = str(ev.kind)
+    if kind == "transition":
+        text = f"{ev.source} -> {ev.dest} ({ev.trigger}) {ev.reason}".strip()
+        level = "WARN" if str(ev.dest) in ("aborting", "fault") else "INFO"
+    elif kind == "command":
+        text = f"{ev.key}: {ev.request[:200]} -> {ev.reply[:200]}"
+        level = "DEBUG"
+        _log_target(lg, ev.key, ev.request)
+    else:
+        text, level = f"{ev.reason} {ev.trigger}".strip(), "INFO"
+    lg.log("task/events", rr.TextLog(text, level=level))
+
+
+def _log_target(lg: MonitorLogger, key: str, request: str) -> None:
+    """A target pose: the `target_mm` (and approach `direction`) of an IK or plan request the task sent."""
+    if not key.endswith(("kinematics/ik", "kinematics/plan")) or not request:
+        return
+    try:
+        req = msgspec.json.decode(request)
+    except msgspec.DecodeError:
+        return
+    target = field(req, "target_mm")
+    if not is_vec3(target):
+        return
+    lg.log("world/robot/targets", rr.Points3D([target], radii=3.0, colors=[[230, 40, 40]], labels=["target"]))
+    direction = field(req, "direction")
+    if is_vec3(direction):
+        lg.log("world/robot/targets/direction",
+               rr.Arrows3D(origins=[target], vectors=[[20.0 * v for v in direction]], colors=[[230, 40, 40]]))
+
+
+def camera_frame(lg: MonitorLogger, payload: bytes, stamp_ns: int) -> None:
+    jpeg: bytes | None
+    if payload[:3] == JPEG_MAGIC:
+        jpeg, stamp = payload, stamp_ns  # raw JPEG bytes: the receive time is the best stamp there is
+    else:
+        msg = decode_any(payload, VISION, ("CameraFrame", "Frame", "JpegFrame", "ImageFrame"))
+        jpeg = as_bytes(field(msg, "jpeg", "data", "image", "jpeg_bytes"))
+        stamp = field(msg, "stamp_ns", default=stamp_ns)
+        if not jpeg:
+            raise ValueError("camera frame without JPEG bytes")
+    lg.time(stamp)
+    lg.log("camera/image", rr.EncodedImage(contents=jpeg, media_type="image/jpeg"))
+
+
+def detections(lg: MonitorLogger, payload: bytes, stamp_ns: int) -> None:
+    msg = decode_any(payload, VISION, ("Detections", "DetectionList", "ToolDetections", "FiducialDetections"))
+    lg.time(field(msg, "stamp_ns", default=stamp_ns))
+    items = field(msg, "detections", "markers", "items", default=[]) or []
+    pos, labels, axes = [], [], []
+    for d in items:
+        pose = field(d, "pose_base", "base_pose", "pose", "pose_mm", "T_base_marker")
+        if not is_pose(pose):
+            continue
+        T = _pose(pose)
+        pos.append(T[:3, 3])
+        axes.append(T[:3, 2] * 15.0)
+        labels.append(str(field(d, "object_id", "object", "name", "marker_id", "id", default="?")))
+    lg.log("world/robot/fiducials", rr.Points3D(pos, radii=2.5, colors=[[40, 200, 90]], labels=labels))
+    lg.log("world/robot/fiducials/normals", rr.Arrows3D(origins=pos, vectors=axes, colors=[[40, 200, 90]]))
+
+
+def suction_state(lg: MonitorLogger, payload: bytes, stamp_ns: int) -> None:
+    msg = decode_any(payload, VISION, ("SuctionState", "Suction"))
+    lg.time(field(msg, "stamp_ns", default=stamp_ns))
+    lg.scalar("plots/suction/pressure_kpa", field(msg, "pressure_kpa"))
+    lg.scalar("plots/suction/sealed", field(msg, "sealed"))
+
+
+def tool_force(lg: MonitorLogger, payload: bytes, stamp_ns: int) -> None:
+    msg = decode_any(payload, VISION, ("ForceReading", "ToolForce", "TipForce", "Force", "ForceState"))
+    lg.time(field(msg, "stamp_ns", default=stamp_ns))
+    lg.scalar("plots/force/tip_n", field(msg, "force_n", "axial_n"))
+
+
+def sim_world(lg: MonitorLogger, payload: bytes, stamp_ns: int) -> None:
+    """Ground truth from the simulator: every pose in it, as a frame under `world/sim`."""
+    msg = decode_any(payload, SIM, ("WorldState", "World", "SimWorld", "WorldTruth"))
+    lg.time(field(msg, "stamp_ns", default=stamp_ns))
+    for name, pose in find_poses(msg):
+        lg.log(f"world/sim/{name}", _transform(pose))
+
+
+Handler = Callable[[MonitorLogger, bytes, int], None]
+
+# Key suffix (after `<prefix>/`) -> handler. Adjust here when a message type changes.
+HANDLERS: dict[str, Handler] = {
+    "kinematics/state": kinematics_state,
+    "motors/state": motors_state,
+    "motors/events": motors_events,
+    "task/state": task_state,
+    "task/events": task_events,
+    "tool/camera/frame": camera_frame,
+    "tool/detections": detections,
+    "tool/suction/state": suction_state,
+    "tool/force": tool_force,
+    "sim/world": sim_world,
+}
+
+_loggers: weakref.WeakKeyDictionary[rr.RecordingStream, MonitorLogger] = weakref.WeakKeyDictionary()
+
+
+def log_sample(rec: rr.RecordingStream, key_suffix: str, payload: bytes, stamp_ns: int) -> bool:
+    """Log one recorded sample into `rec` with the live monitor's layout (for the replay converter)."""
+    lg = _loggers.get(rec)
+    if lg is None:
+        lg = _loggers[rec] = MonitorLogger(rec)
+    return lg.log_sample(key_suffix, payload, stamp_ns)

@@ -1,0 +1,174 @@
+"""The monitor service: bus samples are queued by callbacks and logged to Rerun on the monitor's own thread."""
+
+from __future__ import annotations
+
+import collections
+import logging
+import queue
+import threading
+import time
+
+import rerun as rr
+import zenoh
+
+from services.common.bus import Node
+from services.common.config import resolve
+from services.common.messages import encode
+from services.common.runtime import stop_on_signals
+
+from .config import MonitorConfig
+from .handlers import HANDLERS, MonitorLogger
+from .layout import blueprint, static_scene
+from .messages import MonitorStats
+from .sinks import Sinks
+
+log = logging.getLogger(__name__)
+
+SERVICE = "monitor"
+CAMERA = "tool/camera/frame"
+
+
+def stats_key(node: Node) -> str:
+    keys = node.keys
+    return getattr(keys, "monitor_stats", None) or f"{keys.prefix}/monitor/stats"
+
+
+class MonitorService:
+    """Subscribes to every key in HANDLERS and logs each sample; never blocks a Zenoh thread.
+
+    Every key but the camera goes through the node's inbox (bounded; a full inbox drops the new sample
+    and counts it). Camera frames, the only large payloads, have their own small queue that drops the
+    oldest frame, and are logged at most `camera_max_hz`.
+    """
+
+    def __init__(self, cfg: MonitorConfig, node: Node, sinks: Sinks) -> None:
+        self.p = cfg.monitor
+        self.node = node
+        self.sinks = sinks
+        self.logger = MonitorLogger(sinks.rec)
+        self.prefix_len = len(node.keys.prefix) + 1
+        self.camera: collections.deque[tuple[bytes, int]] = collections.deque(maxlen=self.p.camera_queue)
+        self.dropped_camera = 0
+        self.skipped_camera = 0
+        self._last_camera = 0.0
+
+    def declare(self) -> None:
+        for suffix in HANDLERS:
+            key = f"{self.node.keys.prefix}/{suffix}"
+            if suffix == CAMERA:
+                self.node.on_sample(key, self._on_camera)
+            else:
+                self.node.subscribe(key, suffix)
+        self.node.queryable(stats_key(self.node), "stats")
+
+    def _on_camera(self, sample: zenoh.Sample) -> None:
+        # Zenoh thread: copy out and append; a full deque silently drops its oldest frame.
+        if len(self.camera) == self.camera.maxlen:
+            self.dropped_camera += 1
+        self.camera.append((sample.payload.to_bytes(), time.time_ns()))
+
+    def run(self, stop: threading.Event) -> None:
+        next_stats = time.monotonic() + self.p.stats_period_s
+        while not stop.is_set():
+            try:
+                item = self.node.inbox.get(timeout=0.01)
+            except queue.Empty:
+                item = None
+            if item is not None:
+                self._handle(item.tag, item.item)
+                # Drain what is already queued before looking at the camera again.
+                for _ in range(1000):
+                    try:
+                        nxt = self.node.inbox.get_nowait()
+                    except queue.Empty:
+                        break
+                    self._handle(nxt.tag, nxt.item)
+            self._camera()
+            if time.monotonic() >= next_stats:
+                next_stats += self.p.stats_period_s
+                log.info("monitor: %s", self._summary())
+
+    def drain(self) -> None:
+        """After the subscribers are gone: log what is still queued, so nothing received is lost."""
+        while True:
+            try:
+                item = self.node.inbox.get_nowait()
+            except queue.Empty:
+                break
+            if item.tag != "stats":
+                self._handle(item.tag, item.item)
+        self._camera(force=True)
+
+    def _handle(self, tag: str, item: object) -> None:
+        if tag == "stats":
+            q = item
+            assert isinstance(q, zenoh.Query)
+            try:
+                q.reply(q.key_expr, encode(self.stats()))
+            finally:
+                q.drop()
+            return
+        assert isinstance(item, zenoh.Sample)
+        self.logger.log_sample(tag, item.payload.to_bytes(), time.time_ns())
+
+    def _camera(self, force: bool = False) -> None:
+        if not self.camera:
+            return
+        now = time.monotonic()
+        if not force and now - self._last_camera < 1.0 / self.p.camera_max_hz:
+            return
+        frames = []
+        while self.camera:
+            frames.append(self.camera.popleft())
+        self.skipped_camera += len(frames) - 1
+        self._last_camera = now
+        payload, recv_ns = frames[-1]
+        self.logger.log_sample(CAMERA, payload, recv_ns)
+
+    def stats(self) -> MonitorStats:
+        lg = self.logger
+        return MonitorStats(
+            stamp_ns=self.node.clock.now_ns(), seq=self.node.seq("monitor/stats"),
+            samples=dict(lg.samples), rows=dict(lg.rows), invalid=dict(lg.invalid),
+            dropped_inbox=self.node.dropped, dropped_camera=self.dropped_camera,
+            skipped_camera=self.skipped_camera, save=self.p.save, uri=self.sinks.uri,
+        )
+
+    def _summary(self) -> str:
+        lg = self.logger
+        total = sum(lg.samples.values())
+        per_key = ", ".join(f"{k}={v}" for k, v in sorted(lg.samples.items()))
+        bad = sum(lg.invalid.values())
+        return (f"logged {total} samples ({per_key}); {sum(lg.rows.values())} rows in {len(lg.rows)} entities; "
+                f"invalid {bad}, inbox dropped {self.node.dropped}, camera dropped {self.dropped_camera} "
+                f"(+{self.skipped_camera} over the rate limit)")
+
+    def finish(self) -> str:
+        """The final summary, logged to the process log and into the recording itself."""
+        text = self._summary()
+        self.logger.log("monitor/log", rr.TextLog(text, level="INFO"))
+        return text
+
+
+def main(cfg: MonitorConfig, config_path: str) -> None:
+    p = cfg.monitor
+    if p.station:
+        p.station = str(resolve(config_path, p.station))
+    stop = threading.Event()
+    stop_on_signals(stop)
+    sinks = Sinks(p, blueprint())
+    try:
+        static_scene(sinks.rec, p.station or None)
+        node = Node(SERVICE, cfg.bus)
+        svc = MonitorService(cfg, node, sinks)
+        try:
+            svc.declare()
+            node.announce()
+            log.info("monitor: up, logging %d keys under %s/", len(HANDLERS), node.keys.prefix)
+            svc.run(stop)
+        finally:
+            node.close()
+        svc.drain()
+        log.info("monitor: stopped: %s", svc.finish())
+    finally:
+        sinks.close()

@@ -1,0 +1,118 @@
+"""Where the recording goes: an .rrd file, a gRPC server for remote viewers, a local viewer; never a stall."""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import signal
+import subprocess
+from pathlib import Path
+
+import rerun as rr
+import rerun.blueprint as rrb
+
+from .config import MonitorParams
+
+log = logging.getLogger(__name__)
+
+
+def viewer_executable(configured: str) -> str | None:
+    """The `rerun` viewer binary: the configured one, the one inside rerun-sdk, or `rerun` on PATH."""
+    if configured:
+        return configured
+    try:
+        import rerun_cli
+
+        exe = Path(rerun_cli.__file__).parent / "rerun"
+        if exe.is_file():
+            return str(exe)
+    except ImportError:
+        pass
+    return shutil.which("rerun")
+
+
+class Sinks:
+    """One RecordingStream with every configured sink.
+
+    Rerun's client sink (`GrpcSink`, what `rr.connect_grpc`/`rr.spawn` use) blocks `set_sinks` and the
+    final disconnect for about 5 s each when no viewer listens (measured with rerun 0.41). The monitor
+    therefore never connects out: it writes a file and/or hosts a gRPC server, and viewers (the spawned
+    native one, the web viewer, a remote `rerun rerun+http://HOST:PORT/proxy`) connect to it. Logging and
+    shutdown cost the same whether or not a viewer is there.
+    """
+
+    def __init__(self, p: MonitorParams, bp: rrb.Blueprint | None = None) -> None:
+        self.params = p
+        self.children: list[subprocess.Popen[bytes]] = []
+        self.uri: str | None = None
+        sinks: list[rr.FileSink | rr.GrpcServerSink] = []
+        if p.save:
+            Path(p.save).parent.mkdir(parents=True, exist_ok=True)
+            sinks.append(rr.FileSink(p.save))
+        if p.serve or p.spawn:
+            server = rr.GrpcServerSink(bind_ip=p.bind, port=p.grpc_port, server_memory_limit=p.server_memory_limit)
+            sinks.append(server)
+            host = "127.0.0.1" if p.bind in ("0.0.0.0", "::") else p.bind
+            self.uri = f"rerun+http://{host}:{p.grpc_port}/proxy"
+        # With no sink a recording buffers in memory forever: a sink-less monitor logs nothing instead.
+        self.rec = rr.RecordingStream(p.application_id, recording_id=p.recording_id or None,
+                                      default_enabled=bool(sinks))
+        if sinks:
+            self.rec.set_sinks(*sinks, default_blueprint=bp)
+        else:
+            log.warning("monitor: no sink configured (--save, --serve or --spawn): nothing is recorded")
+        if p.save:
+            log.info("monitor: recording to %s", p.save)
+        if self.uri:
+            log.info("monitor: gRPC server on %s:%d; connect a viewer with `rerun %s`", p.bind, p.grpc_port, self.uri)
+        if p.serve and p.web_viewer:
+            self._web_viewer()
+        if p.spawn:
+            self._spawn_viewer()
+
+    def _start(self, what: str, args: list[str], detach: bool) -> subprocess.Popen[bytes] | None:
+        exe = viewer_executable(self.params.viewer_executable)
+        if exe is None:
+            log.warning("monitor: no `rerun` executable found: %s not started", what)
+            return None
+        env = dict(os.environ, RERUN_APP_ONLY="true")
+        try:
+            proc = subprocess.Popen([exe, *args], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                    stderr=subprocess.DEVNULL, env=env, start_new_session=detach)
+        except OSError as exc:
+            log.warning("monitor: %s not started (%s): the recording continues without it", what, exc)
+            return None
+        log.info("monitor: %s started (pid %d)", what, proc.pid)
+        return proc
+
+    def _web_viewer(self) -> None:
+        # rr.serve_web_viewer() always binds 0.0.0.0 in rerun 0.41; the CLI's --bind is honoured.
+        p = self.params
+        proc = self._start("web viewer", ["--serve-web", "--bind", p.bind, "--web-viewer-port", str(p.web_port),
+                                          str(self.uri)], detach=False)
+        if proc is not None:
+            self.children.append(proc)
+            host = "127.0.0.1" if p.bind in ("0.0.0.0", "::") else p.bind
+            log.info("monitor: web viewer on http://%s:%d/?url=%s", host, p.web_port, self.uri)
+
+    def _spawn_viewer(self) -> None:
+        # The native viewer is the user's window: it is detached and outlives the monitor with its data.
+        self._start("native viewer", [str(self.uri)], detach=True)
+
+    def close(self) -> None:
+        """Flush and close the recording (the .rrd gets its footer), then stop the web viewer."""
+        try:
+            self.rec.flush(timeout_sec=self.params.flush_timeout_s)
+        except RuntimeError as exc:
+            log.warning("monitor: flush incomplete: %s", exc)
+        self.rec.disconnect()
+        for proc in self.children:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+                try:
+                    proc.wait(3.0)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
+        self.children.clear()

@@ -1,0 +1,234 @@
+"""The Rerun monitor as a process: synthetic bus traffic in, an .rrd out, read back with RrdReader."""
+
+from __future__ import annotations
+
+import collections
+import re
+import socket
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import rerun as rr
+import zenoh
+from rerun.chunk import RrdReader
+
+from services.common.messages import decode, encode
+from services.kinematics import model as m
+from services.kinematics.messages import KinematicsState
+from services.kinematics.robot import load_model
+from services.monitor.decode import resolve_type
+from services.monitor.handlers import VISION, MonitorLogger, log_sample
+from services.monitor.messages import MonitorStats
+from services.motors.messages import MotorReading, MotorState, MotorStatus
+from services.task.messages import TaskEvent, TaskEventKind, TaskState, TaskStateName
+
+from .conftest import ROOT
+
+pytestmark = pytest.mark.integration
+
+MODEL = load_model(ROOT / "configs/robot.toml")
+CABLES = [f"c{i}" for i in range(1, 9)]
+N = 60  # robot and motor states published (and expected in the .rrd)
+TASK_STATES = [TaskStateName.IDLE, TaskStateName.PREFLIGHT, TaskStateName.PICK_SWAB, TaskStateName.GO_TO_PATIENT]
+
+STATION = """
+[robot_base]
+position_mm = [0.0, 0.0, 0.0]
+[swab_holder]
+position_mm = [120.0, 0.0, 40.0]
+size_mm = [40.0, 20.0, 30.0]
+rpy_deg = [0.0, 0.0, 90.0]
+[[tubes]]
+name = "t1"
+position_mm = [0.0, 120.0, 30.0]
+radius_mm = 6.0
+"""
+
+
+def kin_state(i: int, stamp_ns: int) -> KinematicsState:
+    alpha = np.array([0.3, -0.4, 0.5, 0.2]) * np.sin(0.1 * i)
+    pts, idx = m.backbone(MODEL, alpha, 8)
+    held = i >= N // 2
+    return KinematicsState(
+        stamp_ns=stamp_ns, seq=i, source_seq=i, alpha_rad=alpha.tolist(),
+        cable_mm=m.cable_lengths(MODEL, alpha).tolist(), tip_pose=m.fk(MODEL, alpha).reshape(-1).tolist(),
+        tool_pose=m.tool_pose(MODEL, alpha, held).reshape(-1).tolist(), backbone_mm=pts.tolist(),
+        section_end_index=[int(j) for j in idx[1:]], cable_residual_mm=0.0, swab_held=held,
+    )
+
+
+def motor_state(i: int, stamp_ns: int) -> MotorState:
+    alpha = np.array([0.3, -0.4, 0.5, 0.2]) * np.sin(0.1 * i)
+    cables = m.cable_lengths(MODEL, alpha)
+    motors = [
+        MotorReading(name=f"m{k}", cable=CABLES[k], position_steps=int(c * 100), cable_mm=float(c),
+                     velocity_mm_s=0.0, target_mm=float(c), following_error_mm=0.01 * k)
+        for k, c in enumerate(cables)
+    ]
+    return MotorState(stamp_ns=stamp_ns, seq=i, status=MotorStatus.MOVING, homed=True, motors=motors)
+
+
+def task_state(i: int, stamp_ns: int) -> TaskState:
+    return TaskState(stamp_ns=stamp_ns, seq=i, state=TASK_STATES[i], step=i, n_steps=10, progress=i / 10)
+
+
+def jpeg() -> bytes:
+    img = np.zeros((48, 64, 3), np.uint8)
+    cv2.rectangle(img, (10, 10), (40, 30), (0, 255, 0), -1)
+    ok, buf = cv2.imencode(".jpg", img)
+    assert ok
+    return buf.tobytes()
+
+
+def put(session: zenoh.Session, key: str, payload: bytes) -> None:
+    # BLOCK: a burst must not be dropped by Zenoh's default congestion control (DROP) when a link is busy.
+    session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+
+
+def stats(session: zenoh.Session, prefix: str = "swab") -> MonitorStats:
+    replies = [r for r in session.get(f"{prefix}/monitor/stats", timeout=2.0) if r.ok is not None]
+    assert replies, "no reply from monitor/stats"
+    return decode(replies[0].ok.payload.to_bytes(), MonitorStats)
+
+
+def wait_logged(session: zenoh.Session, want: dict[str, int], timeout: float = 10.0) -> MonitorStats:
+    """Ask the monitor what it has logged until every key reaches its count (a condition, not a sleep)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        st = stats(session)
+        if all(st.samples.get(k, 0) >= n for k, n in want.items()):
+            return st
+        assert time.monotonic() < deadline, f"monitor logged {st.samples}, want {want}"
+
+
+def rrd_rows(path: Path) -> dict[str, int]:
+    rows: collections.Counter[str] = collections.Counter()
+    for chunk in RrdReader(path).stream().to_chunks():
+        rows[str(chunk.entity_path).lstrip("/")] += chunk.num_rows
+    return dict(rows)
+
+
+def test_monitor_records_everything_to_rrd(start_service, session, keys, tmp_path):
+    out = tmp_path / "run" / "monitor.rrd"
+    station = tmp_path / "station.toml"
+    station.write_text(STATION)
+    sp = start_service("monitor", extra=["--save", str(out), "--no-serve", "--no-spawn", "--station", str(station),
+                                         "--recording-id", "test-run"])
+    t0 = time.time_ns()
+    frame = jpeg()
+    for i in range(N):
+        stamp = t0 + i * 10_000_000
+        put(session, keys.motors_state, encode(motor_state(i, stamp)))
+        put(session, keys.kinematics_state, encode(kin_state(i, stamp)))
+    for i in range(len(TASK_STATES)):
+        put(session, keys.task_state, encode(task_state(i, t0 + i)))
+    ik_req = '{"id":"ik-1","target_mm":[10.0,20.0,180.0],"direction":[0.0,0.0,1.0]}'
+    events = [
+        TaskEvent(stamp_ns=t0, seq=0, kind=TaskEventKind.TRANSITION, source=TaskStateName.IDLE,
+                  dest=TaskStateName.PREFLIGHT, trigger="start"),
+        TaskEvent(stamp_ns=t0 + 1, seq=1, kind=TaskEventKind.COMMAND, key="swab/kinematics/ik",
+                  request=ik_req, reply="{}"),
+    ]
+    for ev in events:
+        put(session, keys.task_events, encode(ev))
+    put(session, keys.tool_camera_frame, frame)
+    put(session, keys.tool_force, b"not json")  # counted as invalid, never fatal
+
+    st = wait_logged(session, {"motors/state": N, "kinematics/state": N, "task/state": len(TASK_STATES),
+                               "task/events": len(events), "tool/camera/frame": 1})
+    assert st.dropped_inbox == 0 and st.save == str(out)
+    assert sp.stop() == 0, sp.output()
+    log_text = sp.output()
+    assert re.search(r"monitor: stopped: logged \d+ samples", log_text), log_text
+
+    assert RrdReader(out).recordings()[0].recording_id == "test-run"
+    assert RrdReader(out).blueprints(), "the blueprint is in the file"
+    rows = rrd_rows(out)
+    assert rows["world/robot/backbone"] == N
+    assert rows["world/robot/sections"] == N
+    assert rows["world/robot/tip"] == N + 1 and rows["world/robot/tool"] == N + 1  # + the static axes
+    assert rows["world/robot/swab"] == N - N // 2  # only while the swab is held
+    for c in CABLES:
+        assert rows[f"plots/cable_mm/{c}"] == N + 1, c  # + the static series style
+        assert rows[f"plots/following_error_mm/{c}"] == N + 1, c
+    assert rows["motors/status"] == 1  # a state timeline: one row per change
+    assert rows["task/state"] == len(TASK_STATES) and rows["task/state_index"] == len(TASK_STATES)
+    assert rows["task/events"] == len(events)
+    assert rows["world/robot/targets"] == 1 and rows["world/robot/targets/direction"] == 1
+    assert rows["camera/image"] == 1
+    assert rows["world/station/swab_holder"] == 1 and rows["world/station/tubes/t1"] == 1
+    assert rows["monitor/log"] == 1
+
+    # The source timeline carries the message stamps.
+    chunk = next(c for c in RrdReader(out).stream().to_chunks() if str(c.entity_path) == "/world/robot/backbone")
+    assert "source" in chunk.timeline_names and "log_time" in chunk.timeline_names
+
+
+def _listening(port: int) -> list[str]:
+    """Local addresses (hex, as in /proc/net/tcp) listening on `port`."""
+    out = []
+    for line in Path("/proc/net/tcp").read_text().splitlines()[1:]:
+        local, state = line.split()[1], line.split()[3]
+        addr, p = local.split(":")
+        if int(p, 16) == port and state == "0A":
+            out.append(addr)
+    return out
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_serve_without_any_viewer_never_stalls(start_service, session, keys, tmp_path):
+    """--serve with no viewer connected: logging and shutdown are as fast as with a file alone; loopback only."""
+    grpc, web = _free_port(), _free_port()
+    out = tmp_path / "served.rrd"
+    sp = start_service("monitor", extra=["--save", str(out), "--serve", "--grpc-port", str(grpc),
+                                         "--web-port", str(web)])
+    assert _listening(grpc) == ["0100007F"]  # 127.0.0.1
+    t0 = time.monotonic()
+    for i in range(N):
+        put(session, keys.motors_state, encode(motor_state(i, time.time_ns())))
+    wait_logged(session, {"motors/state": N})
+    assert time.monotonic() - t0 < 5.0
+    deadline = time.monotonic() + 10.0
+    while not _listening(web):
+        assert time.monotonic() < deadline, "web viewer never listened"
+    assert _listening(web) == ["0100007F"]
+    t1 = time.monotonic()
+    assert sp.stop() == 0, sp.output()
+    assert time.monotonic() - t1 < 4.0, "shutdown waited on a viewer"
+    pid = int(re.search(r"web viewer started \(pid (\d+)\)", sp.output()).group(1))
+    assert not Path(f"/proc/{pid}").exists() or "zombie" in Path(f"/proc/{pid}/status").read_text().lower()
+    assert rrd_rows(out)["plots/cable_mm/c1"] == N + 1  # + its static series style
+
+
+def test_log_sample_for_replay_and_bad_input(tmp_path):
+    """The replay entry point gives the live layout; unknown keys and bad payloads are counted, not raised."""
+    path = tmp_path / "replay.rrd"
+    rec = rr.RecordingStream("cruciswab-test", recording_id="replay")
+    rec.set_sinks(rr.FileSink(str(path)))
+    t0 = 1_700_000_000_000_000_000
+    for i in range(5):
+        assert log_sample(rec, "kinematics/state", encode(kin_state(i, t0 + i)), t0 + i)
+    assert not log_sample(rec, "no/such/key", b"{}", t0)
+    assert not log_sample(rec, "motors/state", b'{"stamp_ns": -1}', t0)
+    lg = MonitorLogger(rec)
+    # Tool-head messages decode with their own type when it exists, else as plain JSON with the same fields.
+    lg.log_sample("tool/force", b'{"stamp_ns": 5, "seq": 0, "force_n": 0.4}', t0)
+    lg.log_sample("tool/suction/state", b'{"stamp_ns": 5, "seq": 0, "pressure_kpa": -40.0, "sealed": true}', t0)
+    rec.flush()
+    rec.disconnect()
+    rows = rrd_rows(path)
+    assert rows["world/robot/backbone"] == 5
+    assert rows["plots/alpha_deg/s4"] == 5
+    assert "plots/cable_mm/c1" not in rows
+    if resolve_type(VISION, ("ForceReading", "ToolForce", "TipForce", "Force", "ForceState")) is None:
+        assert rows["plots/force/tip_n"] == 1
+    if resolve_type(VISION, ("SuctionState", "Suction")) is None:
+        assert rows["plots/suction/pressure_kpa"] == 1 and rows["plots/suction/sealed"] == 1
