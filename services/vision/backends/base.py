@@ -1,0 +1,85 @@
+"""The hardware seams of the tool head: an abstract camera and an abstract suction/force sensor board."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+import zenoh
+
+from services.common.clock import Clock
+from services.sim.keys import SimKeys
+
+from ..messages import SuctionCmd
+
+
+class CameraError(RuntimeError):
+    """The camera cannot deliver frames (not opened, unplugged, end of file, wrong size)."""
+
+
+class SensorError(RuntimeError):
+    """The sensor board does not answer, answers garbage, or refuses a command."""
+
+
+@dataclass(frozen=True)
+class Frame:
+    image: npt.NDArray[np.uint8]  # BGR, height x width x 3
+    stamp_ns: int  # when the image was taken
+    seq: int  # the camera's frame counter
+
+
+@dataclass(frozen=True)
+class ToolReading:
+    pressure_kpa: float  # gauge
+    force_n: float  # along the tool axis, compression positive
+    pump_on: bool
+    vent_open: bool
+    stamp_ns: int  # when it was measured
+
+
+@dataclass(frozen=True)
+class BackendContext:
+    """What a backend may use: simulated ones talk to the simulator over the session; real ones ignore it."""
+
+    session: zenoh.Session
+    keys: SimKeys
+    clock: Clock
+
+
+class Camera(ABC):
+    @abstractmethod
+    def connect(self) -> None:
+        """Open the device; raises CameraError naming it."""
+
+    @abstractmethod
+    def disconnect(self) -> None:
+        """Release the device; safe to call twice."""
+
+    @abstractmethod
+    def read(self) -> Frame | None:
+        """The next frame, or None when none is ready yet (not an error); raises CameraError."""
+
+
+class ToolSensor(ABC):
+    @abstractmethod
+    def connect(self) -> None:
+        """Open the board; raises SensorError naming it."""
+
+    @abstractmethod
+    def disconnect(self) -> None:
+        """Close the board; safe to call twice."""
+
+    @abstractmethod
+    def read(self) -> ToolReading | None:
+        """A new reading, or None when there is nothing newer than the last one; raises SensorError."""
+
+    @abstractmethod
+    def send(self, cmd: SuctionCmd) -> tuple[bool, bool]:
+        """Set pump and vent for `cmd`; returns (pump_on, vent_open) as confirmed; raises SensorError."""
+
+
+def valves(cmd: SuctionCmd) -> tuple[bool, bool]:
+    """(pump_on, vent_open) for a suction command."""
+    return {SuctionCmd.ON: (True, False), SuctionCmd.VENT: (False, True), SuctionCmd.OFF: (False, False)}[cmd]

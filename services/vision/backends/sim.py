@@ -1,0 +1,131 @@
+"""Simulated backends, driven by the world simulator: the rendered tip camera and the pneumatics/force board."""
+
+from __future__ import annotations
+
+import collections
+import logging
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from services.common.bus import RequestError, request
+from services.common.messages import CodecError, decode
+from services.sim import geometry as g
+from services.sim.messages import PneumaticsReply, PneumaticsRequest, WorldState
+
+from ..config import Intrinsics, SimCameraConfig, SimSensorConfig
+from ..messages import SuctionCmd
+from ..render import MarkerRenderer, MarkerView
+from .base import BackendContext, Camera, CameraError, Frame, SensorError, ToolReading, ToolSensor, valves
+
+log = logging.getLogger(__name__)
+
+
+class _WorldFeed:
+    """The latest `sim/world` sample; the Zenoh callback only appends to a one-slot deque."""
+
+    def __init__(self, ctx: BackendContext) -> None:
+        self.ctx = ctx
+        self._latest: collections.deque[bytes] = collections.deque(maxlen=1)
+        self._sub: Any = None
+        self._last_stamp = -1
+
+    def open(self) -> None:
+        if self._sub is None:
+            self._sub = self.ctx.session.declare_subscriber(
+                self.ctx.keys.sim_world, lambda s: self._latest.append(s.payload.to_bytes()))
+
+    def close(self) -> None:
+        if self._sub is not None:
+            try:
+                self._sub.undeclare()
+            except zenoh.ZError as exc:
+                log.debug("undeclare failed: %s", exc)
+            self._sub = None
+
+    def newest(self) -> WorldState | None:
+        """A world state newer than the last one returned, or None."""
+        try:
+            data = self._latest.pop()
+        except IndexError:
+            return None
+        try:
+            w = decode(data, WorldState)
+        except CodecError as exc:
+            raise RuntimeError(f"undecodable sim/world: {exc}") from exc
+        if w.stamp_ns <= self._last_stamp:
+            return None
+        self._last_stamp = w.stamp_ns
+        return w
+
+
+class SimCamera(Camera):
+    """Renders the tip camera from the simulator's true camera and marker poses."""
+
+    def __init__(self, cfg: SimCameraConfig, intr: Intrinsics, dictionary: str, ctx: BackendContext) -> None:
+        self.renderer = MarkerRenderer(intr, dictionary, cfg.render)
+        self.feed = _WorldFeed(ctx)
+        self._seq = 0
+
+    def connect(self) -> None:
+        self.feed.open()
+
+    def disconnect(self) -> None:
+        self.feed.close()
+
+    def read(self) -> Frame | None:
+        try:
+            w = self.feed.newest()
+        except RuntimeError as exc:
+            raise CameraError(str(exc)) from exc
+        if w is None:
+            return None
+        to_cam = g.inv(g.unflat(w.robot.camera_pose_world))
+        views = [MarkerView(mk.id, mk.size_mm, to_cam @ g.unflat(mk.pose_world)) for mk in w.markers]
+        image = self.renderer.render(views, w.stamp_ns * 1e-9)
+        self._seq += 1
+        return Frame(image=image, stamp_ns=w.stamp_ns, seq=self._seq)
+
+
+class SimToolSensor(ToolSensor):
+    """Pump and vent are `sim/tool/cmd` queries; pressure and force come from `sim/world`, plus noise."""
+
+    def __init__(self, cfg: SimSensorConfig, ctx: BackendContext) -> None:
+        self.cfg = cfg
+        self.ctx = ctx
+        self.feed = _WorldFeed(ctx)
+        self._rng = np.random.default_rng(cfg.seed)
+        self._n = 0
+
+    def connect(self) -> None:
+        self.feed.open()
+
+    def disconnect(self) -> None:
+        self.feed.close()
+
+    def read(self) -> ToolReading | None:
+        try:
+            w = self.feed.newest()
+        except RuntimeError as exc:
+            raise SensorError(str(exc)) from exc
+        if w is None:
+            return None
+        t = w.tool
+        return ToolReading(
+            pressure_kpa=float(t.pressure_kpa + self.cfg.noise_kpa * self._rng.standard_normal()),
+            force_n=float(t.force_n + self.cfg.noise_n * self._rng.standard_normal()),
+            pump_on=t.pump_on, vent_open=t.vent_open, stamp_ns=w.stamp_ns,
+        )
+
+    def send(self, cmd: SuctionCmd) -> tuple[bool, bool]:
+        pump, vent = valves(cmd)
+        self._n += 1
+        req = PneumaticsRequest(id=f"vision-{self._n}", stamp_ns=self.ctx.clock.now_ns(), seq=self._n,
+                                pump_on=pump, vent_open=vent)
+        try:
+            rep = request(self.ctx.session, self.ctx.keys.sim_tool_cmd, req, PneumaticsReply,
+                          timeout_s=self.cfg.reply_timeout_s)
+        except RequestError as exc:
+            raise SensorError(f"simulated pneumatics: {exc}") from exc
+        return rep.pump_on, rep.vent_open

@@ -1,0 +1,123 @@
+"""Configuration of the tool-head service (`configs/vision.toml`)."""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+import msgspec
+
+from services.common.bus import BusConfig
+from services.common.config import load_toml
+
+Pos = Annotated[float, msgspec.Meta(gt=0.0, le=100_000.0)]
+Seconds = Annotated[float, msgspec.Meta(gt=0.0, le=3600.0)]
+Rate = Annotated[float, msgspec.Meta(gt=0.0, le=1000.0)]
+Name = Annotated[str, msgspec.Meta(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$")]
+
+
+class Intrinsics(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """Pinhole camera (OpenCV convention, pixel centres at integers) with Brown-Conrady distortion."""
+
+    width_px: Annotated[int, msgspec.Meta(ge=16, le=8192)] = 640
+    height_px: Annotated[int, msgspec.Meta(ge=16, le=8192)] = 480
+    fx_px: Pos = 600.0
+    fy_px: Pos = 600.0
+    cx_px: Annotated[float, msgspec.Meta(ge=0.0, le=8192.0)] = 319.5
+    cy_px: Annotated[float, msgspec.Meta(ge=0.0, le=8192.0)] = 239.5
+    dist: Annotated[list[Annotated[float, msgspec.Meta(ge=-10.0, le=10.0)]],
+                    msgspec.Meta(min_length=5, max_length=5)] = msgspec.field(default_factory=lambda: [0.0] * 5)
+
+
+class RenderParams(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """Image formation of the simulated camera."""
+
+    noise_sigma: Annotated[float, msgspec.Meta(ge=0.0, le=50.0)] = 2.0  # grey levels
+    light_min: Annotated[float, msgspec.Meta(gt=0.0, le=2.0)] = 0.75  # illumination gain range
+    light_max: Annotated[float, msgspec.Meta(gt=0.0, le=2.0)] = 1.15
+    light_period_s: Seconds = 7.0
+    gradient: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.25  # side-to-side light fall-off
+    blur_sigma_px: Annotated[float, msgspec.Meta(ge=0.0, le=5.0)] = 0.6
+    seed: Annotated[int, msgspec.Meta(ge=0, le=2**31)] = 1
+
+
+class SimCameraConfig(msgspec.Struct, tag="sim", tag_field="type", forbid_unknown_fields=True, kw_only=True):
+    """Renders the tip camera from `sim/world` (the only vision code that may read it)."""
+
+    render: RenderParams = msgspec.field(default_factory=RenderParams)
+
+
+class OpenCvCameraConfig(msgspec.Struct, tag="opencv", tag_field="type", forbid_unknown_fields=True, kw_only=True):
+    """Any `cv2.VideoCapture` source: a device index ("0") or a file / URL."""
+
+    source: Annotated[str, msgspec.Meta(min_length=1, max_length=1024)]
+    loop: bool = False  # files: start again at the end instead of reporting a fault
+    fps: Rate | None = None  # files: playback rate (default: the file's own)
+
+
+CameraConfig = SimCameraConfig | OpenCvCameraConfig
+
+
+class MarkerConfig(msgspec.Struct, forbid_unknown_fields=True):
+    id: Annotated[int, msgspec.Meta(ge=0, le=999)]
+    object_id: Name
+    size_mm: Annotated[float, msgspec.Meta(gt=1.0, le=500.0)]
+
+
+class DetectorConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    dictionary: Literal["DICT_4X4_50", "DICT_5X5_50", "DICT_6X6_50", "DICT_APRILTAG_36h11"] = "DICT_4X4_50"
+    refine: Literal["none", "subpix", "contour", "apriltag"] = "subpix"
+
+
+class SimSensorConfig(msgspec.Struct, tag="sim", tag_field="type", forbid_unknown_fields=True, kw_only=True):
+    """Drives the simulator's pneumatics (`sim/tool/cmd`) and reads pressure and force from `sim/world`."""
+
+    noise_kpa: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] = 0.1
+    noise_n: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] = 0.01
+    seed: Annotated[int, msgspec.Meta(ge=0, le=2**31)] = 2
+    reply_timeout_s: Seconds = 1.0
+
+
+class SerialSensorConfig(msgspec.Struct, tag="serial", tag_field="type", forbid_unknown_fields=True, kw_only=True):
+    """The tool-head board on the motor line protocol (docs/motor-protocol.md, "Tool-head commands")."""
+
+    port: Annotated[str, msgspec.Meta(min_length=1, max_length=256)]
+    baud: Annotated[int, msgspec.Meta(ge=1200, le=12_000_000)] = 115_200
+    reply_timeout_s: Annotated[float, msgspec.Meta(gt=0.0, le=5.0)] = 0.05
+    max_failures: Annotated[int, msgspec.Meta(ge=1, le=100)] = 3
+    reconnect_interval_s: Seconds = 0.5
+
+
+SensorConfig = SimSensorConfig | SerialSensorConfig
+
+
+class VisionParams(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    robot: str = "configs/robot.toml"  # the camera pose on the tip
+    clock: Literal["wall", "sim"] = "wall"
+    camera_name: Name = "tip"
+    camera: CameraConfig = msgspec.field(default_factory=SimCameraConfig)
+    intrinsics: Intrinsics = msgspec.field(default_factory=Intrinsics)
+    detector: DetectorConfig = msgspec.field(default_factory=DetectorConfig)
+    markers: Annotated[list[MarkerConfig], msgspec.Meta(min_length=1, max_length=64)]
+    camera_rate_hz: Rate = 30.0  # camera loop: frames are taken and processed at up to this rate
+    frame_publish_hz: Rate = 5.0  # JPEG frames on tool/camera/frame
+    jpeg_quality: Annotated[int, msgspec.Meta(ge=10, le=100)] = 80
+    frame_timeout_s: Seconds = 1.0  # no frame for this long: camera fault
+    tip_max_skew_s: Seconds = 0.25  # kinematics state must be this close to the frame's stamp
+    sensor: SensorConfig = msgspec.field(default_factory=SimSensorConfig)
+    sensor_rate_hz: Rate = 50.0
+    reading_timeout_s: Seconds = 0.5  # no fresh reading for this long: sensor fault
+    seal_threshold_kpa: Annotated[float, msgspec.Meta(ge=-100.0, le=0.0)] = -30.0
+    status_hz: Rate = 2.0
+
+
+class VisionConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    bus: BusConfig = msgspec.field(default_factory=BusConfig)
+    vision: VisionParams
+
+
+def load_config(path: str) -> VisionConfig:
+    cfg = load_toml(path, VisionConfig)
+    ids = [mk.id for mk in cfg.vision.markers]
+    if len(set(ids)) != len(ids):
+        raise ValueError(f"config {path}: vision.markers ids must be unique, got {ids}")
+    return cfg

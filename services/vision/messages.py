@@ -1,0 +1,116 @@
+"""Messages of the tool-head service (`tool/...`); the task runner imports these types to decode them."""
+
+from __future__ import annotations
+
+from enum import StrEnum
+from typing import Annotated
+
+import msgspec
+
+from services.common.messages import (
+    ForceN,
+    Message,
+    Name,
+    Pose,
+    PressureKpa,
+    Reply,
+    Request,
+    Seconds,
+    Seq,
+    ShortText,
+    StampNs,
+)
+
+MarkerId = Annotated[int, msgspec.Meta(ge=0, le=999)]
+Px = Annotated[float, msgspec.Meta(ge=0.0, le=10_000.0)]
+RangeMm = Annotated[float, msgspec.Meta(ge=0.0, le=100_000.0)]
+Fps = Annotated[float, msgspec.Meta(ge=0.0, le=10_000.0)]
+Pixels = Annotated[int, msgspec.Meta(ge=1, le=16_384)]
+
+
+class Detection(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """One fiducial: marker frame z out of the face, x right and y up in the marker image; mm."""
+
+    object_id: Name  # the object the marker is on (configs/vision.toml [[vision.markers]])
+    marker_id: MarkerId
+    pose_base: Pose  # in the robot base frame, via the tip pose of `Detections.tip_stamp_ns`
+    pose_camera: Pose  # in the camera frame (OpenCV: x right, y down, z along the optical axis)
+    reprojection_error_px: Px  # RMS over the four corners
+    range_mm: RangeMm  # camera to marker centre
+
+
+class Detections(Message, kw_only=True):
+    """`<prefix>/tool/detections`, one per processed frame (an empty list: nothing seen in it).
+
+    `stamp_ns` = `frame_stamp_ns` (when the image was taken). Not published when no kinematics
+    state lies within `tip_max_skew_s` of the frame: a base-frame pose would then be a guess.
+    """
+
+    frame_stamp_ns: StampNs
+    frame_seq: Seq
+    tip_stamp_ns: StampNs  # stamp of the kinematics state whose tip pose was used
+    camera: Name
+    detections: Annotated[list[Detection], msgspec.Meta(max_length=64)]
+
+
+class FrameHeader(Message, kw_only=True):
+    """Zenoh attachment of each JPEG sample on `<prefix>/tool/camera/frame` (the payload is the JPEG)."""
+
+    frame_seq: Seq  # the camera's own frame counter (frames between published ones are skipped)
+    width_px: Pixels
+    height_px: Pixels
+    encoding: Name = "jpeg"
+    camera: Name
+
+
+class SuctionCmd(StrEnum):
+    ON = "on"  # vent closed, pump on
+    VENT = "vent"  # pump off, vent open: the cup returns to ambient and lets go
+    OFF = "off"  # pump off, vent closed: a sealed cup holds until it leaks
+
+
+class SuctionCommand(Request, kw_only=True):
+    """Query body on `<prefix>/tool/suction/cmd`."""
+
+    cmd: SuctionCmd
+
+
+class SuctionReply(Reply, kw_only=True):
+    cmd: SuctionCmd
+    pump_on: bool
+    vent_open: bool
+
+
+class SuctionState(Message, kw_only=True):
+    """`<prefix>/tool/suction/state`; `stamp_ns` is when the pressure was measured. Gauge pressure."""
+
+    pressure_kpa: PressureKpa  # 0 ambient, negative vacuum
+    sealed: bool  # pressure at or below the configured seal threshold
+    pump_on: bool
+    vent_open: bool
+
+
+class ForceReading(Message, kw_only=True):
+    """`<prefix>/tool/force`; `stamp_ns` is when the force was measured."""
+
+    force_n: ForceN  # along the tool axis, positive when the tool is pushed back (compression)
+
+
+class Health(StrEnum):
+    OK = "ok"
+    FAULT = "fault"
+
+
+class ToolStatus(Message, kw_only=True):
+    """`<prefix>/tool/status`, at 2 Hz and on every change. `fault` names every current problem."""
+
+    state: Health
+    fault: ShortText | None = None
+    camera: Name
+    camera_ok: bool
+    sensor: Name
+    sensor_ok: bool
+    kinematics_ok: bool  # a recent enough tip pose for base-frame detections
+    frame_age_s: Seconds | None = None
+    reading_age_s: Seconds | None = None
+    camera_fps: Fps = 0.0
