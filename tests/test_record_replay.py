@@ -139,8 +139,16 @@ def test_liveliness_tokens_and_queries_are_replayed(tmp_path: Path, session: zen
     asked: list[bytes] = []
     q = session.declare_queryable(keys.task_cmd, lambda qq: (asked.append(qq.payload.to_bytes()),
                                                              qq.reply(keys.task_cmd, b"ok"), qq.drop()))
-    sub = session.liveliness().declare_subscriber(keys.alive_all, on_alive)
+    sub = session.liveliness().declare_subscriber(keys.alive_all, on_alive, history=True)
     try:
+        # A probe token from the replaying session proves the subscriber's declaration has arrived.
+        probe = replay_session.liveliness().declare_token(keys.alive("probe"))
+        with cv:
+            assert cv.wait_for(lambda: ("probe", "SampleKind.PUT") in seen, 5.0)
+        probe.undeclare()
+        with cv:
+            assert cv.wait_for(lambda: ("probe", "SampleKind.DELETE") in seen, 5.0)
+            seen.clear()
         with Replayer(p, replay_session, queries=True) as rp:
             st = rp.run()
             with cv:

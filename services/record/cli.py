@@ -7,10 +7,18 @@ import json
 import sys
 import threading
 import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from services.common.bus import BusError, zenoh_config
 from services.common.config import setup_logging
 from services.common.runtime import stop_on_signals
+
+from .schemas import suffix_of
+
+if TYPE_CHECKING:
+    from .result import ReadResult
 
 DEFAULT_ZENOH = "configs/zenoh/client.json5"
 
@@ -188,18 +196,57 @@ def replay_main(argv: list[str]) -> int:
     return 0 if res.ok else 1
 
 
-def to_rerun(res: object, args: argparse.Namespace) -> int:
-    """`--to-rerun OUT.rrd`: log every message through the live monitor's function, into a file."""
-    try:
-        import importlib
+def _monitor_logger() -> tuple[Callable[..., bool], Any] | None:
+    """The live monitor's `log_sample(rec, key_suffix, payload, stamp_ns)` and its layout module, if present."""
+    import importlib
 
-        monitor = importlib.import_module("services.monitor")
-    except ImportError:
-        monitor = None
-    if monitor is None or not hasattr(monitor, "log_sample"):
-        sys.stderr.write("swab replay: --to-rerun needs services.monitor.log_sample (not written yet)\n")
+    for name in ("services.monitor.handlers", "services.monitor"):
+        try:
+            mod = importlib.import_module(name)
+        except ImportError:
+            continue
+        fn = getattr(mod, "log_sample", None)
+        if callable(fn):
+            try:
+                layout = importlib.import_module("services.monitor.layout")
+            except ImportError:
+                layout = None
+            return fn, layout
+    return None
+
+
+def to_rerun(res: ReadResult, args: argparse.Namespace) -> int:
+    """`--to-rerun OUT.rrd`: every sample through the live monitor's `log_sample`, with its blueprint and scene."""
+    found = _monitor_logger()
+    if found is None:
+        sys.stderr.write("swab replay: --to-rerun needs services.monitor's log_sample, which is not available\n")
         return 2
-    raise NotImplementedError
+    log_sample, layout = found
+    import rerun as rr
+
+    from .replay import Replayer
+
+    out = Path(args.to_rerun)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    run_id = res.recorder.get("run_id") or None
+    rec = rr.RecordingStream("cruciswab", recording_id=run_id)
+    bp = layout.blueprint() if layout is not None and hasattr(layout, "blueprint") else None
+    rec.set_sinks(rr.FileSink(str(out)), default_blueprint=bp)
+    if layout is not None and hasattr(layout, "static_scene"):
+        station = Path("configs/station.toml")
+        layout.static_scene(rec, station if station.is_file() else None)
+    sel = Replayer(res, None, only=args.only, exclude=args.exclude, liveliness=False).messages  # filters only
+    logged = skipped = 0
+    for m in sel:
+        rec.set_time("log_time", timestamp=m.log_time * 1e-9)  # the recorded receive time, not now
+        if log_sample(rec, suffix_of(m.topic, res.prefix), m.data, m.log_time):
+            logged += 1
+        else:
+            skipped += 1
+    rec.flush()
+    rec.disconnect()
+    sys.stdout.write(f"wrote {out}: {logged} samples logged, {skipped} without a monitor handler or invalid\n")
+    return 0 if res.ok else 1
 
 
 if __name__ == "__main__":

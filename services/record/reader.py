@@ -9,13 +9,9 @@ import re
 import struct
 import zlib
 from pathlib import Path
-from typing import Any
 
-import msgspec
-
-from . import schemas
-from .recorder import CHANNEL_META
-from .result import ChannelInfo, ReadResult, RecordedMessage
+from .result import ChannelInfo, ReadResult, RecordedMessage, stats_of, validate
+from .sink import CHANNEL_META
 
 log = logging.getLogger(__name__)
 
@@ -290,26 +286,6 @@ class _Scanner:
         return ch
 
 
-def validate(res: ReadResult) -> None:
-    """Mark every message that does not decode into its channel's type (`valid=False`, `error`)."""
-    for m in res.messages:
-        ch = res.channels[m.channel_id]
-        try:
-            if m.encoding == "json":
-                dec = schemas.decoder_for_schema(ch.schema_name)
-                if dec is not None:
-                    dec.decode(m.data)
-                else:
-                    msgspec.json.decode(m.data)
-            elif m.encoding == "jpeg" and m.data[:2] != b"\xff\xd8":
-                raise ValueError("not a JPEG image")
-        except (msgspec.DecodeError, msgspec.ValidationError, ValueError) as exc:
-            m.valid, m.error = False, f"{ch.schema_name or m.encoding}: {exc}"
-            res.invalid += 1
-            res.error(f"message {m.sequence} on {m.topic} (log_time {m.log_time}) does not decode as "
-                      f"{ch.schema_name or m.encoding}: {exc}")
-
-
 def read_recording(path: str | Path, check: bool = True) -> ReadResult:
     """Read every recoverable message of `path`; never raises on a bad file (problems are in `errors`)."""
     res = ReadResult(str(path))
@@ -338,15 +314,6 @@ def read_recording(path: str | Path, check: bool = True) -> ReadResult:
     if check:
         validate(res)
     return res
-
-
-def stats_of(res: ReadResult) -> dict[str, Any]:
-    """Per-topic counts of a result (for `swab replay --check` and tests)."""
-    out: dict[str, int] = {}
-    for m in res.messages:
-        out[m.topic] = out.get(m.topic, 0) + 1
-    return {"messages": len(res.messages), "per_topic": out, "lost_messages": res.lost_messages,
-            "lost_unknown": res.lost_unknown, "invalid": res.invalid, "errors": list(res.errors)}
 
 
 __all__ = ["ChannelInfo", "ReadResult", "RecordedMessage", "read_recording", "stats_of", "validate"]

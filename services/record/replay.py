@@ -81,7 +81,7 @@ class Replayer:
     """
 
     def __init__(
-        self, source: str | Path | ReadResult, session: zenoh.Session, *, speed: float = 1.0, fast: bool = False,
+        self, source: str | Path | ReadResult, session: zenoh.Session | None, *, speed: float = 1.0, fast: bool = False,
         only: Iterable[str] = (), exclude: Iterable[str] = (), prefix: str | None = None, timebase: str = "log",
         liveliness: bool = True, queries: bool = False, query_timeout_s: float = 5.0, skip_invalid: bool = False,
         after_publish: Callable[[RecordedMessage], None] | None = None,
@@ -116,10 +116,15 @@ class Replayer:
             return self.prefix + topic[len(self.src_prefix):]
         return topic
 
+    def _bus(self) -> zenoh.Session:
+        if self.session is None:
+            raise ValueError("this Replayer has no session (it only selects messages)")
+        return self.session
+
     def _publisher(self, key: str, encoding: str) -> zenoh.Publisher:
         pub = self._publishers.get(key)
         if pub is None:
-            pub = self.session.declare_publisher(
+            pub = self._bus().declare_publisher(
                 key, congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE,
                 encoding=zenoh.Encoding(encoding) if encoding else None)
             self._publishers[key] = pub
@@ -216,7 +221,7 @@ class Replayer:
             return
         key = self.key(ev.key)
         if ev.kind == "put" and key not in self._tokens:
-            self._tokens[key] = self.session.liveliness().declare_token(key)
+            self._tokens[key] = self._bus().liveliness().declare_token(key)
             self.stats.tokens_declared += 1
         elif ev.kind == "delete" and key in self._tokens:
             self._tokens.pop(key).undeclare()
@@ -224,7 +229,7 @@ class Replayer:
 
     def _query(self, key: str, m: RecordedMessage) -> None:
         self.stats.queries += 1
-        for rep in self.session.get(key, payload=m.data, timeout=self.query_timeout_s,
+        for rep in self._bus().get(key, payload=m.data, timeout=self.query_timeout_s,
                                     congestion_control=zenoh.CongestionControl.BLOCK,
                                     consolidation=zenoh.ConsolidationMode.NONE):
             if rep.ok is not None:

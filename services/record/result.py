@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
+
+import msgspec
 
 from . import schemas
-from .recorder import RECORDER_META
+from .sink import RECORDER_META
 
 MAX_ERRORS_LISTED = 20
 
@@ -83,3 +86,32 @@ class ReadResult:
             self.errors.append(text)
         elif len(self.errors) == MAX_ERRORS_LISTED:
             self.errors.append("... (more errors not listed)")
+
+
+def validate(res: ReadResult) -> None:
+    """Mark every message that does not decode into its channel's type (`valid=False`, `error`)."""
+    for m in res.messages:
+        ch = res.channels[m.channel_id]
+        try:
+            if m.encoding == "json":
+                dec = schemas.decoder_for_schema(ch.schema_name)
+                if dec is not None:
+                    dec.decode(m.data)
+                else:
+                    msgspec.json.decode(m.data)
+            elif m.encoding == "jpeg" and m.data[:2] != b"\xff\xd8":
+                raise ValueError("not a JPEG image")
+        except (msgspec.DecodeError, msgspec.ValidationError, ValueError) as exc:
+            m.valid, m.error = False, f"{ch.schema_name or m.encoding}: {exc}"
+            res.invalid += 1
+            res.error(f"message {m.sequence} on {m.topic} (log_time {m.log_time}) does not decode as "
+                      f"{ch.schema_name or m.encoding}: {exc}")
+
+
+def stats_of(res: ReadResult) -> dict[str, Any]:
+    """Per-topic counts of a result (for `swab replay --check` and tests)."""
+    out: dict[str, int] = {}
+    for m in res.messages:
+        out[m.topic] = out.get(m.topic, 0) + 1
+    return {"messages": len(res.messages), "per_topic": out, "lost_messages": res.lost_messages,
+            "lost_unknown": res.lost_unknown, "invalid": res.invalid, "errors": list(res.errors)}
