@@ -37,7 +37,7 @@ def record_parser() -> argparse.ArgumentParser:
         "file is still readable up to its last chunk (`swab replay FILE --check`)."))
     ap.add_argument("-o", "--output", required=True, metavar="FILE.mcap")
     ap.add_argument("keys", nargs="*", metavar="KEYS",
-                    help="key expressions to record (default <prefix>/**)")
+                    help="key expressions to record, absolute or relative to the prefix (default <prefix>/**)")
     ap.add_argument("--prefix", default="swab", help="key-expression prefix (default swab)")
     ap.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
     ap.add_argument("--chunk-size", type=int, default=64 * 1024, metavar="BYTES",
@@ -68,7 +68,9 @@ def record_main(argv: list[str]) -> int:
     stop = threading.Event()
     stop_on_signals(stop)
     try:
-        rec = Recorder(session, args.output, prefix=args.prefix, keys=args.keys or None,
+        keys = [k if k.startswith(args.prefix + "/") or k.startswith("**") else f"{args.prefix}/{k.strip('/')}"
+                for k in args.keys]
+        rec = Recorder(session, args.output, prefix=args.prefix, keys=keys or None,
                        chunk_size=args.chunk_size, flush_interval_s=args.flush_interval,
                        queries=not args.no_queries, liveliness=not args.no_liveliness)
         rec.start()
