@@ -103,7 +103,8 @@ class _Scanner:
                 pos = self._resync(pos, f"malformed record 0x{op:02x} at offset {pos}: {exc}")
                 continue
             pos = end
-        self.res.error(f"file ends at offset {self.n} without a footer (truncated or still being written)")
+        if not self.res.not_mcap or self.res.chunks_ok:
+            self.res.error(f"file ends at offset {self.n} without a footer (truncated or still being written)")
 
     def _bad_magic(self) -> int:
         head = bytes(self.b[:8])
