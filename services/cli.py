@@ -15,6 +15,15 @@ USAGE = """usage: swab <command> [args]
 services (run one in the foreground):
   kinematics   FK / IK / plan queryables and the estimated robot state
 
+operate the procedure:
+  run PROC --sample ID --patient ID   start it and follow it to the end
+  pause | resume | abort | confirm | rearm | status | estop
+  ledger       list the sample ledger
+
+recordings:
+  record -o FILE.mcap [KEYS...]      record every sample, token and command to MCAP
+  replay FILE.mcap [--speed X | --fast] [--only KEYS] [--exclude KEYS] [--to-rerun OUT.rrd]
+
 tools:
   up           start the router and every service (`swab up --backend sim|real --config DIR`)
   demo         bring up the kinematics service and query it (what `make demo` runs)
@@ -36,6 +45,14 @@ def main(argv: list[str] | None = None) -> int:
         cfg_mod = importlib.import_module(f"services.{cmd}.config")
         svc_mod = importlib.import_module(f"services.{cmd}.service")
         return run_service_cli(cmd, SERVICE_CONFIGS[cmd], cfg_mod.load_config, svc_mod.main, rest)
+    if cmd in ("run", "pause", "resume", "abort", "confirm", "rearm", "status", "estop", "ledger"):
+        from services.task.cli import main as task_main
+
+        return task_main(args)
+    if cmd in ("record", "replay"):
+        from services.record.cli import main as record_main
+
+        return record_main(args)
     if cmd == "up":
         from services.stack.up import cli as up_cli
 

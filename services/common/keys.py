@@ -119,6 +119,11 @@ class Keys:
     def task_events(self) -> str:
         return self._k("task/events")
 
+    # recorder
+    @property
+    def record_status(self) -> str:
+        return self._k("record/status")
+
     @property
     def everything(self) -> str:
         return self._k("**")

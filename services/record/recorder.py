@@ -68,7 +68,7 @@ class Recorder:
         self.compression = compression
         self.token_key = self.keys.alive("recorder")
         # Not in Keys yet: the recorder's status queryable (`?received=N&timeout=S` waits for N written).
-        self.status_key = f"{self.keys.prefix}/record/status"
+        self.status_key = self.keys.record_status
         self._status: list[tuple[zenoh.Query, int, float]] = []
         self._token_wanted = token
         self.stats = RecordStats(str(self.path))
