@@ -10,6 +10,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pyarrow as pa
 import pytest
 import rerun as rr
 import zenoh
@@ -20,10 +21,13 @@ from services.kinematics import model as m
 from services.kinematics.messages import KinematicsState
 from services.kinematics.robot import load_model
 from services.monitor.decode import resolve_type
-from services.monitor.handlers import VISION, MonitorLogger, log_sample
+from services.monitor.handlers import MonitorLogger, log_sample
+from services.monitor.layout import static_scene
 from services.monitor.messages import MonitorStats
+from services.monitor.tool_handlers import VISION
 from services.motors.messages import MotorReading, MotorState, MotorStatus
 from services.task.messages import TaskEvent, TaskEventKind, TaskState, TaskStateName
+from services.vision.messages import Detection, Detections, ForceReading, FrameHeader, SuctionState
 
 from .conftest import ROOT
 
@@ -113,10 +117,7 @@ def rrd_rows(path: Path) -> dict[str, int]:
 
 def test_monitor_records_everything_to_rrd(start_service, session, keys, tmp_path):
     out = tmp_path / "run" / "monitor.rrd"
-    station = tmp_path / "station.toml"
-    station.write_text(STATION)
-    sp = start_service("monitor", extra=["--save", str(out), "--no-serve", "--no-spawn", "--station", str(station),
-                                         "--recording-id", "test-run"])
+    sp = start_service("monitor", extra=["--save", str(out), "--no-serve", "--no-spawn", "--recording-id", "test-run"])
     t0 = time.time_ns()
     frame = jpeg()
     for i in range(N):
@@ -134,12 +135,22 @@ def test_monitor_records_everything_to_rrd(start_service, session, keys, tmp_pat
     ]
     for ev in events:
         put(session, keys.task_events, encode(ev))
-    put(session, keys.tool_camera_frame, frame)
+    header = FrameHeader(stamp_ns=t0 + 5, seq=0, frame_seq=7, width_px=64, height_px=48, camera="sim")
+    session.put(keys.tool_camera_frame, frame, attachment=encode(header),
+                congestion_control=zenoh.CongestionControl.BLOCK)
     put(session, keys.tool_force, b"not json")  # counted as invalid, never fatal
+    put(session, keys.tool_force, encode(ForceReading(stamp_ns=t0, seq=0, force_n=0.25)))
+    put(session, keys.tool_suction_state, encode(SuctionState(stamp_ns=t0, seq=0, pressure_kpa=-42.0, sealed=True,
+                                                              pump_on=True, vent_open=False)))
+    det = Detection(object_id="swab_holder", marker_id=0, pose_base=np.eye(4).reshape(-1).tolist(),
+                    pose_camera=np.eye(4).reshape(-1).tolist(), reprojection_error_px=0.3, range_mm=100.0)
+    put(session, keys.tool_detections, encode(Detections(stamp_ns=t0, seq=0, frame_stamp_ns=t0, frame_seq=7,
+                                                         tip_stamp_ns=t0, camera="sim", detections=[det])))
 
     st = wait_logged(session, {"motors/state": N, "kinematics/state": N, "task/state": len(TASK_STATES),
-                               "task/events": len(events), "tool/camera/frame": 1})
-    assert st.dropped_inbox == 0 and st.save == str(out)
+                               "task/events": len(events), "tool/camera/frame": 1, "tool/force": 1,
+                               "tool/suction/state": 1, "tool/detections": 1})
+    assert st.dropped_inbox == 0 and st.save == str(out) and st.invalid == {"tool/force": 1}
     assert sp.stop() == 0, sp.output()
     log_text = sp.output()
     assert re.search(r"monitor: stopped: logged \d+ samples", log_text), log_text
@@ -159,12 +170,19 @@ def test_monitor_records_everything_to_rrd(start_service, session, keys, tmp_pat
     assert rows["task/events"] == len(events)
     assert rows["world/robot/targets"] == 1 and rows["world/robot/targets/direction"] == 1
     assert rows["camera/image"] == 1
-    assert rows["world/station/swab_holder"] == 1 and rows["world/station/tubes/t1"] == 1
+    assert rows["plots/force/tip_n"] == 1 and rows["plots/suction/pressure_kpa"] == 1
+    assert rows["world/robot/fiducials"] == 1
+    # The station from configs/station.toml, and the robot base placed at its home pose in the world.
+    for obj in ("holder", "rack", "patient", "patient/target", "rack/tubes", "holder/slots", "stage_poses"):
+        assert rows[f"world/station/{obj}"] == 1, obj
+    assert rows["world/robot"] == 1
     assert rows["monitor/log"] == 1
 
-    # The source timeline carries the message stamps.
-    chunk = next(c for c in RrdReader(out).stream().to_chunks() if str(c.entity_path) == "/world/robot/backbone")
-    assert "source" in chunk.timeline_names and "log_time" in chunk.timeline_names
+    # The source timeline carries the message stamps (the camera frame: its header's).
+    chunks = {str(c.entity_path): c for c in RrdReader(out).stream().to_chunks()}
+    assert {"source", "log_time"} <= set(chunks["/world/robot/backbone"].timeline_names)
+    src = chunks["/camera/image"].to_record_batch().column("source").cast(pa.int64()).to_pylist()
+    assert src == [t0 + 5]
 
 
 def _listening(port: int) -> list[str]:
@@ -218,17 +236,18 @@ def test_log_sample_for_replay_and_bad_input(tmp_path):
         assert log_sample(rec, "kinematics/state", encode(kin_state(i, t0 + i)), t0 + i)
     assert not log_sample(rec, "no/such/key", b"{}", t0)
     assert not log_sample(rec, "motors/state", b'{"stamp_ns": -1}', t0)
+    station = tmp_path / "station.toml"
+    station.write_text(STATION)  # not the simulator's schema: shown as generic objects
+    static_scene(rec, station)
     lg = MonitorLogger(rec)
     # Tool-head messages decode with their own type when it exists, else as plain JSON with the same fields.
     lg.log_sample("tool/force", b'{"stamp_ns": 5, "seq": 0, "force_n": 0.4}', t0)
-    lg.log_sample("tool/suction/state", b'{"stamp_ns": 5, "seq": 0, "pressure_kpa": -40.0, "sealed": true}', t0)
     rec.flush()
     rec.disconnect()
     rows = rrd_rows(path)
     assert rows["world/robot/backbone"] == 5
     assert rows["plots/alpha_deg/s4"] == 5
-    assert "plots/cable_mm/c1" not in rows
-    if resolve_type(VISION, ("ForceReading", "ToolForce", "TipForce", "Force", "ForceState")) is None:
+    assert rows["plots/cable_mm/c1"] == 1  # only its static series style
+    assert rows["world/station/swab_holder"] == 1 and rows["world/station/tubes/t1"] == 1
+    if resolve_type(VISION, ("ForceReading",)) is None:  # plain JSON while the type does not exist
         assert rows["plots/force/tip_n"] == 1
-    if resolve_type(VISION, ("SuctionState", "Suction")) is None:
-        assert rows["plots/suction/pressure_kpa"] == 1 and rows["plots/suction/sealed"] == 1

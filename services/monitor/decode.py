@@ -5,11 +5,11 @@ from __future__ import annotations
 import base64
 import importlib
 import logging
-from collections.abc import Iterator
 from functools import cache
 from typing import Any
 
 import msgspec
+import numpy as np
 
 from services.common.messages import CodecError, decode
 
@@ -66,38 +66,14 @@ def as_bytes(value: Any) -> bytes | None:
     return None
 
 
+def pose4(flat: Any) -> np.ndarray:
+    """A row-major 4x4 pose (16 numbers) as a matrix."""
+    return np.asarray(flat, dtype=float).reshape(4, 4)
+
+
 def is_pose(value: Any) -> bool:
     return isinstance(value, list | tuple) and len(value) == 16 and all(isinstance(v, int | float) for v in value)
 
 
 def is_vec3(value: Any) -> bool:
     return isinstance(value, list | tuple) and len(value) == 3 and all(isinstance(v, int | float) for v in value)
-
-
-def _children(obj: Any) -> Iterator[tuple[str, Any]]:
-    if isinstance(obj, dict):
-        yield from ((str(k), v) for k, v in obj.items())
-    elif isinstance(obj, msgspec.Struct):
-        yield from ((f, getattr(obj, f)) for f in obj.__struct_fields__)
-
-
-def find_poses(obj: Any, path: str = "", limit: int = 64) -> list[tuple[str, list[float]]]:
-    """Every 4x4 pose (16 numbers in a field whose name contains "pose") anywhere in a message."""
-    out: list[tuple[str, list[float]]] = []
-
-    def walk(o: Any, p: str) -> None:
-        if len(out) >= limit:
-            return
-        if isinstance(o, list | tuple) and not is_pose(o):
-            for i, item in enumerate(o):
-                name = field(item, "name", "id", "object_id", "object")
-                walk(item, f"{p}/{name if name is not None else i}")
-            return
-        for k, v in _children(o):
-            if "pose" in k and is_pose(v):
-                out.append((f"{p}/{k}".strip("/"), [float(x) for x in v]))
-            elif isinstance(v, dict | list | tuple | msgspec.Struct):
-                walk(v, f"{p}/{k}")
-
-    walk(obj, path)
-    return out

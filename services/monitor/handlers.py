@@ -15,22 +15,16 @@ import rerun as rr
 
 from services.common.messages import CodecError, decode
 
-from .decode import as_bytes, decode_any, field, find_poses, is_pose, is_vec3
+from .decode import field, is_vec3, pose4
+from .tool_handlers import camera_frame, detections, sim_world, suction_state, tool_force, tool_status
 
 log = logging.getLogger(__name__)
 
-VISION = "services.vision.messages"
-SIM = "services.sim.messages"
-JPEG_MAGIC = b"\xff\xd8\xff"
 SECTION_NAMES = ("s1", "s2", "s3", "s4")
 
 
-def _pose(flat: list[float]) -> np.ndarray:
-    return np.asarray(flat, dtype=float).reshape(4, 4)
-
-
 def _transform(flat: list[float]) -> rr.Transform3D:
-    T = _pose(flat)
+    T = pose4(flat)
     return rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3])
 
 
@@ -49,11 +43,19 @@ class MonitorLogger:
         self._task_state: str | None = None
         self._motor_status: str | None = None
         self._swab_shown = False
+        self._tool_health: str | None = None
+        self._base_logged = False
 
     # --- helpers used by the handlers ---------------------------------------------------------
     def time(self, stamp_ns: int) -> None:
         """The `source` timeline: the message's own stamp (Rerun adds its `log_time` by itself)."""
-        self.rec.set_time("source", timestamp=stamp_ns * 1e-9)
+        self.rec.set_time("source", timestamp=np.datetime64(int(stamp_ns), "ns"))  # exact: no float seconds
+        if not self._base_logged:
+            # The robot base in the world, until the simulator (if any) reports where it really is.
+            self._base_logged = True
+            base = _base_poses.get(self.rec)
+            if base is not None:
+                self.log("world/robot", _transform(base))
 
     def log(self, path: str, *archetypes: Any) -> None:
         self.rec.log(path, *archetypes)
@@ -100,7 +102,7 @@ def kinematics_state(lg: MonitorLogger, payload: bytes, stamp_ns: int) -> None:
     lg.log("world/robot/tip", _transform(st.tip_pose))
     lg.log("world/robot/tool", _transform(st.tool_pose))
     if st.swab_held:
-        tip, tool = _pose(st.tip_pose)[:3, 3], _pose(st.tool_pose)[:3, 3]
+        tip, tool = pose4(st.tip_pose)[:3, 3], pose4(st.tool_pose)[:3, 3]
         lg.log("world/robot/swab", rr.LineStrips3D([[tip, tool]], radii=1.0, colors=[[245, 245, 235]]))
         lg._swab_shown = True
     elif lg._swab_shown:
@@ -183,58 +185,6 @@ def _log_target(lg: MonitorLogger, key: str, request: str) -> None:
                rr.Arrows3D(origins=[target], vectors=[[20.0 * v for v in direction]], colors=[[230, 40, 40]]))
 
 
-def camera_frame(lg: MonitorLogger, payload: bytes, stamp_ns: int) -> None:
-    jpeg: bytes | None
-    if payload[:3] == JPEG_MAGIC:
-        jpeg, stamp = payload, stamp_ns  # raw JPEG bytes: the receive time is the best stamp there is
-    else:
-        msg = decode_any(payload, VISION, ("CameraFrame", "Frame", "JpegFrame", "ImageFrame"))
-        jpeg = as_bytes(field(msg, "jpeg", "data", "image", "jpeg_bytes"))
-        stamp = field(msg, "stamp_ns", default=stamp_ns)
-        if not jpeg:
-            raise ValueError("camera frame without JPEG bytes")
-    lg.time(stamp)
-    lg.log("camera/image", rr.EncodedImage(contents=jpeg, media_type="image/jpeg"))
-
-
-def detections(lg: MonitorLogger, payload: bytes, stamp_ns: int) -> None:
-    msg = decode_any(payload, VISION, ("Detections", "DetectionList", "ToolDetections", "FiducialDetections"))
-    lg.time(field(msg, "stamp_ns", default=stamp_ns))
-    items = field(msg, "detections", "markers", "items", default=[]) or []
-    pos, labels, axes = [], [], []
-    for d in items:
-        pose = field(d, "pose_base", "base_pose", "pose", "pose_mm", "T_base_marker")
-        if not is_pose(pose):
-            continue
-        T = _pose(pose)
-        pos.append(T[:3, 3])
-        axes.append(T[:3, 2] * 15.0)
-        labels.append(str(field(d, "object_id", "object", "name", "marker_id", "id", default="?")))
-    lg.log("world/robot/fiducials", rr.Points3D(pos, radii=2.5, colors=[[40, 200, 90]], labels=labels))
-    lg.log("world/robot/fiducials/normals", rr.Arrows3D(origins=pos, vectors=axes, colors=[[40, 200, 90]]))
-
-
-def suction_state(lg: MonitorLogger, payload: bytes, stamp_ns: int) -> None:
-    msg = decode_any(payload, VISION, ("SuctionState", "Suction"))
-    lg.time(field(msg, "stamp_ns", default=stamp_ns))
-    lg.scalar("plots/suction/pressure_kpa", field(msg, "pressure_kpa"))
-    lg.scalar("plots/suction/sealed", field(msg, "sealed"))
-
-
-def tool_force(lg: MonitorLogger, payload: bytes, stamp_ns: int) -> None:
-    msg = decode_any(payload, VISION, ("ForceReading", "ToolForce", "TipForce", "Force", "ForceState"))
-    lg.time(field(msg, "stamp_ns", default=stamp_ns))
-    lg.scalar("plots/force/tip_n", field(msg, "force_n", "axial_n"))
-
-
-def sim_world(lg: MonitorLogger, payload: bytes, stamp_ns: int) -> None:
-    """Ground truth from the simulator: every pose in it, as a frame under `world/sim`."""
-    msg = decode_any(payload, SIM, ("WorldState", "World", "SimWorld", "WorldTruth"))
-    lg.time(field(msg, "stamp_ns", default=stamp_ns))
-    for name, pose in find_poses(msg):
-        lg.log(f"world/sim/{name}", _transform(pose))
-
-
 Handler = Callable[[MonitorLogger, bytes, int], None]
 
 # Key suffix (after `<prefix>/`) -> handler. Adjust here when a message type changes.
@@ -248,8 +198,17 @@ HANDLERS: dict[str, Handler] = {
     "tool/detections": detections,
     "tool/suction/state": suction_state,
     "tool/force": tool_force,
+    "tool/status": tool_status,
     "sim/world": sim_world,
 }
+
+_base_poses: weakref.WeakKeyDictionary[rr.RecordingStream, list[float]] = weakref.WeakKeyDictionary()
+
+
+def set_base_pose(rec: rr.RecordingStream, pose: np.ndarray | list[float]) -> None:
+    """The robot base's pose in the world (e.g. the station's home), logged with the first sample."""
+    _base_poses[rec] = [float(v) for v in np.asarray(pose, dtype=float).reshape(-1)]
+
 
 _loggers: weakref.WeakKeyDictionary[rr.RecordingStream, MonitorLogger] = weakref.WeakKeyDictionary()
 

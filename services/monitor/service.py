@@ -8,6 +8,7 @@ import queue
 import threading
 import time
 
+import msgspec
 import rerun as rr
 import zenoh
 
@@ -26,6 +27,18 @@ log = logging.getLogger(__name__)
 
 SERVICE = "monitor"
 CAMERA = "tool/camera/frame"
+
+
+def frame_stamp(header: bytes | None, default_ns: int) -> int:
+    """When the frame was taken: `stamp_ns` of its attachment (vision's FrameHeader), else the receive time."""
+    if header:
+        try:
+            stamp = msgspec.json.decode(header).get("stamp_ns")
+        except (msgspec.DecodeError, AttributeError):
+            return default_ns
+        if isinstance(stamp, int) and 0 <= stamp < 2**63:
+            return stamp
+    return default_ns
 
 
 def stats_key(node: Node) -> str:
@@ -47,7 +60,7 @@ class MonitorService:
         self.sinks = sinks
         self.logger = MonitorLogger(sinks.rec)
         self.prefix_len = len(node.keys.prefix) + 1
-        self.camera: collections.deque[tuple[bytes, int]] = collections.deque(maxlen=self.p.camera_queue)
+        self.camera: collections.deque[tuple[bytes, bytes | None, int]] = collections.deque(maxlen=self.p.camera_queue)
         self.dropped_camera = 0
         self.skipped_camera = 0
         self._last_camera = 0.0
@@ -65,7 +78,8 @@ class MonitorService:
         # Zenoh thread: copy out and append; a full deque silently drops its oldest frame.
         if len(self.camera) == self.camera.maxlen:
             self.dropped_camera += 1
-        self.camera.append((sample.payload.to_bytes(), time.time_ns()))
+        att = sample.attachment
+        self.camera.append((sample.payload.to_bytes(), att.to_bytes() if att is not None else None, time.time_ns()))
 
     def run(self, stop: threading.Event) -> None:
         next_stats = time.monotonic() + self.p.stats_period_s
@@ -122,8 +136,8 @@ class MonitorService:
             frames.append(self.camera.popleft())
         self.skipped_camera += len(frames) - 1
         self._last_camera = now
-        payload, recv_ns = frames[-1]
-        self.logger.log_sample(CAMERA, payload, recv_ns)
+        payload, header, recv_ns = frames[-1]
+        self.logger.log_sample(CAMERA, payload, frame_stamp(header, recv_ns))
 
     def stats(self) -> MonitorStats:
         lg = self.logger
