@@ -1,0 +1,152 @@
+"""`swab run|pause|resume|abort|confirm|rearm|status|estop|ledger`: operate the task runner over Zenoh."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import zenoh
+
+from services.common.bus import BusConfig, RequestError, open_session, request
+from services.common.keys import Keys
+from services.common.messages import decode, encode
+from services.motors.messages import EStop
+
+from .ledger import Ledger
+from .messages import Abort, Confirm, Pause, Rearm, Resume, Start, Status, TaskReply, TaskState, TaskStateName
+
+TERMINAL = {TaskStateName.DONE, TaskStateName.FAULT, TaskStateName.IDLE}
+
+
+def _common(ap: argparse.ArgumentParser) -> None:
+    ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                    help="router endpoint (default from configs/zenoh/client.json5)")
+    ap.add_argument("--prefix", default="swab")
+    ap.add_argument("--timeout", type=float, default=5.0, help="reply timeout, s")
+
+
+def _rid() -> str:
+    return f"cli-{uuid.uuid4().hex[:12]}"
+
+
+def _send(session: zenoh.Session, keys: Keys, cmd: object, timeout: float) -> TaskReply:
+    return request(session, keys.task_cmd, cmd, TaskReply, timeout_s=timeout)  # type: ignore[arg-type]
+
+
+def _bar(st: TaskState, width: int = 30) -> str:
+    filled = round(st.progress * width)
+    extra = " (paused)" if st.paused else (" (confirm with `swab confirm`)" if st.waiting_confirm else "")
+    return (f"\r[{'#' * filled}{'.' * (width - filled)}] {st.step}/{st.n_steps} {st.state.value:<14}"
+            f" {st.elapsed_s:6.1f} s{extra}   ")
+
+
+def follow(session: zenoh.Session, keys: Keys, run_id: str | None, timeout_s: float) -> TaskState | None:
+    """Show progress until the run ends; returns its last state (None on timeout)."""
+    import queue
+
+    q: queue.Queue[TaskState] = queue.Queue()
+
+    def on_state(s: zenoh.Sample) -> None:
+        try:
+            q.put(decode(s.payload.to_bytes(), TaskState))
+        except Exception:
+            return
+
+    sub = session.declare_subscriber(keys.task_state, on_state)
+    deadline = time.monotonic() + timeout_s
+    try:
+        while time.monotonic() < deadline:
+            try:
+                st = q.get(timeout=1.0)
+            except queue.Empty:
+                continue
+            if run_id is not None and st.run_id != run_id:
+                continue
+            sys.stdout.write(_bar(st))
+            sys.stdout.flush()
+            if st.state in TERMINAL and st.step != 1:
+                sys.stdout.write("\n")
+                return st
+        return None
+    finally:
+        sub.undeclare()
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="swab", description="Operate the task runner.")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    run = sub.add_parser("run", help="start a procedure and follow it to the end")
+    run.add_argument("procedure")
+    run.add_argument("--sample", required=True)
+    run.add_argument("--patient", required=True)
+    run.add_argument("--max-time", type=float, default=600.0)
+    for name in ("pause", "resume", "confirm", "rearm", "status"):
+        sub.add_parser(name)
+    ab = sub.add_parser("abort")
+    ab.add_argument("--reason", default="operator abort")
+    es = sub.add_parser("estop", help="publish an e-stop (the motors latch it until clear_fault)")
+    es.add_argument("--reason", default="operator e-stop")
+    led = sub.add_parser("ledger", help="list the sample ledger")
+    led.add_argument("--db", default="runs/ledger.sqlite")
+    led.add_argument("--limit", type=int, default=50)
+    for p in sub.choices.values():
+        if p is not led:
+            _common(p)
+    args = ap.parse_args(argv)
+
+    if args.cmd == "ledger":
+        if not Path(args.db).exists():
+            sys.stderr.write(f"swab ledger: no ledger at {args.db}\n")
+            return 1
+        lg = Ledger(args.db)
+        try:
+            print(f"{'run':<34} {'sample':<12} {'patient':<10} {'tube':<6} {'step':<14} {'outcome':<9} reason")
+            for r in lg.runs(args.limit):
+                print(f"{r.run_id:<34} {r.sample_id:<12} {r.patient_id:<10} {r.tube_id or '-':<6} {r.step:<14} "
+                      f"{r.outcome:<9} {r.failure_reason or ''}")
+        finally:
+            lg.close()
+        return 0
+
+    keys = Keys(args.prefix)
+    session = open_session(BusConfig(prefix=args.prefix, connect=args.connect))
+    try:
+        now = time.time_ns()
+        if args.cmd == "estop":
+            session.put(keys.safety_estop, encode(EStop(stamp_ns=now, seq=0, source="cli", reason=args.reason)))
+            print("e-stop published")
+            return 0
+        cmds = {"pause": Pause, "resume": Resume, "confirm": Confirm, "rearm": Rearm, "status": Status}
+        if args.cmd == "run":
+            cmd: object = Start(id=_rid(), stamp_ns=now, seq=0, procedure=args.procedure, sample_id=args.sample,
+                                patient_id=args.patient)
+        elif args.cmd == "abort":
+            cmd = Abort(id=_rid(), stamp_ns=now, seq=0, reason=args.reason)
+        else:
+            cmd = cmds[args.cmd](id=_rid(), stamp_ns=now, seq=0)
+        try:
+            rep = _send(session, keys, cmd, args.timeout)
+        except RequestError as exc:
+            sys.stderr.write(f"swab {args.cmd}: {exc}\n")
+            return 1
+        if not rep.accepted:
+            sys.stderr.write(f"swab {args.cmd}: rejected: {rep.reason}\n")
+            return 1
+        st = rep.state
+        if args.cmd != "run":
+            print(f"{args.cmd}: accepted{' (' + rep.reason + ')' if rep.reason else ''}; state {st.state.value}"
+                  f"{' - ' + st.last_error if st.last_error else ''}")
+            return 0
+        final = follow(session, keys, st.run_id, args.max_time)
+        if final is None:
+            sys.stderr.write("swab run: no end of the run within --max-time\n")
+            return 1
+        outcome = "success" if final.state == TaskStateName.DONE else "failed"
+        print(f"run {final.run_id}: {outcome} in {final.elapsed_s:.1f} s"
+              f"{' - ' + final.last_error if final.last_error else ''}")
+        return 0 if final.state == TaskStateName.DONE else 1
+    finally:
+        session.close()

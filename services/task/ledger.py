@@ -1,0 +1,99 @@
+"""The sample ledger: one SQLite (WAL) row per run, updated at every step so a crash leaves the truth."""
+
+from __future__ import annotations
+
+import sqlite3
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS runs (
+    run_id TEXT PRIMARY KEY,
+    sample_id TEXT NOT NULL,
+    patient_id TEXT NOT NULL,
+    tube_id TEXT,
+    procedure TEXT NOT NULL,
+    start_ns INTEGER NOT NULL,
+    end_ns INTEGER,
+    step TEXT NOT NULL,
+    outcome TEXT NOT NULL DEFAULT 'running',
+    failure_reason TEXT,
+    recording_path TEXT,
+    updated_ns INTEGER NOT NULL
+);
+"""
+
+COLUMNS = ("run_id", "sample_id", "patient_id", "tube_id", "procedure", "start_ns", "end_ns", "step",
+           "outcome", "failure_reason", "recording_path", "updated_ns")
+
+
+@dataclass(frozen=True)
+class Run:
+    run_id: str
+    sample_id: str
+    patient_id: str
+    tube_id: str | None
+    procedure: str
+    start_ns: int
+    end_ns: int | None
+    step: str
+    outcome: str
+    failure_reason: str | None
+    recording_path: str | None
+    updated_ns: int
+
+
+class Ledger:
+    """Each write is its own committed transaction; WAL keeps readers (`swab ledger`) off the writer."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._lock = threading.Lock()
+        try:
+            self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
+            self._db.execute("PRAGMA journal_mode=WAL")
+            self._db.execute("PRAGMA synchronous=FULL")
+            self._db.executescript(SCHEMA)
+        except sqlite3.DatabaseError as exc:
+            raise ValueError(f"ledger {self.path} is not a usable SQLite database: {exc}") from exc
+
+    def start(self, run_id: str, sample_id: str, patient_id: str, procedure: str, now_ns: int,
+              recording_path: str | None = None) -> None:
+        with self._lock:
+            self._db.execute(
+                "INSERT INTO runs (run_id, sample_id, patient_id, procedure, start_ns, step, recording_path,"
+                " updated_ns) VALUES (?, ?, ?, ?, ?, 'preflight', ?, ?)",
+                (run_id, sample_id, patient_id, procedure, now_ns, recording_path, now_ns),
+            )
+
+    def step(self, run_id: str, step: str, now_ns: int, tube_id: str | None = None) -> None:
+        with self._lock:
+            self._db.execute(
+                "UPDATE runs SET step = ?, tube_id = COALESCE(?, tube_id), updated_ns = ? WHERE run_id = ?",
+                (step, tube_id, now_ns, run_id),
+            )
+
+    def finish(self, run_id: str, outcome: str, now_ns: int, failure_reason: str | None = None) -> None:
+        with self._lock:
+            self._db.execute(
+                "UPDATE runs SET outcome = ?, failure_reason = ?, end_ns = ?, updated_ns = ? WHERE run_id = ?",
+                (outcome, failure_reason, now_ns, now_ns, run_id),
+            )
+
+    def runs(self, limit: int = 100) -> list[Run]:
+        with self._lock:
+            rows = self._db.execute(
+                f"SELECT {', '.join(COLUMNS)} FROM runs ORDER BY start_ns DESC LIMIT ?", (limit,)
+            ).fetchall()
+        return [Run(*r) for r in rows]
+
+    def get(self, run_id: str) -> Run | None:
+        with self._lock:
+            row = self._db.execute(f"SELECT {', '.join(COLUMNS)} FROM runs WHERE run_id = ?", (run_id,)).fetchone()
+        return Run(*row) if row else None
+
+    def close(self) -> None:
+        with self._lock:
+            self._db.close()

@@ -1,0 +1,109 @@
+"""Commands, replies, state and events of the task runner."""
+
+from __future__ import annotations
+
+from enum import StrEnum
+from typing import Annotated
+
+import msgspec
+
+from services.common.messages import Fraction, Message, Name, Reply, Request, Seconds, ShortText
+
+SampleId = Annotated[str, msgspec.Meta(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.:\-]+$")]
+
+
+class TaskStateName(StrEnum):
+    IDLE = "idle"
+    PREFLIGHT = "preflight"
+    PICK_SWAB = "pick_swab"
+    GO_TO_PATIENT = "go_to_patient"
+    SAMPLE = "sample"
+    RETRACT = "retract"
+    INTO_TUBE = "into_tube"
+    BREAK_OFF = "break_off"
+    RELEASE = "release"
+    HOME = "home"
+    DONE = "done"
+    ABORTING = "aborting"
+    FAULT = "fault"
+
+
+# --- commands: one queryable, a tagged union on "cmd" --------------------------------------------
+class _Cmd(Request, tag_field="cmd", kw_only=True):
+    pass
+
+
+class Start(_Cmd, tag="start", kw_only=True):
+    procedure: Name = "nucleic-acid"
+    sample_id: SampleId
+    patient_id: SampleId
+
+
+class Pause(_Cmd, tag="pause", kw_only=True):
+    pass
+
+
+class Resume(_Cmd, tag="resume", kw_only=True):
+    pass
+
+
+class Abort(_Cmd, tag="abort", kw_only=True):
+    reason: ShortText = "operator abort"
+
+
+class Confirm(_Cmd, tag="confirm", kw_only=True):
+    pass
+
+
+class Status(_Cmd, tag="status", kw_only=True):
+    pass
+
+
+class Rearm(_Cmd, tag="rearm", kw_only=True):
+    """Operator acknowledges a fault: the runner goes back to idle (motors stay as the operator left them)."""
+
+
+TaskCommand = Start | Pause | Resume | Abort | Confirm | Status | Rearm
+
+
+class TaskState(Message, kw_only=True):
+    """`<prefix>/task/state`: on every change and at 2 Hz."""
+
+    state: TaskStateName
+    step: Annotated[int, msgspec.Meta(ge=0, le=100)]
+    n_steps: Annotated[int, msgspec.Meta(ge=1, le=100)]
+    progress: Fraction
+    run_id: str | None = None
+    sample_id: str | None = None
+    patient_id: str | None = None
+    elapsed_s: Seconds = 0.0
+    paused: bool = False
+    waiting_confirm: bool = False
+    phase: ShortText = ""
+    last_error: ShortText | None = None
+
+
+class TaskReply(Reply, kw_only=True):
+    accepted: bool
+    reason: ShortText = ""
+    state: TaskState
+
+
+class TaskEventKind(StrEnum):
+    TRANSITION = "transition"
+    COMMAND = "command"  # an outgoing command of the runner and the reply it got
+    NOTE = "note"
+
+
+class TaskEvent(Message, kw_only=True):
+    """`<prefix>/task/events`: every transition with its reason, and every command the runner sends."""
+
+    kind: TaskEventKind
+    run_id: str | None = None
+    source: TaskStateName | None = None
+    dest: TaskStateName | None = None
+    trigger: ShortText = ""
+    reason: ShortText = ""
+    key: ShortText = ""
+    request: Annotated[str, msgspec.Meta(max_length=1_000_000)] = ""
+    reply: Annotated[str, msgspec.Meta(max_length=1_000_000)] = ""

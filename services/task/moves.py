@@ -1,0 +1,115 @@
+"""Motion and tool primitives as step coroutines: plan + trajectory, base-stage moves, suction, locate."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from services.kinematics.messages import PlanMode, PlanReply, PlanRequest
+from services.motors import messages as mm
+
+from .ops import Query, Step, StepFailed, Until
+
+if TYPE_CHECKING:
+    from .runner import Runner
+
+CLIENT = "task"
+
+
+def _hdr(r: Runner) -> dict[str, Any]:
+    return {"id": r.next_id(), "stamp_ns": r.world.now_ns(), "seq": 0}
+
+
+def motors_cmd(r: Runner, cls: type, motion: bool = False, **kw: Any) -> Query:
+    return Query(r.keys.motors_cmd, cls(**_hdr(r), client=CLIENT, **kw), mm.MotorReply,
+                 r.params.timeouts.query_s, motion=motion)
+
+
+def follow_plan(r: Runner, plan: PlanReply) -> Step:
+    """Send a plan's setpoints as one trajectory and wait for its `done` event."""
+    q = motors_cmd(r, mm.Trajectory, motion=True, points=plan.points)
+    cmd_id = q.msg.id  # type: ignore[attr-defined]
+    yield q
+    ev = yield Until(lambda w: w.done_event(cmd_id), plan.duration_s + r.params.motion.margin_s,
+                     f"motion {cmd_id} to finish")
+    if ev.reason != mm.DoneReason.COMPLETED:
+        raise StepFailed("motion_interrupted", f"motion {cmd_id} ended: {ev.reason} {ev.detail}")
+    r.alpha_cmd = list(plan.points[-1].alpha_rad)
+
+
+def move_tool(r: Runner, target_mm: np.ndarray, direction: np.ndarray | None, swab_held: bool,
+              speed_mm_s: float | None = None) -> Step:
+    """A straight tool-point line from the last commanded configuration (checked against the workspace)."""
+    m = r.params.motion
+    plan = yield Query(r.keys.kinematics_plan, PlanRequest(
+        **_hdr(r), mode=PlanMode.CARTESIAN, start_alpha_rad=r.alpha_cmd,
+        target_mm=[float(v) for v in target_mm],
+        direction=None if direction is None else [float(v) for v in direction / np.linalg.norm(direction)],
+        max_speed_mm_s=speed_mm_s or m.speed_mm_s, max_accel_mm_s2=m.accel_mm_s2, rate_hz=m.rate_hz,
+        swab_held=swab_held), PlanReply, r.params.timeouts.query_s)
+    yield from follow_plan(r, plan)
+
+
+def move_joints(r: Runner, alpha: list[float]) -> Step:
+    m = r.params.motion
+    plan = yield Query(r.keys.kinematics_plan, PlanRequest(
+        **_hdr(r), mode=PlanMode.JOINT, start_alpha_rad=r.alpha_cmd, target_alpha_rad=alpha,
+        max_speed_rad_s=m.joint_speed_rad_s, max_accel_rad_s2=m.joint_accel_rad_s2, rate_hz=m.rate_hz),
+        PlanReply, r.params.timeouts.query_s)
+    yield from follow_plan(r, plan)
+
+
+def base(r: Runner, cmd: str, station: str | None = None, delta_mm: np.ndarray | None = None,
+         speed_mm_s: float | None = None) -> Step:
+    """A base-stage motion, replied to when the stage has stopped; anything but `arrived` fails the step."""
+    from services.sim.messages import BaseCmd, BaseReply, BaseRequest
+
+    req = BaseRequest(**_hdr(r), cmd=BaseCmd(cmd), station=station,
+                      delta_mm=None if delta_mm is None else [float(v) for v in delta_mm],
+                      speed_mm_s=speed_mm_s, wait=True)
+    rep = yield Query(r.keys.sim_base_cmd, req, BaseReply, r.params.timeouts.base_s, motion=True)
+    if rep.result != "arrived":
+        raise StepFailed("base_interrupted", f"base {cmd} ended {rep.result}")
+    r.base_station = rep.station
+    return rep
+
+
+def suction(r: Runner, cmd: str) -> Step:
+    from services.vision import messages as vm
+
+    rep = yield Query(r.keys.tool_suction_cmd, vm.SuctionCommand(**_hdr(r), cmd=vm.SuctionCmd(cmd)), vm.SuctionReply,
+                      r.params.timeouts.query_s)
+    return rep
+
+
+def settled_since(r: Runner) -> int:
+    """Inputs stamped after this instant were measured with the robot at rest where it is now."""
+    return r.world.now_ns()
+
+
+def locate(r: Runner, object_id: str) -> Step:
+    """The first fresh, good detection of `object_id` made after the robot came to rest (base frame, 4x4)."""
+    p = r.params.locate
+    for attempt in range(p.retries + 1):
+        since = settled_since(r)
+
+        def fresh(w: Any, since: int = since) -> np.ndarray | None:
+            for frame, det in w.detections.get(object_id, ()):
+                if frame.frame_stamp_ns >= since and det.reprojection_error_px <= p.max_reprojection_px \
+                        and w.age_s(frame.frame_stamp_ns) <= p.max_age_s:
+                    return np.reshape(det.pose_base, (4, 4))
+            return None
+
+        try:
+            pose = yield Until(fresh, r.params.timeouts.locate_s, f"a fresh detection of {object_id}")
+            return pose
+        except StepFailed as f:
+            if attempt == p.retries:
+                raise StepFailed("not_located", f"{object_id} not detected ({f.message})") from f
+            r.note(f"re-locating {object_id} (attempt {attempt + 2})")
+    raise AssertionError("unreachable")
+
+
+def at(pose: np.ndarray, offset_mm: list[float]) -> np.ndarray:
+    return np.asarray(pose[:3, :3] @ np.asarray(offset_mm) + pose[:3, 3])

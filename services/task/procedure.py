@@ -1,0 +1,114 @@
+"""The procedure's parameters (`configs/procedure.toml`): distances, speeds, force window, retries, timeouts."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import msgspec
+
+Pos = Annotated[float, msgspec.Meta(gt=0.0, le=1_000.0)]
+NonNeg = Annotated[float, msgspec.Meta(ge=0.0, le=1_000.0)]
+Coord = Annotated[float, msgspec.Meta(ge=-1_000.0, le=1_000.0)]
+Offset = Annotated[list[Coord], msgspec.Meta(min_length=3, max_length=3)]
+Kpa = Annotated[float, msgspec.Meta(ge=-200.0, le=0.0)]
+ForceN = Annotated[float, msgspec.Meta(ge=0.0, le=50.0)]
+Count = Annotated[int, msgspec.Meta(ge=0, le=100)]
+TimeoutS = Annotated[float, msgspec.Meta(gt=0.0, le=600.0)]
+Deg = Annotated[float, msgspec.Meta(ge=-180.0, le=180.0)]
+
+
+class Motion(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    speed_mm_s: Pos = 25.0
+    accel_mm_s2: Pos = 60.0
+    slow_speed_mm_s: Pos = 8.0
+    joint_speed_rad_s: Annotated[float, msgspec.Meta(gt=0.0, le=5.0)] = 0.6
+    joint_accel_rad_s2: Annotated[float, msgspec.Meta(gt=0.0, le=20.0)] = 1.5
+    rate_hz: Annotated[float, msgspec.Meta(ge=10.0, le=500.0)] = 50.0
+    base_speed_mm_s: Pos = 20.0
+    # Waiting for a motion's `done` event: its planned duration plus this.
+    margin_s: TimeoutS = 3.0
+
+
+class Timeouts(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    services_s: TimeoutS = 10.0
+    homing_s: TimeoutS = 60.0
+    locate_s: TimeoutS = 3.0
+    seal_s: TimeoutS = 2.0
+    release_s: TimeoutS = 2.0
+    base_s: TimeoutS = 60.0
+    confirm_s: TimeoutS = 300.0
+    query_s: TimeoutS = 10.0
+
+
+class Locate(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    # A detection older than this (message clock) is stale and is not used.
+    max_age_s: TimeoutS = 1.0
+    max_reprojection_px: Pos = 3.0
+    # Re-locate attempts (with a fresh wait each) before the step fails.
+    retries: Count = 2
+
+
+class Pick(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    station: str = "swab_holder"
+    object_id: str = "swab_holder"
+    # Handle ends of the swab slots, in the holder marker's frame (z out of the marker face).
+    slots_mm: list[Offset] = msgspec.field(default_factory=lambda: [[-40.0, 0.0, 110.0]])
+    slot: Count = 0
+    approach_mm: Pos = 30.0
+    press_mm: NonNeg = 1.0  # past first contact, to compress the cup lip
+    seal_kpa: Kpa = -20.0  # at or below this gauge pressure the seal is good
+    lift_mm: Pos = 120.0
+    retries: Count = 2
+
+
+class Sample(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    station: str = "patient"
+    object_id: str = "patient"
+    confirm: bool = False  # wait for the operator's `confirm` before entering the mouth
+    # Mouth entry in the bite-block marker's frame; the insertion axis is the marker's -z.
+    entry_mm: Offset = msgspec.field(default_factory=lambda: [30.0, 0.0, 0.0])
+    approach_mm: Pos = 20.0
+    nominal_depth_mm: Pos = 100.0  # entry to the posterior pharyngeal wall
+    max_extra_mm: NonNeg = 12.0  # beyond nominal, searching for contact
+    step_mm: Pos = 1.0
+    force_min_n: ForceN = 0.3
+    force_max_n: ForceN = 1.5
+    force_limit_n: ForceN = 2.0
+    strokes: Count = 3
+    stroke_mm: NonNeg = 3.0
+    dwell_s: NonNeg = 1.2  # contact time per stroke inside the window
+
+
+class IntoTube(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    station: str = "tube_rack"
+    object_id: str = "tube_rack"
+    tubes: dict[str, Offset] = msgspec.field(default_factory=lambda: {"t1": [-50.0, 0.0, 40.0]})
+    tube: str = "t1"
+    approach_mm: Pos = 20.0
+    depth_mm: Pos = 88.0  # swab tip below the rim: past the 80 mm break point, above the bottom
+
+
+class BreakOff(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    step_deg: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] = 2.5
+    max_bend_deg: Annotated[float, msgspec.Meta(gt=0.0, le=60.0)] = 40.0
+    # The break shows as the bending reaction on the force sensor falling below this after a rise above it.
+    force_drop_n: ForceN = 0.15
+
+
+class Release(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    clear_mm: Pos = 40.0
+    released_kpa: Kpa = -3.0  # at or above this gauge pressure the handle is free
+
+
+class ProcedureConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    name: str = "nucleic-acid"
+    required_services: list[str] = msgspec.field(default_factory=lambda: ["kinematics", "motors", "vision"])
+    home_station: str = "home"
+    motion: Motion = msgspec.field(default_factory=Motion)
+    timeouts: Timeouts = msgspec.field(default_factory=Timeouts)
+    locate: Locate = msgspec.field(default_factory=Locate)
+    pick: Pick = msgspec.field(default_factory=Pick)
+    sample: Sample = msgspec.field(default_factory=Sample)
+    into_tube: IntoTube = msgspec.field(default_factory=IntoTube)
+    break_off: BreakOff = msgspec.field(default_factory=BreakOff)
+    release: Release = msgspec.field(default_factory=Release)

@@ -1,0 +1,219 @@
+"""The procedure's steps as coroutines: what each state does, in the order the machine runs them."""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from services.motors import messages as mm
+
+from . import moves as mv
+from .messages import TaskStateName as S
+from .ops import Step, StepFailed, Until
+
+if TYPE_CHECKING:
+    from .runner import Runner
+
+
+def preflight(r: Runner) -> Step:
+    """Every required service alive, e-stop clear, motors enabled and homed, suction answering."""
+    p = r.params
+    need = list(p.required_services)
+    yield Until(lambda w: all(s in w.alive for s in need) or None, p.timeouts.services_s,
+                f"required services alive ({', '.join(need)})")
+    ms = yield Until(lambda w: w.motors, p.timeouts.services_s, "a motor state")
+    if r.world.estop is not None or ms.status in (mm.MotorStatus.ESTOP, mm.MotorStatus.FAULT):
+        raise StepFailed("not_ready", f"motors are {ms.status.value} ({ms.fault or r.world.estop}): "
+                         "clear the fault and re-arm first")
+    if not ms.enabled:
+        yield mv.motors_cmd(r, mm.Enable)
+    if not ms.homed:
+        yield mv.motors_cmd(r, mm.Home, motion=True)
+        yield Until(lambda w: (w.motors is not None and w.motors.homed and w.motors.status == mm.MotorStatus.IDLE)
+                    or None, p.timeouts.homing_s, "homing to finish")
+    kin = yield Until(lambda w: w.kin if w.kin is not None and w.kin.stamp_ns >= ms.stamp_ns else None,
+                      p.timeouts.services_s, "the robot's estimated state")
+    r.alpha_cmd = list(kin.alpha_rad)
+    rep = yield from mv.suction(r, "vent")
+    if rep is None:
+        raise StepFailed("suction", "no reply from the suction cup")
+    yield Until(lambda w: (w.suction is not None and w.world_fresh(w.suction.stamp_ns)) or None,
+                p.timeouts.services_s, "a fresh suction reading")
+
+
+def pick_swab(r: Runner) -> Step:
+    p, pk = r.params, r.params.pick
+    yield from mv.base(r, "goto", station=pk.station)
+    for attempt in range(pk.retries + 1):
+        holder = yield from mv.locate(r, pk.object_id)
+        handle = mv.at(holder, pk.slots_mm[pk.slot])
+        axis = holder[:3, 2]  # out of the holder's top face
+        yield from mv.move_tool(r, handle + axis * pk.approach_mm, -axis, swab_held=False)
+        yield from mv.move_tool(r, handle - axis * pk.press_mm, -axis, swab_held=False,
+                                speed_mm_s=p.motion.slow_speed_mm_s)
+        yield from mv.suction(r, "on")
+        try:
+            yield Until(lambda w: _sealed(w, pk.seal_kpa), p.timeouts.seal_s, "the suction seal")
+        except StepFailed as f:
+            yield from mv.suction(r, "vent")
+            yield from mv.move_tool(r, handle + axis * pk.approach_mm, -axis, swab_held=False)
+            if attempt == pk.retries:
+                raise StepFailed("seal_failed", f"no seal after {pk.retries + 1} grasps ({f.message})") from f
+            r.note(f"seal failed, re-grasping (attempt {attempt + 2})")
+            continue
+        r.swab_held = True
+        yield from mv.base(r, "move", delta_mm=_base_dir(r, axis) * pk.lift_mm, speed_mm_s=p.motion.base_speed_mm_s)
+        yield Until(lambda w: _sealed(w, pk.seal_kpa), p.timeouts.seal_s, "the seal to hold after the lift")
+        return
+
+
+def go_to_patient(r: Runner) -> Step:
+    sp = r.params.sample
+    yield from mv.base(r, "goto", station=sp.station)
+    mouth = yield from mv.locate(r, sp.object_id)
+    entry = mv.at(mouth, sp.entry_mm)
+    axis = -mouth[:3, 2]  # into the mouth
+    r.mouth = (entry, axis)
+    yield from mv.move_tool(r, entry - axis * sp.approach_mm, axis, swab_held=True)
+    if sp.confirm:
+        r.set_phase("waiting for operator confirmation")
+        yield Until(lambda w: w.confirmed or None, r.params.timeouts.confirm_s, "the operator's confirmation")
+        r.set_phase("")
+
+
+def sample(r: Runner) -> Step:
+    """Advance along the mouth axis until the tip force enters the window, then N strokes inside it."""
+    sp, m = r.params.sample, r.params.motion
+    _, axis = r.mouth
+    bdir = _base_dir(r, axis)
+    r.inserted_mm = 0.0
+    travel = sp.approach_mm + sp.nominal_depth_mm - 10.0  # fast part: stop short of the wall
+    yield from mv.base(r, "move", delta_mm=bdir * travel, speed_mm_s=m.base_speed_mm_s)
+    r.inserted_mm = travel
+    limit = sp.approach_mm + sp.nominal_depth_mm + sp.max_extra_mm
+    while _force(r.world) < sp.force_min_n:
+        if r.inserted_mm + sp.step_mm > limit:
+            raise StepFailed("no_contact", f"no contact within {limit - sp.approach_mm:.0f} mm of the entry")
+        yield from mv.base(r, "move", delta_mm=bdir * sp.step_mm, speed_mm_s=m.slow_speed_mm_s)
+        r.inserted_mm += sp.step_mm
+        yield Until(lambda w: (w.force is not None and w.force.stamp_ns >= w.now_ns()) or None, 1.0, "a force reading")
+    lateral = np.cross(axis, [0.0, 0.0, 1.0]) if abs(axis[2]) < 0.9 else np.cross(axis, [1.0, 0.0, 0.0])
+    lateral = lateral / np.linalg.norm(lateral)
+    for k in range(sp.strokes):
+        if sp.stroke_mm > 0:
+            sign = 1.0 if k % 2 == 0 else -1.0
+            yield from mv.base(r, "move", delta_mm=_base_dir(r, lateral) * sign * sp.stroke_mm,
+                               speed_mm_s=m.slow_speed_mm_s)
+        yield from _dwell_in_window(r, sp.dwell_s)
+    if sp.strokes % 2 == 1 and sp.stroke_mm > 0:
+        yield from mv.base(r, "move", delta_mm=-_base_dir(r, lateral) * sp.stroke_mm, speed_mm_s=m.slow_speed_mm_s)
+
+
+def retract(r: Runner) -> Step:
+    if r.inserted_mm > 0:
+        _, axis = r.mouth
+        yield from mv.base(r, "move", delta_mm=-_base_dir(r, axis) * r.inserted_mm,
+                           speed_mm_s=r.params.motion.base_speed_mm_s)
+        r.inserted_mm = 0.0
+
+
+def into_tube(r: Runner) -> Step:
+    tp, m = r.params.into_tube, r.params.motion
+    yield from mv.base(r, "goto", station=tp.station)
+    rack = yield from mv.locate(r, tp.object_id)
+    rim = mv.at(rack, tp.tubes[tp.tube])
+    up = rack[:3, 2]
+    r.tube_id = tp.tube
+    r.rim = (rim, up)
+    yield from mv.move_tool(r, rim + up * tp.approach_mm, -up, swab_held=True)
+    yield from mv.base(r, "move", delta_mm=-_base_dir(r, up) * (tp.approach_mm + tp.depth_mm),
+                       speed_mm_s=m.slow_speed_mm_s)
+
+
+def break_off(r: Runner) -> Step:
+    """Bend the swab about the rim in small steps until the bending reaction vanishes: the break."""
+    bp = r.params.break_off
+    peak = 0.0
+    bent = 0.0
+    while bent < bp.max_bend_deg:
+        bent += bp.step_deg
+        yield from _bend_to(r, bent)
+        f = abs(_force(r.world))
+        peak = max(peak, f)
+        if peak > bp.force_drop_n and f < bp.force_drop_n:
+            r.note(f"break detected at {bent:.1f} deg: bending reaction {peak:.2f} N -> {f:.2f} N")
+            r.swab_held = False  # what is left on the cup is the handle part
+            return
+    raise StepFailed("no_break", f"no break detected up to {bp.max_bend_deg:.0f} deg (peak force {peak:.2f} N)")
+
+
+def release(r: Runner) -> Step:
+    rl = r.params.release
+    yield from mv.suction(r, "vent")
+    yield Until(lambda w: (w.suction is not None and w.suction.pressure_kpa >= rl.released_kpa and
+                not w.suction.sealed) or None, r.params.timeouts.release_s, "the handle to be released")
+    _, up = r.rim
+    yield from mv.base(r, "move", delta_mm=_base_dir(r, up) * rl.clear_mm, speed_mm_s=r.params.motion.base_speed_mm_s)
+
+
+def home(r: Runner) -> Step:
+    yield from mv.base(r, "goto", station=r.params.home_station)
+    yield from mv.move_joints(r, [0.0, 0.0, 0.0, 0.0])
+
+
+def aborting(r: Runner) -> Step:
+    """Controlled retract to a safe pose, vent, home."""
+    if r.inserted_mm > 0:
+        yield from retract(r)
+    yield from mv.suction(r, "vent")
+    r.swab_held = False
+    yield from home(r)
+
+
+STEPS = {
+    S.PREFLIGHT: preflight, S.PICK_SWAB: pick_swab, S.GO_TO_PATIENT: go_to_patient, S.SAMPLE: sample,
+    S.RETRACT: retract, S.INTO_TUBE: into_tube, S.BREAK_OFF: break_off, S.RELEASE: release, S.HOME: home,
+    S.ABORTING: aborting,
+}
+
+
+def make_step(r: Runner, state: S) -> Step:
+    return STEPS[state](r)
+
+
+# --- helpers ------------------------------------------------------------------------------------------
+def _sealed(w: Any, seal_kpa: float) -> bool | None:
+    s = w.suction
+    return (s is not None and s.sealed and s.pressure_kpa <= seal_kpa) or None
+
+
+def _force(w: Any) -> float:
+    return float(w.force.force_n) if w.force is not None else 0.0
+
+
+def _base_dir(r: Runner, v: np.ndarray) -> np.ndarray:
+    """Base-stage moves are given in the robot base frame, as detections are."""
+    return np.asarray(v, dtype=float) / float(np.linalg.norm(v))
+
+
+def _dwell_in_window(r: Runner, dwell_s: float) -> Step:
+    sp = r.params.sample
+    start = r.world.now_ns()
+    yield Until(lambda w: (w.now_ns() - start) * 1e-9 >= dwell_s or None, dwell_s + 2.0, "the sampling dwell")
+    f = _force(r.world)
+    if not sp.force_min_n <= f <= sp.force_max_n:
+        r.note(f"tip force {f:.2f} N outside the window {sp.force_min_n}-{sp.force_max_n} N")
+
+
+def _bend_to(r: Runner, deg: float) -> Step:
+    """Rotate the swab about its rim crossing by `deg`: the tool axis tilts, the crossing stays put."""
+    rim, up = r.rim
+    ang = math.radians(deg)
+    side = np.cross(up, [1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.cross(up, [0.0, 1.0, 0.0])
+    side /= np.linalg.norm(side)
+    direction = -up * math.cos(ang) + side * math.sin(ang)
+    below = r.params.into_tube.depth_mm
+    tip = rim + direction * below
+    yield from mv.move_tool(r, tip, direction, swab_held=True, speed_mm_s=r.params.motion.slow_speed_mm_s)

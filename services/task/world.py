@@ -1,0 +1,46 @@
+"""What the runner knows: the latest input of each kind, with its stamp, and the message clock."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from services.common.clock import SimClock
+from services.kinematics.messages import KinematicsState
+from services.motors.messages import MotorEvent, MotorState
+
+
+@dataclass
+class World:
+    """Inputs as received. `clock` is the newest `stamp_ns` seen on any input: decisions use only it."""
+
+    clock: SimClock = field(default_factory=SimClock)
+    motors: MotorState | None = None
+    kin: KinematicsState | None = None
+    detections: dict[str, Any] = field(default_factory=dict)  # object id -> latest detection
+    suction: Any = None
+    force: Any = None
+    tool_status: Any = None
+    motor_events: list[MotorEvent] = field(default_factory=list)
+    alive: set[str] = field(default_factory=set)
+    estop: str | None = None
+    paused: bool = False
+    confirmed: bool = False
+
+    def now_ns(self) -> int:
+        return self.clock.now_ns()
+
+    def stamp(self, stamp_ns: int) -> None:
+        self.clock.set_ns(stamp_ns)
+
+    def age_s(self, stamp_ns: int) -> float:
+        return (self.now_ns() - stamp_ns) * 1e-9
+
+    def world_fresh(self, stamp_ns: int, max_age_s: float = 1.0) -> bool:
+        return self.age_s(stamp_ns) <= max_age_s
+
+    def done_event(self, cmd_id: str) -> MotorEvent | None:
+        for ev in reversed(self.motor_events):
+            if ev.cmd_id == cmd_id and ev.kind == "done":
+                return ev
+        return None
