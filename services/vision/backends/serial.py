@@ -1,0 +1,172 @@
+"""The tool-head board on a serial port: pump, vent valve, pressure and force sensors (docs/motor-protocol.md).
+
+The line format, checksum and sequence numbers are the motor controller's (`services/motors/protocol.py`);
+the commands are the "Tool-head commands" section of that document.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import time
+
+import serial
+
+from services.motors import protocol as pr
+
+from ..config import SerialSensorConfig
+from ..messages import SuctionCmd
+from .base import BackendContext, SensorError, ToolReading, ToolSensor, valves
+
+log = logging.getLogger(__name__)
+
+# TS flags (hex bit field).
+PUMP_ON = 0x01
+VENT_OPEN = 0x02
+SENSOR_FAULT = 0x10
+
+
+class ExchangeFailed(RuntimeError):
+    pass
+
+
+def parse_ts(line: pr.Line) -> tuple[int, float, float, int]:
+    """`TS <flags> <pressure_pa> <force_mn> <age_ms>` -> (flags, kPa, N, age ms)."""
+    if line.cmd != "TS" or len(line.args) != 4:
+        raise pr.ProtocolError(f"expected 'TS <flags> <pressure_pa> <force_mn> <age_ms>', got {line.cmd} "
+                               f"{' '.join(line.args)}")
+    try:
+        flags, pa, mn, age = int(line.args[0], 16), int(line.args[1]), int(line.args[2]), int(line.args[3])
+    except ValueError as exc:
+        raise pr.ProtocolError(f"TS reply: {exc}") from None
+    if age < 0:
+        raise pr.ProtocolError(f"TS reply: negative sample age {age}")
+    return flags, pa / 1000.0, mn / 1000.0, age
+
+
+class SerialToolSensor(ToolSensor):
+    """One command line out, one reply line in; stale and undecodable lines are skipped.
+
+    A reading is stamped with the time the board took the sample (reply time minus its age), so a sensor
+    that freezes while the board still answers yields no new reading, and the service reports it stale.
+    `max_failures` failed exchanges in a row raise SensorError ("stopped answering" / "answers garbage").
+    """
+
+    def __init__(self, cfg: SerialSensorConfig, ctx: BackendContext) -> None:
+        self.cfg = cfg
+        self.clock = ctx.clock
+        self.port: serial.Serial | None = None
+        self.seq = 0
+        self.failures = 0
+        self.garbage = 0  # undecodable lines during the current run of failed exchanges
+        self._buf = b""
+        self._last_stamp = -1
+
+    def connect(self) -> None:
+        try:
+            self.port = serial.Serial(self.cfg.port, self.cfg.baud, timeout=self.cfg.reply_timeout_s / 4,
+                                      write_timeout=self.cfg.reply_timeout_s)
+            self.port.reset_input_buffer()
+            self._buf, self.failures = b"", 0
+            hello = self._exchange("HELLO")
+            if hello.cmd != "HI" or not hello.args or hello.args[0] != str(pr.VERSION):
+                raise SensorError(f"tool-head board on {self.cfg.port} speaks {hello.cmd} {' '.join(hello.args)}, "
+                                  f"want HI {pr.VERSION}")
+        except (OSError, serial.SerialException, ExchangeFailed) as exc:
+            self.disconnect()
+            raise SensorError(f"tool-head board on {self.cfg.port} not reachable: {exc}") from exc
+        except SensorError:
+            self.disconnect()
+            raise
+        log.info("tool-head board on %s: firmware %s", self.cfg.port, " ".join(hello.args[2:]) or "?")
+
+    def disconnect(self) -> None:
+        if self.port is not None:
+            with contextlib.suppress(OSError, serial.SerialException):
+                self.port.close()
+        self.port = None
+
+    def read(self) -> ToolReading | None:
+        try:
+            line = self._exchange("TQ")
+        except ExchangeFailed as exc:
+            if self.failures >= self.cfg.max_failures:
+                what = "answers garbage" if self.garbage else "stopped answering"
+                raise SensorError(f"tool-head board {what} ({self.failures} failed exchanges; last: {exc})") from exc
+            return None  # one lost reply is not yet a fault; the next cycle asks again
+        flags, kpa, n, age = self._ts(line, "TQ")
+        stamp = self.clock.now_ns() - age * 1_000_000
+        # The same sample again (the sensor froze) is not a new reading; ms resolution, so allow 1 ms.
+        if stamp <= self._last_stamp + 1_000_000:
+            return None
+        self._last_stamp = stamp
+        return ToolReading(pressure_kpa=kpa, force_n=n, pump_on=bool(flags & PUMP_ON),
+                           vent_open=bool(flags & VENT_OPEN), stamp_ns=stamp)
+
+    def send(self, cmd: SuctionCmd) -> tuple[bool, bool]:
+        pump, vent = valves(cmd)
+        # Close the vent before the pump starts, stop the pump before the vent opens: no wasted flow.
+        order = [("VENT", vent), ("PUMP", pump)] if pump else [("PUMP", pump), ("VENT", vent)]
+        flags = 0
+        for name, on in order:
+            try:
+                line = self._exchange(name, int(on))
+            except ExchangeFailed as exc:
+                raise SensorError(f"tool-head board: {exc}") from exc
+            flags = self._ts(line, name)[0]
+        got = (bool(flags & PUMP_ON), bool(flags & VENT_OPEN))
+        if got != (pump, vent):
+            raise SensorError(f"tool-head board reports pump {got[0]}, vent {got[1]} after {cmd.value}")
+        return got
+
+    def _ts(self, line: pr.Line, cmd: str) -> tuple[int, float, float, int]:
+        if line.cmd == "ERR":
+            raise SensorError(f"tool-head board refused {cmd}: ERR {' '.join(line.args)}")
+        try:
+            out = parse_ts(line)
+        except pr.ProtocolError as exc:
+            raise SensorError(f"tool-head board reply to {cmd}: {exc}") from exc
+        if out[0] & SENSOR_FAULT:
+            raise SensorError("tool-head board reports a pressure/force sensor fault")
+        return out
+
+    # --- exchanges ------------------------------------------------------------------------------
+    def _exchange(self, cmd: str, *args: object) -> pr.Line:
+        port = self.port
+        if port is None:
+            raise ExchangeFailed("not connected")
+        self.seq = (self.seq + 1) % pr.SEQ_MOD
+        seq = self.seq
+        try:
+            port.write(pr.encode_line(seq, cmd, *args))
+            deadline = time.monotonic() + self.cfg.reply_timeout_s
+            bad = 0
+            while (raw := self._readline(port, deadline)) is not None:
+                try:
+                    line = pr.decode_line(raw)
+                except pr.ProtocolError:
+                    bad += 1
+                    continue
+                if line.seq == seq:
+                    self.failures = self.garbage = 0
+                    return line
+            port.reset_input_buffer()
+        except (OSError, serial.SerialException) as exc:
+            self.failures = self.cfg.max_failures
+            raise ExchangeFailed(f"{cmd}: serial port lost: {exc}") from exc
+        self._buf = b""
+        self.failures += 1
+        self.garbage += bad
+        what = f"{bad} undecodable line(s) and no valid reply" if bad else "no reply"
+        raise ExchangeFailed(f"{cmd}: {what} within {self.cfg.reply_timeout_s * 1e3:.0f} ms")
+
+    def _readline(self, port: serial.Serial, deadline: float) -> bytes | None:
+        while True:
+            nl = self._buf.find(b"\n")
+            if nl >= 0 or len(self._buf) > pr.MAX_LINE:
+                cut = nl + 1 if nl >= 0 else len(self._buf)
+                line, self._buf = self._buf[:cut], self._buf[cut:]
+                return line
+            if time.monotonic() >= deadline:
+                return None
+            self._buf += port.read(max(1, port.in_waiting))
