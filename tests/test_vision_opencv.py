@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import threading
 import time
 from pathlib import Path
@@ -62,7 +63,7 @@ def test_opencv_backend_reads_paces_and_ends(tmp_path: Path):
                 if f is not None:
                     got.append(f)
         assert [f.seq for f in got] == [1, 2, 3, 4, 5] and got[0].image.shape == (480, 640, 3)
-        assert all(a.stamp_ns < b.stamp_ns for a, b in zip(got, got[1:], strict=False))
+        assert all(a.stamp_ns < b.stamp_ns for a, b in itertools.pairwise(got))
     finally:
         cam.disconnect()
     looped = camera(str(video), fps=500.0, loop=True)
