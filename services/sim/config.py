@@ -17,7 +17,7 @@ class SimParams(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     robot: str = "configs/robot.toml"
     station: str = "configs/station.toml"
     clock: Literal["wall", "sim"] = "wall"
-    rate_hz: Annotated[float, msgspec.Meta(ge=10.0, le=2_000.0)] = 200.0  # physics steps
+    rate_hz: Annotated[float, msgspec.Meta(ge=10.0, le=2_000.0)] = 100.0  # physics steps
     publish_hz: Annotated[float, msgspec.Meta(gt=0.0, le=500.0)] = 50.0  # sim/world
     start_station: str = "home"
     model_error: ModelError = msgspec.field(default_factory=ModelError)
