@@ -162,9 +162,14 @@ def test_monitor_records_everything_to_rrd(start_service, session, keys, tmp_pat
     assert rows["world/robot/sections"] == N
     assert rows["world/robot/tip"] == N + 1 and rows["world/robot/tool"] == N + 1  # + the static axes
     assert rows["world/robot/swab"] == N - N // 2  # only while the swab is held
-    for c in CABLES:
-        assert rows[f"plots/cable_mm/{c}"] == N + 1, c  # + the static series style
-        assert rows[f"plots/following_error_mm/{c}"] == N + 1, c
+    # Eight series per plot entity (named c1..c8 by a static SeriesLines row).
+    assert rows["plots/cable_mm"] == N + 1 and rows["plots/following_error_mm"] == N + 1
+    chunks = {str(c.entity_path): c for c in RrdReader(out).stream().to_chunks()}
+    for entity in ("/plots/cable_mm", "/plots/following_error_mm"):
+        batch = next(c for c in RrdReader(out).stream().to_chunks()
+                     if str(c.entity_path) == entity and not c.is_static).to_record_batch()
+        widths = {len(v) for v in batch.column("Scalars:scalars").to_pylist()}
+        assert widths == {len(CABLES)}, (entity, widths)
     assert rows["motors/status"] == 1  # a state timeline: one row per change
     assert rows["task/state"] == len(TASK_STATES) and rows["task/state_index"] == len(TASK_STATES)
     assert rows["task/events"] == len(events)
@@ -179,7 +184,6 @@ def test_monitor_records_everything_to_rrd(start_service, session, keys, tmp_pat
     assert rows["monitor/log"] == 1
 
     # The source timeline carries the message stamps (the camera frame: its header's).
-    chunks = {str(c.entity_path): c for c in RrdReader(out).stream().to_chunks()}
     assert {"source", "log_time"} <= set(chunks["/world/robot/backbone"].timeline_names)
     src = chunks["/camera/image"].to_record_batch().column("source").cast(pa.int64()).to_pylist()
     assert src == [t0 + 5]
@@ -209,9 +213,9 @@ def test_serve_without_any_viewer_never_stalls(start_service, session, keys, tmp
     sp = start_service("monitor", extra=["--save", str(out), "--serve", "--grpc-port", str(grpc),
                                          "--web-port", str(web)])
     assert _listening(grpc) == ["0100007F"]  # 127.0.0.1
-    t0 = time.monotonic()
-    for i in range(N):
-        put(session, keys.motors_state, encode(motor_state(i, time.time_ns())))
+    t0, stamp0 = time.monotonic(), time.time_ns()
+    for i in range(N):  # 100 Hz source stamps: at the monitor's max_rate_hz, none is thinned out
+        put(session, keys.motors_state, encode(motor_state(i, stamp0 + i * 10_000_000)))
     wait_logged(session, {"motors/state": N})
     assert time.monotonic() - t0 < 5.0
     deadline = time.monotonic() + 10.0
@@ -223,7 +227,7 @@ def test_serve_without_any_viewer_never_stalls(start_service, session, keys, tmp
     assert time.monotonic() - t1 < 4.0, "shutdown waited on a viewer"
     pid = int(re.search(r"web viewer started \(pid (\d+)\)", sp.output()).group(1))
     assert not Path(f"/proc/{pid}").exists() or "zombie" in Path(f"/proc/{pid}/status").read_text().lower()
-    assert rrd_rows(out)["plots/cable_mm/c1"] == N + 1  # + its static series style
+    assert rrd_rows(out)["plots/cable_mm"] == N + 1  # + its static series style
 
 
 def test_log_sample_for_replay_and_bad_input(tmp_path):
@@ -246,8 +250,8 @@ def test_log_sample_for_replay_and_bad_input(tmp_path):
     rec.disconnect()
     rows = rrd_rows(path)
     assert rows["world/robot/backbone"] == 5
-    assert rows["plots/alpha_deg/s4"] == 5
-    assert rows["plots/cable_mm/c1"] == 1  # only its static series style
+    assert rows["plots/alpha_deg"] == 5 + 1
+    assert rows["plots/cable_mm"] == 1  # only its static series style
     assert rows["world/station/swab_holder"] == 1 and rows["world/station/tubes/t1"] == 1
     if resolve_type(VISION, ("ForceReading",)) is None:  # plain JSON while the type does not exist
         assert rows["plots/force/tip_n"] == 1

@@ -33,6 +33,11 @@ class MonitorParams(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     # Camera frames wait in their own queue that drops the oldest, so video never delays anything else.
     camera_queue: Annotated[int, msgspec.Meta(ge=1, le=1000)] = 4
     camera_max_hz: Annotated[float, msgspec.Meta(gt=0.0, le=1000.0)] = 15.0
+    # Periodic state streams are logged at most this often (by source stamp; 0 = every sample).
+    max_rate_hz: Annotated[float, msgspec.Meta(ge=0.0, le=10_000.0)] = 100.0
+    # Bounded backlog: a monitor that falls behind drops new samples (counted) instead of lagging further.
+    inbox_size: Annotated[int, msgspec.Meta(ge=10, le=1_000_000)] = 2000
+    drain_timeout_s: Annotated[float, msgspec.Meta(ge=0.0, le=60.0)] = 2.0
     stats_period_s: Annotated[float, msgspec.Meta(gt=0.0, le=3600.0)] = 10.0
     flush_timeout_s: Annotated[float, msgspec.Meta(gt=0.0, le=60.0)] = 3.0
 

@@ -108,8 +108,7 @@ def kinematics_state(lg: MonitorLogger, payload: bytes, stamp_ns: int) -> None:
     elif lg._swab_shown:
         lg.log("world/robot/swab", rr.Clear(recursive=False))
         lg._swab_shown = False
-    for name, a in zip(SECTION_NAMES, st.alpha_rad, strict=True):
-        lg.scalar(f"plots/alpha_deg/{name}", math.degrees(a))
+    lg.log("plots/alpha_deg", rr.Scalars([math.degrees(a) for a in st.alpha_rad]))
 
 
 def motors_state(lg: MonitorLogger, payload: bytes, stamp_ns: int) -> None:
@@ -117,9 +116,9 @@ def motors_state(lg: MonitorLogger, payload: bytes, stamp_ns: int) -> None:
 
     st = decode(payload, MotorState)
     lg.time(st.stamp_ns)
-    for m in st.motors:
-        lg.scalar(f"plots/cable_mm/{m.cable}", m.cable_mm)
-        lg.scalar(f"plots/following_error_mm/{m.cable}", m.following_error_mm)
+    # One entity per quantity with eight series (named c1..c8 by the static SeriesLines): 2 log calls, not 16.
+    lg.log("plots/cable_mm", rr.Scalars([m.cable_mm for m in st.motors]))
+    lg.log("plots/following_error_mm", rr.Scalars([m.following_error_mm for m in st.motors]))
     status = str(st.status)
     if status != lg._motor_status:
         lg.log("motors/status", rr.StateChange(state=status))

@@ -48,10 +48,12 @@ def static_scene(rec: rr.RecordingStream, station: str | Path | None) -> None:
             static=True)
     for frame in ("world/robot/tip", "world/robot/tool"):
         rec.log(frame, rr.TransformAxes3D(AXIS_MM), static=True)
-    for i, name in enumerate(("c1", "c2", "c3", "c4", "c5", "c6", "c7", "c8")):
-        color = [[60 + 25 * i, 200 - 20 * i, 120]]
-        rec.log(f"plots/cable_mm/{name}", rr.SeriesLines(names=name, colors=color), static=True)
-        rec.log(f"plots/following_error_mm/{name}", rr.SeriesLines(names=name, colors=color), static=True)
+    cables = [f"c{i}" for i in range(1, 9)]
+    colors = [[230, 80, 60], [240, 150, 50], [220, 200, 40], [120, 200, 60],
+              [50, 180, 160], [60, 130, 230], [140, 90, 220], [220, 80, 180]]
+    rec.log("plots/cable_mm", rr.SeriesLines(names=cables, colors=colors), static=True)
+    rec.log("plots/following_error_mm", rr.SeriesLines(names=cables, colors=colors), static=True)
+    rec.log("plots/alpha_deg", rr.SeriesLines(names=["s1", "s2", "s3", "s4"], colors=colors[::2]), static=True)
     if station:
         base = log_station(rec, station)
         if base is not None:

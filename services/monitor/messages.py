@@ -20,5 +20,7 @@ class MonitorStats(Message, kw_only=True):
     dropped_inbox: Count = 0
     dropped_camera: Count = 0
     skipped_camera: Count = 0
+    decimated: Count = 0
+    discarded: Count = 0
     save: str = ""
     uri: str | None = None

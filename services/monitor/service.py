@@ -7,6 +7,7 @@ import logging
 import queue
 import threading
 import time
+from typing import Any
 
 import msgspec
 import rerun as rr
@@ -27,6 +28,9 @@ log = logging.getLogger(__name__)
 
 SERVICE = "monitor"
 CAMERA = "tool/camera/frame"
+# Periodic state streams (decimated to max_rate_hz); events and task/tool state changes never are.
+RATE_LIMITED = frozenset({"motors/state", "kinematics/state", "sim/world", "tool/force", "tool/suction/state",
+                          "tool/detections"})
 
 
 def frame_stamp(header: bytes | None, default_ns: int) -> int:
@@ -46,12 +50,21 @@ def stats_key(node: Node) -> str:
     return getattr(keys, "monitor_stats", None) or f"{keys.prefix}/monitor/stats"
 
 
+class _Stamp(msgspec.Struct):
+    stamp_ns: int = 0
+
+
+_stamp = msgspec.json.Decoder(_Stamp)
+
+
 class MonitorService:
     """Subscribes to every key in HANDLERS and logs each sample; never blocks a Zenoh thread.
 
     Every key but the camera goes through the node's inbox (bounded; a full inbox drops the new sample
     and counts it). Camera frames, the only large payloads, have their own small queue that drops the
-    oldest frame, and are logged at most `camera_max_hz`.
+    oldest frame, and are logged at most `camera_max_hz`. State streams are logged at most `max_rate_hz`
+    by their source stamps, so a faster publisher cannot make the monitor fall behind. Stats queries
+    have their own queue and are answered between two samples, never behind a backlog.
     """
 
     def __init__(self, cfg: MonitorConfig, node: Node, sinks: Sinks) -> None:
@@ -59,11 +72,16 @@ class MonitorService:
         self.node = node
         self.sinks = sinks
         self.logger = MonitorLogger(sinks.rec)
-        self.prefix_len = len(node.keys.prefix) + 1
         self.camera: collections.deque[tuple[bytes, bytes | None, int]] = collections.deque(maxlen=self.p.camera_queue)
+        self.queries: collections.deque[zenoh.Query] = collections.deque(maxlen=100)
         self.dropped_camera = 0
         self.skipped_camera = 0
+        self.decimated = 0
+        self.discarded = 0  # still queued when the shutdown drain ran out of time
         self._last_camera = 0.0
+        self._period_ns = int(1e9 / self.p.max_rate_hz) if self.p.max_rate_hz > 0 else 0
+        self._last_stamp: dict[str, int] = {}
+        self._stats_q: Any = None
 
     def declare(self) -> None:
         for suffix in HANDLERS:
@@ -72,7 +90,12 @@ class MonitorService:
                 self.node.on_sample(key, self._on_camera)
             else:
                 self.node.subscribe(key, suffix)
-        self.node.queryable(stats_key(self.node), "stats")
+        self._stats_q = self.node.session.declare_queryable(stats_key(self.node), self.queries.append)
+
+    def undeclare(self) -> None:
+        if self._stats_q is not None:
+            self._stats_q.undeclare()
+            self._stats_q = None
 
     def _on_camera(self, sample: zenoh.Sample) -> None:
         # Zenoh thread: copy out and append; a full deque silently drops its oldest frame.
@@ -84,46 +107,56 @@ class MonitorService:
     def run(self, stop: threading.Event) -> None:
         next_stats = time.monotonic() + self.p.stats_period_s
         while not stop.is_set():
+            self._answer()
             try:
                 item = self.node.inbox.get(timeout=0.01)
             except queue.Empty:
                 item = None
             if item is not None:
                 self._handle(item.tag, item.item)
-                # Drain what is already queued before looking at the camera again.
-                for _ in range(1000):
-                    try:
-                        nxt = self.node.inbox.get_nowait()
-                    except queue.Empty:
-                        break
-                    self._handle(nxt.tag, nxt.item)
             self._camera()
             if time.monotonic() >= next_stats:
                 next_stats += self.p.stats_period_s
                 log.info("monitor: %s", self._summary())
 
     def drain(self) -> None:
-        """After the subscribers are gone: log what is still queued, so nothing received is lost."""
-        while True:
+        """After the subscribers are gone: log what is still queued, within `drain_timeout_s`."""
+        deadline = time.monotonic() + self.p.drain_timeout_s
+        while time.monotonic() < deadline:
             try:
                 item = self.node.inbox.get_nowait()
             except queue.Empty:
                 break
-            if item.tag != "stats":
-                self._handle(item.tag, item.item)
+            self._handle(item.tag, item.item)
+        self.discarded = self.node.inbox.qsize()
+        if self.discarded:
+            log.warning("monitor: %d queued samples not logged (shutdown drain took over %.1f s)",
+                        self.discarded, self.p.drain_timeout_s)
         self._camera(force=True)
 
-    def _handle(self, tag: str, item: object) -> None:
-        if tag == "stats":
-            q = item
-            assert isinstance(q, zenoh.Query)
+    def _answer(self) -> None:
+        while self.queries:
+            q = self.queries.popleft()
             try:
                 q.reply(q.key_expr, encode(self.stats()))
             finally:
                 q.drop()
-            return
+
+    def _handle(self, tag: str, item: object) -> None:
         assert isinstance(item, zenoh.Sample)
-        self.logger.log_sample(tag, item.payload.to_bytes(), time.time_ns())
+        payload = item.payload.to_bytes()
+        if self._period_ns and tag in RATE_LIMITED:
+            try:
+                stamp = _stamp.decode(payload).stamp_ns
+            except (msgspec.DecodeError, msgspec.ValidationError):
+                stamp = None  # the handler reports it
+            if stamp is not None:
+                last = self._last_stamp.get(tag)
+                if last is not None and 0 <= stamp - last < self._period_ns:
+                    self.decimated += 1
+                    return
+                self._last_stamp[tag] = stamp
+        self.logger.log_sample(tag, payload, time.time_ns())
 
     def _camera(self, force: bool = False) -> None:
         if not self.camera:
@@ -145,7 +178,8 @@ class MonitorService:
             stamp_ns=self.node.clock.now_ns(), seq=self.node.seq("monitor/stats"),
             samples=dict(lg.samples), rows=dict(lg.rows), invalid=dict(lg.invalid),
             dropped_inbox=self.node.dropped, dropped_camera=self.dropped_camera,
-            skipped_camera=self.skipped_camera, save=self.p.save, uri=self.sinks.uri,
+            skipped_camera=self.skipped_camera, decimated=self.decimated, discarded=self.discarded,
+            save=self.p.save, uri=self.sinks.uri,
         )
 
     def _summary(self) -> str:
@@ -154,8 +188,9 @@ class MonitorService:
         per_key = ", ".join(f"{k}={v}" for k, v in sorted(lg.samples.items()))
         bad = sum(lg.invalid.values())
         return (f"logged {total} samples ({per_key}); {sum(lg.rows.values())} rows in {len(lg.rows)} entities; "
-                f"invalid {bad}, inbox dropped {self.node.dropped}, camera dropped {self.dropped_camera} "
-                f"(+{self.skipped_camera} over the rate limit)")
+                f"invalid {bad}, decimated {self.decimated}, inbox dropped {self.node.dropped}, "
+                f"camera dropped {self.dropped_camera} (+{self.skipped_camera} over the rate limit), "
+                f"discarded at shutdown {self.discarded}")
 
     def finish(self) -> str:
         """The final summary, logged to the process log and into the recording itself."""
@@ -173,7 +208,7 @@ def main(cfg: MonitorConfig, config_path: str) -> None:
     sinks = Sinks(p, blueprint())
     try:
         static_scene(sinks.rec, p.station or None)
-        node = Node(SERVICE, cfg.bus)
+        node = Node(SERVICE, cfg.bus, inbox_size=p.inbox_size)
         svc = MonitorService(cfg, node, sinks)
         try:
             svc.declare()
@@ -181,6 +216,7 @@ def main(cfg: MonitorConfig, config_path: str) -> None:
             log.info("monitor: up, logging %d keys under %s/", len(HANDLERS), node.keys.prefix)
             svc.run(stop)
         finally:
+            svc.undeclare()
             node.close()
         svc.drain()
         log.info("monitor: stopped: %s", svc.finish())
