@@ -175,6 +175,16 @@ def test_sim_and_tool_head_over_zenoh(start_service, session, keys, tmp_path):
         assert ei.value.code == "out_of_range"
         rep = _base(session, keys, "b5", cmd=BaseCmd.GOTO, station="tube_rack", wait=True)
         assert rep.result == "arrived" and rep.station == "tube_rack"
+        # A waiting move answered by a stop: the reply says so and the stage is where it stopped.
+        waiting: list[BaseReply] = []
+        mover = threading.Thread(target=lambda: waiting.append(_base(
+            session, keys, "b6", cmd=BaseCmd.MOVE, delta_mm=[0.0, 100.0, 0.0], speed_mm_s=20.0, wait=True)))
+        mover.start()
+        world.wait(lambda x: x.base.moving and x.base.offset_mm[1] > 1.0, 5.0, "the stage moving")
+        assert _base(session, keys, "b7", cmd=BaseCmd.STOP).result == "stopped"
+        mover.join(10.0)
+        assert waiting and waiting[0].id == "b6" and waiting[0].result == "stopped" and not waiting[0].moving
+        assert 0.0 < waiting[0].offset_mm[1] < 100.0
 
         # The simulator goes away: no frames, no readings -> fault, and no stale values keep coming.
         assert sim.stop() == 0

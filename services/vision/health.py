@@ -31,9 +31,6 @@ class Health:
         with self._lock:
             self._camera, self._frame_at, self._fps = None, time.monotonic(), fps
 
-    def frame_age(self, age_s: float) -> None:
-        """A cycle without a new frame (the age itself is computed from the last good frame)."""
-
     def set_sensor(self, fault: str | None) -> None:
         with self._lock:
             self._sensor = fault
@@ -41,9 +38,6 @@ class Health:
     def sensor_ok(self) -> None:
         with self._lock:
             self._sensor, self._reading_at = None, time.monotonic()
-
-    def reading_age(self, age_s: float) -> None:
-        """A cycle without a new reading (see frame_age)."""
 
     def sensor_fault(self) -> str | None:
         with self._lock:

@@ -110,7 +110,6 @@ class CameraLoop:
                     continue
                 if frame is None:
                     age = now - last_frame
-                    self.health.frame_age(age)
                     if age > self.p.frame_timeout_s:
                         self.health.set_camera(f"camera: no frame for {age:.1f} s (timeout {self.p.frame_timeout_s} s)")
                     continue
@@ -199,7 +198,6 @@ class SensorLoop:
                     continue
                 if r is None:
                     age = now - last_reading
-                    self.health.reading_age(age)
                     if age > self.p.reading_timeout_s:
                         self.health.set_sensor(f"sensor: no reading for {age:.1f} s "
                                                f"(timeout {self.p.reading_timeout_s} s)")
