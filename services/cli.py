@@ -8,12 +8,22 @@ import sys
 # Each service: (config module, default config). `swab <name>` runs it like `python -m services.<name>`.
 SERVICE_CONFIGS = {
     "kinematics": "configs/kinematics.toml",
+    "motors": "configs/motors.toml",
+    "vision": "configs/vision.toml",
+    "task": "configs/task.toml",
+    "sim": "configs/sim.toml",
+    "monitor": "configs/monitor.toml",
 }
 
 USAGE = """usage: swab <command> [args]
 
 services (run one in the foreground):
   kinematics   FK / IK / plan queryables and the estimated robot state
+  motors       the eight cable steppers: profiles, limits, homing, e-stop, watchdog
+  vision       the tool head: camera + fiducials, suction cup, tip force
+  task         the sampling procedure's state machine and ledger
+  sim          the simulated station and world (simulation only)
+  monitor      logs everything to Rerun
 
 operate the procedure:
   run PROC --sample ID --patient ID   start it and follow it to the end

@@ -124,6 +124,10 @@ class Rack(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     inner_depth_mm: PosMm  # rim to inner bottom
     bottom_stiffness_n_per_mm: Stiffness = 5.0
     break_angle_deg: Annotated[float, msgspec.Meta(gt=0.0, le=90.0)] = 25.0
+    # Bending an unbroken swab at the rim loads the shaft against the tube wall once the tip touches it
+    # (at about `bend_free_deg`); the tool's axial load cell sees that reaction, and it vanishes at the break.
+    bend_free_deg: Annotated[float, msgspec.Meta(ge=0.0, le=90.0)] = 4.0
+    bend_stiffness_n_per_deg: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] = 0.03
     marker: MarkerSpec
 
 

@@ -239,6 +239,8 @@ class World:
             s.bend_deg = math.degrees(g.angle_between(z, -up))
             if depth > rk.inner_depth_mm:
                 c.force["tube_bottom"] = rk.bottom_stiffness_n_per_mm * (depth - rk.inner_depth_mm) * -zu
+            if s.bend_deg > rk.bend_free_deg:
+                c.force["bend"] = rk.bend_stiffness_n_per_deg * (s.bend_deg - rk.bend_free_deg)
             if s.insertion >= self.st.cfg.swab.breakpoint_mm and s.bend_deg >= rk.break_angle_deg:
                 ev.append(self._break(s, name))
             return

@@ -51,6 +51,15 @@ def move_tool(r: Runner, target_mm: np.ndarray, direction: np.ndarray | None, sw
     yield from follow_plan(r, plan)
 
 
+def tool_pose(r: Runner, alpha: list[float], swab_held: bool) -> Step:
+    """The model's tool pose (base frame) for `alpha`: where the tool is when the arm is there."""
+    from services.kinematics.messages import FkReply, FkRequest
+
+    rep = yield Query(r.keys.kinematics_fk, FkRequest(**_hdr(r), alpha_rad=alpha, swab_held=swab_held), FkReply,
+                      r.params.timeouts.query_s)
+    return np.reshape(rep.tool_pose, (4, 4))
+
+
 def move_joints(r: Runner, alpha: list[float]) -> Step:
     m = r.params.motion
     plan = yield Query(r.keys.kinematics_plan, PlanRequest(
@@ -72,6 +81,7 @@ def base(r: Runner, cmd: str, station: str | None = None, delta_mm: np.ndarray |
     if rep.result != "arrived":
         raise StepFailed("base_interrupted", f"base {cmd} ended {rep.result}")
     r.base_station = rep.station
+    r.base_offset = np.asarray(rep.offset_mm, dtype=float)
     return rep
 
 
@@ -113,3 +123,11 @@ def locate(r: Runner, object_id: str) -> Step:
 
 def at(pose: np.ndarray, offset_mm: list[float]) -> np.ndarray:
     return np.asarray(pose[:3, :3] @ np.asarray(offset_mm) + pose[:3, 3])
+
+
+def still_at(r: Runner, point: np.ndarray, offset_then: np.ndarray) -> np.ndarray:
+    """A fixed point seen when the stage was at `offset_then`, in the base frame of now.
+
+    Fine moves translate the base along its own axes, so a fixed point shifts by minus the move.
+    """
+    return np.asarray(point - (r.base_offset - offset_then))

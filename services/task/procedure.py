@@ -48,8 +48,13 @@ class Locate(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     retries: Count = 2
 
 
+Alpha4 = Annotated[list[Deg], msgspec.Meta(min_length=4, max_length=4)]
+
+
 class Pick(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     station: str = "swab_holder"
+    # The arm's configuration when the base arrives: the camera looks at the object's marker from there.
+    survey_alpha_deg: Alpha4 = msgspec.field(default_factory=lambda: [0.0, 45.0, 0.0, 45.0])
     object_id: str = "swab_holder"
     # Handle ends of the swab slots, in the holder marker's frame (z out of the marker face).
     slots_mm: list[Offset] = msgspec.field(default_factory=lambda: [[-40.0, 0.0, 110.0]])
@@ -63,6 +68,7 @@ class Pick(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
 
 class Sample(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     station: str = "patient"
+    survey_alpha_deg: Alpha4 = msgspec.field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0])
     object_id: str = "patient"
     confirm: bool = False  # wait for the operator's `confirm` before entering the mouth
     # Mouth entry in the bite-block marker's frame; the insertion axis is the marker's -z.
@@ -81,6 +87,7 @@ class Sample(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
 
 class IntoTube(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     station: str = "tube_rack"
+    survey_alpha_deg: Alpha4 = msgspec.field(default_factory=lambda: [0.0, 45.0, 0.0, 45.0])
     object_id: str = "tube_rack"
     tubes: dict[str, Offset] = msgspec.field(default_factory=lambda: {"t1": [-50.0, 0.0, 40.0]})
     tube: str = "t1"

@@ -85,6 +85,8 @@ class Runner:
         self.alpha_cmd: list[float] = [0.0, 0.0, 0.0, 0.0]
         self.swab_held = False
         self.base_station: str | None = None
+        self.base_offset = np.zeros(3)  # stage offset from its station's nominal pose (robot base axes)
+        self.rim_offset = np.zeros(3)
         self.mouth: tuple[np.ndarray, np.ndarray] = (np.zeros(3), np.array([0.0, 0.0, 1.0]))
         self.rim: tuple[np.ndarray, np.ndarray] = (np.zeros(3), np.array([0.0, 0.0, 1.0]))
         self.inserted_mm = 0.0

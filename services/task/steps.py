@@ -43,28 +43,48 @@ def preflight(r: Runner) -> Step:
                 p.timeouts.services_s, "a fresh suction reading")
 
 
+def _place(r: Runner, target: np.ndarray, swab_held: bool, speed: float | None = None) -> Step:
+    """Bring the tool point to `target` with a base-stage move; the arm keeps its configuration.
+
+    The arm holds the approach orientation (its survey pose) and the stage does the translation: a 4-DOF
+    arm cannot hold a position and an approach direction at once, the stage's three axes can.
+    """
+    T = yield from mv.tool_pose(r, r.alpha_cmd, swab_held)
+    yield from mv.base(r, "move", delta_mm=target - T[:3, 3], speed_mm_s=speed or r.params.motion.base_speed_mm_s)
+
+
+def _check_axis(r: Runner, swab_held: bool, want: np.ndarray, what: str, tol_deg: float = 8.0) -> Step:
+    T = yield from mv.tool_pose(r, r.alpha_cmd, swab_held)
+    err = math.degrees(math.acos(float(np.clip(T[:3, 2] @ want, -1.0, 1.0))))
+    if err > tol_deg:
+        raise StepFailed("misaligned", f"tool axis {err:.1f} deg from the {what} axis (limit {tol_deg} deg)")
+    r.note(f"tool axis {err:.2f} deg from the {what} axis")
+
+
 def pick_swab(r: Runner) -> Step:
     p, pk = r.params, r.params.pick
     yield from mv.base(r, "goto", station=pk.station)
+    yield from mv.move_joints(r, _rad(pk.survey_alpha_deg))
     for attempt in range(pk.retries + 1):
         holder = yield from mv.locate(r, pk.object_id)
         handle = mv.at(holder, pk.slots_mm[pk.slot])
         axis = holder[:3, 2]  # out of the holder's top face
-        yield from mv.move_tool(r, handle + axis * pk.approach_mm, -axis, swab_held=False)
-        yield from mv.move_tool(r, handle - axis * pk.press_mm, -axis, swab_held=False,
-                                speed_mm_s=p.motion.slow_speed_mm_s)
+        yield from _check_axis(r, False, -axis, "holder")
+        yield from _place(r, handle + axis * pk.approach_mm, swab_held=False)
+        yield from mv.base(r, "move", delta_mm=-axis * (pk.approach_mm + pk.press_mm),
+                           speed_mm_s=p.motion.slow_speed_mm_s)
         yield from mv.suction(r, "on")
         try:
             yield Until(lambda w: _sealed(w, pk.seal_kpa), p.timeouts.seal_s, "the suction seal")
         except StepFailed as f:
             yield from mv.suction(r, "vent")
-            yield from mv.move_tool(r, handle + axis * pk.approach_mm, -axis, swab_held=False)
+            yield from mv.base(r, "move", delta_mm=axis * (pk.approach_mm + pk.press_mm))
             if attempt == pk.retries:
                 raise StepFailed("seal_failed", f"no seal after {pk.retries + 1} grasps ({f.message})") from f
             r.note(f"seal failed, re-grasping (attempt {attempt + 2})")
             continue
         r.swab_held = True
-        yield from mv.base(r, "move", delta_mm=_base_dir(r, axis) * pk.lift_mm, speed_mm_s=p.motion.base_speed_mm_s)
+        yield from mv.base(r, "move", delta_mm=axis * pk.lift_mm, speed_mm_s=p.motion.base_speed_mm_s)
         yield Until(lambda w: _sealed(w, pk.seal_kpa), p.timeouts.seal_s, "the seal to hold after the lift")
         return
 
@@ -72,11 +92,13 @@ def pick_swab(r: Runner) -> Step:
 def go_to_patient(r: Runner) -> Step:
     sp = r.params.sample
     yield from mv.base(r, "goto", station=sp.station)
+    yield from mv.move_joints(r, _rad(sp.survey_alpha_deg))
     mouth = yield from mv.locate(r, sp.object_id)
     entry = mv.at(mouth, sp.entry_mm)
     axis = -mouth[:3, 2]  # into the mouth
     r.mouth = (entry, axis)
-    yield from mv.move_tool(r, entry - axis * sp.approach_mm, axis, swab_held=True)
+    yield from _check_axis(r, True, axis, "mouth")
+    yield from _place(r, entry - axis * sp.approach_mm, swab_held=True)
     if sp.confirm:
         r.set_phase("waiting for operator confirmation")
         yield Until(lambda w: w.confirmed or None, r.params.timeouts.confirm_s, "the operator's confirmation")
@@ -87,59 +109,70 @@ def sample(r: Runner) -> Step:
     """Advance along the mouth axis until the tip force enters the window, then N strokes inside it."""
     sp, m = r.params.sample, r.params.motion
     _, axis = r.mouth
-    bdir = _base_dir(r, axis)
     r.inserted_mm = 0.0
     travel = sp.approach_mm + sp.nominal_depth_mm - 10.0  # fast part: stop short of the wall
-    yield from mv.base(r, "move", delta_mm=bdir * travel, speed_mm_s=m.base_speed_mm_s)
-    r.inserted_mm = travel
+    r.inserted_mm = travel  # counted before the move: an interrupted insertion is still retracted in full
+    yield from mv.base(r, "move", delta_mm=axis * travel, speed_mm_s=m.base_speed_mm_s)
     limit = sp.approach_mm + sp.nominal_depth_mm + sp.max_extra_mm
     while _force(r.world) < sp.force_min_n:
         if r.inserted_mm + sp.step_mm > limit:
             raise StepFailed("no_contact", f"no contact within {limit - sp.approach_mm:.0f} mm of the entry")
-        yield from mv.base(r, "move", delta_mm=bdir * sp.step_mm, speed_mm_s=m.slow_speed_mm_s)
         r.inserted_mm += sp.step_mm
-        yield Until(lambda w: (w.force is not None and w.force.stamp_ns >= w.now_ns()) or None, 1.0, "a force reading")
+        yield from mv.base(r, "move", delta_mm=axis * sp.step_mm, speed_mm_s=m.slow_speed_mm_s)
+        yield from _fresh_force(r)
     lateral = np.cross(axis, [0.0, 0.0, 1.0]) if abs(axis[2]) < 0.9 else np.cross(axis, [1.0, 0.0, 0.0])
     lateral = lateral / np.linalg.norm(lateral)
     for k in range(sp.strokes):
         if sp.stroke_mm > 0:
             sign = 1.0 if k % 2 == 0 else -1.0
-            yield from mv.base(r, "move", delta_mm=_base_dir(r, lateral) * sign * sp.stroke_mm,
-                               speed_mm_s=m.slow_speed_mm_s)
+            yield from mv.base(r, "move", delta_mm=lateral * sign * sp.stroke_mm, speed_mm_s=m.slow_speed_mm_s)
         yield from _dwell_in_window(r, sp.dwell_s)
     if sp.strokes % 2 == 1 and sp.stroke_mm > 0:
-        yield from mv.base(r, "move", delta_mm=-_base_dir(r, lateral) * sp.stroke_mm, speed_mm_s=m.slow_speed_mm_s)
+        yield from mv.base(r, "move", delta_mm=-lateral * sp.stroke_mm, speed_mm_s=m.slow_speed_mm_s)
 
 
 def retract(r: Runner) -> Step:
     if r.inserted_mm > 0:
         _, axis = r.mouth
-        yield from mv.base(r, "move", delta_mm=-_base_dir(r, axis) * r.inserted_mm,
-                           speed_mm_s=r.params.motion.base_speed_mm_s)
+        yield from mv.base(r, "move", delta_mm=-axis * r.inserted_mm, speed_mm_s=r.params.motion.base_speed_mm_s)
         r.inserted_mm = 0.0
 
 
 def into_tube(r: Runner) -> Step:
     tp, m = r.params.into_tube, r.params.motion
     yield from mv.base(r, "goto", station=tp.station)
+    yield from mv.move_joints(r, _rad(tp.survey_alpha_deg))
     rack = yield from mv.locate(r, tp.object_id)
     rim = mv.at(rack, tp.tubes[tp.tube])
     up = rack[:3, 2]
     r.tube_id = tp.tube
     r.rim = (rim, up)
-    yield from mv.move_tool(r, rim + up * tp.approach_mm, -up, swab_held=True)
-    yield from mv.base(r, "move", delta_mm=-_base_dir(r, up) * (tp.approach_mm + tp.depth_mm),
-                       speed_mm_s=m.slow_speed_mm_s)
+    rim_offset = r.base_offset.copy()
+    r.rim_offset = rim_offset
+    yield from _check_axis(r, True, -up, "tube")
+    yield from _place(r, rim + up * tp.approach_mm, swab_held=True)
+    yield from mv.base(r, "move", delta_mm=-up * (tp.approach_mm + tp.depth_mm), speed_mm_s=m.slow_speed_mm_s)
 
 
 def break_off(r: Runner) -> Step:
-    """Bend the swab about the rim in small steps until the bending reaction vanishes: the break."""
-    bp = r.params.break_off
-    peak = 0.0
-    bent = 0.0
+    """Bend the swab about the rim in small steps until the bending reaction vanishes: the break.
+
+    Each step tilts the tool with the tip section and moves the stage so that the swab still crosses the
+    rim at the same point: the swab pivots on the rim.
+    """
+    bp, tp = r.params.break_off, r.params.into_tube
+    peak, bent = 0.0, 0.0
     while bent < bp.max_bend_deg:
         bent += bp.step_deg
-        yield from _bend_to(r, bent)
+        alpha = list(r.alpha_cmd)
+        alpha[3] += math.radians(bp.step_deg)
+        yield from mv.move_joints(r, alpha)
+        T = yield from mv.tool_pose(r, r.alpha_cmd, True)
+        # The swab's rim crossing lies `depth_mm` up the swab from its tip.
+        cross = T[:3, 3] - T[:3, 2] * tp.depth_mm
+        rim = mv.still_at(r, r.rim[0], r.rim_offset)
+        yield from mv.base(r, "move", delta_mm=rim - cross, speed_mm_s=r.params.motion.slow_speed_mm_s)
+        yield from _fresh_force(r)
         f = abs(_force(r.world))
         peak = max(peak, f)
         if peak > bp.force_drop_n and f < bp.force_drop_n:
@@ -155,7 +188,7 @@ def release(r: Runner) -> Step:
     yield Until(lambda w: (w.suction is not None and w.suction.pressure_kpa >= rl.released_kpa and
                 not w.suction.sealed) or None, r.params.timeouts.release_s, "the handle to be released")
     _, up = r.rim
-    yield from mv.base(r, "move", delta_mm=_base_dir(r, up) * rl.clear_mm, speed_mm_s=r.params.motion.base_speed_mm_s)
+    yield from mv.base(r, "move", delta_mm=up * rl.clear_mm, speed_mm_s=r.params.motion.base_speed_mm_s)
 
 
 def home(r: Runner) -> Step:
@@ -184,6 +217,10 @@ def make_step(r: Runner, state: S) -> Step:
 
 
 # --- helpers ------------------------------------------------------------------------------------------
+def _rad(deg: list[float]) -> list[float]:
+    return [math.radians(d) for d in deg]
+
+
 def _sealed(w: Any, seal_kpa: float) -> bool | None:
     s = w.suction
     return (s is not None and s.sealed and s.pressure_kpa <= seal_kpa) or None
@@ -193,9 +230,10 @@ def _force(w: Any) -> float:
     return float(w.force.force_n) if w.force is not None else 0.0
 
 
-def _base_dir(r: Runner, v: np.ndarray) -> np.ndarray:
-    """Base-stage moves are given in the robot base frame, as detections are."""
-    return np.asarray(v, dtype=float) / float(np.linalg.norm(v))
+def _fresh_force(r: Runner) -> Step:
+    """Wait for a force reading measured after now (the move before it has ended)."""
+    since = r.world.now_ns()
+    yield Until(lambda w: (w.force is not None and w.force.stamp_ns > since) or None, 1.0, "a fresh force reading")
 
 
 def _dwell_in_window(r: Runner, dwell_s: float) -> Step:
@@ -205,15 +243,3 @@ def _dwell_in_window(r: Runner, dwell_s: float) -> Step:
     f = _force(r.world)
     if not sp.force_min_n <= f <= sp.force_max_n:
         r.note(f"tip force {f:.2f} N outside the window {sp.force_min_n}-{sp.force_max_n} N")
-
-
-def _bend_to(r: Runner, deg: float) -> Step:
-    """Rotate the swab about its rim crossing by `deg`: the tool axis tilts, the crossing stays put."""
-    rim, up = r.rim
-    ang = math.radians(deg)
-    side = np.cross(up, [1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.cross(up, [0.0, 1.0, 0.0])
-    side /= np.linalg.norm(side)
-    direction = -up * math.cos(ang) + side * math.sin(ang)
-    below = r.params.into_tube.depth_mm
-    tip = rim + direction * below
-    yield from mv.move_tool(r, tip, direction, swab_held=True, speed_mm_s=r.params.motion.slow_speed_mm_s)
