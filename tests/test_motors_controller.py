@@ -218,3 +218,37 @@ def test_watchdog_stops_the_commanding_clients_motion():
     r.until(lambda s: s.status is MotorStatus.IDLE, 100)
     done = r.events(EventKind.DONE)[-1]
     assert done.reason is DoneReason.WATCHDOG and "liveliness" in done.detail
+
+
+def test_a_kinematics_joint_plan_is_accepted_as_a_trajectory():
+    from services.kinematics.plan import plan_joint
+
+    r = Rig().ready()
+    goal = [0.4, -0.3, 0.5, 0.6]
+    p = plan_joint(MODEL, [0.0] * 4, goal, max_speed=0.5, max_accel=1.0, rate_hz=50.0)
+    pts = [Setpoint(t_s=float(t), cable_mm=[float(c) for c in cab], alpha_rad=[float(a) for a in al])
+           for t, cab, al in zip(p.t_s, p.cable_mm, p.alpha, strict=True)]
+    rep = r.cmd(Trajectory(id="plan", points=pts, **B))
+    assert rep.duration_s == pytest.approx(float(p.t_s[-1]))
+    r.until(lambda s: s.status is MotorStatus.IDLE, 5000)
+    got = kin.cable_fk(MODEL, [m.cable_mm for m in r.states[-1].motors], tol_mm=0.5).alpha
+    np.testing.assert_allclose(got, goal, atol=2e-3)
+    assert r.events(EventKind.DONE)[-1].reason is DoneReason.COMPLETED
+
+
+def test_homing_finds_the_switches_and_never_moves_before_it_is_asked():
+    offsets = [200, -150, 0, 40, -40, 0, 300, -300]
+    r = Rig(SimBackendConfig(start_offset_steps=offsets, homing_speed_mm_s=20.0))
+    r.cmd(Enable(id="e", **B))
+    r.run(20)
+    assert r.positions() == [0] * 8 and not r.states[-1].homed  # power-on counter, nothing moved
+    r.cmd(Home(id="h", **B))
+    r.run(1)
+    assert r.states[-1].status is MotorStatus.HOMING
+    with pytest.raises(RequestFailed) as ei:
+        r.cmd(Move(id="x", target_mm=HOME, **B))
+    assert ei.value.code == "busy"
+    r.until(lambda s: s.status is MotorStatus.IDLE, 500)
+    assert r.states[-1].homed and r.positions() == [0] * 8
+    assert r.sim.offset == [0] * 8
+    assert [e.cmd_id for e in r.events(EventKind.HOMED)] == ["h"]

@@ -76,8 +76,11 @@ def emulator(tmp_path: Path) -> Iterator[MotorEmulator]:
         emu.close()
 
 
-def _backend(emu: MotorEmulator, **kw: object) -> SerialBackend:
-    cfg = SerialBackendConfig(port=emu.port, reply_timeout_s=0.02, max_failures=3, reconnect_interval_s=0.1, **kw)
+def _backend(emu: MotorEmulator, timeout_s: float = 0.5) -> SerialBackend:
+    # Generous reply timeouts: the emulator shares this process (and a loaded CI machine) with the test.
+    # The controller watchdog is long for the same reason (a stalled test thread must not trip it).
+    cfg = SerialBackendConfig(port=emu.port, reply_timeout_s=timeout_s, max_failures=3, reconnect_interval_s=0.1,
+                              controller_watchdog_ms=3000)
     be = SerialBackend(cfg, axes(CFG.motors))
     be.connect()
     return be
@@ -121,10 +124,12 @@ def test_serial_backend_moves_the_emulated_controller(emulator):
     loop.until(lambda s: s.status is MotorStatus.IDLE)
     done = [e for e in loop.ctl.events if e.kind is EventKind.DONE][-1]
     assert done.reason is DoneReason.COMPLETED
-    pos, vel = emulator.state()
-    assert [round(p) for p in pos] == rep.target_steps and not any(vel)
+    loop.until(lambda s: not emulator.moving(), 5)  # its last one-period segment may still be ending
+    pos, _ = emulator.state()
+    assert [round(p) for p in pos] == rep.target_steps
     assert [m.position_steps for m in loop.states[-1].motors] == rep.target_steps
-    assert max(abs(m.following_error_mm) for s in loop.states for m in s.motors) < 0.2
+    assert all(s.fault is None for s in loop.states)
+    assert max(abs(m.following_error_mm) for s in loop.states for m in s.motors) < CFG.motors.max_following_error_mm
     # E-stop reaches the controller at once: nothing moves in the emulator from then on.
     loop.cmd(Move(id="m2", target_mm=[m.home_mm for m in CFG.motors.motors], duration_s=1.0, **B))
     loop.until(lambda s: emulator.moving())
@@ -139,7 +144,7 @@ def test_serial_backend_moves_the_emulated_controller(emulator):
 
 @pytest.mark.parametrize("mode", ["silent", "garbage"])
 def test_a_controller_that_stops_answering_or_answers_garbage_ends_in_fault_not_motion(emulator, mode):
-    be = _backend(emulator)
+    be = _backend(emulator, 0.1)
     loop = Loop(be).ready()
     loop.cmd(Move(id="m", target_mm=_goal(), duration_s=2.0, **B))
     loop.until(lambda s: emulator.moving())
@@ -164,7 +169,7 @@ def test_a_controller_that_stops_answering_or_answers_garbage_ends_in_fault_not_
 
 
 def test_unplugged_controller_faults_reconnects_and_never_moves_on_its_own(emulator):
-    be = _backend(emulator)
+    be = _backend(emulator, 0.2)
     loop = Loop(be).ready()
     here = [m.position_steps for m in loop.states[-1].motors]
     emulator.unplug()
@@ -190,7 +195,8 @@ def test_the_service_runs_the_serial_backend_over_zenoh(start_service, session, 
     head, _, _ = text.partition("[backend]")
     cfg = tmp_path / "motors-serial.toml"
     cfg.write_text(head.replace('robot = "configs/robot.toml"', f'robot = "{ROOT / "configs/robot.toml"}"')
-                   + f'[backend]\ntype = "serial"\nport = "{emulator.port}"\n')
+                   + f'[backend]\ntype = "serial"\nport = "{emulator.port}"\n'
+                   + "reply_timeout_s = 0.3\ncontroller_watchdog_ms = 3000\n")
     start_service("motors", cfg)
     w = Watch(session, keys)
     cmd = Cmd(session, keys, "serial-tester")
@@ -212,3 +218,11 @@ def test_the_service_runs_the_serial_backend_over_zenoh(start_service, session, 
             assert all(m.velocity_mm_s == 0.0 for m in st.motors) and not emulator.moving()
     finally:
         w.close()
+
+
+def test_the_examples_in_the_protocol_doc_are_valid_lines():
+    doc = (ROOT / "docs/motor-protocol.md").read_text().split("<!-- BEGIN Tool-head")[0]  # the motors part
+    examples = [ln for ln in doc.splitlines() if ln[:1].isdigit() and " *" in ln]
+    assert len(examples) >= 2
+    for ln in examples:
+        pr.decode_line(ln.encode("ascii"))

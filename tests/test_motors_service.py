@@ -33,6 +33,7 @@ from services.motors.messages import (
     MotorState,
     MotorStatus,
     Move,
+    Profile,
 )
 
 from .conftest import ROOT
@@ -134,6 +135,31 @@ def still_since(w: Watch, k: int) -> None:
     assert len({tuple(m.position_steps for m in s.motors) for s in states}) == 1
 
 
+def check_estop(session: zenoh.Session, keys: Keys, w: Watch, cmd: Cmd, period_s: float) -> None:
+    """E-stop during a move: no state stamped after its arrival shows motion; the very next cycle stopped."""
+    rep = cmd(Move, target_mm=HOME, duration_s=2.0)
+    w.state(lambda s: s.status is MotorStatus.MOVING and any(m.velocity_mm_s != 0 for m in s.motors),
+            after=len(w.states))
+    session.put(keys.safety_estop, encode(EStop(stamp_ns=time.time_ns(), seq=0, source="test", reason="t")))
+    hit = w.state(lambda s: s.status is MotorStatus.ESTOP)
+    w.state(lambda s: True, after=len(w.states) + 5)
+    with w.cv:
+        states = list(w.states)
+    rx = hit.estop_ns
+    assert rx is not None
+    after_rx = [s for s in states if s.stamp_ns >= rx]
+    assert after_rx and all(s.status is MotorStatus.ESTOP for s in after_rx)
+    assert all(m.velocity_mm_s == 0.0 for s in after_rx for m in s.motors)
+    # The state one seq earlier was a moving one that started before the e-stop arrived: the stop came in
+    # the first cycle after it, at most one period (plus scheduling slack) later.
+    i = states.index(hit)
+    assert states[i - 1].seq == hit.seq - 1 and states[i - 1].status is MotorStatus.MOVING
+    assert states[i - 1].stamp_ns <= rx
+    assert hit.stamp_ns - rx <= (period_s + 0.02) * 1e9
+    ev = w.event(lambda e: e.kind is EventKind.DONE and e.cmd_id == rep.id)
+    assert ev.reason is DoneReason.ESTOP
+
+
 def test_commands_rejections_motion_and_estop(start_service, session, keys):
     start_service("motors")
     w = Watch(session, keys)
@@ -177,29 +203,7 @@ def test_commands_rejections_motion_and_estop(start_service, session, keys):
             end = w.state(lambda s: s.status is MotorStatus.IDLE and s.seq > 0, after=len(w.states))
             assert [m.position_steps for m in end.motors] == rep.target_steps
 
-            # E-stop during a move: no state stamped after its arrival shows motion, and it latches.
-            rep = cmd(Move, target_mm=HOME, duration_s=2.0)
-            w.state(lambda s: s.status is MotorStatus.MOVING and any(m.velocity_mm_s != 0 for m in s.motors),
-                    after=len(w.states))
-            session.put(keys.safety_estop, encode(EStop(stamp_ns=time.time_ns(), seq=0, source="test", reason="t")))
-            hit = w.state(lambda s: s.status is MotorStatus.ESTOP)
-            k = len(w.states)
-            w.state(lambda s: True, after=k + 5)
-            with w.cv:
-                states = list(w.states)
-            rx = hit.estop_ns
-            assert rx is not None
-            after_rx = [s for s in states if s.stamp_ns >= rx]
-            assert after_rx and all(s.status is MotorStatus.ESTOP for s in after_rx)
-            assert all(m.velocity_mm_s == 0.0 for s in after_rx for m in s.motors)
-            # The stop came in the first cycle after the e-stop arrived: the state just before it (one seq
-            # earlier) started before the e-stop arrived, and at most one period plus scheduling slack passed.
-            i = states.index(hit)
-            assert states[i - 1].seq == hit.seq - 1 and states[i - 1].status is MotorStatus.MOVING
-            assert states[i - 1].stamp_ns <= rx
-            assert hit.stamp_ns - rx <= (PERIOD_S + 0.02) * 1e9
-            ev = w.event(lambda e: e.kind is EventKind.DONE and e.cmd_id == rep.id)
-            assert ev.reason is DoneReason.ESTOP
+            check_estop(session, keys, w, cmd, PERIOD_S)
             cmd.reject(Move, "estop", target_mm=HOME)
             cmd.reject(Enable, "estop")
             k1 = len(w.states)
@@ -278,5 +282,34 @@ def test_watchdog_stops_motion_when_the_client_dies_or_goes_quiet(start_service,
             done = w.event(lambda e: e.kind is EventKind.DONE and e.cmd_id == rep.id, timeout=5.0)
             assert done.reason is DoneReason.WATCHDOG and "heartbeat" in done.detail
             assert 0.4 < time.monotonic() - t0 < 2.0
+    finally:
+        w.close()
+
+
+def test_500_hz_control_rate(start_service, session, keys, tmp_path):
+    text = (ROOT / "configs/motors.toml").read_text().replace("rate_hz = 100.0", "rate_hz = 500.0", 1)
+    cfg = tmp_path / "motors-500.toml"
+    cfg.write_text(text.replace('robot = "configs/robot.toml"', f'robot = "{ROOT / "configs/robot.toml"}"', 1))
+    start_service("motors", cfg)
+    w = Watch(session, keys)
+    cmd = Cmd(session, keys, "fast")
+    try:
+        with client(session, keys, "fast"):
+            cmd(Enable)
+            cmd(Home)
+            w.event(lambda e: e.kind is EventKind.HOMED)
+            w.state(lambda s: s.seq > 200)  # past the start-up transient
+            k = len(w.states)
+            rep = cmd(Move, target_mm=target([0.2, 0.2, -0.2, 0.3]), duration_s=0.5, profile=Profile.SCURVE)
+            w.event(lambda e: e.kind is EventKind.DONE and e.cmd_id == rep.id)
+            with w.cv:
+                window = list(w.states[k:])
+            dt = np.diff([s.stamp_ns for s in window]) * 1e-9
+            assert window[0].rate_hz == 500.0
+            # Loose (a shared 2-core CI machine); bench/motors.py measures the real rate and jitter.
+            assert len(window) / (window[-1].stamp_ns - window[0].stamp_ns) * 1e9 > 400
+            assert np.median(dt) == pytest.approx(0.002, abs=2e-4)
+            assert [m.position_steps for m in window[-1].motors] == rep.target_steps
+            check_estop(session, keys, w, cmd, 0.002)
     finally:
         w.close()

@@ -4,14 +4,12 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from dataclasses import dataclass, field
 
 import numpy as np
 
 from services.common.bus import RequestFailed
 from services.common.clock import Clock
 
-from . import profile as prof
 from .backends import BackendState, MotorBackend
 from .config import Axis, MotorsParams
 from .messages import (
@@ -29,39 +27,13 @@ from .messages import (
     MotorState,
     MotorStatus,
     Move,
-    Profile,
     Stop,
     Trajectory,
 )
+from .planning import Motion, Planner, Prepared
 
 log = logging.getLogger(__name__)
 MOTION_CMDS = (Move, Trajectory)
-
-
-@dataclass
-class Motion:
-    """An active motion: `sample(t)` gives float steps at motion time t (one period per cycle)."""
-
-    kind: str
-    cmd_id: str
-    client: str | None
-    sample: Callable[[float], np.ndarray]
-    duration: float
-    target_steps: list[int]
-    reason: DoneReason = DoneReason.COMPLETED  # what the done event will say
-    detail: str = ""
-    t: float = 0.0
-    sent_final: bool = False
-
-
-@dataclass
-class Prepared:
-    """A command checked against everything but the live state, from the position it was planned from."""
-
-    cmd: MotorCommand
-    start: tuple[int, ...] | None = None
-    motion: Motion | None = None
-    rounding_mm: list[float] = field(default_factory=list)
 
 
 class Controller:
@@ -73,11 +45,9 @@ class Controller:
         self.backend = backend
         self.clock = clock
         self.period = 1.0 / params.rate_hz
-        self.names = [a.name for a in axes]
-        self.vmax = np.array([a.vmax for a in axes])
-        self.amax = np.array([a.amax for a in axes])
-        self.jmax = np.array([a.jmax for a in axes])
-        self.mps = np.array([a.mm_per_step for a in axes])
+        self.planner = Planner(params, axes)
+        self.names = self.planner.names
+        self.mps = self.planner.mps
         self.status = MotorStatus.DISABLED
         self.fault: str | None = None
         self.estop_ns: int | None = None
@@ -109,79 +79,15 @@ class Controller:
 
     def _resync_hold(self, position: list[int]) -> None:
         self.hold = tuple(position)
+        self.target_rounding = [0.0] * len(self.axes)
         self.setpoint = None
         self.prev_setpoint = None
         self.backend.resync()
 
-    def _rounded(self, mm: list[float]) -> tuple[list[int], list[float]]:
-        steps, rounding = [], []
-        for ax, v in zip(self.axes, mm, strict=True):
-            s = min(max(round(ax.steps_of(v)), ax.min_steps), ax.max_steps)
-            steps.append(s)
-            rounding.append(v - ax.mm_of(s))
-        return steps, rounding
-
-    def _check_limits(self, mm: list[float], what: str) -> None:
-        for m, v in zip(self.p.motors, mm, strict=True):
-            if not m.min_mm <= v <= m.max_mm:
-                raise RequestFailed(
-                    "limit", f"{what}: cable {m.cable} ({m.name}) {v:.3f} mm is outside its soft limits "
-                    f"[{m.min_mm}, {m.max_mm}] mm",
-                )
-
     # --- commands ---------------------------------------------------------------------------------
     def prepare(self, cmd: MotorCommand) -> Prepared:
-        """State-free checks and planning (limits, profile, setpoint feasibility); raises RequestFailed."""
-        if isinstance(cmd, Move):
-            return self._prepare_move(cmd)
-        if isinstance(cmd, Trajectory):
-            return self._prepare_trajectory(cmd)
-        return Prepared(cmd)
-
-    def _prepare_move(self, cmd: Move) -> Prepared:
-        if cmd.duration_s is not None and cmd.speed_mm_s is not None:
-            raise RequestFailed("bad_request", "give at most one of duration_s and speed_mm_s")
-        self._check_limits(cmd.target_mm, "target")
-        start = self.hold
-        target, rounding = self._rounded(cmd.target_mm)
-        vmax = self.vmax if cmd.speed_mm_s is None else np.minimum(self.vmax, cmd.speed_mm_s / self.mps)
-        try:
-            pr = prof.plan_sync(start, target, vmax, self.amax, self.jmax, cmd.profile is Profile.SCURVE,
-                                cmd.duration_s, self.names)
-        except prof.ProfileError as exc:
-            raise RequestFailed("too_fast", str(exc)) from exc
-        motion = Motion("move", cmd.id, cmd.client, lambda t: pr.sample(t)[0], pr.T, target)
-        return Prepared(cmd, start, motion, rounding)
-
-    def _prepare_trajectory(self, cmd: Trajectory) -> Prepared:
-        start = self.hold
-        pts = cmd.points
-        for k, sp in enumerate(pts):
-            self._check_limits(sp.cable_mm, f"setpoint {k} (t_s={sp.t_s})")
-        t = np.array([sp.t_s for sp in pts])
-        x = np.array([[ax.steps_of(v) for ax, v in zip(self.axes, sp.cable_mm, strict=True)] for sp in pts])
-        here = np.array(start, dtype=np.float64)
-        if t[0] <= 0.0:
-            jump_mm = np.abs(x[0] - here) * self.mps
-            if jump_mm.max() > self.p.trajectory_start_tol_mm:
-                i = int(np.argmax(jump_mm))
-                raise RequestFailed(
-                    "too_fast", f"setpoint 0 at t_s=0: cable {self.axes[i].cable} would jump {jump_mm[i]:.3f} mm "
-                    f"from where it is (tolerance {self.p.trajectory_start_tol_mm} mm)",
-                )
-            x[0] = here  # start exactly where the motors are
-        else:
-            t = np.concatenate([[0.0], t])
-            x = np.vstack([here, x])
-        try:
-            prof.check_track(t, x, self.vmax, self.amax, self.p.trajectory_limit_slack, self.names, self.mps)
-        except prof.ProfileError as exc:
-            raise RequestFailed("too_fast", str(exc)) from exc
-        target, rounding = self._rounded(pts[-1].cable_mm)
-        x[-1] = target
-        track = prof.Track(t, x)
-        motion = Motion("trajectory", cmd.id, cmd.client, track.sample, track.T, target)
-        return Prepared(cmd, start, motion, rounding)
+        """State-free checks and planning from the held position; safe on any thread."""
+        return self.planner.prepare(cmd, self.hold)
 
     def _require(self, *, enabled: bool = True, idle: bool = True) -> None:
         if self.status is MotorStatus.ESTOP:
@@ -212,7 +118,7 @@ class Controller:
             assert prep.motion is not None
             self.motion = prep.motion
             self.status = MotorStatus.MOVING
-            self.target_rounding = prep.rounding_mm
+            self.target_rounding = list(prep.rounding_mm)
             log.info("%s %s from %s accepted: %.3f s", prep.motion.kind, cmd.id, cmd.client, prep.motion.duration)
             tgt = prep.motion.target_steps
             mm = [a.mm_of(s) for a, s in zip(self.axes, tgt, strict=True)]
@@ -272,15 +178,8 @@ class Controller:
         if self.setpoint is None:
             self._hold(detail)
             return
-        here = np.array(self.setpoint, dtype=np.float64)
-        prev = np.array(self.prev_setpoint if self.prev_setpoint is not None else self.setpoint, dtype=np.float64)
-        ramp = prof.Decel.plan(here, (here - prev) / self.period, self.amax)
-        lo = np.array([a.min_steps for a in self.axes])
-        hi = np.array([a.max_steps for a in self.axes])
-        end = [int(v) for v in np.clip(np.round(ramp.target), lo, hi)]
-        self.motion = Motion(m.kind, m.cmd_id, m.client, lambda t: ramp.sample(t)[0], ramp.T, end,
-                             reason=reason, detail=detail)
-        log.warning("%s %s: decelerating to rest in %.3f s (%s)", m.kind, m.cmd_id, ramp.T, detail)
+        self.motion = self.planner.decel(m, self.setpoint, self.prev_setpoint, self.period, reason, detail)
+        log.warning("%s %s: decelerating to rest in %.3f s (%s)", m.kind, m.cmd_id, self.motion.duration, detail)
 
     def _clear(self) -> None:
         if self.status not in (MotorStatus.FAULT, MotorStatus.ESTOP):
@@ -355,11 +254,7 @@ class Controller:
         elif commanding and not r.enabled:
             self.set_fault("the drives disabled themselves")
         elif commanding and self.prev_setpoint is not None:
-            err = (np.array(self.prev_setpoint) - np.array(r.position_steps)) * self.mps
-            i = int(np.argmax(np.abs(err)))
-            if abs(err[i]) > self.p.max_following_error_mm:
-                self.set_fault(f"following error on {self.names[i]}: {err[i]:+.3f} mm exceeds "
-                               f"{self.p.max_following_error_mm} mm (stall or step loss)")
+            self._check_following(r)
         if self.status is MotorStatus.HOMING and r.homed and not r.homing:
             hm = self.motion
             self.motion = None
@@ -367,6 +262,23 @@ class Controller:
             self._resync_hold(r.position_steps)
             self._event(EventKind.HOMED, hm)
         return self._state(stamp_ns, seq, overruns)
+
+    def _check_following(self, r: BackendState) -> None:
+        """Fault when a motor lags its previous setpoint by more than the limit.
+
+        A cycle that starts late makes the next one early, and a motor that was given one period for a
+        segment is then caught short of it by speed x lateness: so the limit grows by one period of the
+        commanded motion (the planned step, not the drive's reported speed, which a catch-up inflates).
+        A stall or a step loss exceeds that within a few cycles.
+        """
+        assert self.prev_setpoint is not None and self.setpoint is not None
+        err = (np.array(self.prev_setpoint) - np.array(r.position_steps)) * self.mps
+        slack = np.abs(np.array(self.setpoint) - np.array(self.prev_setpoint)) * self.mps
+        over = np.abs(err) - slack
+        i = int(np.argmax(over))
+        if over[i] > self.p.max_following_error_mm:
+            self.set_fault(f"following error on {self.names[i]}: {err[i]:+.3f} mm exceeds "
+                           f"{self.p.max_following_error_mm} mm + {slack[i]:.3f} mm timing slack (stall or step loss)")
 
     def _next_target(self) -> list[int]:
         m = self.motion
@@ -392,7 +304,7 @@ class Controller:
                 target_mm=ax.mm_of(target[i]), following_error_mm=(ref[i] - r.position_steps[i]) * sign,
                 setpoint_steps=self.setpoint[i] if self.setpoint is not None else None,
                 target_steps=target[i],
-                target_rounding_mm=self.target_rounding[i] if m is not None else 0.0,
+                target_rounding_mm=self.target_rounding[i],
             ))
         return MotorState(
             stamp_ns=stamp_ns, seq=seq, status=self.status, homed=r.homed, motors=readings,

@@ -47,6 +47,7 @@ class SerialBackend(MotorBackend):
         self._fresh = False
         self._buf = b""
         self._next_try = 0.0
+        self._attempted = False
         self.stats = {"exchanges": 0, "timeouts": 0, "garbage_lines": 0, "stale_replies": 0, "reconnects": 0}
 
     # --- connection -------------------------------------------------------------------------------
@@ -82,16 +83,15 @@ class SerialBackend(MotorBackend):
         self._close()
 
     def _reconnect_if_due(self) -> None:
-        now = time.monotonic()
-        if now < self._next_try:
+        if time.monotonic() < self._next_try:
             return
-        self._next_try = now + self.cfg.reconnect_interval_s
         self._close()
         try:
             self._open()
         except (OSError, serial.SerialException, ExchangeFailed) as exc:
             log.debug("reconnect to %s failed: %s", self.cfg.port, exc)
             self._close()
+            self._next_try = time.monotonic() + self.cfg.reconnect_interval_s
             return
         self.stats["reconnects"] += 1
         self.failures = 0
@@ -110,6 +110,7 @@ class SerialBackend(MotorBackend):
         port = self.port
         if port is None:
             raise ExchangeFailed("not connected")
+        self._attempted = True
         self.seq = (self.seq + 1) % pr.SEQ_MOD
         seq = self.seq
         self.stats["exchanges"] += 1
@@ -165,6 +166,14 @@ class SerialBackend(MotorBackend):
 
     def _command(self, cmd: str, *args: object) -> bool:
         """One exchange that must answer with a state; failures count towards the fault, never raise."""
+        self._attempted = False
+        ok = self._try_command(cmd, *args)
+        if not ok and self.fault is not None and self._attempted:
+            # Latched: the next attempt only after the interval, counted from the end of this (slow) one.
+            self._next_try = time.monotonic() + self.cfg.reconnect_interval_s
+        return ok
+
+    def _try_command(self, cmd: str, *args: object) -> bool:
         if self.port is None:
             self._reconnect_if_due()
             if self.port is None:
@@ -184,8 +193,8 @@ class SerialBackend(MotorBackend):
                 kind = "answers garbage" if self.garbage else "stopped answering"
                 self._latch(f"motor controller {kind}: {self.failures} failed exchanges, last: {exc}")
             else:
-                log.warning("motor controller exchange failed (%d/%d): %s", self.failures,
-                            self.cfg.max_failures, exc)
+                log.log(logging.DEBUG if self.fault else logging.WARNING,
+                        "motor controller exchange failed (%d/%d): %s", self.failures, self.cfg.max_failures, exc)
         except pr.ProtocolError as exc:
             self.failures += 1
             self._latch(f"motor controller sent an invalid state: {exc}")
@@ -195,17 +204,14 @@ class SerialBackend(MotorBackend):
         """While a communication fault is latched, talk to the controller only every reconnect interval."""
         if self.fault is None or self.port is None:
             return False
-        now = time.monotonic()
-        if now < self._next_try:
-            return True
-        self._next_try = now + self.cfg.reconnect_interval_s
-        return False
+        return time.monotonic() < self._next_try
 
     # --- interface --------------------------------------------------------------------------------
     def _send(self, target_steps: list[int], duration_s: float) -> None:
         if self._quiet():
             return
-        self._fresh = self._command("MOVE", max(1, round(duration_s * 1e6)), "L", 0, *target_steps)
+        self._command("MOVE", max(1, round(duration_s * 1e6)), "L", 0, *target_steps)
+        self._fresh = True  # this cycle has talked: read_state reports that reply (or the failure) as is
 
     def read_state(self) -> BackendState:
         if not self._fresh and not self._quiet():

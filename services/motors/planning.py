@@ -1,0 +1,133 @@
+"""Turns move/trajectory commands into checked motions in whole steps (limits, rounding, feasibility)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from services.common.bus import RequestFailed
+
+from . import profile as prof
+from .config import Axis, MotorsParams
+from .messages import DoneReason, MotorCommand, Move, Profile, Trajectory
+
+
+@dataclass
+class Motion:
+    """An active motion: `sample(t)` gives float steps at motion time t (one period per cycle)."""
+
+    kind: str
+    cmd_id: str
+    client: str | None
+    sample: Callable[[float], np.ndarray]
+    duration: float
+    target_steps: list[int]
+    reason: DoneReason = DoneReason.COMPLETED  # what the done event will say
+    detail: str = ""
+    t: float = 0.0
+    sent_final: bool = False
+
+
+@dataclass
+class Prepared:
+    """A command checked against everything but the live state, from the position it was planned from."""
+
+    cmd: MotorCommand
+    start: tuple[int, ...] | None = None
+    motion: Motion | None = None
+    rounding_mm: list[float] = field(default_factory=list)
+
+
+class Planner:
+    """Stateless: every method depends only on the config and the start position it is given."""
+
+    def __init__(self, params: MotorsParams, axes: list[Axis]) -> None:
+        self.p = params
+        self.axes = axes
+        self.names = [a.name for a in axes]
+        self.vmax = np.array([a.vmax for a in axes])
+        self.amax = np.array([a.amax for a in axes])
+        self.jmax = np.array([a.jmax for a in axes])
+        self.mps = np.array([a.mm_per_step for a in axes])
+        self.lo = np.array([a.min_steps for a in axes])
+        self.hi = np.array([a.max_steps for a in axes])
+
+    def rounded(self, mm: list[float]) -> tuple[list[int], list[float]]:
+        """Whole steps for cable lengths, and the rounding (requested minus applied, mm)."""
+        steps, rounding = [], []
+        for ax, v in zip(self.axes, mm, strict=True):
+            s = min(max(round(ax.steps_of(v)), ax.min_steps), ax.max_steps)
+            steps.append(s)
+            rounding.append(v - ax.mm_of(s))
+        return steps, rounding
+
+    def check_limits(self, mm: list[float], what: str) -> None:
+        for m, v in zip(self.p.motors, mm, strict=True):
+            if not m.min_mm <= v <= m.max_mm:
+                raise RequestFailed(
+                    "limit", f"{what}: cable {m.cable} ({m.name}) {v:.3f} mm is outside its soft limits "
+                    f"[{m.min_mm}, {m.max_mm}] mm",
+                )
+
+    def prepare(self, cmd: MotorCommand, start: tuple[int, ...]) -> Prepared:
+        """Limits, profile and setpoint feasibility from `start`; raises RequestFailed naming the problem."""
+        if isinstance(cmd, Move):
+            return self._move(cmd, start)
+        if isinstance(cmd, Trajectory):
+            return self._trajectory(cmd, start)
+        return Prepared(cmd)
+
+    def _move(self, cmd: Move, start: tuple[int, ...]) -> Prepared:
+        if cmd.duration_s is not None and cmd.speed_mm_s is not None:
+            raise RequestFailed("bad_request", "give at most one of duration_s and speed_mm_s")
+        self.check_limits(cmd.target_mm, "target")
+        target, rounding = self.rounded(cmd.target_mm)
+        vmax = self.vmax if cmd.speed_mm_s is None else np.minimum(self.vmax, cmd.speed_mm_s / self.mps)
+        try:
+            pr = prof.plan_sync(start, target, vmax, self.amax, self.jmax, cmd.profile is Profile.SCURVE,
+                                cmd.duration_s, self.names)
+        except prof.ProfileError as exc:
+            raise RequestFailed("too_fast", str(exc)) from exc
+        motion = Motion("move", cmd.id, cmd.client, lambda t: pr.sample(t)[0], pr.T, target)
+        return Prepared(cmd, start, motion, rounding)
+
+    def _trajectory(self, cmd: Trajectory, start: tuple[int, ...]) -> Prepared:
+        pts = cmd.points
+        for k, sp in enumerate(pts):
+            self.check_limits(sp.cable_mm, f"setpoint {k} (t_s={sp.t_s})")
+        t = np.array([sp.t_s for sp in pts])
+        x = np.array([[ax.steps_of(v) for ax, v in zip(self.axes, sp.cable_mm, strict=True)] for sp in pts])
+        here = np.array(start, dtype=np.float64)
+        if t[0] <= 0.0:
+            jump_mm = np.abs(x[0] - here) * self.mps
+            if jump_mm.max() > self.p.trajectory_start_tol_mm:
+                i = int(np.argmax(jump_mm))
+                raise RequestFailed(
+                    "too_fast", f"setpoint 0 at t_s=0: cable {self.axes[i].cable} would jump {jump_mm[i]:.3f} mm "
+                    f"from where it is (tolerance {self.p.trajectory_start_tol_mm} mm)",
+                )
+            x[0] = here  # start exactly where the motors are
+        else:
+            t = np.concatenate([[0.0], t])
+            x = np.vstack([here, x])
+        try:
+            prof.check_track(t, x, self.vmax, self.amax, self.p.trajectory_limit_slack, self.names, self.mps)
+        except prof.ProfileError as exc:
+            raise RequestFailed("too_fast", str(exc)) from exc
+        target, rounding = self.rounded(pts[-1].cable_mm)
+        x[-1] = target
+        track = prof.Track(t, x)
+        motion = Motion("trajectory", cmd.id, cmd.client, track.sample, track.T, target)
+        return Prepared(cmd, start, motion, rounding)
+
+    def decel(self, m: Motion, setpoint: list[int], prev: list[int] | None, period: float,
+              reason: DoneReason, detail: str) -> Motion:
+        """A synchronised ramp to rest from the current commanded velocity, replacing motion `m`."""
+        here = np.array(setpoint, dtype=np.float64)
+        before = np.array(prev if prev is not None else setpoint, dtype=np.float64)
+        ramp = prof.Decel.plan(here, (here - before) / period, self.amax)
+        end = [int(v) for v in np.clip(np.round(ramp.target), self.lo, self.hi)]
+        return Motion(m.kind, m.cmd_id, m.client, lambda t: ramp.sample(t)[0], ramp.T, end,
+                      reason=reason, detail=detail)
