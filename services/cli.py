@@ -12,7 +12,6 @@ SERVICE_CONFIGS = {
     "vision": "configs/vision.toml",
     "task": "configs/task.toml",
     "sim": "configs/sim.toml",
-    "monitor": "configs/monitor.toml",
 }
 
 USAGE = """usage: swab <command> [args]
@@ -59,6 +58,10 @@ def main(argv: list[str] | None = None) -> int:
         from services.task.cli import main as task_main
 
         return task_main(args)
+    if cmd == "monitor":
+        from services.monitor.cli import cli as monitor_cli
+
+        return int(monitor_cli(rest) or 0)
     if cmd in ("record", "replay"):
         from services.record.cli import main as record_main
 

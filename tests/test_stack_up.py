@@ -107,3 +107,30 @@ def test_up_names_the_service_that_fails_to_start(tmp_path: Path):
     assert "service kinematics exited" in out, out
     assert "no/such.toml" in out, out
     assert all(_gone(p) for p in _pids(out))
+
+
+def _wait_gone(pids: list[int], timeout_s: float) -> list[int]:
+    """Pids still alive after `timeout_s` (process exit has no event to wait on from a non-parent)."""
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    left = list(pids)
+    while left and time.monotonic() < deadline:
+        left = [p for p in left if not _gone(p)]
+        if left:
+            time.sleep(0.1)
+    return left
+
+
+def test_services_stop_when_up_is_killed(tmp_path: Path):
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    up = _up(_config_dir(tmp_path), ep, tmp_path)
+    reader = _Reader(up, "stack up on")
+    reader.start()
+    assert reader.seen.wait(60), reader.text()
+    pids = _pids(reader.text())
+    assert pids
+    up.kill()  # SIGKILL: no chance to clean up; the services notice their launcher is gone
+    up.wait(10)
+    left = _wait_gone(pids, 10.0)
+    assert not left, f"orphans left after SIGKILL of swab up: {left}"

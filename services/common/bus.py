@@ -21,6 +21,19 @@ from .messages import CodecError, ErrorBody, ErrorReply, Reply, Request, Sequenc
 log = logging.getLogger(__name__)
 
 MAX_LEASE_MS = 1000
+
+# Delivery policy by key suffix. Events and low-rate states must not be lost under load (the task runner's
+# decisions and the recordings depend on them), so their publishers block on congestion. High-rate
+# streams (motor and kinematics states at the control rate, camera frames, simulator truth) drop instead:
+# a stale sample is worth less than a stalled control loop, and the next one is a cycle away.
+BLOCKING_SUFFIXES = (
+    "/events", "task/state", "tool/detections", "tool/suction/state", "tool/force", "tool/status",
+    "safety/estop", "motors/heartbeat",
+)
+
+
+def blocks(key: str) -> bool:
+    return key.endswith(BLOCKING_SUFFIXES)
 T = TypeVar("T")
 
 
@@ -133,19 +146,19 @@ class Node:
             s = self._seqs[key] = Sequencer()
         return s.next()
 
-    def publish(self, key: str, msg: msgspec.Struct) -> None:
+    def _publisher(self, key: str) -> zenoh.Publisher:
         pub = self._publishers.get(key)
         if pub is None:
-            pub = self._publishers[key] = self.session.declare_publisher(key)
+            cc = zenoh.CongestionControl.BLOCK if blocks(key) else zenoh.CongestionControl.DROP
+            pub = self._publishers[key] = self.session.declare_publisher(key, congestion_control=cc)
             self._declared.append(pub)
-        pub.put(encode(msg))
+        return pub
 
-    def publish_raw(self, key: str, payload: bytes) -> None:
-        pub = self._publishers.get(key)
-        if pub is None:
-            pub = self._publishers[key] = self.session.declare_publisher(key)
-            self._declared.append(pub)
-        pub.put(payload)
+    def publish(self, key: str, msg: msgspec.Struct) -> None:
+        self._publisher(key).put(encode(msg))
+
+    def publish_raw(self, key: str, payload: bytes, attachment: bytes | None = None) -> None:
+        self._publisher(key).put(payload, attachment=attachment)
 
     def reply(self, query: zenoh.Query, msg: msgspec.Struct) -> None:
         query.reply(query.key_expr, encode(msg))

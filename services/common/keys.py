@@ -119,6 +119,11 @@ class Keys:
     def task_events(self) -> str:
         return self._k("task/events")
 
+    # monitor
+    @property
+    def monitor_stats(self) -> str:
+        return self._k("monitor/stats")
+
     # recorder
     @property
     def record_status(self) -> str:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import signal
 import subprocess
 import sys
@@ -32,7 +33,9 @@ class ServiceProcess:
         d.mkdir(parents=True, exist_ok=True)
         self.log_path = d / f"{name}.log"
         self._log = open(self.log_path, "w+b")  # noqa: SIM115 - lives as long as the process
-        self.proc = subprocess.Popen(cmd + (extra or []), cwd=ROOT, stdout=self._log, stderr=subprocess.STDOUT)
+        env = {**os.environ, "SWAB_PARENT_PID": str(os.getpid())}
+        self.proc = subprocess.Popen(cmd + (extra or []), cwd=ROOT, stdout=self._log, stderr=subprocess.STDOUT,
+                                     env=env)
 
     def alive(self) -> bool:
         return self.proc.poll() is None

@@ -47,7 +47,7 @@ def frame_stamp(header: bytes | None, default_ns: int) -> int:
 
 def stats_key(node: Node) -> str:
     keys = node.keys
-    return getattr(keys, "monitor_stats", None) or f"{keys.prefix}/monitor/stats"
+    return keys.monitor_stats
 
 
 class _Stamp(msgspec.Struct):
