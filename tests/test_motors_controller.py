@@ -248,6 +248,15 @@ def test_homing_finds_the_switches_and_never_moves_before_it_is_asked():
     with pytest.raises(RequestFailed) as ei:
         r.cmd(Move(id="x", target_mm=HOME, **B))
     assert ei.value.code == "busy"
+    # A watchdog trip aborts homing where it is (never "finish it anyway"); homing again completes it.
+    r.run(5)
+    r.ctl.watchdog(lambda client: "gone")
+    r.run(1)
+    assert r.states[-1].status is MotorStatus.IDLE and not r.states[-1].homed
+    assert r.events(EventKind.DONE)[-1].reason is DoneReason.WATCHDOG
+    r.run(5)
+    assert all(m.velocity_mm_s == 0.0 for m in r.states[-1].motors)
+    r.cmd(Home(id="h", **B))
     r.until(lambda s: s.status is MotorStatus.IDLE, 500)
     assert r.states[-1].homed and r.positions() == [0] * 8
     assert r.sim.offset == [0] * 8

@@ -150,10 +150,10 @@ class Controller:
             self._clear()
         return self._reply(cmd)
 
-    def _hold(self, why: str) -> None:
+    def _hold(self, why: str, reason: DoneReason = DoneReason.HELD) -> None:
         if self.status is MotorStatus.HOMING:
             self.backend.halt()
-            self.motion = None
+            self._end_motion(reason, why)
             self.status = MotorStatus.IDLE
             self.reading = self.backend.read_state()
             self._resync_hold(self.reading.position_steps)
@@ -226,13 +226,18 @@ class Controller:
         log.error("FAULT: %s", text)
 
     def watchdog(self, check: Callable[[str], str | None]) -> None:
+        """Stop the active motion (or homing) when its client is gone or silent."""
         m = self.motion
-        if self.status is not MotorStatus.MOVING or m is None or m.client is None:
+        if self.status not in (MotorStatus.MOVING, MotorStatus.HOMING) or m is None or m.client is None:
             return
         if m.reason is not DoneReason.COMPLETED:
             return  # already stopping
         why = check(m.client)
-        if why is not None:
+        if why is None:
+            return
+        if self.status is MotorStatus.HOMING:
+            self._hold(why, DoneReason.WATCHDOG)
+        else:
             self._decelerate(DoneReason.WATCHDOG, why)
 
     # --- the cycle --------------------------------------------------------------------------------

@@ -20,7 +20,7 @@ from services.common.runtime import stop_on_signals
 from .backends import MotorBackend, backend_type, create_backend
 from .config import MotorsConfig, axes
 from .controller import MOTION_CMDS, Controller, Prepared
-from .messages import EStop, Heartbeat, MotorCommand, MotorReply
+from .messages import EStop, Heartbeat, Home, MotorCommand, MotorReply
 from .watchdog import Watchdog
 
 log = logging.getLogger(__name__)
@@ -127,7 +127,7 @@ class MotorsService:
 
     def handle(self, cmd: MotorCommand) -> MotorReply:
         """Prepare on this thread, then let the control thread accept or reject at its next cycle."""
-        if isinstance(cmd, MOTION_CMDS) and not self._client_alive(cmd.client):
+        if isinstance(cmd, (*MOTION_CMDS, Home)) and not self._client_alive(cmd.client):
             raise RequestFailed(
                 "no_client", f"client {cmd.client!r} has no liveliness token at {self.keys.alive(cmd.client)}: "
                 "declare one (and send heartbeats) before commanding motion",
