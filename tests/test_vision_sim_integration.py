@@ -179,8 +179,9 @@ def test_sim_and_tool_head_over_zenoh(start_service, session, keys, tmp_path):
         waiting: list[BaseReply] = []
         mover = threading.Thread(target=lambda: waiting.append(_base(
             session, keys, "b6", cmd=BaseCmd.MOVE, delta_mm=[0.0, 100.0, 0.0], speed_mm_s=20.0, wait=True)))
+        t_start = time.time_ns()  # the goto has arrived: any later state that moves is this move
         mover.start()
-        world.wait(lambda x: x.base.moving and x.base.offset_mm[1] > 1.0, 5.0, "the stage moving")
+        world.wait(lambda x: x.base.moving and x.stamp_ns > t_start, 5.0, "the stage moving")
         assert _base(session, keys, "b7", cmd=BaseCmd.STOP).result == "stopped"
         mover.join(10.0)
         assert waiting and waiting[0].id == "b6" and waiting[0].result == "stopped" and not waiting[0].moving
