@@ -25,11 +25,9 @@ class FakeBytes:
         return self._d.decode()
 
 
-@dataclass
 class FakeSample:
-    key_expr: str
-    payload: FakeBytes
-    kind: zenoh.SampleKind = zenoh.SampleKind.PUT
+    def __init__(self, key_expr: str, payload: FakeBytes, kind: zenoh.SampleKind = zenoh.SampleKind.PUT) -> None:
+        self.key_expr, self.payload, self.kind = key_expr, payload, kind
 
 
 def sample(key: str, msg: msgspec.Struct | bytes) -> FakeSample:

@@ -75,6 +75,7 @@ class Runner:
         self._pending: dict[str, Query] = {}
         self._replied: set[str] = set()
         self._req_n = 0
+        self._runs = 0
         self._trigger_reason = ""
         self._dirty = True
         self.motion_log: list[tuple[S, str]] = []  # (state, command) of every motion command sent
@@ -171,7 +172,8 @@ class Runner:
             if cmd.procedure not in self.procedures:
                 return False, f"unknown procedure {cmd.procedure!r} (known: {', '.join(self.procedures)})"
             self.world.stamp(cmd.stamp_ns)
-            self.run_id = f"{cmd.sample_id}-{self.world.now_ns()}"
+            self._runs += 1
+            self.run_id = f"{cmd.sample_id}-{self.world.now_ns()}-{self._runs}"
             self.sample_id, self.patient_id, self.tube_id = cmd.sample_id, cmd.patient_id, None
             self.last_error = None
             self.run_start_ns = self.world.now_ns()
