@@ -114,8 +114,7 @@ def test_frozen_sensor_gives_no_new_readings(board: ToolheadEmulator):
     s.connect()
     try:
         first = read_until(s, lambda r: True)
-        board.frozen = True
-        read_until(s, lambda r: True)  # the last sample taken before the freeze may still be new
+        board.frozen = True  # between two exchanges: no sample is taken after this
         stale = [s.read() for _ in range(20)]
         assert all(r is None for r in stale), stale
         board.frozen = False

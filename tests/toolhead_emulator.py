@@ -33,6 +33,7 @@ class ToolheadEmulator(MotorEmulator):
         self._t = time.monotonic()
         self._sample_t = self._t
         self._sample = (0.0, 0.0)
+        self._samples = 0
         super().__init__(n=0, mode=mode, after=after, link=link)
 
     def _physics(self, now: float) -> None:
@@ -46,12 +47,13 @@ class ToolheadEmulator(MotorEmulator):
         self.pressure_kpa += (target - self.pressure_kpa) * (1.0 - math.exp(-dt / tau))
         if not self.frozen:
             self._sample_t, self._sample = now, (self.pressure_kpa, self.force_n)
+            self._samples = (self._samples + 1) % pr.SEQ_MOD
 
     def _ts(self, now: float) -> tuple[object, ...]:
         flags = (PUMP_ON if self.pump else 0) | (VENT_OPEN if self.vent else 0)
         kpa, n = self._sample
         age_ms = round((now - self._sample_t) * 1000)
-        return ("TS", f"{flags:02X}", round(kpa * 1000), round(n * 1000), age_ms)
+        return ("TS", f"{flags:02X}", round(kpa * 1000), round(n * 1000), age_ms, self._samples)
 
     def _execute(self, line: pr.Line, now: float) -> tuple[object, ...]:
         c, a = line.cmd, line.args

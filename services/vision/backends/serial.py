@@ -30,25 +30,26 @@ class ExchangeFailed(RuntimeError):
     pass
 
 
-def parse_ts(line: pr.Line) -> tuple[int, float, float, int]:
-    """`TS <flags> <pressure_pa> <force_mn> <age_ms>` -> (flags, kPa, N, age ms)."""
-    if line.cmd != "TS" or len(line.args) != 4:
-        raise pr.ProtocolError(f"expected 'TS <flags> <pressure_pa> <force_mn> <age_ms>', got {line.cmd} "
+def parse_ts(line: pr.Line) -> tuple[int, float, float, int, int]:
+    """`TS <flags> <pressure_pa> <force_mn> <age_ms> <sample>` -> (flags, kPa, N, age ms, sample counter)."""
+    if line.cmd != "TS" or len(line.args) != 5:
+        raise pr.ProtocolError(f"expected 'TS <flags> <pressure_pa> <force_mn> <age_ms> <sample>', got {line.cmd} "
                                f"{' '.join(line.args)}")
     try:
-        flags, pa, mn, age = int(line.args[0], 16), int(line.args[1]), int(line.args[2]), int(line.args[3])
+        flags, pa, mn, age, n = (int(line.args[0], 16), *(int(a) for a in line.args[1:]))
     except ValueError as exc:
         raise pr.ProtocolError(f"TS reply: {exc}") from None
-    if age < 0:
-        raise pr.ProtocolError(f"TS reply: negative sample age {age}")
-    return flags, pa / 1000.0, mn / 1000.0, age
+    if age < 0 or not 0 <= n < pr.SEQ_MOD:
+        raise pr.ProtocolError(f"TS reply: sample age {age} ms / counter {n} out of range")
+    return flags, pa / 1000.0, mn / 1000.0, age, n
 
 
 class SerialToolSensor(ToolSensor):
     """One command line out, one reply line in; stale and undecodable lines are skipped.
 
-    A reading is stamped with the time the board took the sample (reply time minus its age), so a sensor
-    that freezes while the board still answers yields no new reading, and the service reports it stale.
+    A reading is stamped with the time the board took the sample (reply time minus its age); a reply that
+    repeats the previous sample counter (the sensor froze while the board answers) is no new reading, so
+    the service reports the sensor stale instead of presenting the old value as fresh.
     `max_failures` failed exchanges in a row raise SensorError ("stopped answering" / "answers garbage").
     """
 
@@ -60,7 +61,7 @@ class SerialToolSensor(ToolSensor):
         self.failures = 0
         self.garbage = 0  # undecodable lines during the current run of failed exchanges
         self._buf = b""
-        self._last_stamp = -1
+        self._last_sample: int | None = None
 
     def connect(self) -> None:
         try:
@@ -94,12 +95,12 @@ class SerialToolSensor(ToolSensor):
                 what = "answers garbage" if self.garbage else "stopped answering"
                 raise SensorError(f"tool-head board {what} ({self.failures} failed exchanges; last: {exc})") from exc
             return None  # one lost reply is not yet a fault; the next cycle asks again
-        flags, kpa, n, age = self._ts(line, "TQ")
-        stamp = self.clock.now_ns() - age * 1_000_000
-        # The same sample again (the sensor froze) is not a new reading; ms resolution, so allow 1 ms.
-        if stamp <= self._last_stamp + 1_000_000:
+        flags, kpa, n, age, sample = self._ts(line, "TQ")
+        # The same sample again (the sensor froze while the board answers) is not a new reading.
+        if sample == self._last_sample:
             return None
-        self._last_stamp = stamp
+        self._last_sample = sample
+        stamp = self.clock.now_ns() - age * 1_000_000
         return ToolReading(pressure_kpa=kpa, force_n=n, pump_on=bool(flags & PUMP_ON),
                            vent_open=bool(flags & VENT_OPEN), stamp_ns=stamp)
 
@@ -119,7 +120,7 @@ class SerialToolSensor(ToolSensor):
             raise SensorError(f"tool-head board reports pump {got[0]}, vent {got[1]} after {cmd.value}")
         return got
 
-    def _ts(self, line: pr.Line, cmd: str) -> tuple[int, float, float, int]:
+    def _ts(self, line: pr.Line, cmd: str) -> tuple[int, float, float, int, int]:
         if line.cmd == "ERR":
             raise SensorError(f"tool-head board refused {cmd}: ERR {' '.join(line.args)}")
         try:
