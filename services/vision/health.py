@@ -10,11 +10,18 @@ from .messages import ToolStatus
 
 
 class Health:
-    """Each loop reports its own part; a part is faulty until it reports good data again."""
+    """Each loop reports its own part; a part is faulty until it reports good data again.
 
-    def __init__(self, camera_name: str, camera_kind: str, sensor_kind: str) -> None:
+    Staleness is also judged here, from the time of the last good frame / reading, so a loop stuck
+    inside a driver call still shows up as a fault.
+    """
+
+    def __init__(self, camera_name: str, camera_kind: str, sensor_kind: str, frame_timeout_s: float,
+                 reading_timeout_s: float) -> None:
         self._lock = threading.Lock()
         self.camera_name, self.camera_kind, self.sensor_kind = camera_name, camera_kind, sensor_kind
+        self.frame_timeout_s, self.reading_timeout_s = frame_timeout_s, reading_timeout_s
+        self._start = time.monotonic()
         # Nothing has been seen yet: that is not yet a fault, only "not ok".
         self._camera: str | None = None
         self._sensor: str | None = None
@@ -50,13 +57,21 @@ class Health:
     def status(self, stamp_ns: int, seq: int) -> ToolStatus:
         now = time.monotonic()
         with self._lock:
-            faults = [f for f in (self._camera, self._sensor, self._kin) if f]
+            cam = self._camera or self._stale("camera: no frame", self._frame_at, self.frame_timeout_s, now)
+            sen = self._sensor or self._stale("sensor: no reading", self._reading_at, self.reading_timeout_s, now)
+            faults = [f for f in (cam, sen, self._kin) if f]
             fa = None if self._frame_at is None else min(now - self._frame_at, 86_400.0)
             ra = None if self._reading_at is None else min(now - self._reading_at, 86_400.0)
             return ToolStatus(
                 stamp_ns=stamp_ns, seq=seq, state=State.FAULT if faults else State.OK,
                 fault="; ".join(faults)[:1024] if faults else None,
-                camera=self.camera_kind, camera_ok=self._camera is None and self._frame_at is not None,
-                sensor=self.sensor_kind, sensor_ok=self._sensor is None and self._reading_at is not None,
+                camera=self.camera_kind, camera_ok=cam is None and self._frame_at is not None,
+                sensor=self.sensor_kind, sensor_ok=sen is None and self._reading_at is not None,
                 kinematics_ok=self._kin is None, frame_age_s=fa, reading_age_s=ra, camera_fps=min(self._fps, 10_000.0),
             )
+
+    def _stale(self, what: str, at: float | None, timeout_s: float, now: float) -> str | None:
+        since = self._start if at is None else at
+        if now - since <= timeout_s:
+            return None
+        return f"{what} for {now - since:.1f} s (timeout {timeout_s} s)" if at is not None else f"{what} yet"

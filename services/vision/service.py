@@ -239,7 +239,8 @@ class VisionService:
         self.p = cfg.vision
         self.node = node
         self.tips = TipBuffer()
-        self.health = Health(self.p.camera_name, type(camera).__name__, type(sensor).__name__)
+        self.health = Health(self.p.camera_name, type(camera).__name__, type(sensor).__name__,
+                             self.p.frame_timeout_s, self.p.reading_timeout_s)
         self.camera_loop = CameraLoop(self.p, node, camera, detector, camera_on_tip, self.tips, self.health)
         self.sensor_loop = SensorLoop(self.p, node, sensor, self.health)
         self._status_seq = Sequencer()
