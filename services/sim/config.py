@@ -20,6 +20,8 @@ class SimParams(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     rate_hz: Annotated[float, msgspec.Meta(ge=10.0, le=2_000.0)] = 100.0  # physics steps
     publish_hz: Annotated[float, msgspec.Meta(gt=0.0, le=500.0)] = 50.0  # sim/world
     start_station: str = "home"
+    # Fault injection for tests and demos: this many grasps fail to seal before one holds.
+    seal_failures: Annotated[int, msgspec.Meta(ge=0, le=1000)] = 0
     model_error: ModelError = msgspec.field(default_factory=ModelError)
     stage: StageParams = msgspec.field(default_factory=StageParams)
 

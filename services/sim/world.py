@@ -62,7 +62,8 @@ class World:
     """Deterministic physics stepped by the caller; `snapshot` turns it into a `WorldState`."""
 
     def __init__(
-        self, station: Station, model: RobotModel, error: ModelError, stage: StageParams, start: str
+        self, station: Station, model: RobotModel, error: ModelError, stage: StageParams, start: str,
+        seal_failures: int = 0,
     ) -> None:
         self.st = station
         self.model = model
@@ -84,6 +85,9 @@ class World:
         self.last_collision: str | None = None
         self._colliding: set[str] = set()
         self.events: list[str] = []
+        # Fault injection: the first N grasps leak (a fouled cup lip); each attempt ends when the pump stops.
+        self.seal_failures_left = seal_failures
+        self._leaking_attempt = False
 
     # --- inputs ---------------------------------------------------------------------------------
     def set_cables(self, cable_mm: npt.ArrayLike, stamp_ns: int = 0, seq: int = 0) -> None:
@@ -95,6 +99,9 @@ class World:
         self.motor_stamp_ns, self.motor_seq = stamp_ns, seq
 
     def set_pneumatics(self, pump_on: bool, vent_open: bool) -> None:
+        if self.pump_on and not pump_on and self._leaking_attempt:
+            self.seal_failures_left -= 1
+            self._leaking_attempt = False
         self.pump_on, self.vent_open = pump_on, vent_open
 
     # --- poses ----------------------------------------------------------------------------------
@@ -125,6 +132,11 @@ class World:
             candidate: Swab | None = held
         else:
             candidate = self._seal_candidate(cup, c)
+            if candidate is not None and self.seal_failures_left > 0 and self.pump_on:
+                if not self._leaking_attempt:
+                    ev.append(f"injected seal failure on {candidate.id} ({self.seal_failures_left} left)")
+                self._leaking_attempt = True
+                candidate = None
         self.sealed = candidate is not None
         self._pressure(dt)
         if held is None and candidate is not None and self.pressure <= self.st.cfg.cup.hold_kpa:

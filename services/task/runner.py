@@ -232,8 +232,6 @@ class Runner:
     def _after_change(self) -> None:
         st = self.state
         self._dirty = True
-        self._note(TaskEventKind.TRANSITION, dest=st, trigger="", reason=self._trigger_reason)
-        log.info("-> %s (%s)", st.value, self._trigger_reason)
         if self.run_id is not None:
             if st in ACTIVE or st == S.ABORTING:
                 self.ledger.step(self.run_id, st.value, self.world.now_ns(), self.tube_id)
@@ -243,6 +241,9 @@ class Runner:
                 self.ledger.finish(self.run_id, "fault", self.world.now_ns(), self.last_error)
             elif st == S.IDLE and self._last_state == S.ABORTING:
                 self.ledger.finish(self.run_id, "aborted", self.world.now_ns(), self.last_error)
+        # The ledger is written before the transition is announced: whoever sees the event sees the row.
+        self._note(TaskEventKind.TRANSITION, dest=st, trigger="", reason=self._trigger_reason)
+        log.info("-> %s (%s)", st.value, self._trigger_reason)
         self._last_state = st
         self._gen, self._op, self._held = None, None, None
         self._pending.clear()
