@@ -39,14 +39,169 @@ def stack(tmp_path: Path, request: pytest.FixtureRequest):
         watch.close()
         session.close()
         codes = st.stop()
-        assert all(c == 0 for c in codes.values()), codes
+        assert all(c == 0 for c in codes.values()), (codes, {n: p.output()[-2000:] for n, p in st.procs.items()
+                                                           if codes.get(n) != 0})
 
 
 def test_nominal_procedure_end_to_end(stack, tmp_path: Path):
-    st, session, watch = stack
+    _, session, watch = stack
     keys = Keys("swab")
     start_run(session, keys)
     watch.wait(lambda: watch.reached(S.DONE) or watch.reached(S.FAULT) or watch.reached(S.IDLE), 240, "the run to end")
     assert watch.transitions() == NOMINAL, (watch.transitions(), watch.last_error())
     assert any("break detected" in e.reason for e in watch.events if e.kind == "note")
     assert _ledger(tmp_path) == [("S1", "t1", "success", None, "home")]
+
+
+def _cmd(session, keys, cls, **kw):
+    import time
+    import uuid
+
+    from services.common.bus import request
+    from services.task.messages import TaskReply
+
+    return request(session, keys.task_cmd, cls(id=f"t-{uuid.uuid4().hex[:8]}", stamp_ns=time.time_ns(), seq=0, **kw),
+                   TaskReply)
+
+
+def _end(watch, timeout_s: float = 120):
+    watch.wait(lambda: watch.states and watch.states[-1].state in (S.DONE, S.FAULT, S.IDLE)
+               and watch.reached(S.PREFLIGHT), timeout_s, "the run to end")
+    return watch.states[-1]
+
+
+def _notes(watch) -> list[str]:
+    return [e.reason for e in watch.events if e.kind == "note"]
+
+
+@pytest.mark.parametrize("stack", [{"sim.toml": {"sim": {"seal_failures": 1}}}], indirect=True)
+def test_seal_fails_once_then_holds(stack, tmp_path: Path):
+    from services.task.messages import Abort
+
+    _, session, watch = stack
+    keys = Keys("swab")
+    start_run(session, keys)
+    watch.wait(lambda: watch.reached(S.GO_TO_PATIENT) or watch.reached(S.ABORTING), 120, "the swab to be picked")
+    assert watch.reached(S.GO_TO_PATIENT), watch.last_error()
+    assert any("seal failed, re-grasping (attempt 2)" in n for n in _notes(watch)), _notes(watch)
+    assert _cmd(session, keys, Abort, reason="test done").accepted
+    assert _end(watch).state == S.IDLE
+
+
+@pytest.mark.parametrize("stack", [{"sim.toml": {"sim": {"seal_failures": 100}}}], indirect=True)
+def test_seal_always_fails_aborts(stack, tmp_path: Path):
+    _, session, watch = stack
+    start_run(session, Keys("swab"))
+    last = _end(watch)
+    assert watch.transitions() == ["preflight", "pick_swab", "aborting", "idle"], watch.transitions()
+    assert "seal_failed" in (last.last_error or "")
+    assert sum("re-grasping" in n for n in _notes(watch)) == 2  # the configured retries
+    (row,) = _ledger(tmp_path)
+    assert row[2] == "aborted" and "seal_failed" in row[3]
+
+
+# The patient sits 15 mm closer than the procedure assumes, on a stiffer wall: the fast part of the insertion
+# presses into the pharynx and the force passes the limit.
+@pytest.mark.parametrize("stack", [{"station.toml": {"patient": {"stiffness_n_per_mm": 1.0}},
+                                    "procedure.toml": {"sample": {"nominal_depth_mm": 115.0}}}], indirect=True)
+def test_over_force_retracts_and_faults(stack, tmp_path: Path):
+    _, session, watch = stack
+    start_run(session, Keys("swab"))
+    last = _end(watch)
+    assert watch.transitions()[-3:] == ["sample", "aborting", "fault"], watch.transitions()
+    assert "over-force" in (last.last_error or "")
+    (row,) = _ledger(tmp_path)
+    assert row[2] == "fault" and "over-force" in row[3]
+    # Retracted out of the mouth and homed before the fault: the base is back home.
+    cmds = [e for e in watch.events if e.kind == "command" and "goto" in e.request and "home" in e.request]
+    assert cmds, "no retract-and-home after the over-force"
+
+
+def test_service_killed_mid_step_stops_safely(stack, tmp_path: Path):
+    st, session, watch = stack
+    keys = Keys("swab")
+    start_run(session, keys)
+    watch.wait(lambda: any(e.kind == "command" and e.trigger == "Trajectory" for e in watch.events), 60,
+               "a motion in pick_swab")
+    st.procs["vision"].kill()
+    last = _end(watch, 30)
+    assert last.state == S.FAULT and "required service lost: vision" in (last.last_error or "")
+    assert any(e.kind == "command" and e.trigger == "Stop" for e in watch.events)
+    # Nothing moves on its own afterwards: a start is refused until the operator re-arms.
+    from services.task.messages import Start
+
+    assert not _cmd(session, keys, Start, sample_id="S2", patient_id="P1").accepted
+    del st.procs["vision"]  # killed on purpose: its exit code is not a failure
+
+
+def test_estop_faults_and_latches(stack, tmp_path: Path):
+    import threading
+    import time
+
+    from services.common.messages import decode, encode
+    from services.motors.messages import EStop, MotorState, MotorStatus
+
+    _, session, watch = stack
+    keys = Keys("swab")
+    start_run(session, keys)
+    watch.wait(lambda: watch.reached(S.GO_TO_PATIENT), 120, "go_to_patient")
+    seen = threading.Event()
+    states: list[MotorState] = []
+
+    def on_state(s) -> None:
+        ms = decode(s.payload.to_bytes(), MotorState)
+        if ms.status == MotorStatus.ESTOP:
+            states.append(ms)
+            seen.set()
+
+    sub = session.declare_subscriber(keys.motors_state, on_state)
+    try:
+        session.put(keys.safety_estop, encode(EStop(stamp_ns=time.time_ns(), seq=0, source="test")))
+        last = _end(watch, 30)
+        assert last.state == S.FAULT and "e-stop" in (last.last_error or ""), last
+        assert seen.wait(5), "motors did not report estop"
+        assert all(m.velocity_mm_s == 0.0 for m in states[0].motors)
+    finally:
+        sub.undeclare()
+
+
+def test_pause_holds_after_the_segment_and_resume_continues(stack, tmp_path: Path):
+    import threading
+
+    from services.common.messages import decode
+    from services.motors.messages import MotorEvent
+    from services.task.messages import Abort, Pause, Resume
+
+    _, session, watch = stack
+    keys = Keys("swab")
+    done: list[MotorEvent] = []
+    got = threading.Event()
+
+    def on_ev(s) -> None:
+        ev = decode(s.payload.to_bytes(), MotorEvent)
+        if ev.kind == "done":
+            done.append(ev)
+            got.set()
+
+    sub = session.declare_subscriber(keys.motors_events, on_ev)
+    try:
+        start_run(session, keys)
+
+        def trajectories() -> list:
+            return [e for e in watch.events if e.kind == "command" and e.trigger == "Trajectory"]
+
+        watch.wait(lambda: len(trajectories()) >= 1, 60, "the first arm motion")
+        assert _cmd(session, keys, Pause).accepted
+        n_sent = len(trajectories())
+        assert got.wait(30), "the running segment did not finish"
+        # Held: no further arm or base motion while paused (an event that must not come; bounded wait).
+        moved = watch._cv
+        with moved:
+            moved.wait_for(lambda: len(trajectories()) > n_sent, timeout=2.0)
+        assert len(trajectories()) == n_sent and watch.states[-1].paused
+        assert _cmd(session, keys, Resume).accepted
+        watch.wait(lambda: watch.reached(S.GO_TO_PATIENT), 120, "the run to go on after resume")
+        assert _cmd(session, keys, Abort).accepted
+        assert _end(watch).state == S.IDLE
+    finally:
+        sub.undeclare()

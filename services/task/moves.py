@@ -78,10 +78,11 @@ def base(r: Runner, cmd: str, station: str | None = None, delta_mm: np.ndarray |
                       delta_mm=None if delta_mm is None else [float(v) for v in delta_mm],
                       speed_mm_s=speed_mm_s, wait=True)
     rep = yield Query(r.keys.sim_base_cmd, req, BaseReply, r.params.timeouts.base_s, motion=True)
-    if rep.result != "arrived":
-        raise StepFailed("base_interrupted", f"base {cmd} ended {rep.result}")
+    # Where the stage is, also after an interrupted move: a retract must know how deep it really went.
     r.base_station = rep.station
     r.base_offset = np.asarray(rep.offset_mm, dtype=float)
+    if rep.result != "arrived":
+        raise StepFailed("base_interrupted", f"base {cmd} ended {rep.result}")
     return rep
 
 

@@ -90,7 +90,8 @@ class Runner:
         self.rim_offset = np.zeros(3)
         self.mouth: tuple[np.ndarray, np.ndarray] = (np.zeros(3), np.array([0.0, 0.0, 1.0]))
         self.rim: tuple[np.ndarray, np.ndarray] = (np.zeros(3), np.array([0.0, 0.0, 1.0]))
-        self.inserted_mm = 0.0
+        self.in_mouth = False
+        self.entry_offset = np.zeros(3)
         self._fault_after_abort = False
 
     def note(self, text: str) -> None:

@@ -109,15 +109,14 @@ def sample(r: Runner) -> Step:
     """Advance along the mouth axis until the tip force enters the window, then N strokes inside it."""
     sp, m = r.params.sample, r.params.motion
     _, axis = r.mouth
-    r.inserted_mm = 0.0
+    r.entry_offset = r.base_offset.copy()
+    r.in_mouth = True  # from here on, any abort first retracts along the mouth axis
     travel = sp.approach_mm + sp.nominal_depth_mm - 10.0  # fast part: stop short of the wall
-    r.inserted_mm = travel  # counted before the move: an interrupted insertion is still retracted in full
     yield from mv.base(r, "move", delta_mm=axis * travel, speed_mm_s=m.base_speed_mm_s)
     limit = sp.approach_mm + sp.nominal_depth_mm + sp.max_extra_mm
     while _force(r.world) < sp.force_min_n:
-        if r.inserted_mm + sp.step_mm > limit:
+        if _inserted(r) + sp.step_mm > limit:
             raise StepFailed("no_contact", f"no contact within {limit - sp.approach_mm:.0f} mm of the entry")
-        r.inserted_mm += sp.step_mm
         yield from mv.base(r, "move", delta_mm=axis * sp.step_mm, speed_mm_s=m.slow_speed_mm_s)
         yield from _fresh_force(r)
     lateral = np.cross(axis, [0.0, 0.0, 1.0]) if abs(axis[2]) < 0.9 else np.cross(axis, [1.0, 0.0, 0.0])
@@ -132,10 +131,16 @@ def sample(r: Runner) -> Step:
 
 
 def retract(r: Runner) -> Step:
-    if r.inserted_mm > 0:
-        _, axis = r.mouth
-        yield from mv.base(r, "move", delta_mm=-axis * r.inserted_mm, speed_mm_s=r.params.motion.base_speed_mm_s)
-        r.inserted_mm = 0.0
+    """Back out along the mouth axis to where the insertion started (measured, not planned, depth)."""
+    if r.in_mouth:
+        back = r.entry_offset - r.base_offset  # undo every stage move made since the entry, strokes included
+        yield from mv.base(r, "move", delta_mm=back, speed_mm_s=r.params.motion.base_speed_mm_s)
+        r.in_mouth = False
+
+
+def _inserted(r: Runner) -> float:
+    _, axis = r.mouth
+    return float((r.base_offset - r.entry_offset) @ axis)
 
 
 def into_tube(r: Runner) -> Step:
@@ -198,7 +203,7 @@ def home(r: Runner) -> Step:
 
 def aborting(r: Runner) -> Step:
     """Controlled retract to a safe pose, vent, home."""
-    if r.inserted_mm > 0:
+    if r.in_mouth:
         yield from retract(r)
     yield from mv.suction(r, "vent")
     r.swab_held = False
