@@ -61,7 +61,7 @@ def test_records_samples_liveliness_queries_and_frames(
 ) -> None:
     path = tmp_path / "s.mcap"
     rec = Recorder(rec_session, path, prefix=keys.prefix)
-    replies = session.declare_queryable(keys.sim_base_cmd, lambda q: (q.reply(keys.sim_base_cmd, b"pong"), q.drop()))
+    replies = session.declare_queryable(keys.base_cmd, lambda q: (q.reply(keys.base_cmd, b"pong"), q.drop()))
     try:
         rec.start()
         assert not wait_alive(session, [keys.alive("recorder")], 5.0)
@@ -75,7 +75,7 @@ def test_records_samples_liveliness_queries_and_frames(
         for f in frames:
             cam.put(f)
         # A request still gets its reply while the recorder's (silent) queryable sees the query.
-        got = [r.ok.payload.to_bytes() for r in session.get(keys.sim_base_cmd, payload=b'{"q":1}', timeout=2)
+        got = [r.ok.payload.to_bytes() for r in session.get(keys.base_cmd, payload=b'{"q":1}', timeout=2)
                if r.ok is not None]
         assert got == [b"pong"]
         token.undeclare()
@@ -96,7 +96,7 @@ def test_records_samples_liveliness_queries_and_frames(
     assert [m.data for m in by["sample", keys.tool_camera_frame]] == frames
     assert by["sample", keys.tool_camera_frame][0].encoding == "jpeg"
     assert [json.loads(m.data)["kind"] for m in by["liveliness", keys.alive("motors")]] == ["put", "delete"]
-    assert [m.data for m in by["query", keys.sim_base_cmd]] == [b'{"q":1}']
+    assert [m.data for m in by["query", keys.base_cmd]] == [b'{"q":1}']
     assert ("liveliness", keys.alive("recorder")) not in by
     assert res.recorder["prefix"] == "swab" and json.loads(res.recorder["keys"]) == ["swab/**"]
     chans = {c.topic: c for c in res.channels.values() if c.kind == "sample"}

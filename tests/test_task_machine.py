@@ -8,9 +8,9 @@ from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, invariant, precondition, rule
 
 from services.common.messages import decode
+from services.common.platform import BaseReply, BaseRequest
 from services.kinematics.messages import FkReply, FkRequest, KinematicsState, PlanReply, PlanRequest, Setpoint
 from services.motors import messages as mm
-from services.sim.messages import BaseReply, BaseRequest
 from services.task import diagram
 from services.task.config import load_procedure
 from services.task.ledger import Ledger
@@ -59,7 +59,7 @@ def reply_for(q, accepted: bool = True):
     if q.key.endswith("motors/cmd"):
         cmd = decode(q.payload, mm.MotorCommand)  # type: ignore[arg-type]
         return ok_reply(mm.MotorReply(id=rid, **hdr, cmd=type(cmd).__name__.lower(), status=mm.MotorStatus.IDLE))
-    if q.key.endswith("sim/base/cmd"):
+    if q.key.endswith("base/cmd"):
         q.msg(BaseRequest)
         return ok_reply(BaseReply(id=rid, **hdr, result="arrived", station="home", offset_mm=[0, 0, 0], moving=False,
                                   duration_s=0.0))

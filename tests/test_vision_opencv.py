@@ -12,12 +12,12 @@ import numpy as np
 import pytest
 
 from services.common.clock import WallClock
+from services.common.keys import Keys
 from services.common.messages import ErrorReply, decode, encode
 from services.kinematics import model as m
 from services.kinematics.messages import KinematicsState
 from services.kinematics.robot import load_model
 from services.sim import geometry as g
-from services.sim.keys import SimKeys
 from services.vision.backends import BackendContext, CameraError, make_camera
 from services.vision.config import Intrinsics, OpenCvCameraConfig, RenderParams
 from services.vision.messages import Detections, Health, SuctionCmd, SuctionState, ToolStatus
@@ -45,7 +45,7 @@ def write_video(path: Path, frames: int, fps: float = 15.0, size: tuple[int, int
 
 
 def camera(source: str, **kw: object):
-    ctx = BackendContext(session=None, keys=SimKeys("swab"), clock=WallClock())  # type: ignore[arg-type]
+    ctx = BackendContext(session=None, keys=Keys("swab"), clock=WallClock())  # type: ignore[arg-type]
     return make_camera(OpenCvCameraConfig(source=source, **kw), INTR, "DICT_4X4_50", ctx)  # type: ignore[arg-type]
 
 

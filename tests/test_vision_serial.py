@@ -8,7 +8,7 @@ from collections.abc import Callable, Iterator
 import pytest
 
 from services.common.clock import WallClock
-from services.sim.keys import SimKeys
+from services.common.keys import Keys
 from services.vision.backends import BackendContext, SensorError, ToolReading, make_sensor
 from services.vision.backends.serial import SerialToolSensor
 from services.vision.config import SerialSensorConfig
@@ -27,7 +27,7 @@ def board() -> Iterator[ToolheadEmulator]:
 
 
 def sensor(port: str, **kw: object) -> SerialToolSensor:
-    ctx = BackendContext(session=None, keys=SimKeys("swab"), clock=WallClock())  # type: ignore[arg-type]
+    ctx = BackendContext(session=None, keys=Keys("swab"), clock=WallClock())  # type: ignore[arg-type]
     s = make_sensor(SerialSensorConfig(port=port, **kw), ctx)  # type: ignore[arg-type]
     assert isinstance(s, SerialToolSensor)
     return s

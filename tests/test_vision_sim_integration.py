@@ -14,11 +14,12 @@ import zenoh
 
 from services.common.bus import RequestError, request
 from services.common.messages import ErrorReply, decode, encode
+from services.common.platform import BaseCmd, BaseReply, BaseRequest
 from services.kinematics import model as m
 from services.kinematics.robot import load_model
 from services.motors.messages import MotorReading, MotorState, MotorStatus
 from services.sim import geometry as g
-from services.sim.messages import BaseCmd, BaseReply, BaseRequest, SwabStatus, WorldState
+from services.sim.messages import SwabStatus, WorldState
 from services.vision.messages import (
     Detections,
     ForceReading,
@@ -95,7 +96,7 @@ class MotorFeed:
 
 
 def _base(session: zenoh.Session, keys: Any, rid: str, **kw: Any) -> BaseReply:
-    return request(session, keys.sim_base_cmd, BaseRequest(id=rid, stamp_ns=time.time_ns(), seq=0, **kw),
+    return request(session, keys.base_cmd, BaseRequest(id=rid, stamp_ns=time.time_ns(), seq=0, **kw),
                    BaseReply, timeout_s=10.0)
 
 

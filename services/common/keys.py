@@ -103,8 +103,14 @@ class Keys:
         return self._k("sim/world")
 
     @property
-    def sim_base_cmd(self) -> str:
-        return self._k("sim/base/cmd")
+    def sim_tool_cmd(self) -> str:
+        """The simulated pneumatics that the vision `sim` sensor backend drives."""
+        return self._k("sim/tool/cmd")
+
+    # mobile platform (base stage); only the simulator serves it for now
+    @property
+    def base_cmd(self) -> str:
+        return self._k("base/cmd")
 
     # task
     @property

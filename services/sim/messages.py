@@ -6,7 +6,7 @@ Only simulated backends and tests may decode `WorldState`; the task runner and t
 from __future__ import annotations
 
 from enum import StrEnum
-from typing import Annotated, Literal
+from typing import Annotated
 
 import msgspec
 
@@ -113,34 +113,8 @@ class WorldState(Message, kw_only=True):
     events: Annotated[list[ShortText], msgspec.Meta(max_length=32)] = msgspec.field(default_factory=list)
 
 
-# --- the base stage: `<prefix>/sim/base/cmd` ------------------------------------------------------
-class BaseCmd(StrEnum):
-    GOTO = "goto"  # drive to a named station's nominal pose
-    MOVE = "move"  # relative move along the robot base axes (fine positioning, insertions)
-    STOP = "stop"
-    STATUS = "status"
-
-
-SpeedMmS = Annotated[float, msgspec.Meta(gt=0.0, le=500.0)]
-
-
-class BaseRequest(Request, kw_only=True):
-    cmd: BaseCmd
-    station: Name | None = None  # goto
-    delta_mm: Vec3Mm | None = None  # move, in the current robot base frame
-    speed_mm_s: SpeedMmS | None = None  # move; default from the config
-    wait: bool = False  # reply only once the stage has stopped
-
-
-BaseResult = Literal["accepted", "arrived", "stopped", "status"]
-
-
-class BaseReply(Reply, kw_only=True):
-    result: BaseResult
-    station: Name
-    offset_mm: Vec3Mm  # from the station's nominal pose, along the robot base axes
-    moving: bool
-    duration_s: Seconds  # of the accepted motion (0 for stop/status)
+# --- the base stage: its interface lives in services/common/platform.py (the task runner drives it) ---
+from services.common.platform import BaseCmd, BaseReply, BaseRequest, BaseResult  # noqa: E402
 
 
 # --- the simulated pneumatics: `<prefix>/sim/tool/cmd` (driven by the vision `sim` sensor backend) ---

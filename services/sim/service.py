@@ -13,6 +13,7 @@ import zenoh
 from services.common.bus import Node, RequestFailed
 from services.common.clock import make_clock
 from services.common.config import resolve
+from services.common.keys import Keys
 from services.common.messages import CodecError, decode, peek_id
 from services.common.rate import RateTimer
 from services.common.runtime import stop_on_signals
@@ -20,7 +21,6 @@ from services.kinematics.robot import load_model
 from services.motors.messages import MotorState
 
 from .config import SimConfig
-from .keys import SimKeys
 from .messages import BaseCmd, BaseReply, BaseRequest, BaseResult, PneumaticsReply, PneumaticsRequest
 from .stage import StageError
 from .station import load_station
@@ -40,14 +40,14 @@ class SimService:
         self.cfg = cfg.sim
         self.node = node
         self.world = world
-        self.keys = SimKeys(cfg.bus.prefix)
+        self.keys = Keys(cfg.bus.prefix)
         self._pending: list[tuple[zenoh.Query, BaseRequest]] = []
         self._bad_states = 0
         self._last_bad_log = 0.0
 
     def declare(self) -> None:
         self.node.subscribe(self.keys.motors_state, "motor_state")
-        self.node.queryable(self.keys.sim_base_cmd, "base")
+        self.node.queryable(self.keys.base_cmd, "base")
         self.node.queryable(self.keys.sim_tool_cmd, "tool")
 
     def run(self, stop: threading.Event) -> None:
@@ -153,7 +153,7 @@ class SimService:
     def _reply(self, req: BaseRequest, result: BaseResult, duration: float) -> BaseReply:
         stage = self.world.stage
         return BaseReply(
-            id=req.id, stamp_ns=self.node.clock.now_ns(), seq=self.node.seq(self.keys.sim_base_cmd),
+            id=req.id, stamp_ns=self.node.clock.now_ns(), seq=self.node.seq(self.keys.base_cmd),
             result=result, station=stage.name,
             offset_mm=[float(v) for v in np.round(stage.offset(), 6)], moving=stage.moving, duration_s=duration,
         )

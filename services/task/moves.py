@@ -6,6 +6,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from services.common.platform import BaseCmd, BaseReply, BaseRequest
 from services.kinematics.messages import PlanMode, PlanReply, PlanRequest
 from services.motors import messages as mm
 
@@ -72,12 +73,10 @@ def move_joints(r: Runner, alpha: list[float]) -> Step:
 def base(r: Runner, cmd: str, station: str | None = None, delta_mm: np.ndarray | None = None,
          speed_mm_s: float | None = None) -> Step:
     """A base-stage motion, replied to when the stage has stopped; anything but `arrived` fails the step."""
-    from services.sim.messages import BaseCmd, BaseReply, BaseRequest
-
     req = BaseRequest(**_hdr(r), cmd=BaseCmd(cmd), station=station,
                       delta_mm=None if delta_mm is None else [float(v) for v in delta_mm],
                       speed_mm_s=speed_mm_s, wait=True)
-    rep = yield Query(r.keys.sim_base_cmd, req, BaseReply, r.params.timeouts.base_s, motion=True)
+    rep = yield Query(r.keys.base_cmd, req, BaseReply, r.params.timeouts.base_s, motion=True)
     # Where the stage is, also after an interrupted move: a retract must know how deep it really went.
     r.base_station = rep.station
     r.base_offset = np.asarray(rep.offset_mm, dtype=float)

@@ -16,6 +16,7 @@ import zenoh
 from services.common.bus import Node
 from services.common.clock import SimClock
 from services.common.messages import CodecError, ErrorReply, decode, encode
+from services.common.platform import BaseCmd, BaseRequest
 from services.motors import messages as mm
 
 from . import inputs
@@ -418,11 +419,9 @@ class Runner:
 
     def _stop_motion(self) -> None:
         """Stop the arm and the base now. Fire and forget: a stop waits behind nothing."""
-        from services.sim.messages import BaseCmd, BaseRequest
-
         stops: list[tuple[str, msgspec.Struct]] = [
             (self.keys.motors_cmd, mm.Stop(id=self.next_id(), stamp_ns=self.world.now_ns(), seq=0, client="task")),
-            (self.keys.sim_base_cmd, BaseRequest(id=self.next_id(), stamp_ns=self.world.now_ns(), seq=0,
+            (self.keys.base_cmd, BaseRequest(id=self.next_id(), stamp_ns=self.world.now_ns(), seq=0,
                                                  cmd=BaseCmd.STOP)),
         ]
         for key, msg in stops:

@@ -16,12 +16,12 @@ import zenoh
 from services.common.bus import Node, RequestFailed
 from services.common.clock import make_clock
 from services.common.config import resolve
+from services.common.keys import Keys
 from services.common.messages import CodecError, Sequencer, decode, encode
 from services.common.rate import RateTimer
 from services.common.runtime import stop_on_signals
 from services.kinematics.messages import KinematicsState
 from services.kinematics.robot import load_model
-from services.sim.keys import SimKeys
 
 from .backends import BackendContext, Camera, CameraError, SensorError, ToolSensor, make_camera, make_sensor
 from .config import VisionConfig, VisionParams
@@ -304,7 +304,7 @@ def main(cfg: VisionConfig, config_path: str = "configs/vision.toml") -> None:
     stop_on_signals(stop)
     node = Node(SERVICE, cfg.bus, make_clock(p.clock))
     try:
-        ctx = BackendContext(node.session, SimKeys(cfg.bus.prefix), node.clock)
+        ctx = BackendContext(node.session, Keys(cfg.bus.prefix), node.clock)
         camera = make_camera(p.camera, p.intrinsics, p.detector.dictionary, ctx)
         sensor = make_sensor(p.sensor, ctx)
         detector = FiducialDetector(p.intrinsics, p.detector, {mk.id: mk for mk in p.markers})

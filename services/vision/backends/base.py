@@ -10,7 +10,7 @@ import numpy.typing as npt
 import zenoh
 
 from services.common.clock import Clock
-from services.sim.keys import SimKeys
+from services.common.keys import Keys
 
 from ..messages import SuctionCmd
 
@@ -44,7 +44,7 @@ class BackendContext:
     """What a backend may use: simulated ones talk to the simulator over the session; real ones ignore it."""
 
     session: zenoh.Session
-    keys: SimKeys
+    keys: Keys
     clock: Clock
 
 
