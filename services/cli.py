@@ -35,7 +35,8 @@ recordings:
 
 tools:
   up           start the router and every service (`swab up --backend sim|real --config DIR`)
-  demo         bring up the kinematics service and query it (what `make demo` runs)
+  demo         the simulated stack runs the whole procedure, recorded to runs/<id>/ (what `make demo` runs)
+  kinematics-demo   the kinematics service alone, queried over Zenoh, with workspace plots
   workspace    sample the workspace and write PNG plots
 
 `swab <command> --help` for a command's options.
@@ -74,6 +75,10 @@ def main(argv: list[str] | None = None) -> int:
         from services.demo import main as demo_main
 
         return demo_main(rest)
+    if cmd == "kinematics-demo":
+        from services.kinematics.demo import main as kdemo_main
+
+        return kdemo_main(rest)
     if cmd == "workspace":
         from services.kinematics.workspace import main as ws_main
 

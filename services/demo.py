@@ -1,32 +1,26 @@
-"""`make demo`: bring up the kinematics service on an embedded router, query it over Zenoh, write plots."""
+"""`make demo`: the simulated stack runs the whole sampling procedure, recorded to runs/<run-id>/."""
 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
-import math
 import socket
-import subprocess
 import sys
 import time
+import uuid
+from dataclasses import asdict
 from pathlib import Path
 
-import numpy as np
-import zenoh
-
-from services.common.bus import BusConfig, RequestError, open_session, request, wait_alive
-from services.common.config import setup_logging
+from services.common.bus import BusConfig, RequestError, open_session, request
+from services.common.config import ConfigError, setup_logging
 from services.common.keys import Keys
-from services.common.launch import ROOT, ServiceProcess, open_router
-from services.kinematics.messages import (
-    FkReply,
-    FkRequest,
-    IkReply,
-    IkRequest,
-    PlanMode,
-    PlanReply,
-    PlanRequest,
-)
+from services.record.recorder import Recorder
+from services.stack.config import load_stack
+from services.stack.launcher import Stack, StackError
+from services.task.cli import follow
+from services.task.ledger import Ledger
+from services.task.messages import Start, TaskReply, TaskStateName
 
 log = logging.getLogger("demo")
 
@@ -37,78 +31,77 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def _fmt(v: list[float], digits: int = 3) -> str:
-    return "[" + ", ".join(f"{x:.{digits}f}" for x in v) + "]"
-
-
-def run_queries(session: zenoh.Session, keys: Keys) -> None:
-    now = time.time_ns()
-    alpha = [math.radians(a) for a in (30.0, -20.0, 40.0, 15.0)]
-    fk = request(session, keys.kinematics_fk, FkRequest(id="demo-fk", stamp_ns=now, seq=0, alpha_rad=alpha), FkReply)
-    tool = np.reshape(fk.tool_pose, (4, 4))
-    print("FK  angles (deg)      ", _fmt([math.degrees(a) for a in alpha], 1))
-    print("    cable lengths (mm)", _fmt(fk.cable_mm))
-    print("    tool point (mm)   ", _fmt(tool[:3, 3].tolist()))
-
-    back = request(session, keys.kinematics_fk,
-                   FkRequest(id="demo-cfk", stamp_ns=now, seq=1, cable_mm=fk.cable_mm), FkReply)
-    print("FK  from cables (deg) ", _fmt([math.degrees(a) for a in back.alpha_rad], 6))
-
-    target = (tool[:3, 3] + np.array([10.0, -5.0, -5.0])).tolist()
-    ik = request(session, keys.kinematics_ik,
-                 IkRequest(id="demo-ik", stamp_ns=now, seq=2, target_mm=target, alpha0_rad=alpha), IkReply)
-    print("IK  target (mm)       ", _fmt(target))
-    print("    angles (deg)      ", _fmt([math.degrees(a) for a in ik.alpha_rad], 3))
-    print(f"    residual           {ik.position_residual_mm:.2e} mm")
-    try:
-        request(session, keys.kinematics_ik,
-                IkRequest(id="demo-ik-far", stamp_ns=now, seq=3, target_mm=[0.0, 0.0, 500.0]), IkReply)
-    except RequestError as exc:
-        print(f"IK  [0, 0, 500] mm  -> {exc.code}: {exc.message[:160]}")
-
-    plan = request(session, keys.kinematics_plan, PlanRequest(
-        id="demo-plan", stamp_ns=now, seq=4, mode=PlanMode.CARTESIAN, start_alpha_rad=alpha,
-        target_mm=target, max_speed_mm_s=20.0, max_accel_mm_s2=50.0, rate_hz=50.0), PlanReply, timeout_s=30)
-    print(f"PLAN cartesian line: {len(plan.points)} setpoints at {plan.rate_hz:.0f} Hz, "
-          f"{plan.duration_s:.2f} s, fastest cable {plan.max_cable_speed_mm_s:.2f} mm/s")
-    print("    first cables (mm)", _fmt(plan.points[0].cable_mm))
-    print("    last cables (mm) ", _fmt(plan.points[-1].cable_mm))
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="swab demo", description=__doc__)
-    ap.add_argument("--out", default="runs/demo", help="where plots and logs go (default runs/demo)")
+    ap.add_argument("--config", default="configs", metavar="DIR", help="configuration set (default configs)")
+    ap.add_argument("--out", default="runs", help="parent of the run directory (default runs)")
+    ap.add_argument("--sample", default=None, help="sample id (default demo-<time>)")
+    ap.add_argument("--patient", default="demo-patient")
+    ap.add_argument("--max-time", type=float, default=600.0, help="give up after this many seconds")
+    ap.add_argument("--serve", action="store_true", help="also serve the live Rerun stream on 127.0.0.1:9876")
     args = ap.parse_args(argv)
     setup_logging("WARNING")
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+
+    run_id = time.strftime("%Y%m%d-%H%M%S") + "-" + uuid.uuid4().hex[:4]
+    out = Path(args.out) / run_id
+    out.mkdir(parents=True)
+    ledger_path = Path(args.out) / "ledger.sqlite"
+    rrd, mcap = out / "monitor.rrd", out / "session.mcap"
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
-    keys = Keys("swab")
-    router = open_router(endpoint)
-    svc: ServiceProcess | None = None
-    session: zenoh.Session | None = None
+    extra = {
+        "monitor": ["--save", str(rrd), "--recording-id", run_id, *(["--serve"] if args.serve else [])],
+        "task": ["--set", f"task.ledger={ledger_path}", "--set", f"task.recording={mcap}"],
+    }
     try:
-        svc = ServiceProcess("kinematics", ROOT / "configs/kinematics.toml", endpoint, log_dir=out)
-        session = open_session(BusConfig(connect=[endpoint]))
-        missing = wait_alive(session, [keys.alive("kinematics")], 30.0)
-        if missing:
-            print(f"demo: kinematics service did not come up:\n{svc.output()}", file=sys.stderr)
-            return 1
-        print(f"kinematics service alive on {endpoint}\n")
-        run_queries(session, keys)
-    except RequestError as exc:
-        print(f"demo: request failed: {exc}", file=sys.stderr)
+        cfg = load_stack(args.config)
+    except ConfigError as exc:
+        print(f"demo: {exc}", file=sys.stderr)
+        return 2
+    keys = Keys(cfg.bus.prefix)
+    stack = Stack(cfg, args.config, "sim", out / "logs", endpoint, extra)
+    t0 = time.monotonic()
+    final = None
+    try:
+        print(f"run {run_id}: starting {', '.join(stack.names)} on an embedded router at {endpoint} ...")
+        stack.start()
+        print(f"stack up in {time.monotonic() - t0:.1f} s; recording to {mcap}")
+        session = open_session(BusConfig(prefix=cfg.bus.prefix, connect=[endpoint]))
+        try:
+            with Recorder(session, mcap, prefix=cfg.bus.prefix):
+                sample = args.sample or f"demo-{run_id}"
+                rep = request(session, keys.task_cmd, Start(id=f"demo-{run_id}", stamp_ns=time.time_ns(), seq=0,
+                                                            sample_id=sample, patient_id=args.patient), TaskReply)
+                if not rep.accepted:
+                    print(f"demo: start rejected: {rep.reason}", file=sys.stderr)
+                    return 1
+                t_run = time.monotonic()
+                final = follow(session, keys, rep.state.run_id, args.max_time)
+                wall = time.monotonic() - t_run
+        finally:
+            session.close()
+    except (StackError, RequestError) as exc:
+        print(f"demo: {exc}", file=sys.stderr)
         return 1
     finally:
-        if session is not None:
-            session.close()
-        if svc is not None:
-            svc.stop()
-        router.close()
-    print("\nworkspace analysis (writes PNG plots):")
-    rc = subprocess.call([sys.executable, "-m", "services.kinematics.workspace", "--out", str(out)], cwd=ROOT)
-    print(f"\nresults in {out}/")
-    return rc
+        stack.stop()
+    if final is None:
+        print(f"demo: the run did not end within {args.max_time:.0f} s (logs in {out / 'logs'})", file=sys.stderr)
+        return 1
+    ledger = Ledger(ledger_path)
+    try:
+        row = ledger.get(final.run_id or "")
+    finally:
+        ledger.close()
+    if row is not None:
+        (out / "ledger.json").write_text(json.dumps(asdict(row), indent=2) + "\n")
+    ok = final.state == TaskStateName.DONE
+    print(f"\nrun {final.run_id}: {'SUCCESS' if ok else 'FAILED'} in {wall:.1f} s"
+          f"{'' if ok else ' - ' + (final.last_error or final.state.value)}")
+    print(f"  Rerun recording   {rrd}    (view: rerun {rrd})")
+    print(f"  session (MCAP)    {mcap}   (replay: swab replay {mcap})")
+    print(f"  ledger row        {out / 'ledger.json'}  (all runs: swab ledger --db {ledger_path})")
+    print(f"  service logs      {out / 'logs'}/")
+    return 0 if ok else 1
 
 
 if __name__ == "__main__":

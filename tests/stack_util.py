@@ -113,8 +113,8 @@ def start_run(session: zenoh.Session, keys: Keys, sample: str = "S1") -> TaskRep
     return rep
 
 
-def up(cfg_dir: Path, endpoint: str, log_dir: Path) -> Stack:
-    st = Stack(load_stack(cfg_dir), cfg_dir, "sim", log_dir, endpoint)
+def up(cfg_dir: Path, endpoint: str, log_dir: Path, extra: dict[str, list[str]] | None = None) -> Stack:
+    st = Stack(load_stack(cfg_dir), cfg_dir, "sim", log_dir, endpoint, extra)
     st.start()
     return st
 

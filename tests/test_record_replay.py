@@ -52,6 +52,21 @@ class Collector:
             self.got.append((str(s.key_expr), s.payload.to_bytes(), time.perf_counter()))
             self.cv.notify_all()
 
+    def prime(self, pub_session: zenoh.Session, key: str) -> None:
+        """Put a marker until it arrives, then forget it: the route from `pub_session` is then live.
+
+        A publisher's matching status can turn true before the router forwards to this subscriber,
+        which once cost the first replayed sample.
+        """
+        for _ in range(50):
+            pub_session.put(key, b"prime")
+            with self.cv:
+                if self.cv.wait_for(lambda: any(g[1] == b"prime" for g in self.got), 0.2):
+                    break
+        with self.cv:
+            assert any(g[1] == b"prime" for g in self.got), "no route to the collector"
+            self.got.clear()
+
     def wait(self, n: int, timeout: float = 20.0) -> list[tuple[str, bytes, float]]:
         with self.cv:
             self.cv.wait_for(lambda: len(self.got) >= n, timeout)
@@ -104,6 +119,7 @@ def test_timing_follows_the_recording(tmp_path: Path, session: zenoh.Session, re
     n, step = 40, 10_000_000  # 40 samples 10 ms apart: 0.39 s at 1x
     p, times = _spaced(tmp_path, keys, n, step)
     col = Collector(session, keys.motors_heartbeat)
+    col.prime(replay_session, keys.motors_heartbeat)
     with Replayer(p, replay_session, speed=speed, timebase=timebase) as rp:
         assert rp.wait_matching(5.0) == []
         st = rp.run()

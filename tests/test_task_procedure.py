@@ -27,10 +27,11 @@ def _ledger(tmp: Path) -> list[tuple]:
 
 @pytest.fixture
 def stack(tmp_path: Path, request: pytest.FixtureRequest):
-    overrides = getattr(request, "param", {})
+    overrides = dict(getattr(request, "param", {}))
+    services = overrides.pop("_services", ["sim", "kinematics", "motors", "vision", "task"])
+    extra = {k: [a.replace("{tmp}", str(tmp_path)) for a in v] for k, v in overrides.pop("_extra", {}).items()}
     ep = f"tcp/127.0.0.1:{free_port()}"
-    st = up(config_dir(tmp_path, overrides, services=["sim", "kinematics", "motors", "vision", "task"]), ep,
-            tmp_path / "logs")
+    st = up(config_dir(tmp_path, overrides, services=services), ep, tmp_path / "logs", extra)
     session = open_session(BusConfig(connect=[ep]))
     watch = Watch(session, Keys("swab"))
     try:
@@ -43,14 +44,33 @@ def stack(tmp_path: Path, request: pytest.FixtureRequest):
                                                            if codes.get(n) != 0})
 
 
+RRD = "{tmp}/monitor.rrd"
+
+
+@pytest.mark.parametrize("stack", [{
+    "_services": ["sim", "kinematics", "motors", "vision", "task", "monitor"],
+    "_extra": {"monitor": ["--save", RRD, "--no-serve", "--no-spawn", "--recording-id", "nominal"]},
+}], indirect=True)
 def test_nominal_procedure_end_to_end(stack, tmp_path: Path):
-    _, session, watch = stack
+    st, session, watch = stack
     keys = Keys("swab")
     start_run(session, keys)
     watch.wait(lambda: watch.reached(S.DONE) or watch.reached(S.FAULT) or watch.reached(S.IDLE), 240, "the run to end")
     assert watch.transitions() == NOMINAL, (watch.transitions(), watch.last_error())
     assert any("break detected" in e.reason for e in watch.events if e.kind == "note")
     assert _ledger(tmp_path) == [("S1", "t1", "success", None, "home")]
+    # The monitor's recording of the run, read back (it is flushed when the monitor stops).
+    assert st.procs["monitor"].stop() == 0
+    from rerun.chunk import RrdReader
+
+    rows: dict[str, int] = {}
+    for chunk in RrdReader(RRD.replace("{tmp}", str(tmp_path))).stream().to_chunks():
+        rows[str(chunk.entity_path).lstrip("/")] = rows.get(str(chunk.entity_path).lstrip("/"), 0) + chunk.num_rows
+    for entity, least in {"world/robot/backbone": 500, "world/robot/tool": 500, "plots/cable_mm": 500,
+                          "plots/following_error_mm": 500, "plots/force/tip_n": 300,
+                          "plots/suction/pressure_kpa": 300, "camera/image": 50, "world/robot/fiducials": 20,
+                          "task/state": 10, "task/events": 50, "world/station/holder": 1}.items():
+        assert rows.get(entity, 0) >= least, (entity, rows.get(entity), sorted(rows))
 
 
 def _cmd(session, keys, cls, **kw):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+import tomllib
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
@@ -48,8 +49,36 @@ def service_argparser(name: str, default_config: str) -> argparse.ArgumentParser
     ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                     help="zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (overrides the zenoh file)")
     ap.add_argument("--prefix", default=None, help="key-expression prefix (overrides [bus].prefix)")
+    ap.add_argument("--set", action="append", default=[], metavar="TABLE.KEY=VALUE", dest="overrides",
+                    help="override one config value, e.g. --set task.ledger=runs/x/ledger.sqlite (VALUE is TOML)")
     ap.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     return ap
+
+
+def apply_overrides(cfg: T, overrides: list[str]) -> T:
+    """Set dotted keys in a config Struct; the result is validated like the file (same bounds and errors)."""
+    if not overrides:
+        return cfg
+    data = msgspec.to_builtins(cfg)
+    for item in overrides:
+        path, sep, raw = item.partition("=")
+        if not sep or not path:
+            raise ConfigError(f"--set {item!r}: expected TABLE.KEY=VALUE")
+        try:
+            value = tomllib.loads(f"v = {raw}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = raw  # a bare word is a string: --set task.ledger=runs/a.sqlite
+        node = data
+        *parents, leaf = path.split(".")
+        for p in parents:
+            if not isinstance(node.get(p), dict):
+                raise ConfigError(f"--set {item!r}: no table {p!r}")
+            node = node[p]
+        node[leaf] = value
+    try:
+        return msgspec.convert(data, type(cfg))
+    except msgspec.ValidationError as exc:
+        raise ConfigError(f"--set {', '.join(overrides)}: {exc}") from exc
 
 
 def setup_logging(level: str) -> None:
@@ -67,7 +96,7 @@ def run_service_cli(
     args = service_argparser(name, default_config).parse_args(argv)
     setup_logging(args.log_level)
     try:
-        cfg = load(args.config)
+        cfg = apply_overrides(load(args.config), args.overrides)
     except (ConfigError, ValueError) as exc:
         sys.stderr.write(f"swab {name}: {exc}\n")
         return 2

@@ -27,7 +27,7 @@ class Stack:
 
     def __init__(
         self, cfg: StackConfig, config_dir: str | Path, backend: Backend, log_dir: str | Path,
-        endpoint: str | None = None,
+        endpoint: str | None = None, extra_args: dict[str, list[str]] | None = None,
     ) -> None:
         self.cfg = cfg
         self.config_dir = Path(config_dir)
@@ -36,6 +36,7 @@ class Stack:
         self.endpoint = endpoint or cfg.stack.router_endpoint
         self.keys = Keys(cfg.bus.prefix)
         self.names = [s.name for s in cfg.stack.services if backend in s.backends]
+        self.extra_args = extra_args or {}
         self.procs: dict[str, ServiceProcess] = {}
         self.router: zenoh.Session | None = None
         self.session: zenoh.Session | None = None
@@ -68,7 +69,8 @@ class Stack:
             if not cfg_path.is_file():
                 raise StackError(f"service {name}: config {cfg_path} does not exist")
             self.procs[name] = ServiceProcess(
-                name, cfg_path, self.endpoint, extra=["--prefix", self.cfg.bus.prefix], log_dir=self.log_dir)
+                name, cfg_path, self.endpoint, extra=["--prefix", self.cfg.bus.prefix, *self.extra_args.get(name, [])],
+                log_dir=self.log_dir)
             log.info("started %s (pid %d, config %s)", name, self.procs[name].proc.pid, cfg_path)
         self._wait_all()
 
