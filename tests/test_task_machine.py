@@ -158,7 +158,7 @@ class RunnerAPI(RuleBasedStateMachine):
 
     @rule(name=st.sampled_from(["kinematics", "motors", "vision"]), present=st.booleans())
     def liveliness(self, name: str, present: bool) -> None:
-        was_active = self.r.state in MOTION_ALLOWED and self.r.state != S.ABORTING
+        was_active = self.r.state in MOTION_ALLOWED and self.r.state not in (S.ABORTING, S.PREFLIGHT)
         self.r.handle("alive", token(self.node.keys.alive(name), present))
         if not present and was_active:
             assert self.r.state == S.FAULT

@@ -200,6 +200,10 @@ class Replayer:
         while time.perf_counter() < t:
             pass
 
+    def send(self, m: RecordedMessage) -> None:
+        """Publish one recorded message now (sample, token change or query), whatever its time."""
+        self._send(m)
+
     def _send(self, m: RecordedMessage) -> None:
         key = self.key(m.topic)
         if not m.valid:

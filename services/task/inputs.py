@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from collections import deque
 
 import zenoh
@@ -13,6 +14,8 @@ from services.motors import messages as mm
 from services.vision import messages as vm
 
 from .world import World
+
+log = logging.getLogger(__name__)
 
 MAX_EVENTS = 256
 
@@ -48,6 +51,7 @@ def on_sample(world: World, tag: str, sample: zenoh.Sample) -> None:
         ms = decode(data, mm.MotorState)
         world.stamp(ms.stamp_ns)
         world.motors = ms
+        world.motors_hist.append(ms)
     elif tag == "motors_events":
         ev = decode(data, mm.MotorEvent)
         world.stamp(ev.stamp_ns)
@@ -57,20 +61,23 @@ def on_sample(world: World, tag: str, sample: zenoh.Sample) -> None:
         ks = decode(data, KinematicsState)
         world.stamp(ks.stamp_ns)
         world.kin = ks
+        world.kin_hist.append(ks)
     else:
         if tag == "detections":
             det = decode(data, vm.Detections)
             world.stamp(det.stamp_ns)
             for d in det.detections:
-                world.detections.setdefault(d.object_id, deque(maxlen=64)).append((det, d))
+                world.detections.setdefault(d.object_id, deque(maxlen=1024)).append((det, d))
         elif tag == "suction":
             su = decode(data, vm.SuctionState)
             world.stamp(su.stamp_ns)
             world.suction = su
+            world.suction_hist.append(su)
         elif tag == "force":
             fo = decode(data, vm.ForceReading)
             world.stamp(fo.stamp_ns)
             world.force = fo
+            world.force_hist.append(fo)
         elif tag == "tool_status":
             ts = decode(data, vm.ToolStatus)
             world.stamp(ts.stamp_ns)

@@ -11,6 +11,7 @@ from services.kinematics.messages import PlanMode, PlanReply, PlanRequest
 from services.motors import messages as mm
 
 from .ops import Query, Step, StepFailed, Until
+from .world import first
 
 if TYPE_CHECKING:
     from .runner import Runner
@@ -34,6 +35,7 @@ def follow_plan(r: Runner, plan: PlanReply) -> Step:
     yield q
     ev = yield Until(lambda w: w.done_event(cmd_id), plan.duration_s + r.params.motion.margin_s,
                      f"motion {cmd_id} to finish")
+    mark(r, ev.stamp_ns)
     if ev.reason != mm.DoneReason.COMPLETED:
         raise StepFailed("motion_interrupted", f"motion {cmd_id} ended: {ev.reason} {ev.detail}")
     r.alpha_cmd = list(plan.points[-1].alpha_rad)
@@ -80,6 +82,7 @@ def base(r: Runner, cmd: str, station: str | None = None, delta_mm: np.ndarray |
     # Where the stage is, also after an interrupted move: a retract must know how deep it really went.
     r.base_station = rep.station
     r.base_offset = np.asarray(rep.offset_mm, dtype=float)
+    mark(r, rep.stamp_ns)
     if rep.result != "arrived":
         raise StepFailed("base_interrupted", f"base {cmd} ended {rep.result}")
     return rep
@@ -90,33 +93,45 @@ def suction(r: Runner, cmd: str) -> Step:
 
     rep = yield Query(r.keys.tool_suction_cmd, vm.SuctionCommand(**_hdr(r), cmd=vm.SuctionCmd(cmd)), vm.SuctionReply,
                       r.params.timeouts.query_s)
+    mark(r, rep.stamp_ns)
     return rep
 
 
-def settled_since(r: Runner) -> int:
-    """Inputs stamped after this instant were measured with the robot at rest where it is now."""
-    return r.world.now_ns()
+def mark(r: Runner, stamp_ns: int) -> None:
+    """Advance the steps' deterministic time to `stamp_ns` (a reply's or an input's own stamp)."""
+    r.mark = max(r.mark, stamp_ns)
+
+
+def wait_input(r: Runner, hist: str, what: str, timeout_s: float, pred: Any = lambda _x: True,
+               after: bool = False) -> Step:
+    """The first input of `hist` stamped at or after the mark (strictly after with `after`) that satisfies
+    `pred`, within `timeout_s` of the mark; the mark moves to its stamp."""
+    since = r.mark + (1 if after else 0)
+    until = since + int(timeout_s * 1e9)
+    x = yield Until(lambda w: first(getattr(w, hist), since, until, lambda m: m.stamp_ns, pred), timeout_s, what)
+    mark(r, x.stamp_ns)
+    return x
 
 
 def locate(r: Runner, object_id: str) -> Step:
-    """The first fresh, good detection of `object_id` made after the robot came to rest (base frame, 4x4)."""
+    """The first good detection of `object_id` in a frame taken after the mark (base frame, 4x4)."""
     p = r.params.locate
     for attempt in range(p.retries + 1):
-        since = settled_since(r)
+        since = r.mark
+        until = since + int(p.max_age_s * 1e9)
 
-        def fresh(w: Any, since: int = since) -> np.ndarray | None:
-            for frame, det in w.detections.get(object_id, ()):
-                if frame.frame_stamp_ns >= since and det.reprojection_error_px <= p.max_reprojection_px \
-                        and w.age_s(frame.frame_stamp_ns) <= p.max_age_s:
-                    return np.reshape(det.pose_base, (4, 4))
-            return None
+        def fresh(w: Any, since: int = since, until: int = until) -> tuple[Any, Any] | None:
+            return first(w.detections.get(object_id, ()), since, until, lambda fd: fd[0].frame_stamp_ns,
+                         lambda fd: fd[1].reprojection_error_px <= p.max_reprojection_px)
 
         try:
-            pose = yield Until(fresh, r.params.timeouts.locate_s, f"a fresh detection of {object_id}")
-            return pose
+            frame, det = yield Until(fresh, r.params.timeouts.locate_s, f"a fresh detection of {object_id}")
+            mark(r, frame.frame_stamp_ns)
+            return np.reshape(det.pose_base, (4, 4))
         except StepFailed as f:
             if attempt == p.retries:
                 raise StepFailed("not_located", f"{object_id} not detected ({f.message})") from f
+            mark(r, until)
             r.note(f"re-locating {object_id} (attempt {attempt + 2})")
     raise AssertionError("unreachable")
 

@@ -93,6 +93,9 @@ class Runner:
         self.rim: tuple[np.ndarray, np.ndarray] = (np.zeros(3), np.array([0.0, 0.0, 1.0]))
         self.in_mouth = False
         self.entry_offset = np.zeros(3)
+        # The deterministic "now" of the steps: the stamp of the last reply or input a step acted on
+        # (never the arrival-dependent clock), so that a replay picks the same inputs (see moves.mark).
+        self.mark = 0
         self._fault_after_abort = False
 
     def note(self, text: str) -> None:
@@ -183,6 +186,7 @@ class Runner:
             self.world.confirmed = False
             self.world.estop = None
             self._reset_run()
+            self.mark = cmd.stamp_ns
             try:
                 self.ledger.start(self.run_id, cmd.sample_id, cmd.patient_id, cmd.procedure, self.run_start_ns,
                                   self.recording_path)
@@ -275,7 +279,7 @@ class Runner:
                     return
                 self._send(op)
                 return
-            op.started_ns = self.world.now_ns()
+            op.started_ns = self.mark
             got = op.check(self.world)
             if got is None or got is False:
                 return
@@ -328,6 +332,7 @@ class Runner:
             self.motion_log.append((self.state, type(q.msg).__name__))
         self._pending[rid] = q
         payload = encode(q.msg)
+        log.debug("send %s %s on %s", rid, type(q.msg).__name__, q.key)
         inbox_put = self.node._enqueue
         self.query(q.key, payload, lambda r: inbox_put("reply", (rid, r)), lambda: inbox_put("reply_end", rid),
                    q.timeout_s)
@@ -341,6 +346,7 @@ class Runner:
                               consolidation=zenoh.ConsolidationMode.NONE)
 
     def _on_reply(self, rid: str, reply: zenoh.Reply) -> None:
+        log.debug("reply %s (%s)", rid, "ok" if reply.ok is not None else "error")
         q = self._pending.pop(rid, None)
         if q is None:
             return
@@ -392,7 +398,7 @@ class Runner:
             reason = f"e-stop: {w.estop}"
         elif w.motors is not None and w.motors.status in (mm.MotorStatus.FAULT, mm.MotorStatus.ESTOP):
             reason = f"motors {w.motors.status.value}: {w.motors.fault or ''}"
-        else:
+        elif st != S.PREFLIGHT:  # preflight waits for the required services itself, with its own timeout
             lost = [s for s in self.required if s not in w.alive]
             if lost:
                 reason = f"required service lost: {', '.join(lost)}"

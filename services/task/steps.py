@@ -23,7 +23,7 @@ def preflight(r: Runner) -> Step:
     need = list(p.required_services)
     yield Until(lambda w: all(s in w.alive for s in need) or None, p.timeouts.services_s,
                 f"required services alive ({', '.join(need)})")
-    ms = yield Until(lambda w: w.motors, p.timeouts.services_s, "a motor state")
+    ms = yield from mv.wait_input(r, "motors_hist", "a motor state", p.timeouts.services_s)
     if r.world.estop is not None or ms.status in (mm.MotorStatus.ESTOP, mm.MotorStatus.FAULT):
         raise StepFailed("not_ready", f"motors are {ms.status.value} ({ms.fault or r.world.estop}): "
                          "clear the fault and re-arm first")
@@ -31,16 +31,12 @@ def preflight(r: Runner) -> Step:
         yield mv.motors_cmd(r, mm.Enable)
     if not ms.homed:
         yield mv.motors_cmd(r, mm.Home, motion=True)
-        yield Until(lambda w: (w.motors is not None and w.motors.homed and w.motors.status == mm.MotorStatus.IDLE)
-                    or None, p.timeouts.homing_s, "homing to finish")
-    kin = yield Until(lambda w: w.kin if w.kin is not None and w.kin.stamp_ns >= ms.stamp_ns else None,
-                      p.timeouts.services_s, "the robot's estimated state")
+        ms = yield from mv.wait_input(r, "motors_hist", "homing to finish", p.timeouts.homing_s,
+                                      lambda s: s.homed and s.status == mm.MotorStatus.IDLE, after=True)
+    kin = yield from mv.wait_input(r, "kin_hist", "the robot's estimated state", p.timeouts.services_s)
     r.alpha_cmd = list(kin.alpha_rad)
-    rep = yield from mv.suction(r, "vent")
-    if rep is None:
-        raise StepFailed("suction", "no reply from the suction cup")
-    yield Until(lambda w: (w.suction is not None and w.world_fresh(w.suction.stamp_ns)) or None,
-                p.timeouts.services_s, "a fresh suction reading")
+    yield from mv.suction(r, "vent")
+    yield from mv.wait_input(r, "suction_hist", "a fresh suction reading", p.timeouts.services_s)
 
 
 def _place(r: Runner, target: np.ndarray, swab_held: bool, speed: float | None = None) -> Step:
@@ -75,7 +71,8 @@ def pick_swab(r: Runner) -> Step:
                            speed_mm_s=p.motion.slow_speed_mm_s)
         yield from mv.suction(r, "on")
         try:
-            yield Until(lambda w: _sealed(w, pk.seal_kpa), p.timeouts.seal_s, "the suction seal")
+            yield from mv.wait_input(r, "suction_hist", "the suction seal", p.timeouts.seal_s,
+                                     lambda s: _sealed(s, pk.seal_kpa))
         except StepFailed as f:
             yield from mv.suction(r, "vent")
             yield from mv.base(r, "move", delta_mm=axis * (pk.approach_mm + pk.press_mm))
@@ -85,7 +82,8 @@ def pick_swab(r: Runner) -> Step:
             continue
         r.swab_held = True
         yield from mv.base(r, "move", delta_mm=axis * pk.lift_mm, speed_mm_s=p.motion.base_speed_mm_s)
-        yield Until(lambda w: _sealed(w, pk.seal_kpa), p.timeouts.seal_s, "the seal to hold after the lift")
+        yield from mv.wait_input(r, "suction_hist", "the seal to hold after the lift", p.timeouts.seal_s,
+                                 lambda s: _sealed(s, pk.seal_kpa))
         return
 
 
@@ -114,11 +112,12 @@ def sample(r: Runner) -> Step:
     travel = sp.approach_mm + sp.nominal_depth_mm - 10.0  # fast part: stop short of the wall
     yield from mv.base(r, "move", delta_mm=axis * travel, speed_mm_s=m.base_speed_mm_s)
     limit = sp.approach_mm + sp.nominal_depth_mm + sp.max_extra_mm
-    while _force(r.world) < sp.force_min_n:
+    force = yield from _fresh_force(r)
+    while force < sp.force_min_n:
         if _inserted(r) + sp.step_mm > limit:
             raise StepFailed("no_contact", f"no contact within {limit - sp.approach_mm:.0f} mm of the entry")
         yield from mv.base(r, "move", delta_mm=axis * sp.step_mm, speed_mm_s=m.slow_speed_mm_s)
-        yield from _fresh_force(r)
+        force = yield from _fresh_force(r)
     lateral = np.cross(axis, [0.0, 0.0, 1.0]) if abs(axis[2]) < 0.9 else np.cross(axis, [1.0, 0.0, 0.0])
     lateral = lateral / np.linalg.norm(lateral)
     for k in range(sp.strokes):
@@ -177,8 +176,7 @@ def break_off(r: Runner) -> Step:
         cross = T[:3, 3] - T[:3, 2] * tp.depth_mm
         rim = mv.still_at(r, r.rim[0], r.rim_offset)
         yield from mv.base(r, "move", delta_mm=rim - cross, speed_mm_s=r.params.motion.slow_speed_mm_s)
-        yield from _fresh_force(r)
-        f = abs(_force(r.world))
+        f = abs((yield from _fresh_force(r)))
         peak = max(peak, f)
         if peak > bp.force_drop_n and f < bp.force_drop_n:
             r.note(f"break detected at {bent:.1f} deg: bending reaction {peak:.2f} N -> {f:.2f} N")
@@ -190,8 +188,8 @@ def break_off(r: Runner) -> Step:
 def release(r: Runner) -> Step:
     rl = r.params.release
     yield from mv.suction(r, "vent")
-    yield Until(lambda w: (w.suction is not None and w.suction.pressure_kpa >= rl.released_kpa and
-                not w.suction.sealed) or None, r.params.timeouts.release_s, "the handle to be released")
+    yield from mv.wait_input(r, "suction_hist", "the handle to be released", r.params.timeouts.release_s,
+                             lambda s: s.pressure_kpa >= rl.released_kpa and not s.sealed)
     _, up = r.rim
     yield from mv.base(r, "move", delta_mm=up * rl.clear_mm, speed_mm_s=r.params.motion.base_speed_mm_s)
 
@@ -226,25 +224,20 @@ def _rad(deg: list[float]) -> list[float]:
     return [math.radians(d) for d in deg]
 
 
-def _sealed(w: Any, seal_kpa: float) -> bool | None:
-    s = w.suction
-    return (s is not None and s.sealed and s.pressure_kpa <= seal_kpa) or None
-
-
-def _force(w: Any) -> float:
-    return float(w.force.force_n) if w.force is not None else 0.0
+def _sealed(s: Any, seal_kpa: float) -> bool:
+    return bool(s.sealed and s.pressure_kpa <= seal_kpa)
 
 
 def _fresh_force(r: Runner) -> Step:
-    """Wait for a force reading measured after now (the move before it has ended)."""
-    since = r.world.now_ns()
-    yield Until(lambda w: (w.force is not None and w.force.stamp_ns > since) or None, 1.0, "a fresh force reading")
+    """The first force reading measured after the mark (the move before it has ended), in N."""
+    fo = yield from mv.wait_input(r, "force_hist", "a fresh force reading", 1.0, after=True)
+    return float(fo.force_n)
 
 
 def _dwell_in_window(r: Runner, dwell_s: float) -> Step:
+    """Hold for `dwell_s` (by the readings' own stamps), then check the force of the last reading."""
     sp = r.params.sample
-    start = r.world.now_ns()
-    yield Until(lambda w: (w.now_ns() - start) * 1e-9 >= dwell_s or None, dwell_s + 2.0, "the sampling dwell")
-    f = _force(r.world)
+    mv.mark(r, r.mark + int(dwell_s * 1e9))
+    f = yield from _fresh_force(r)
     if not sp.force_min_n <= f <= sp.force_max_n:
         r.note(f"tip force {f:.2f} N outside the window {sp.force_min_n}-{sp.force_max_n} N")

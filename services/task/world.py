@@ -2,12 +2,35 @@
 
 from __future__ import annotations
 
+from collections import deque
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 from services.common.clock import SimClock
 from services.kinematics.messages import KinematicsState
 from services.motors.messages import MotorEvent, MotorState
+
+T = TypeVar("T")
+HISTORY = 4096  # inputs of each kind kept, newest last (about 80 s at 50 Hz)
+
+
+def _hist() -> deque[Any]:
+    return deque(maxlen=HISTORY)
+
+
+def first(items: Iterable[T], since_ns: int, until_ns: int | None, stamp: Callable[[T], int],
+          pred: Callable[[T], bool] = lambda _x: True) -> T | None:
+    """The earliest input stamped in [since_ns, until_ns] that satisfies `pred`.
+
+    Decisions pick inputs by their stamps relative to a deterministic mark, never "the latest one when I
+    looked": when it looked depends on arrival timing, which a replay does not reproduce.
+    """
+    for x in items:
+        s = stamp(x)
+        if s >= since_ns and (until_ns is None or s <= until_ns) and pred(x):
+            return x
+    return None
 
 
 @dataclass
@@ -21,6 +44,10 @@ class World:
     suction: Any = None
     force: Any = None
     tool_status: Any = None
+    motors_hist: deque[MotorState] = field(default_factory=_hist)
+    kin_hist: deque[KinematicsState] = field(default_factory=_hist)
+    suction_hist: deque[Any] = field(default_factory=_hist)
+    force_hist: deque[Any] = field(default_factory=_hist)
     motor_events: list[MotorEvent] = field(default_factory=list)
     alive: set[str] = field(default_factory=set)
     estop: str | None = None

@@ -1,0 +1,38 @@
+"""Recorded sessions replayed into a fresh task runner and kinematics service reproduce the same decisions."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from services.record.lockstep import Lockstep
+from services.record.reader import read_recording
+
+from .data.make_sessions import SCENARIOS
+from .stack_util import config_dir
+
+pytestmark = pytest.mark.integration
+
+DATA = Path(__file__).resolve().parent / "data"
+CASES = [("nominal", 1.0, False), ("nominal", 10.0, False), ("nominal", 1.0, True),
+         ("seal_retry", 10.0, False), ("seal_retry", 1.0, True), ("over_force", 10.0, False),
+         ("over_force", 1.0, True)]
+
+
+@pytest.mark.parametrize(("name", "speed", "fast"), CASES)
+def test_replay_reproduces_transitions_and_commands(name: str, speed: float, fast: bool, tmp_path: Path,
+                                                    start_service, session) -> None:
+    rec = read_recording(DATA / f"{name}.mcap")
+    assert rec.ok, rec.errors
+    cfg = config_dir(tmp_path, SCENARIOS[name])
+    # The producers (motors, vision, sim) are absent: their inputs come from the recording.
+    start_service("kinematics", cfg / "kinematics.toml")
+    start_service("task", cfg / "task.toml")
+    res = Lockstep(rec, session, speed=speed, fast=fast).run()
+    assert res.barriers == len(res.recorded) > 20, (res.mismatches[:5], [(e.kind.value, e.trigger, e.key) for e in res.replayed[:8]])
+    assert not res.mismatches, "\n".join(res.mismatches[:10])
+    transitions = [e.dest for e in res.replayed if e.kind == "transition"]
+    assert transitions == [e.dest for e in res.recorded if e.kind == "transition"]
+    commands = [e for e in res.replayed if e.kind == "command" and e.request and e.key.endswith("motors/cmd")]
+    assert commands, "no motor command replayed"
