@@ -30,7 +30,7 @@ def test_replay_reproduces_transitions_and_commands(name: str, speed: float, fas
     start_service("kinematics", cfg / "kinematics.toml")
     start_service("task", cfg / "task.toml")
     res = Lockstep(rec, session, speed=speed, fast=fast).run()
-    assert res.barriers == len(res.recorded) > 20, (res.mismatches[:5], [(e.kind.value, e.trigger, e.key) for e in res.replayed[:8]])
+    assert res.barriers == len(res.recorded) > 20, res.mismatches[:5]
     assert not res.mismatches, "\n".join(res.mismatches[:10])
     transitions = [e.dest for e in res.replayed if e.kind == "transition"]
     assert transitions == [e.dest for e in res.recorded if e.kind == "transition"]
