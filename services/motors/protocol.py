@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import binascii
 import re
+import time
 from dataclasses import dataclass
+from typing import Any
 
 VERSION = 1
 MAX_LINE = 255  # bytes, newline included
@@ -126,3 +128,26 @@ def parse_state(line: Line, n_motors: int) -> ControllerState:
     except ValueError as exc:
         raise ProtocolError(f"ST reply: {exc}") from None
     return ControllerState(flags, line.args[1], tuple(nums[:n_motors]), tuple(nums[n_motors:]))
+
+
+class LineBuffer:
+    """Bytes from a serial port cut into lines; an over-long line is cut at MAX_LINE and returned as is
+    (the decoder then rejects it as garbage)."""
+
+    def __init__(self) -> None:
+        self.buf = b""
+
+    def clear(self) -> None:
+        self.buf = b""
+
+    def readline(self, port: Any, deadline: float) -> bytes | None:
+        """The next complete line, or None once the monotonic `deadline` passes."""
+        while True:
+            nl = self.buf.find(b"\n")
+            if nl >= 0 or len(self.buf) > MAX_LINE:
+                cut = nl + 1 if nl >= 0 else len(self.buf)
+                line, self.buf = self.buf[:cut], self.buf[cut:]
+                return line
+            if time.monotonic() >= deadline:
+                return None
+            self.buf += port.read(max(1, port.in_waiting))

@@ -45,7 +45,7 @@ class SerialBackend(MotorBackend):
         self.fault: str | None = None
         self.last: pr.ControllerState = pr.ControllerState(0, "0", (0,) * self.n, (0,) * self.n)
         self._fresh = False
-        self._buf = b""
+        self._lines = pr.LineBuffer()
         self._next_try = 0.0
         self._attempted = False
         self.stats = {"exchanges": 0, "timeouts": 0, "garbage_lines": 0, "stale_replies": 0, "reconnects": 0}
@@ -63,7 +63,7 @@ class SerialBackend(MotorBackend):
         self.port = serial.Serial(self.cfg.port, self.cfg.baud, timeout=self.cfg.reply_timeout_s / 4,
                                   write_timeout=self.cfg.reply_timeout_s)
         self.port.reset_input_buffer()
-        self._buf = b""
+        self._lines.clear()
         hello = self._exchange("HELLO")
         if hello.cmd != "HI" or len(hello.args) < 2 or hello.args[0] != str(pr.VERSION):
             raise ExchangeFailed(f"controller speaks {hello.cmd} {' '.join(hello.args)}, want HI {pr.VERSION}")
@@ -118,7 +118,7 @@ class SerialBackend(MotorBackend):
         deadline = time.monotonic() + self.cfg.reply_timeout_s
         bad = 0
         while True:
-            raw = self._readline(port, deadline)
+            raw = self._lines.readline(port, deadline)
             if raw is None:
                 break
             try:
@@ -136,7 +136,7 @@ class SerialBackend(MotorBackend):
             return line
         # Resynchronise: whatever partial line is buffered belongs to nothing we are waiting for.
         port.reset_input_buffer()
-        self._buf = b""
+        self._lines.clear()
         self.failures += 1
         self.garbage += bad
         if bad:
@@ -144,18 +144,6 @@ class SerialBackend(MotorBackend):
                                  f"{self.cfg.reply_timeout_s * 1e3:.0f} ms")
         self.stats["timeouts"] += 1
         raise ExchangeFailed(f"{cmd}: no reply within {self.cfg.reply_timeout_s * 1e3:.0f} ms")
-
-    def _readline(self, port: serial.Serial, deadline: float) -> bytes | None:
-        """The next complete line (an over-long one is cut and returned as garbage), None at the deadline."""
-        while True:
-            nl = self._buf.find(b"\n")
-            if nl >= 0 or len(self._buf) > pr.MAX_LINE:
-                cut = nl + 1 if nl >= 0 else len(self._buf)
-                line, self._buf = self._buf[:cut], self._buf[cut:]
-                return line
-            if time.monotonic() >= deadline:
-                return None
-            self._buf += port.read(max(1, port.in_waiting))
 
     def _state_of(self, line: pr.Line) -> pr.ControllerState:
         if line.cmd == "ERR":

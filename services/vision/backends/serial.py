@@ -60,7 +60,7 @@ class SerialToolSensor(ToolSensor):
         self.seq = 0
         self.failures = 0
         self.garbage = 0  # undecodable lines during the current run of failed exchanges
-        self._buf = b""
+        self._lines = pr.LineBuffer()
         self._last_sample: int | None = None
 
     def connect(self) -> None:
@@ -68,7 +68,8 @@ class SerialToolSensor(ToolSensor):
             self.port = serial.Serial(self.cfg.port, self.cfg.baud, timeout=self.cfg.reply_timeout_s / 4,
                                       write_timeout=self.cfg.reply_timeout_s)
             self.port.reset_input_buffer()
-            self._buf, self.failures = b"", 0
+            self._lines.clear()
+            self.failures = 0
             hello = self._exchange("HELLO")
             if hello.cmd != "HI" or not hello.args or hello.args[0] != str(pr.VERSION):
                 raise SensorError(f"tool-head board on {self.cfg.port} speaks {hello.cmd} {' '.join(hello.args)}, "
@@ -142,7 +143,7 @@ class SerialToolSensor(ToolSensor):
             port.write(pr.encode_line(seq, cmd, *args))
             deadline = time.monotonic() + self.cfg.reply_timeout_s
             bad = 0
-            while (raw := self._readline(port, deadline)) is not None:
+            while (raw := self._lines.readline(port, deadline)) is not None:
                 try:
                     line = pr.decode_line(raw)
                 except pr.ProtocolError:
@@ -155,19 +156,8 @@ class SerialToolSensor(ToolSensor):
         except (OSError, serial.SerialException) as exc:
             self.failures = self.cfg.max_failures
             raise ExchangeFailed(f"{cmd}: serial port lost: {exc}") from exc
-        self._buf = b""
+        self._lines.clear()
         self.failures += 1
         self.garbage += bad
         what = f"{bad} undecodable line(s) and no valid reply" if bad else "no reply"
         raise ExchangeFailed(f"{cmd}: {what} within {self.cfg.reply_timeout_s * 1e3:.0f} ms")
-
-    def _readline(self, port: serial.Serial, deadline: float) -> bytes | None:
-        while True:
-            nl = self._buf.find(b"\n")
-            if nl >= 0 or len(self._buf) > pr.MAX_LINE:
-                cut = nl + 1 if nl >= 0 else len(self._buf)
-                line, self._buf = self._buf[:cut], self._buf[cut:]
-                return line
-            if time.monotonic() >= deadline:
-                return None
-            self._buf += port.read(max(1, port.in_waiting))
