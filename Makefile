@@ -29,6 +29,9 @@ lint: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) bench/kinematics.py
+	$(PY) bench/motors.py
+	$(PY) bench/vision.py
+	$(PY) bench/recorder.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

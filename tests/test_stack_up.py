@@ -134,3 +134,17 @@ def test_services_stop_when_up_is_killed(tmp_path: Path):
     up.wait(10)
     left = _wait_gone(pids, 10.0)
     assert not left, f"orphans left after SIGKILL of swab up: {left}"
+
+
+def test_real_backend_selects_the_hardware_configs():
+    from services.motors.config import load_config as motors_config
+    from services.stack.config import service_config_path
+    from services.vision.config import load_config as vision_config
+
+    assert service_config_path(ROOT / "configs", "motors", "real") == ROOT / "configs/real/motors.toml"
+    assert service_config_path(ROOT / "configs", "motors", "sim") == ROOT / "configs/motors.toml"
+    # No real variant: the same config under both backends (kinematics has no hardware).
+    assert service_config_path(ROOT / "configs", "kinematics", "real") == ROOT / "configs/kinematics.toml"
+    assert type(motors_config(str(ROOT / "configs/real/motors.toml")).backend).__name__ == "SerialBackendConfig"
+    v = vision_config(str(ROOT / "configs/real/vision.toml")).vision
+    assert (type(v.camera).__name__, type(v.sensor).__name__) == ("OpenCvCameraConfig", "SerialSensorConfig")

@@ -12,6 +12,8 @@ import zenoh
 from services.common.bus import BusConfig, open_session
 from services.common.keys import Keys
 from services.common.launch import ServiceProcess, open_router
+from services.common.messages import CodecError, decode
+from services.task.messages import TaskState
 
 from .config import Backend, StackConfig, service_config_path
 
@@ -43,6 +45,8 @@ class Stack:
         self.alive: set[str] = set()
         self._cv = threading.Condition()
         self._token_sub: object | None = None
+        self._task_sub: object | None = None
+        self.task_state: TaskState | None = None
 
     def _on_token(self, sample: zenoh.Sample) -> None:
         name = str(sample.key_expr).rsplit("/", 1)[-1]
@@ -52,6 +56,12 @@ class Stack:
             else:
                 self.alive.discard(name)
             self._cv.notify_all()
+
+    def _on_task(self, sample: zenoh.Sample) -> None:
+        try:
+            self.task_state = decode(sample.payload.to_bytes(), TaskState)
+        except CodecError:
+            return
 
     def start(self) -> None:
         self.log_dir.mkdir(parents=True, exist_ok=True)
@@ -64,6 +74,7 @@ class Stack:
                                               connect=[self.endpoint]))
         self._token_sub = self.session.liveliness().declare_subscriber(
             self.keys.alive("*"), self._on_token, history=True)
+        self._task_sub = self.session.declare_subscriber(self.keys.task_state, self._on_task)
         for name in self.names:
             cfg_path = service_config_path(self.config_dir, name, self.backend)
             if not cfg_path.is_file():
@@ -101,9 +112,10 @@ class Stack:
         codes: dict[str, int] = {}
         for name in reversed(list(self.procs)):
             codes[name] = self.procs[name].stop(self.cfg.stack.stop_timeout_s)
-        if self._token_sub is not None:
-            self._token_sub.undeclare()  # type: ignore[attr-defined]
-            self._token_sub = None
+        for sub in (self._token_sub, self._task_sub):
+            if sub is not None:
+                sub.undeclare()  # type: ignore[attr-defined]
+        self._token_sub = self._task_sub = None
         if self.session is not None:
             self.session.close()
             self.session = None

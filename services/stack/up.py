@@ -20,7 +20,10 @@ log = logging.getLogger("swab.up")
 
 def status_line(stack: Stack) -> str:
     marks = " ".join(f"{n}:{'up' if n in stack.alive else 'DOWN'}" for n in stack.names)
-    return f"[{time.strftime('%H:%M:%S')}] {marks}"
+    t = stack.task_state
+    task = "" if t is None else (f" | task {t.state.value} {t.step}/{t.n_steps}"
+                                 f"{' paused' if t.paused else ''}{' - ' + t.last_error if t.last_error else ''}")
+    return f"[{time.strftime('%H:%M:%S')}] {marks}{task}"
 
 
 def cli(argv: list[str] | None = None) -> int:
