@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, settings
 from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, invariant, precondition, rule
@@ -180,3 +181,25 @@ class RunnerAPI(RuleBasedStateMachine):
 TestRunnerAPI = RunnerAPI.TestCase
 TestRunnerAPI.settings = settings(max_examples=60, stateful_step_count=40, deadline=None,
                                   suppress_health_check=[HealthCheck.too_slow])
+
+
+def test_procedure_geometry_matches_the_station_design():
+    """The procedure's part offsets (in each object's marker frame) are the station drawings' numbers."""
+    from services.sim.station import load_station
+
+    st = load_station(ROOT / "configs/station.toml")
+    markers = {m.object: m.pose for m in st.markers}
+
+    def in_marker(obj: str, p) -> np.ndarray:
+        M = markers[obj]
+        return np.linalg.inv(M)[:3, :3] @ (np.asarray(p) - M[:3, 3])
+
+    for i, slot in enumerate(st.slots):
+        np.testing.assert_allclose(in_marker("swab_holder", slot[:3, 3]), PARAMS.pick.slots_mm[i], atol=1e-6)
+    for name, rim in st.tube_rims.items():
+        np.testing.assert_allclose(in_marker("tube_rack", rim), PARAMS.into_tube.tubes[name], atol=1e-6)
+    np.testing.assert_allclose(in_marker("patient", st.patient[:3, 3]), PARAMS.sample.entry_mm, atol=1e-6)
+    # Insertion along the marker's -z is into the mouth (+x of the patient frame).
+    np.testing.assert_allclose(-markers["patient"][:3, 2], st.patient[:3, 0], atol=1e-9)
+    p = st.cfg.patient
+    assert PARAMS.sample.nominal_depth_mm == pytest.approx(p.lips_mm + p.target_depth_mm)
