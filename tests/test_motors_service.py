@@ -234,11 +234,18 @@ VICTIM = textwrap.dedent("""
             n += 1
             time.sleep(0.05)
     threading.Thread(target=beat, daemon=True).start()
-    time.sleep(0.2)
-    rep = request(s, keys.motors_cmd, Move(id="v1", stamp_ns=time.time_ns(), seq=0, client="victim",
-                  target_mm=goal, duration_s=5.0), MotorReply, timeout_s=5.0)
+    from services.common.bus import RequestError
+    # Until the motors see this client's token they answer `no_client`: that reply is the wait.
+    for attempt in range(100):
+        try:
+            rep = request(s, keys.motors_cmd, Move(id=f"v{attempt}", stamp_ns=time.time_ns(), seq=0,
+                          client="victim", target_mm=goal, duration_s=5.0), MotorReply, timeout_s=5.0)
+            break
+        except RequestError as exc:
+            if exc.code != "no_client":
+                raise
     print("MOVING", rep.id, flush=True)
-    time.sleep(60)
+    time.sleep(60)  # stay alive (heartbeating) until the test kills this process
 """)
 
 
@@ -259,13 +266,14 @@ def test_watchdog_stops_motion_when_the_client_dies_or_goes_quiet(start_service,
             assert proc.stdout is not None
             line = proc.stdout.readline()
             assert line.startswith("MOVING"), line + proc.stdout.read()
+            move_id = line.split()[1]
             w.state(lambda s: s.status is MotorStatus.MOVING and s.active_client == "victim"
                     and abs(s.motors[6].cable_mm - HOME[6]) > 1.0)
         finally:
             proc.kill()
             proc.wait()
         killed = time.monotonic()
-        done = w.event(lambda e: e.kind is EventKind.DONE and e.cmd_id == "v1", timeout=5.0)
+        done = w.event(lambda e: e.kind is EventKind.DONE and e.cmd_id == move_id, timeout=5.0)
         assert done.reason is DoneReason.WATCHDOG and "victim" in done.detail
         assert time.monotonic() - killed < 4.0
         rest = w.state(lambda s: s.status is MotorStatus.IDLE, after=len(w.states))
