@@ -63,9 +63,6 @@ class World:
     def age_s(self, stamp_ns: int) -> float:
         return (self.now_ns() - stamp_ns) * 1e-9
 
-    def world_fresh(self, stamp_ns: int, max_age_s: float = 1.0) -> bool:
-        return self.age_s(stamp_ns) <= max_age_s
-
     def done_event(self, cmd_id: str) -> MotorEvent | None:
         for ev in reversed(self.motor_events):
             if ev.cmd_id == cmd_id and ev.kind == "done":
