@@ -40,3 +40,21 @@ def watch_parent(stop: threading.Event) -> None:
                 stop.set()
 
     threading.Thread(target=run, name="watch-parent", daemon=True).start()
+
+
+class ThrottledLog:
+    """Counts repeated failures and logs at most one line per `period_s`, with the count so far."""
+
+    def __init__(self, logger: logging.Logger, what: str, period_s: float = 1.0) -> None:
+        self.logger, self.what, self.period_s = logger, what, period_s
+        self.count = 0
+        self._last = float("-inf")
+
+    def __call__(self, exc: object) -> None:
+        import time
+
+        self.count += 1
+        now = time.monotonic()
+        if now - self._last >= self.period_s:
+            self.logger.error("%s (%d so far): %s", self.what, self.count, exc)
+            self._last = now

@@ -6,7 +6,6 @@ import logging
 import math
 import queue
 import threading
-import time
 
 import numpy as np
 import zenoh
@@ -15,7 +14,7 @@ from services.common.bus import BusConfig, Node, RequestFailed
 from services.common.clock import make_clock
 from services.common.config import resolve
 from services.common.messages import CodecError, decode
-from services.common.runtime import stop_on_signals
+from services.common.runtime import ThrottledLog, stop_on_signals
 from services.motors.messages import MotorState
 
 from . import ik as ik_mod
@@ -53,8 +52,7 @@ class KinematicsService:
         self.model = model
         self.keys = node.keys
         self._alpha = np.zeros(4)  # the latest estimate: default start of IK and plans
-        self._bad_states = 0
-        self._last_bad_log = 0.0
+        self._bad_state = ThrottledLog(log, "motor state rejected")
 
     def declare(self) -> None:
         k = self.keys
@@ -178,11 +176,7 @@ class KinematicsService:
             res = m.cable_fk(self.model, ms.cable_mm(), tol_mm=self.cfg.cable_tol_mm)
         except (CodecError, ValueError) as exc:
             # A bad state is not published as a robot pose; it is counted and logged (rate limited).
-            self._bad_states += 1
-            now = time.monotonic()
-            if now - self._last_bad_log > 1.0:
-                log.error("motor state rejected (%d so far): %s", self._bad_states, exc)
-                self._last_bad_log = now
+            self._bad_state(exc)
             return
         self._alpha = res.alpha
         pts, idx = m.backbone(self.model, res.alpha, self.cfg.backbone_samples)

@@ -16,7 +16,7 @@ from services.common.config import resolve
 from services.common.keys import Keys
 from services.common.messages import CodecError, decode, peek_id
 from services.common.rate import RateTimer
-from services.common.runtime import stop_on_signals
+from services.common.runtime import ThrottledLog, stop_on_signals
 from services.kinematics.robot import load_model
 from services.motors.messages import MotorState
 
@@ -42,8 +42,7 @@ class SimService:
         self.world = world
         self.keys = Keys(cfg.bus.prefix)
         self._pending: list[tuple[zenoh.Query, BaseRequest]] = []
-        self._bad_states = 0
-        self._last_bad_log = 0.0
+        self._bad_state = ThrottledLog(log, "motor state rejected, robot shape unchanged")
 
     def declare(self) -> None:
         self.node.subscribe(self.keys.motors_state, "motor_state")
@@ -93,11 +92,7 @@ class SimService:
             ms = decode(sample.payload.to_bytes(), MotorState)
             self.world.set_cables(ms.cable_mm(), ms.stamp_ns, ms.seq)
         except (CodecError, ValueError) as exc:
-            self._bad_states += 1
-            now = time.monotonic()
-            if now - self._last_bad_log > 1.0:
-                log.error("motor state rejected (%d so far), robot shape unchanged: %s", self._bad_states, exc)
-                self._last_bad_log = now
+            self._bad_state(exc)
 
     def _pneumatics(self, req: PneumaticsRequest) -> PneumaticsReply:
         self.world.set_pneumatics(req.pump_on, req.vent_open)
