@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import queue
 import shutil
 import threading
@@ -42,7 +43,7 @@ def _merge(base: dict[str, Any], over: dict[str, Any]) -> None:
         if isinstance(v, dict) and isinstance(base.get(k), dict):
             _merge(base[k], v)
         else:
-            base[k] = v
+            base[k] = copy.deepcopy(v)  # never share a nested table with FAST or an override
 
 
 def config_dir(tmp: Path, *overrides: dict[str, dict[str, Any]], services: list[str] | None = None) -> Path:

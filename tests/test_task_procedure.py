@@ -85,8 +85,16 @@ def _cmd(session, keys, cls, **kw):
 
 
 def _end(watch, timeout_s: float = 120):
-    watch.wait(lambda: watch.states and watch.states[-1].state in (S.DONE, S.FAULT, S.IDLE)
-               and watch.reached(S.PREFLIGHT), timeout_s, "the run to end")
+    """Wait for the transition that ends the run, then for a task state that reports it.
+
+    State and events travel on two keys, so either may arrive first: wait for both.
+    """
+    def ended():
+        t = watch.transitions()
+        return "preflight" in t and t[-1] in ("done", "fault", "idle") and watch.states \
+            and watch.states[-1].state.value == t[-1]
+
+    watch.wait(ended, timeout_s, "the run to end")
     return watch.states[-1]
 
 

@@ -208,12 +208,7 @@ class Node:
             if self._closed:
                 return
             self._closed = True
-        for ent in reversed(self._declared):
-            try:
-                ent.undeclare()
-            except Exception as exc:
-                log.debug("undeclare failed: %s", exc)
-        self._declared.clear()
+        undeclare_all(self._declared)
         self._publishers.clear()
         try:
             self.session.close()
@@ -225,6 +220,16 @@ class Node:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def undeclare_all(entities: list[Any]) -> None:
+    """Undeclare Zenoh entities newest first (a failure is logged, never stops the rest); empties the list."""
+    for ent in reversed(entities):
+        try:
+            ent.undeclare()
+        except Exception as exc:
+            log.debug("undeclare failed: %s", exc)
+    entities.clear()
 
 
 class RequestFailed(Exception):

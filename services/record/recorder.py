@@ -15,6 +15,7 @@ from typing import Any
 import msgspec
 import zenoh
 
+from services.common.bus import undeclare_all
 from services.common.keys import Keys
 
 from .schemas import LIVELINESS, QUERY, SAMPLE, LivelinessEvent
@@ -109,12 +110,7 @@ class Recorder:
         if self._token is not None:
             self._token.undeclare()
             self._token = None
-        for d in reversed(self._declared):
-            try:
-                d.undeclare()
-            except Exception as exc:
-                log.debug("undeclare failed: %s", exc)
-        self._declared.clear()
+        undeclare_all(self._declared)
         if self._thread is not None:
             self._q.put(None)
             self._thread.join()

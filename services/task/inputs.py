@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 from collections import deque
+from typing import Any
 
 import zenoh
 
@@ -41,44 +42,36 @@ def on_alive(world: World, sample: zenoh.Sample) -> None:
         world.alive.discard(name)
 
 
+# tag -> (message type, World attribute holding the latest, World history or None)
+STREAMS: dict[str, tuple[type, str, str | None]] = {
+    "motors_state": (mm.MotorState, "motors", "motors_hist"),
+    "kin_state": (KinematicsState, "kin", "kin_hist"),
+    "suction": (vm.SuctionState, "suction", "suction_hist"),
+    "force": (vm.ForceReading, "force", "force_hist"),
+    "tool_status": (vm.ToolStatus, "tool_status", None),
+}
+
+
 def on_sample(world: World, tag: str, sample: zenoh.Sample) -> None:
     data = sample.payload.to_bytes()
     if tag == "estop":
         # Any sample on the e-stop key counts, even one that does not decode: fail safe.
         world.estop = data.decode(errors="replace")[:200] or "e-stop"
         return
-    if tag == "motors_state":
-        ms = decode(data, mm.MotorState)
-        world.stamp(ms.stamp_ns)
-        world.motors = ms
-        world.motors_hist.append(ms)
+    if tag in STREAMS:
+        typ, latest, hist = STREAMS[tag]
+        msg: Any = decode(data, typ)
+        world.stamp(msg.stamp_ns)
+        setattr(world, latest, msg)
+        if hist is not None:
+            getattr(world, hist).append(msg)
     elif tag == "motors_events":
         ev = decode(data, mm.MotorEvent)
         world.stamp(ev.stamp_ns)
         world.motor_events.append(ev)
         del world.motor_events[:-MAX_EVENTS]
-    elif tag == "kin_state":
-        ks = decode(data, KinematicsState)
-        world.stamp(ks.stamp_ns)
-        world.kin = ks
-        world.kin_hist.append(ks)
-    else:
-        if tag == "detections":
-            det = decode(data, vm.Detections)
-            world.stamp(det.stamp_ns)
-            for d in det.detections:
-                world.detections.setdefault(d.object_id, deque(maxlen=1024)).append((det, d))
-        elif tag == "suction":
-            su = decode(data, vm.SuctionState)
-            world.stamp(su.stamp_ns)
-            world.suction = su
-            world.suction_hist.append(su)
-        elif tag == "force":
-            fo = decode(data, vm.ForceReading)
-            world.stamp(fo.stamp_ns)
-            world.force = fo
-            world.force_hist.append(fo)
-        elif tag == "tool_status":
-            ts = decode(data, vm.ToolStatus)
-            world.stamp(ts.stamp_ns)
-            world.tool_status = ts
+    elif tag == "detections":
+        det = decode(data, vm.Detections)
+        world.stamp(det.stamp_ns)
+        for d in det.detections:
+            world.detections.setdefault(d.object_id, deque(maxlen=1024)).append((det, d))
