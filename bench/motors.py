@@ -29,7 +29,8 @@ from services.common.bus import request, wait_alive, zenoh_config  # noqa: E402
 from services.common.keys import Keys  # noqa: E402
 from services.common.launch import ServiceProcess, open_router  # noqa: E402
 from services.common.messages import decode, encode  # noqa: E402
-from services.motors.messages import Enable, Heartbeat, Hold, Home, MotorReply, MotorState, MotorStatus, Move  # noqa: E402
+from services.interfaces.safety import Heartbeat  # noqa: E402
+from services.motors.messages import Enable, Hold, Home, MotorReply, MotorState, MotorStatus, Move  # noqa: E402
 
 KEYS = Keys("swab")
 CLIENT = "bench"
@@ -211,7 +212,7 @@ def main(argv: list[str] | None = None) -> int:
     def beat() -> None:
         k = 0
         while not hb_stop.wait(0.05):
-            s.put(KEYS.motors_heartbeat, encode(Heartbeat(stamp_ns=time.time_ns(), seq=k, client=CLIENT)))
+            s.put(KEYS.safety_heartbeat, encode(Heartbeat(stamp_ns=time.time_ns(), seq=k, client=CLIENT)))
             k += 1
 
     hb = threading.Thread(target=beat, daemon=True)

@@ -25,7 +25,7 @@ from services.common.bus import wait_alive, zenoh_config  # noqa: E402
 from services.common.keys import Keys  # noqa: E402
 from services.common.launch import open_router  # noqa: E402
 from services.common.messages import encode  # noqa: E402
-from services.motors.messages import Heartbeat  # noqa: E402
+from services.interfaces.safety import Heartbeat  # noqa: E402
 from services.record.reader import read_recording  # noqa: E402
 
 KEYS = Keys("swab")
@@ -60,7 +60,7 @@ def wait_written(session: zenoh.Session, n: int, timeout: float) -> dict[str, An
 def run_level(session: zenoh.Session, rate: float | None, seconds: float, frames: bool, tag: str,
               base: int, frame_data: list[bytes]) -> dict[str, Any]:
     """Publish small messages at `rate` per second (None = as fast as possible) for `seconds`."""
-    pub = session.declare_publisher(KEYS.motors_heartbeat, congestion_control=BLOCK)
+    pub = session.declare_publisher(KEYS.safety_heartbeat, congestion_control=BLOCK)
     cam = session.declare_publisher(KEYS.tool_camera_frame, congestion_control=BLOCK)
     stop = threading.Event()
     n_frames = [0]
@@ -138,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
     counts: dict[str, int] = {}
     frames_rec = 0
     for m in res.messages:
-        if m.topic == KEYS.motors_heartbeat:
+        if m.topic == KEYS.safety_heartbeat:
             tag = json.loads(m.data)["client"]
             counts[tag] = counts.get(tag, 0) + 1
         elif m.topic == KEYS.tool_camera_frame:

@@ -17,15 +17,14 @@ import zenoh
 from services.common.bus import RequestError, request
 from services.common.keys import Keys
 from services.common.messages import ErrorReply, decode, encode
+from services.interfaces.safety import EStop, Heartbeat
 from services.kinematics import model as kin
 from services.kinematics.robot import load_model
 from services.motors.messages import (
     ClearFault,
     DoneReason,
     Enable,
-    EStop,
     EventKind,
-    Heartbeat,
     Home,
     MotorCommand,
     MotorEvent,
@@ -90,7 +89,7 @@ def client(session: zenoh.Session, keys: Keys, name: str, heartbeat: bool = True
     stop = threading.Event()
 
     def beat() -> None:
-        pub = session.declare_publisher(keys.motors_heartbeat)
+        pub = session.declare_publisher(keys.safety_heartbeat)
         n = 0
         while not stop.wait(0.05):
             pub.put(encode(Heartbeat(stamp_ns=time.time_ns(), seq=n, client=name)))
@@ -221,12 +220,13 @@ VICTIM = textwrap.dedent("""
     from services.common.bus import request, zenoh_config
     from services.common.keys import Keys
     from services.common.messages import encode
-    from services.motors.messages import Heartbeat, Move, MotorReply
+    from services.interfaces.safety import Heartbeat
+    from services.motors.messages import Move, MotorReply
     endpoint, goal = sys.argv[1], [float(v) for v in sys.argv[2].split(",")]
     keys = Keys("swab")
     s = zenoh.open(zenoh_config("configs/zenoh/client.json5", connect=[endpoint]))
     token = s.liveliness().declare_token(keys.alive("victim"))
-    pub = s.declare_publisher(keys.motors_heartbeat)
+    pub = s.declare_publisher(keys.safety_heartbeat)
     def beat():
         n = 0
         while True:

@@ -9,7 +9,7 @@ import pytest
 from mcap.reader import make_reader
 
 from services.common.messages import encode
-from services.motors.messages import Heartbeat
+from services.interfaces.safety import Heartbeat
 from services.record.reader import read_recording
 from services.record.recorder import McapSink
 from services.record.schemas import LIVELINESS, QUERY, SAMPLE
@@ -30,7 +30,7 @@ def make(path: Path, n: int = 500, compression: str = "zstd") -> list[bytes]:
     for i in range(n):
         data = heartbeat(i)
         out.append(data)
-        sink.write(SAMPLE, "swab/motors/heartbeat", data, recv_ns=2_000_000 + i * 1000)
+        sink.write(SAMPLE, "swab/safety/heartbeat", data, recv_ns=2_000_000 + i * 1000)
         if (i + 1) % PER_CHUNK == 0:
             sink.flush()
     sink.close()
@@ -38,7 +38,7 @@ def make(path: Path, n: int = 500, compression: str = "zstd") -> list[bytes]:
 
 
 def hb(res) -> list[bytes]:
-    return [m.data for m in res.messages if m.topic == "swab/motors/heartbeat"]
+    return [m.data for m in res.messages if m.topic == "swab/safety/heartbeat"]
 
 
 def test_round_trip_and_standard_reader_agree(tmp_path: Path) -> None:
@@ -48,17 +48,17 @@ def test_round_trip_and_standard_reader_agree(tmp_path: Path) -> None:
     assert res.ok, res.errors
     assert res.complete and res.lost_messages == 0 and not res.lost_unknown
     assert hb(res) == sent
-    m0 = next(m for m in res.messages if m.topic == "swab/motors/heartbeat")
+    m0 = next(m for m in res.messages if m.topic == "swab/safety/heartbeat")
     assert (m0.publish_time, m0.log_time, m0.encoding) == (1_000_000, 2_000_000, "json")
     kinds = {m.topic: m.kind for m in res.messages}
-    assert kinds == {"swab/alive/motors": "liveliness", "swab/task/cmd": "query", "swab/motors/heartbeat": "sample"}
+    assert kinds == {"swab/alive/motors": "liveliness", "swab/task/cmd": "query", "swab/safety/heartbeat": "sample"}
     assert next(m for m in res.messages if m.kind == "query").publish_time == 5
     ch = {c.topic: c for c in res.channels.values()}
-    assert ch["swab/motors/heartbeat"].schema_name == "services.motors.messages.Heartbeat"
-    assert ch["swab/motors/heartbeat"].schema_encoding == "jsonschema"
+    assert ch["swab/safety/heartbeat"].schema_name == "services.interfaces.safety.Heartbeat"
+    assert ch["swab/safety/heartbeat"].schema_encoding == "jsonschema"
     assert res.prefix == "swab"
     with open(p, "rb") as f:
-        std = [m.data for _, c, m in make_reader(f).iter_messages() if c.topic == "swab/motors/heartbeat"]
+        std = [m.data for _, c, m in make_reader(f).iter_messages() if c.topic == "swab/safety/heartbeat"]
     assert std == sent
 
 
@@ -151,10 +151,10 @@ def test_lost_channel_definition_is_recovered_from_metadata(tmp_path: Path) -> N
 def test_wrong_schema_message_is_flagged_not_dropped(tmp_path: Path) -> None:
     p = tmp_path / "a.mcap"
     sink = McapSink(p, "swab")
-    sink.write(SAMPLE, "swab/motors/heartbeat", heartbeat(0))
-    sink.write(SAMPLE, "swab/motors/heartbeat", b'{"stamp_ns":1,"seq":1,"client":"task","speed":3}')
-    sink.write(SAMPLE, "swab/motors/heartbeat", b"not json")
-    sink.write(SAMPLE, "swab/motors/heartbeat", heartbeat(3))
+    sink.write(SAMPLE, "swab/safety/heartbeat", heartbeat(0))
+    sink.write(SAMPLE, "swab/safety/heartbeat", b'{"stamp_ns":1,"seq":1,"client":"task","speed":3}')
+    sink.write(SAMPLE, "swab/safety/heartbeat", b"not json")
+    sink.write(SAMPLE, "swab/safety/heartbeat", heartbeat(3))
     sink.close()
     res = read_recording(p)
     assert len(res.messages) == 4 and res.invalid == 2

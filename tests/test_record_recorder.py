@@ -17,7 +17,7 @@ import zenoh
 from services.common.bus import wait_alive, zenoh_config
 from services.common.keys import Keys
 from services.common.messages import encode
-from services.motors.messages import Heartbeat
+from services.interfaces.safety import Heartbeat
 from services.record.cli import main as cli_main
 from services.record.reader import read_recording
 from services.record.recorder import CHUNK_SIZE, Recorder
@@ -66,7 +66,7 @@ def test_records_samples_liveliness_queries_and_frames(
         rec.start()
         assert not wait_alive(session, [keys.alive("recorder")], 5.0)
         token = session.liveliness().declare_token(keys.alive("motors"))
-        pub = session.declare_publisher(keys.motors_heartbeat, congestion_control=BLOCK)
+        pub = session.declare_publisher(keys.safety_heartbeat, congestion_control=BLOCK)
         sent = [hb(i) for i in range(300)]
         for data in sent:
             pub.put(data)
@@ -90,8 +90,8 @@ def test_records_samples_liveliness_queries_and_frames(
     by = {}
     for m in res.messages:
         by.setdefault((m.kind, m.topic), []).append(m)
-    assert [m.data for m in by["sample", keys.motors_heartbeat]] == sent
-    m0 = by["sample", keys.motors_heartbeat][0]
+    assert [m.data for m in by["sample", keys.safety_heartbeat]] == sent
+    m0 = by["sample", keys.safety_heartbeat][0]
     assert m0.publish_time == json.loads(sent[0])["stamp_ns"] and m0.log_time >= m0.publish_time
     assert [m.data for m in by["sample", keys.tool_camera_frame]] == frames
     assert by["sample", keys.tool_camera_frame][0].encoding == "jpeg"
@@ -100,7 +100,7 @@ def test_records_samples_liveliness_queries_and_frames(
     assert ("liveliness", keys.alive("recorder")) not in by
     assert res.recorder["prefix"] == "swab" and json.loads(res.recorder["keys"]) == ["swab/**"]
     chans = {c.topic: c for c in res.channels.values() if c.kind == "sample"}
-    assert chans[keys.motors_heartbeat].schema_encoding == "jsonschema"
+    assert chans[keys.safety_heartbeat].schema_encoding == "jsonschema"
     assert chans[keys.tool_camera_frame].schema_name == ""
 
 
@@ -116,7 +116,7 @@ def test_kill_9_loses_at_most_the_open_chunk(endpoint: str, session: zenoh.Sessi
     proc = _start_cli(endpoint, path, log)
     try:
         assert not wait_alive(session, [keys.alive("recorder")], 15.0), log.read_text()
-        pub = session.declare_publisher(keys.motors_heartbeat, congestion_control=BLOCK)
+        pub = session.declare_publisher(keys.safety_heartbeat, congestion_control=BLOCK)
         n = 5000
         sent = [hb(i) for i in range(n)]
         for data in sent:
@@ -126,7 +126,7 @@ def test_kill_9_loses_at_most_the_open_chunk(endpoint: str, session: zenoh.Sessi
         proc.send_signal(signal.SIGKILL)
         proc.wait(10)
     res = read_recording(path)
-    got = [m.data for m in res.messages if m.topic == keys.motors_heartbeat]
+    got = [m.data for m in res.messages if m.topic == keys.safety_heartbeat]
     lost = n - len(got)
     per_chunk = CHUNK_SIZE // (min(len(d) for d in sent) + 31) + 1
     with capsys.disabled():

@@ -16,7 +16,7 @@ import zenoh
 from services.common.bus import zenoh_config
 from services.common.keys import Keys
 from services.common.messages import encode
-from services.motors.messages import Heartbeat
+from services.interfaces.safety import Heartbeat
 from services.record.cli import main as cli_main
 from services.record.reader import read_recording
 from services.record.recorder import McapSink
@@ -81,7 +81,7 @@ def test_fast_replay_drops_nothing_and_keeps_order(tmp_path: Path, session: zeno
     sink = McapSink(p)
     sent = []
     for i in range(20_000):
-        key = keys.motors_heartbeat if i % 2 else keys.task_state
+        key = keys.safety_heartbeat if i % 2 else keys.task_state
         data = hb(i, 1000 + i)
         if i % 1000 == 500:
             key, data = keys.tool_camera_frame, frame[:-2] + i.to_bytes(2, "big")
@@ -108,7 +108,7 @@ def _spaced(tmp_path: Path, keys: Keys, n: int, step_ns: int) -> tuple[Path, lis
     sink = McapSink(p)
     times = [i * step_ns for i in range(n)]
     for i, t in enumerate(times):
-        sink.write(SAMPLE, keys.motors_heartbeat, hb(i, 5_000 + t), recv_ns=1_000_000 + t)
+        sink.write(SAMPLE, keys.safety_heartbeat, hb(i, 5_000 + t), recv_ns=1_000_000 + t)
     sink.close()
     return p, times
 
@@ -118,8 +118,8 @@ def test_timing_follows_the_recording(tmp_path: Path, session: zenoh.Session, re
                                       keys: Keys, speed: float, timebase: str) -> None:
     n, step = 40, 10_000_000  # 40 samples 10 ms apart: 0.39 s at 1x
     p, times = _spaced(tmp_path, keys, n, step)
-    col = Collector(session, keys.motors_heartbeat)
-    col.prime(replay_session, keys.motors_heartbeat)
+    col = Collector(session, keys.safety_heartbeat)
+    col.prime(replay_session, keys.safety_heartbeat)
     with Replayer(p, replay_session, speed=speed, timebase=timebase) as rp:
         assert rp.wait_matching(5.0) == []
         st = rp.run()
@@ -187,12 +187,12 @@ def test_filters_prefix_and_per_message_acknowledgement(tmp_path: Path, session:
     p = tmp_path / "f.mcap"
     sink = McapSink(p)
     for i in range(30):
-        key = (keys.motors_heartbeat, keys.task_state, keys.tool_force)[i % 3]
+        key = (keys.safety_heartbeat, keys.task_state, keys.tool_force)[i % 3]
         sink.write(SAMPLE, key, hb(i, 100 + i), recv_ns=1000 + i)
     sink.close()
     res = read_recording(p)
     rp = Replayer(res, replay_session, only=["motors/**", "swab/task/state"], exclude=["task/**"], fast=True)
-    assert {m.topic for m in rp.messages} == {keys.motors_heartbeat}
+    assert {m.topic for m in rp.messages} == {keys.safety_heartbeat}
     other = Keys("replayed")
     col = Collector(session, other.everything)
     with Replayer(res, replay_session, exclude=["tool/**"], prefix="replayed", fast=True) as rp:
@@ -200,7 +200,7 @@ def test_filters_prefix_and_per_message_acknowledgement(tmp_path: Path, session:
         for i, m in enumerate(rp):  # lockstep: each sample is seen by the consumer before the next goes out
             got = col.wait(i + 1, 5.0)
             assert len(got) == i + 1 and got[-1][1] == m.data and got[-1][0] == rp.key(m.topic)
-    assert {k for k, _, _ in col.got} == {other.motors_heartbeat, other.task_state}
+    assert {k for k, _, _ in col.got} == {other.safety_heartbeat, other.task_state}
     assert len(col.got) == 20
 
 
@@ -209,7 +209,7 @@ def test_cli_replays_what_a_truncated_file_holds(tmp_path: Path, endpoint: str, 
     p = tmp_path / "t.mcap"
     sink = McapSink(p)
     for i in range(100):
-        sink.write(SAMPLE, keys.motors_heartbeat, hb(i, 100 + i), recv_ns=1000 + i)
+        sink.write(SAMPLE, keys.safety_heartbeat, hb(i, 100 + i), recv_ns=1000 + i)
         if i % 10 == 9:
             sink.flush()
     sink.close()

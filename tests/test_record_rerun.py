@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from services.common.messages import encode
-from services.motors.messages import Heartbeat
+from services.interfaces.safety import Heartbeat
 from services.record.cli import main as cli_main
 from services.record.recorder import McapSink
 from services.record.schemas import SAMPLE
@@ -38,7 +38,7 @@ def test_to_rerun_matches_the_live_monitor(tmp_path: Path) -> None:
         samples.append(("task/state", encode(st), 10**18 + i * 10**8))
     frame = cv2.imencode(".jpg", np.zeros((480, 640, 3), np.uint8))[1].tobytes()
     samples.append(("tool/camera/frame", frame, 10**18 + 3 * 10**9))
-    samples.append(("motors/heartbeat", encode(Heartbeat(stamp_ns=1, seq=0, client="task")), 10**18 + 4 * 10**9))
+    samples.append(("safety/heartbeat", encode(Heartbeat(stamp_ns=1, seq=0, client="task")), 10**18 + 4 * 10**9))
     p = tmp_path / "s.mcap"
     sink = McapSink(p)
     for suffix, data, t in samples:

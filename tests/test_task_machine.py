@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, invariant, precondition, rule
 
 from services.common.messages import decode
-from services.common.platform import BaseReply, BaseRequest
+from services.interfaces.platform import BaseReply, BaseRequest
 from services.kinematics.messages import FkReply, FkRequest, KinematicsState, PlanReply, PlanRequest, Setpoint
 from services.motors import messages as mm
 from services.task import diagram

@@ -167,7 +167,8 @@ def test_estop_faults_and_latches(stack, tmp_path: Path):
     import time
 
     from services.common.messages import decode, encode
-    from services.motors.messages import EStop, MotorState, MotorStatus
+    from services.interfaces.safety import EStop
+    from services.motors.messages import MotorState, MotorStatus
 
     _, session, watch = stack
     keys = Keys("swab")

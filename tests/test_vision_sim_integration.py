@@ -14,7 +14,7 @@ import zenoh
 
 from services.common.bus import RequestError, request
 from services.common.messages import ErrorReply, decode, encode
-from services.common.platform import BaseCmd, BaseReply, BaseRequest
+from services.interfaces.platform import BaseCmd, BaseReply, BaseRequest
 from services.kinematics import model as m
 from services.kinematics.robot import load_model
 from services.motors.messages import MotorReading, MotorState, MotorStatus

@@ -28,12 +28,19 @@ MAX_LEASE_MS = 1000
 # a stale sample is worth less than a stalled control loop, and the next one is a cycle away.
 BLOCKING_SUFFIXES = (
     "/events", "task/state", "tool/detections", "tool/suction/state", "tool/force", "tool/status",
-    "safety/estop", "motors/heartbeat",
+    "safety/estop",
 )
+# Safety traffic goes first and unbatched. A heartbeat drops instead of blocking: a late heartbeat is
+# worth nothing to a deadman, and a stalled commander must look silent, not queue up old beats.
+URGENT_SUFFIXES = ("safety/estop", "safety/heartbeat")
 
 
 def blocks(key: str) -> bool:
     return key.endswith(BLOCKING_SUFFIXES)
+
+
+def urgent(key: str) -> bool:
+    return key.endswith(URGENT_SUFFIXES)
 T = TypeVar("T")
 
 
@@ -150,7 +157,12 @@ class Node:
         pub = self._publishers.get(key)
         if pub is None:
             cc = zenoh.CongestionControl.BLOCK if blocks(key) else zenoh.CongestionControl.DROP
-            pub = self._publishers[key] = self.session.declare_publisher(key, congestion_control=cc)
+            if urgent(key):
+                pub = self.session.declare_publisher(key, congestion_control=cc, priority=zenoh.Priority.REAL_TIME,
+                                                     express=True)
+            else:
+                pub = self.session.declare_publisher(key, congestion_control=cc)
+            self._publishers[key] = pub
             self._declared.append(pub)
         return pub
 

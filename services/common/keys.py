@@ -64,8 +64,8 @@ class Keys:
         return self._k("motors/events")
 
     @property
-    def motors_heartbeat(self) -> str:
-        return self._k("motors/heartbeat")
+    def safety_heartbeat(self) -> str:
+        return self._k("safety/heartbeat")
 
     # safety
     @property

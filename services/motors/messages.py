@@ -93,7 +93,7 @@ class MotorCommandBase(Request, tag_field="cmd", kw_only=True):
     """Every command: `cmd` tag, `id`, `stamp_ns`, `seq`, and the commanding `client`.
 
     The client name is what the watchdog follows: `<prefix>/alive/<client>` must exist when a motion
-    command arrives, and motion stops when it disappears or `<prefix>/motors/heartbeat` from it stops.
+    command arrives, and motion stops when it disappears or `<prefix>/safety/heartbeat` from it stops.
     """
 
     client: Name
@@ -189,17 +189,3 @@ class MotorEvent(Message, kw_only=True):
     reason: DoneReason | None = None
     detail: ShortText = ""
     position_steps: Steps8
-
-
-# --- inputs from anyone -----------------------------------------------------------------------------
-class Heartbeat(Message, kw_only=True):
-    """`<prefix>/motors/heartbeat`: a commanding client is still in charge."""
-
-    client: Name
-
-
-class EStop(Message, kw_only=True):
-    """`<prefix>/safety/estop`. ANY sample on the key stops the motors, even one that does not decode."""
-
-    source: Name
-    reason: ShortText = ""

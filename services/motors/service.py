@@ -12,16 +12,17 @@ import zenoh
 
 from services.common.bus import Node, RequestFailed
 from services.common.clock import make_clock
+from services.common.deadman import Deadman
 from services.common.keys import Keys
 from services.common.messages import CodecError, decode
 from services.common.rate import RateTimer
 from services.common.runtime import stop_on_signals
+from services.interfaces.safety import EStop, Heartbeat
 
 from .backends import MotorBackend, backend_type, create_backend
 from .config import MotorsConfig, axes
 from .controller import MOTION_CMDS, Controller, Prepared
-from .messages import EStop, Heartbeat, Home, MotorCommand, MotorReply
-from .watchdog import Watchdog
+from .messages import Home, MotorCommand, MotorReply
 
 log = logging.getLogger(__name__)
 
@@ -63,7 +64,7 @@ class MotorsService:
         self.node = node
         self.keys: Keys = node.keys
         self.backend = backend
-        self.watchdog = Watchdog(cfg.motors.heartbeat_timeout_s)
+        self.watchdog = Deadman(cfg.motors.heartbeat_timeout_s)
         self.ctl = Controller(cfg.motors, axes(cfg.motors), backend, node.clock)
         self.handoff: queue.SimpleQueue[Pending] = queue.SimpleQueue()
         self._estop = threading.Event()
@@ -78,7 +79,7 @@ class MotorsService:
         # E-stop first, and raw: it must not wait behind the inbox. It only sets a flag.
         self.node.on_sample(k.safety_estop, self._on_estop)
         self.node.queryable(k.motors_cmd, "cmd")
-        self.node.subscribe(k.motors_heartbeat, "heartbeat")
+        self.node.subscribe(k.safety_heartbeat, "heartbeat")
         self.node.watch_alive(k.alive_all, "alive")
 
     def _on_estop(self, sample: zenoh.Sample) -> None:

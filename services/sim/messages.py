@@ -114,7 +114,7 @@ class WorldState(Message, kw_only=True):
 
 
 # --- the base stage: its interface lives in services/common/platform.py (the task runner drives it) ---
-from services.common.platform import BaseCmd, BaseReply, BaseRequest, BaseResult  # noqa: E402
+from services.interfaces.platform import BaseCmd, BaseReply, BaseRequest, BaseResult  # noqa: E402
 
 
 # --- the simulated pneumatics: `<prefix>/sim/tool/cmd` (driven by the vision `sim` sensor backend) ---

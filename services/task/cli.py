@@ -13,7 +13,7 @@ import zenoh
 from services.common.bus import BusConfig, RequestError, open_session, request
 from services.common.keys import Keys
 from services.common.messages import decode, encode
-from services.motors.messages import EStop
+from services.interfaces.safety import EStop
 
 from .ledger import Ledger
 from .messages import Abort, Confirm, Pause, Rearm, Resume, Start, Status, TaskReply, TaskState, TaskStateName

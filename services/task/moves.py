@@ -6,7 +6,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from services.common.platform import BaseCmd, BaseReply, BaseRequest
+from services.interfaces.platform import BaseCmd, BaseReply, BaseRequest
 from services.kinematics.messages import PlanMode, PlanReply, PlanRequest
 from services.motors import messages as mm
 

@@ -16,7 +16,8 @@ import zenoh
 from services.common.bus import Node
 from services.common.clock import SimClock
 from services.common.messages import CodecError, ErrorReply, decode, encode
-from services.common.platform import BaseCmd, BaseRequest
+from services.interfaces.platform import BaseCmd, BaseRequest
+from services.interfaces.safety import Heartbeat
 from services.motors import messages as mm
 
 from . import inputs
@@ -436,8 +437,8 @@ class Runner:
             self._note(TaskEventKind.COMMAND, key=key, trigger=type(msg).__name__, request=payload.decode())
 
     def _heartbeat(self) -> None:
-        self.node.publish(self.keys.motors_heartbeat, mm.Heartbeat(
-            stamp_ns=time.time_ns(), seq=self.node.seq(self.keys.motors_heartbeat), client="task"))
+        self.node.publish(self.keys.safety_heartbeat, Heartbeat(
+            stamp_ns=time.time_ns(), seq=self.node.seq(self.keys.safety_heartbeat), client="task"))
 
     # --- status -------------------------------------------------------------------------------------
     def snapshot(self) -> TaskState:
