@@ -1,8 +1,15 @@
-"""The mobile platform (base stage) interface: `<prefix>/base/cmd` requests and replies.
+"""The base stage (mobile platform) as a device: `<prefix>/base/cmd` requests, `base/state`, `base/events`.
 
-The paper mounts the robot on an omnidirectional mobile platform. Here only the simulator serves this
-interface (services/sim); a real platform's driver must serve the same queryable. The task runner uses it
-to move between stations and for translations along the robot's base axes (docs/station.md).
+The paper mounts the robot on an omnidirectional mobile platform. The platform service (services/platform)
+owns it through a backend (the simulator's stage over a link, or a serial stage controller) and serves this
+interface; the task runner uses it to move between stations and for translations along the robot's base
+axes (docs/station.md, docs/platform.md).
+
+Life cycle: the stage starts `disabled` and never moves on its own. `enable` makes it `idle`; `goto` and
+`move` (from a live `client`, whose heartbeat the stage's deadman follows) make it `moving`; the motion
+ends `completed`, or by `stop`, e-stop (latched: `estop`), deadman (the client went silent), a fault
+(latched: `fault`) or `disable`. `clear_fault` leaves `estop`/`fault` for `idle` (or `disabled`); the stage
+then holds where it is and never resumes the interrupted motion.
 """
 
 from __future__ import annotations
@@ -12,33 +19,108 @@ from typing import Annotated, Literal
 
 import msgspec
 
-from services.common.messages import Name, Reply, Request, Seconds, Vec3Mm
+from services.common.messages import Message, Name, Reply, Request, RequestId, Seconds, ShortText, StampNs, Vec3Mm
 
 
 class BaseCmd(StrEnum):
+    ENABLE = "enable"  # disabled -> idle (holds where it is)
+    DISABLE = "disable"  # ends any motion (reason `disabled`), de-energises; fault/estop stay latched
     GOTO = "goto"  # drive to a named station's nominal pose
     MOVE = "move"  # relative move along the robot base axes (fine positioning, insertions)
-    STOP = "stop"
+    STOP = "stop"  # controlled stop, then hold; replied once applied, with the measured state
     STATUS = "status"
+    CLEAR_FAULT = "clear_fault"  # estop/fault -> idle (or disabled); nothing resumes
 
 
-SpeedMmS = Annotated[float, msgspec.Meta(gt=0.0, le=500.0)]
+class BaseStatus(StrEnum):
+    DISABLED = "disabled"
+    IDLE = "idle"
+    MOVING = "moving"
+    FAULT = "fault"
+    ESTOP = "estop"
+
+
+class DoneReason(StrEnum):
+    COMPLETED = "completed"
+    STOPPED = "stopped"  # a stop command
+    ESTOP = "estop"
+    DEADMAN = "deadman"  # the commanding client's heartbeat or liveliness token went away
+    FAULT = "fault"
+    DISABLED = "disabled"
+
+
+class BaseEventKind(StrEnum):
+    DONE = "done"  # a motion ended; `reason` says how
+    FAULT = "fault"
+    ESTOP = "estop"
+    CLEARED = "cleared"
+    ENABLED = "enabled"
+    DISABLED = "disabled"
+
+
+# A sane minimum speed: a move's duration stays bounded (travel / speed), and 0 never divides anything.
+SpeedMmS = Annotated[float, msgspec.Meta(ge=0.1, le=500.0)]
+VelocityMmS = Annotated[float, msgspec.Meta(ge=-1_000.0, le=1_000.0)]
+Velocity3 = Annotated[list[VelocityMmS], msgspec.Meta(min_length=3, max_length=3)]
+Count = Annotated[int, msgspec.Meta(ge=0, le=2**63 - 1)]
 
 
 class BaseRequest(Request, kw_only=True):
     cmd: BaseCmd
+    # The commanding client: required for goto/move (rejected `no_client` without a live token
+    # `<prefix>/alive/<client>`); the deadman stops its motion when its heartbeat stops.
+    client: Name | None = None
     station: Name | None = None  # goto
     delta_mm: Vec3Mm | None = None  # move, in the current robot base frame
     speed_mm_s: SpeedMmS | None = None  # move; default from the config
-    wait: bool = False  # reply only once the stage has stopped
+    wait: bool = False  # goto/move: reply only once the motion has ended (result arrived or stopped)
 
 
-BaseResult = Literal["accepted", "arrived", "stopped", "status"]
+# accepted: a motion started (no wait); arrived: a waited motion completed; stopped: the stop command's
+# reply, or a waited motion that ended otherwise (see `reason`); status/enabled/disabled/cleared: those.
+BaseResult = Literal["accepted", "arrived", "stopped", "status", "enabled", "disabled", "cleared"]
 
 
 class BaseReply(Reply, kw_only=True):
+    """The applied command and the stage's measured state (stamp_ns: when it was measured)."""
+
     result: BaseResult
+    status: BaseStatus
     station: Name
     offset_mm: Vec3Mm  # from the station's nominal pose, along the robot base axes
+    velocity_mm_s: Velocity3  # measured, along the robot base axes
     moving: bool
-    duration_s: Seconds  # of the accepted motion (0 for stop/status)
+    duration_s: Seconds  # of the accepted motion (0 for the others)
+    reason: DoneReason | None = None  # how a waited motion ended
+    fault: ShortText | None = None  # the latched fault or e-stop source
+
+
+class BaseState(Message, kw_only=True):
+    """`<prefix>/base/state`, once per control cycle, stamped when the backend was read."""
+
+    status: BaseStatus
+    station: Name
+    offset_mm: Vec3Mm
+    velocity_mm_s: Velocity3
+    moving: bool
+    active_cmd_id: RequestId | None = None
+    active_client: Name | None = None
+    fault: ShortText | None = None
+    estop_ns: StampNs | None = None  # when the latched e-stop was received (service clock)
+    backend: Name = "sim"
+    connected: bool = True  # the backend reaches its controller
+    rate_hz: Annotated[float, msgspec.Meta(gt=0.0, le=10_000.0)] = 50.0
+    overruns: Count = 0
+
+
+class BaseEvent(Message, kw_only=True):
+    """`<prefix>/base/events`: motion ends (with reason), faults, e-stops, clears, enable/disable."""
+
+    kind: BaseEventKind
+    station: Name
+    offset_mm: Vec3Mm
+    cmd_id: RequestId | None = None
+    cmd: BaseCmd | None = None
+    client: Name | None = None
+    reason: DoneReason | None = None
+    detail: ShortText = ""
