@@ -107,10 +107,23 @@ class Keys:
         """The simulated pneumatics that the vision `sim` sensor backend drives."""
         return self._k("sim/tool/cmd")
 
-    # mobile platform (base stage); only the simulator serves it for now
+    # mobile platform (base stage): the platform service
     @property
     def base_cmd(self) -> str:
         return self._k("base/cmd")
+
+    @property
+    def base_state(self) -> str:
+        return self._k("base/state")
+
+    @property
+    def base_events(self) -> str:
+        return self._k("base/events")
+
+    @property
+    def sim_stage_cmd(self) -> str:
+        """The simulated stage controller's link, polled by the platform's `sim` backend every cycle."""
+        return self._k("sim/stage/cmd")
 
     # task
     @property
