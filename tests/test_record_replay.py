@@ -191,7 +191,7 @@ def test_filters_prefix_and_per_message_acknowledgement(tmp_path: Path, session:
         sink.write(SAMPLE, key, hb(i, 100 + i), recv_ns=1000 + i)
     sink.close()
     res = read_recording(p)
-    rp = Replayer(res, replay_session, only=["motors/**", "swab/task/state"], exclude=["task/**"], fast=True)
+    rp = Replayer(res, replay_session, only=["safety/**", "swab/task/state"], exclude=["task/**"], fast=True)
     assert {m.topic for m in rp.messages} == {keys.safety_heartbeat}
     other = Keys("replayed")
     col = Collector(session, other.everything)

@@ -1,4 +1,9 @@
-"""A recovering MCAP reader: every intact chunk of a truncated or corrupted file, and what was lost."""
+"""A recovering MCAP reader: every intact chunk of a truncated or corrupted file, and what was lost.
+
+Records are parsed and chunks decompressed and CRC-checked by the `mcap` package. What it cannot do is
+kept here: walk a damaged file record by record, resynchronise after garbage on the next plausible record,
+salvage the messages of a cut last chunk, and count what was lost.
+"""
 
 from __future__ import annotations
 
@@ -7,8 +12,17 @@ import logging
 import mmap
 import re
 import struct
-import zlib
+from collections.abc import Callable
+from io import BytesIO
 from pathlib import Path
+from typing import TypeVar
+
+import lz4.frame
+import zstandard
+from mcap.data_stream import ReadDataStream
+from mcap.exceptions import EndOfFile
+from mcap.records import Channel, Chunk, Message, Metadata, Schema
+from mcap.stream_reader import get_chunk_data_stream
 
 from .result import ChannelInfo, ReadResult, RecordedMessage, stats_of, validate
 from .sink import CHANNEL_META
@@ -20,44 +34,30 @@ HEADER, FOOTER, SCHEMA, CHANNEL, MESSAGE, CHUNK, MESSAGE_INDEX = 0x01, 0x02, 0x0
 STATISTICS, METADATA, DATA_END = 0x0B, 0x0C, 0x0F
 KNOWN = set(range(0x01, 0x10))
 _CANDIDATE = re.compile(rb"[\x02\x06\x07\x0c\x0f]")
-_u16, _u32, _u64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
-_msg_head = struct.Struct("<HIQQ")
+_u32, _u64 = struct.Struct("<I"), struct.Struct("<Q")
+T = TypeVar("T")
 
 
-def _str(b: memoryview, o: int) -> tuple[str, int]:
-    n = _u32.unpack_from(b, o)[0]
-    if o + 4 + n > len(b):
-        raise _Bad("string runs past its record")
-    return bytes(b[o + 4:o + 4 + n]).decode(), o + 4 + n
+def _parse(reader: Callable[[ReadDataStream], T], body: memoryview | bytes) -> T:
+    """Parse one record body with the mcap package's reader; a body that does not match exactly is bad."""
+    stream = ReadDataStream(BytesIO(bytes(body)))
+    try:
+        rec = reader(stream)
+    except EndOfFile as exc:
+        raise _Bad("record body is cut short") from exc
+    if stream.count != len(body):
+        raise _Bad(f"record body has {len(body)} bytes, its fields {stream.count}")
+    return rec
 
 
-def _map(b: memoryview, o: int) -> tuple[dict[str, str], int]:
-    n = _u32.unpack_from(b, o)[0]
-    end, o, out = o + 4 + n, o + 4, {}
-    if end > len(b):
-        raise _Bad("map runs past its record")
-    while o < end:
-        k, o = _str(b, o)
-        v, o = _str(b, o)
-        out[k] = v
-    return out, o
-
-
-def _decompress(compression: str, data: bytes, size: int, partial: bool = False) -> bytes:
+def _partial(compression: str, data: bytes) -> bytes:
+    """The decompressible prefix of a cut chunk; mcap only decompresses whole chunks."""
     if compression == "":
         return data
     if compression == "zstd":
-        import zstandard
-
-        if partial:
-            return zstandard.ZstdDecompressor().decompressobj().decompress(data)
-        return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
+        return zstandard.ZstdDecompressor().decompressobj().decompress(data)
     if compression == "lz4":
-        import lz4.frame
-
-        if partial:
-            return bytes(lz4.frame.LZ4FrameDecompressor().decompress(data))
-        return bytes(lz4.frame.decompress(data))
+        return bytes(lz4.frame.LZ4FrameDecompressor().decompress(data))
     raise _Bad(f"unknown compression {compression!r}")
 
 
@@ -133,11 +133,10 @@ class _Scanner:
             return length >= 6 and _u32.unpack_from(b, p + 11)[0] + 6 == length and (length - 6) % 16 == 0
         if op == METADATA:
             try:
-                _, o = _str(b[p + 9:p + 9 + length], 0)
-                _, o = _map(b[p + 9:p + 9 + length], o)
+                _parse(Metadata.read, b[p + 9:p + 9 + length])
             except (_Bad, struct.error, UnicodeDecodeError):
                 return False
-            return o == length
+            return True
         if op == DATA_END:
             return length == 4
         return op == FOOTER and length == 20 and p + 9 + 20 + 8 == n and bytes(b[n - 8:]) == MAGIC
@@ -184,11 +183,10 @@ class _Scanner:
         elif op in (SCHEMA, CHANNEL, MESSAGE):
             self._inner(op, body)
         elif op == METADATA:
-            name, o = _str(body, 0)
-            meta, _ = _map(body, o)
-            self.res.metadata.append((name, meta))
-            if name == CHANNEL_META:
-                self._backup_channel(meta)
+            md = _parse(Metadata.read, body)
+            self.res.metadata.append((md.name, md.metadata))
+            if md.name == CHANNEL_META:
+                self._backup_channel(md.metadata)
         elif op == STATISTICS:
             self.statistics_count = _u64.unpack_from(body, 0)[0]
         elif op == DATA_END:
@@ -201,17 +199,13 @@ class _Scanner:
         return False
 
     def _chunk(self, body: memoryview, pos: int) -> None:
-        size, crc = _u64.unpack_from(body, 16)[0], _u32.unpack_from(body, 24)[0]
-        comp, o = _str(body, 28)
-        rl = _u64.unpack_from(body, o)[0]
-        data = bytes(body[o + 8:o + 8 + rl])
+        chunk = _parse(Chunk.read, body)
         try:
-            raw = _decompress(comp, data, size)
-            if len(raw) != size:
-                raise _Bad(f"decompressed to {len(raw)} bytes, header says {size}")
-            if crc and zlib.crc32(raw) != crc:
-                raise _Bad("CRC mismatch")
-        except Exception as exc:  # zstd/lz4 raise their own error types on corrupt input
+            stream, size = get_chunk_data_stream(chunk, validate_crc=True)
+            if size != chunk.uncompressed_size:
+                raise _Bad(f"decompressed to {size} bytes, header says {chunk.uncompressed_size}")
+            raw = stream.read(size)
+        except Exception as exc:  # zstd/lz4 and mcap's CRC check raise their own error types
             self.res.chunks_lost += 1
             self.res.lost_bytes += len(body) + 9
             self.res.error(f"chunk at offset {pos} ({len(body) + 9} bytes) is corrupted: {exc}")
@@ -224,8 +218,9 @@ class _Scanner:
     def _salvage(self, body: memoryview) -> int:
         """Messages from the complete prefix of a cut chunk (its CRC cannot be checked)."""
         try:
-            comp, o = _str(body, 28)
-            raw = _decompress(comp, bytes(body[o + 8:]), 0, partial=True)
+            n = _u32.unpack_from(body, 28)[0]
+            comp = bytes(body[32:32 + n]).decode()
+            raw = _partial(comp, bytes(body[32 + n + 8:]))
         except Exception as exc:
             log.debug("cannot salvage cut chunk: %s", exc)
             return 0
@@ -247,30 +242,25 @@ class _Scanner:
 
     def _inner(self, op: int, body: memoryview) -> None:
         if op == MESSAGE:
-            cid, seq, log_t, pub_t = _msg_head.unpack_from(body, 0)
-            ch = self.res.channels.get(cid) or self._from_backup(cid)
-            data = bytes(body[22:])
+            m = Message.read(ReadDataStream(BytesIO(bytes(body))), len(body))
+            ch = self.res.channels.get(m.channel_id) or self._from_backup(m.channel_id)
             if ch is None:
                 self.res.lost_messages += 1
-                self.res.error(f"message on unknown channel {cid} (log_time {log_t}): its channel record was lost")
+                self.res.error(f"message on unknown channel {m.channel_id} (log_time {m.log_time}): "
+                               "its channel record was lost")
                 return
             self.res.messages.append(RecordedMessage(
-                ch.topic, ch.kind, data, log_t, pub_t, seq, cid, ch.message_encoding,
-                ch.metadata.get("zenoh_encoding", "")))
+                ch.topic, ch.kind, m.data, m.log_time, m.publish_time, m.sequence, m.channel_id,
+                ch.message_encoding, ch.metadata.get("zenoh_encoding", "")))
         elif op == SCHEMA:
-            sid = _u16.unpack_from(body, 0)[0]
-            name, o = _str(body, 2)
-            enc, o = _str(body, o)
-            self.schemas[sid] = (name, enc)
+            sc = _parse(Schema.read, body)
+            self.schemas[sc.id] = (sc.name, sc.encoding)
         elif op == CHANNEL:
-            cid, sid = _u16.unpack_from(body, 0)[0], _u16.unpack_from(body, 2)[0]
-            topic, o = _str(body, 4)
-            menc, o = _str(body, o)
-            meta, _ = _map(body, o)
-            sname, senc = self.schemas.get(sid, ("", ""))
-            if sid and not sname and cid in self.backup:
-                sname, senc = self.backup[cid].schema_name, self.backup[cid].schema_encoding
-            self.res.channels[cid] = ChannelInfo(cid, topic, menc, sname, senc, meta)
+            c = _parse(Channel.read, body)
+            sname, senc = self.schemas.get(c.schema_id, ("", ""))
+            if c.schema_id and not sname and c.id in self.backup:
+                sname, senc = self.backup[c.id].schema_name, self.backup[c.id].schema_encoding
+            self.res.channels[c.id] = ChannelInfo(c.id, c.topic, c.message_encoding, sname, senc, c.metadata)
 
     def _backup_channel(self, m: dict[str, str]) -> None:
         try:
