@@ -2,15 +2,22 @@
 
 from __future__ import annotations
 
-import binascii
 import re
-import time
 from dataclasses import dataclass
-from typing import Any
+
+# The framing (line format, CRC, sequence numbers, line reader) is shared with every serial controller.
+from services.common.lineproto import (
+    MAX_LINE,
+    SEQ_MOD,
+    Line,
+    LineBuffer,
+    ProtocolError,
+    crc16,
+    decode_line,
+    encode_line,
+)
 
 VERSION = 1
-MAX_LINE = 255  # bytes, newline included
-SEQ_MOD = 65536
 
 # State flags (hex bitfield in every ST reply).
 ENABLED = 0x01
@@ -21,8 +28,6 @@ FAULT = 0x10
 ESTOP = 0x20
 
 SHAPES = ("L", "T", "S")  # linear (constant speed), trapezoid, S-curve: see services/motors/profile.py
-_TOKEN = re.compile(rb"^[A-Za-z0-9_.+\-]+$")
-_CMD = re.compile(r"^[A-Z]{1,8}$")
 
 FAULT_TEXT = {
     "DRV": "driver fault (overcurrent or overtemperature) on motor {m}",
@@ -31,65 +36,6 @@ FAULT_TEXT = {
     "LIM": "hard limit switch on motor {m}",
     "RESET": "controller restarted",
 }
-
-
-class ProtocolError(ValueError):
-    """A line that is not a valid protocol line; the text says why (garbage, checksum, syntax)."""
-
-
-def crc16(data: bytes) -> int:
-    """CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF): binascii's crc_hqx."""
-    return binascii.crc_hqx(data, 0xFFFF)
-
-
-@dataclass(frozen=True)
-class Line:
-    seq: int
-    cmd: str
-    args: tuple[str, ...]
-
-
-def encode_line(seq: int, cmd: str, *args: object) -> bytes:
-    """`<seq> <CMD> <args...> *<CRC16 hex>\\n`; the CRC covers everything before the `*`."""
-    if not 0 <= seq < SEQ_MOD:
-        raise ValueError(f"seq {seq} outside 0..{SEQ_MOD - 1}")
-    if not _CMD.match(cmd):
-        raise ValueError(f"invalid command {cmd!r}: 1-8 upper-case letters")
-    body = " ".join([str(seq), cmd, *(str(a) for a in args)]).encode("ascii") + b" "
-    for tok in body.split():
-        if not _TOKEN.match(tok):
-            raise ValueError(f"invalid token {tok!r}")
-    line = body + b"*%04X\n" % crc16(body)
-    if len(line) > MAX_LINE:
-        raise ValueError(f"line of {len(line)} bytes exceeds {MAX_LINE}")
-    return line
-
-
-def decode_line(raw: bytes) -> Line:
-    """Parse and verify one line (with or without its newline); ProtocolError says what is wrong."""
-    data = raw.rstrip(b"\r\n")
-    if len(data) >= MAX_LINE:
-        raise ProtocolError(f"line too long ({len(data)} bytes)")
-    star = data.rfind(b" *")
-    if star < 0 or len(data) != star + 6:
-        raise ProtocolError("no checksum field")
-    body, cs = data[: star + 1], data[star + 2 :]
-    try:
-        got = int(cs, 16)
-    except ValueError:
-        raise ProtocolError(f"bad checksum field {cs!r}") from None
-    if got != crc16(body):
-        raise ProtocolError(f"checksum mismatch ({cs.decode('ascii', 'replace')} != {crc16(body):04X})")
-    toks = body.split()
-    if len(toks) < 2 or not all(_TOKEN.match(t) for t in toks) or not _CMD.match(toks[1].decode("ascii")):
-        raise ProtocolError("syntax: expected '<seq> <CMD> [args]'")
-    try:
-        seq = int(toks[0])
-    except ValueError:
-        raise ProtocolError(f"bad sequence number {toks[0]!r}") from None
-    if not 0 <= seq < SEQ_MOD:
-        raise ProtocolError(f"sequence number {seq} out of range")
-    return Line(seq, toks[1].decode("ascii"), tuple(t.decode("ascii") for t in toks[2:]))
 
 
 @dataclass(frozen=True)
@@ -130,24 +76,7 @@ def parse_state(line: Line, n_motors: int) -> ControllerState:
     return ControllerState(flags, line.args[1], tuple(nums[:n_motors]), tuple(nums[n_motors:]))
 
 
-class LineBuffer:
-    """Bytes from a serial port cut into lines; an over-long line is cut at MAX_LINE and returned as is
-    (the decoder then rejects it as garbage)."""
-
-    def __init__(self) -> None:
-        self.buf = b""
-
-    def clear(self) -> None:
-        self.buf = b""
-
-    def readline(self, port: Any, deadline: float) -> bytes | None:
-        """The next complete line, or None once the monotonic `deadline` passes."""
-        while True:
-            nl = self.buf.find(b"\n")
-            if nl >= 0 or len(self.buf) > MAX_LINE:
-                cut = nl + 1 if nl >= 0 else len(self.buf)
-                line, self.buf = self.buf[:cut], self.buf[cut:]
-                return line
-            if time.monotonic() >= deadline:
-                return None
-            self.buf += port.read(max(1, port.in_waiting))
+__all__ = [
+    "ENABLED", "ESTOP", "FAULT", "FAULT_TEXT", "HOMED", "HOMING", "MAX_LINE", "MOVING", "SEQ_MOD", "SHAPES", "VERSION",
+    "ControllerState", "Line", "LineBuffer", "ProtocolError", "crc16", "decode_line", "encode_line", "parse_state",
+]
