@@ -45,8 +45,8 @@ def watch_parent(stop: threading.Event) -> None:
 class ThrottledLog:
     """Counts repeated failures and logs at most one line per `period_s`, with the count so far."""
 
-    def __init__(self, logger: logging.Logger, what: str, period_s: float = 1.0) -> None:
-        self.logger, self.what, self.period_s = logger, what, period_s
+    def __init__(self, logger: logging.Logger, what: str, period_s: float = 1.0, level: int = logging.ERROR) -> None:
+        self.logger, self.what, self.period_s, self.level = logger, what, period_s, level
         self.count = 0
         self._last = float("-inf")
 
@@ -56,5 +56,5 @@ class ThrottledLog:
         self.count += 1
         now = time.monotonic()
         if now - self._last >= self.period_s:
-            self.logger.error("%s (%d so far): %s", self.what, self.count, exc)
+            self.logger.log(self.level, "%s (%d so far): %s", self.what, self.count, exc)
             self._last = now
