@@ -54,16 +54,23 @@ def test_suction_cycle_and_force(board: ToolheadEmulator):
         assert abs(r.pressure_kpa) < 0.5 and not r.pump_on and not r.vent_open
         assert r.stamp_ns <= time.time_ns()
         board.sealed = True
-        assert s.send(SuctionCmd.ON) == (True, False)
+        a = s.send(SuctionCmd.ON)
+        assert (a.pump_on, a.vent_open) == (True, False)
+        # The reply carries the board's measured state after the command, from the same exchange.
+        assert a.reading is not None and a.reading.pump_on and abs(a.reading.pressure_kpa) < 1.0
         assert board.commands[-2:] == ["VENT", "PUMP"]  # vent closed before the pump starts
         r = read_until(s, lambda r: r.pressure_kpa <= -30.0)
         assert r.pump_on and not r.vent_open
         board.force_n = 1.25
         assert read_until(s, lambda r: r.force_n > 1.0).force_n == pytest.approx(1.25, abs=1e-3)
-        assert s.send(SuctionCmd.VENT) == (False, True)
+        a = s.send(SuctionCmd.VENT)
+        assert (a.pump_on, a.vent_open) == (False, True)
         assert board.commands[-2:] == ["PUMP", "VENT"]
         read_until(s, lambda r: r.pressure_kpa > -1.0)
-        assert s.send(SuctionCmd.OFF) == (False, False)
+        a = s.send(SuctionCmd.OFF)
+        assert (a.pump_on, a.vent_open) == (False, False)
+        with pytest.raises(ValueError, match="not a valve command"):
+            s.send(SuctionCmd.CLEAR_FAULT)  # the service handles it; it never reaches the board
     finally:
         s.disconnect()
 

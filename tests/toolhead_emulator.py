@@ -19,7 +19,8 @@ class ToolheadEmulator(MotorEmulator):
 
     `sealed` says whether something sits on the cup; `force_n` is the force on the tip. `frozen`
     freezes the sensors (the board keeps answering, the sample age grows). `refuse` makes PUMP and
-    VENT answer `ERR <refuse>`.
+    VENT answer `ERR <refuse>`. `power_cycle()` restarts the board (its power-up state: pump off, vent
+    closed); `unplug()` / `replug()` (with `link`) pull and reconnect its cable while it stays powered.
     """
 
     def __init__(self, mode: str = "normal", after: int = 0, link: Path | None = None) -> None:
@@ -35,6 +36,17 @@ class ToolheadEmulator(MotorEmulator):
         self._sample = (0.0, 0.0)
         self._samples = 0
         super().__init__(n=0, mode=mode, after=after, link=link)
+
+    def power_cycle(self) -> None:
+        """The board restarts: pump off, vent closed, ambient pressure, sample counter from zero."""
+        with self.lock:
+            self.pump = self.vent = False
+            self.pressure_kpa = 0.0
+            self._sample, self._samples = (0.0, self.force_n), 0
+
+    def valve_commands(self, since: int = 0) -> list[str]:
+        """The PUMP and VENT commands received from index `since` of `commands` on."""
+        return [c for c in self.commands[since:] if c in ("PUMP", "VENT")]
 
     def _physics(self, now: float) -> None:
         dt, self._t = now - self._t, now

@@ -103,10 +103,16 @@ class VisionParams(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     jpeg_quality: Annotated[int, msgspec.Meta(ge=10, le=100)] = 80
     frame_timeout_s: Seconds = 1.0  # no frame for this long: camera fault
     tip_max_skew_s: Seconds = 0.25  # kinematics state must be this close to the frame's stamp
+    # A kinematics state stamped further than this from the local (wall) clock is rejected: a wrong
+    # clock or a corrupt stamp must not pair a frame with a tip pose of another moment.
+    stamp_window_s: Seconds = 1.0
     sensor: SensorConfig = msgspec.field(default_factory=SimSensorConfig)
     sensor_rate_hz: Rate = 50.0
     reading_timeout_s: Seconds = 0.5  # no fresh reading for this long: sensor fault
     seal_threshold_kpa: Annotated[float, msgspec.Meta(ge=-100.0, le=0.0)] = -30.0
+    # The commanding client counts as silent after this long without a heartbeat. Reported in tool/status
+    # only: the suction is a holding function, silence never changes the pump (docs/toolhead.md).
+    deadman_s: Annotated[float, msgspec.Meta(gt=0.0, le=60.0)] = 0.1
     status_hz: Rate = 2.0
 
 

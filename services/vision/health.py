@@ -29,6 +29,9 @@ class Health:
         self._frame_at: float | None = None
         self._reading_at: float | None = None
         self._fps = 0.0
+        self._estop: str | None = None
+        self._client: str | None = None
+        self._deadman: str | None = None
 
     def set_camera(self, fault: str | None) -> None:
         with self._lock:
@@ -54,12 +57,17 @@ class Health:
         with self._lock:
             self._kin = fault
 
+    def set_suction(self, estop: str | None, client: str | None, deadman: str | None) -> None:
+        """The suction's safety state: the e-stop latch (a fault) and the commanding client (a report)."""
+        with self._lock:
+            self._estop, self._client, self._deadman = estop, client, deadman
+
     def status(self, stamp_ns: int, seq: int) -> ToolStatus:
         now = time.monotonic()
         with self._lock:
             cam = self._camera or self._stale("camera: no frame", self._frame_at, self.frame_timeout_s, now)
             sen = self._sensor or self._stale("sensor: no reading", self._reading_at, self.reading_timeout_s, now)
-            faults = [f for f in (cam, sen, self._kin) if f]
+            faults = [f for f in (cam, sen, self._kin, self._estop) if f]
             fa = None if self._frame_at is None else min(now - self._frame_at, 86_400.0)
             ra = None if self._reading_at is None else min(now - self._reading_at, 86_400.0)
             return ToolStatus(
@@ -68,6 +76,8 @@ class Health:
                 camera=self.camera_kind, camera_ok=cam is None and self._frame_at is not None,
                 sensor=self.sensor_kind, sensor_ok=sen is None and self._reading_at is not None,
                 kinematics_ok=self._kin is None, frame_age_s=fa, reading_age_s=ra, camera_fps=min(self._fps, 10_000.0),
+                estop=self._estop is not None, client=self._client,
+                deadman=None if self._deadman is None else self._deadman[:1024],
             )
 
     def _stale(self, what: str, at: float | None, timeout_s: float, now: float) -> str | None:

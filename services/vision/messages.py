@@ -67,18 +67,33 @@ class SuctionCmd(StrEnum):
     ON = "on"  # vent closed, pump on
     VENT = "vent"  # pump off, vent open: the cup returns to ambient and lets go
     OFF = "off"  # pump off, vent closed: a sealed cup holds until it leaks
+    CLEAR_FAULT = "clear_fault"  # releases the e-stop latch; pump and vent are left as they are
 
 
 class SuctionCommand(Request, kw_only=True):
-    """Query body on `<prefix>/tool/suction/cmd`."""
+    """Query body on `<prefix>/tool/suction/cmd`.
+
+    `on` and `vent` change what the cup holds, so they need the commanding client's live liveliness token
+    `<prefix>/alive/<client>` (else `no_client`); `off` and `clear_fault` do not. While an e-stop is
+    latched, `on`, `vent` and `off` are refused with `estop` until `clear_fault`.
+    """
 
     cmd: SuctionCmd
+    client: Name  # the commanding client (the task runner: "task")
 
 
 class SuctionReply(Reply, kw_only=True):
+    """The measured state once the command was applied (valves as the device confirms them)."""
+
     cmd: SuctionCmd
     pump_on: bool
     vent_open: bool
+    estop: bool  # the e-stop latch after the command (false after a clear_fault)
+    # The newest pressure measurement (None before the first one); the serial board samples it in the
+    # same exchange that set the valves, the simulator up to one sensor cycle earlier.
+    pressure_kpa: PressureKpa | None = None
+    sealed: bool | None = None
+    measured_stamp_ns: StampNs | None = None
 
 
 class SuctionState(Message, kw_only=True):
@@ -88,6 +103,7 @@ class SuctionState(Message, kw_only=True):
     sealed: bool  # pressure at or below the configured seal threshold
     pump_on: bool
     vent_open: bool
+    estop: bool = False  # an e-stop is latched: the cup keeps holding, commands refused until clear_fault
 
 
 class ForceReading(Message, kw_only=True):
@@ -114,3 +130,8 @@ class ToolStatus(Message, kw_only=True):
     frame_age_s: Seconds | None = None
     reading_age_s: Seconds | None = None
     camera_fps: Fps = 0.0
+    # The suction's place in the safety chain (docs/toolhead.md). An e-stop latch is a fault (named in
+    # `fault`); a silent commanding client is only reported: the cup holds, it never lets go on its own.
+    estop: bool = False
+    client: Name | None = None  # the commanding client: the last one whose `on` / `vent` was applied
+    deadman: ShortText | None = None  # why that client counts as silent (None: it is alive and beating)

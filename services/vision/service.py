@@ -1,10 +1,11 @@
-"""The tool-head service: camera loop (detections, JPEG frames), sensor loop (suction, force), status."""
+"""The tool-head service: camera loop (detections, JPEG frames), sensor loop (suction.py), status, inputs."""
 
 from __future__ import annotations
 
 import collections
 import logging
 import queue
+import re
 import threading
 import time
 from typing import Any
@@ -13,34 +14,30 @@ import cv2
 import numpy as np
 import zenoh
 
-from services.common.bus import Node, RequestFailed
-from services.common.clock import make_clock
+from services.common.bus import Node
+from services.common.clock import WallClock, make_clock
 from services.common.config import resolve
+from services.common.deadman import Deadman
 from services.common.keys import Keys
 from services.common.messages import CodecError, Sequencer, decode, encode
 from services.common.rate import RateTimer
-from services.common.runtime import stop_on_signals
+from services.common.runtime import ThrottledLog, stop_on_signals
+from services.interfaces.safety import Heartbeat
 from services.kinematics.messages import KinematicsState
 from services.kinematics.robot import load_model
 
-from .backends import BackendContext, Camera, CameraError, SensorError, ToolSensor, make_camera, make_sensor
+from .backends import BackendContext, Camera, CameraError, ToolSensor, make_camera, make_sensor
 from .config import VisionConfig, VisionParams
 from .detector import FiducialDetector, to_base
 from .health import Health
-from .messages import (
-    Detection,
-    Detections,
-    ForceReading,
-    FrameHeader,
-    SuctionCommand,
-    SuctionReply,
-    SuctionState,
-)
+from .link import DeviceLink
+from .messages import Detection, Detections, FrameHeader
+from .suction import SuctionLoop
 
 log = logging.getLogger(__name__)
 
 SERVICE = "vision"
-RECONNECT_S = 1.0
+AGES = re.compile(r"\d+(\.\d+)? s\b")
 
 
 def _flat(T: np.ndarray) -> list[float]:
@@ -84,36 +81,16 @@ class CameraLoop:
 
     def run(self, stop: threading.Event) -> None:
         self._frame_pub = self.node.session.declare_publisher(self.keys.tool_camera_frame)
-        connected, retry_at = False, 0.0
-        last_frame = time.monotonic()
+        link = DeviceLink("camera", "frame", self.camera.connect, self.camera.disconnect, (CameraError,),
+                          self.health.set_camera, self.p.frame_timeout_s)
         times: collections.deque[float] = collections.deque(maxlen=30)
         timer = RateTimer(self.p.camera_rate_hz, stop)
         try:
             while timer.wait():
                 now = time.monotonic()
-                if not connected:
-                    if now < retry_at:
-                        continue
-                    try:
-                        self.camera.connect()
-                        connected, last_frame = True, now
-                    except CameraError as exc:
-                        self.health.set_camera(f"camera: {exc}")
-                        retry_at = now + RECONNECT_S
-                        continue
-                try:
-                    frame = self.camera.read()
-                except CameraError as exc:
-                    self.health.set_camera(f"camera: {exc}")
-                    self.camera.disconnect()
-                    connected, retry_at = False, now + RECONNECT_S
-                    continue
+                frame = link.poll(now, self.camera.read)
                 if frame is None:
-                    age = now - last_frame
-                    if age > self.p.frame_timeout_s:
-                        self.health.set_camera(f"camera: no frame for {age:.1f} s (timeout {self.p.frame_timeout_s} s)")
                     continue
-                last_frame = now
                 times.append(now)
                 fps = (len(times) - 1) / (times[-1] - times[0]) if len(times) > 1 and times[-1] > times[0] else 0.0
                 self.health.camera_ok(fps)
@@ -122,7 +99,7 @@ class CameraLoop:
                     self._next_jpeg = now + 1.0 / self.p.frame_publish_hz
                     self._publish_jpeg(frame.image, frame.stamp_ns, frame.seq)
         finally:
-            self.camera.disconnect()
+            link.close()
             self._frame_pub.undeclare()
 
     def _process(self, image: np.ndarray, stamp_ns: int, frame_seq: int) -> None:
@@ -161,78 +138,8 @@ class CameraLoop:
         self._frame_pub.put(buf.tobytes(), attachment=encode(header))
 
 
-class SensorLoop:
-    """Suction commands and sensor readings on one thread, so the board sees one request at a time."""
-
-    def __init__(self, p: VisionParams, node: Node, sensor: ToolSensor, health: Health) -> None:
-        self.p, self.node, self.sensor, self.health = p, node, sensor, health
-        self.keys = node.keys
-        self.commands: queue.Queue[zenoh.Query] = queue.Queue(maxsize=64)
-        self._su_seq, self._f_seq, self._rep_seq = Sequencer(), Sequencer(), Sequencer()
-        self._connected = False
-
-    def run(self, stop: threading.Event) -> None:
-        retry_at = 0.0
-        last_reading = time.monotonic()
-        timer = RateTimer(self.p.sensor_rate_hz, stop)
-        try:
-            while timer.wait():
-                now = time.monotonic()
-                if not self._connected and now >= retry_at:
-                    try:
-                        self.sensor.connect()
-                        self._connected, last_reading = True, now
-                    except SensorError as exc:
-                        self.health.set_sensor(f"sensor: {exc}")
-                        retry_at = now + RECONNECT_S
-                while not self.commands.empty():
-                    self.node.serve(self.commands.get_nowait(), SuctionCommand, self._command)
-                if not self._connected:
-                    continue
-                try:
-                    r = self.sensor.read()
-                except SensorError as exc:
-                    self.health.set_sensor(f"sensor: {exc}")
-                    self.sensor.disconnect()
-                    self._connected, retry_at = False, now + RECONNECT_S
-                    continue
-                if r is None:
-                    age = now - last_reading
-                    if age > self.p.reading_timeout_s:
-                        self.health.set_sensor(f"sensor: no reading for {age:.1f} s "
-                                               f"(timeout {self.p.reading_timeout_s} s)")
-                    continue
-                last_reading = now
-                self.health.sensor_ok()
-                self.node.publish(self.keys.tool_suction_state, SuctionState(
-                    stamp_ns=r.stamp_ns, seq=self._su_seq.next(),
-                    pressure_kpa=float(np.clip(r.pressure_kpa, -200, 1000)),
-                    sealed=r.pressure_kpa <= self.p.seal_threshold_kpa, pump_on=r.pump_on, vent_open=r.vent_open,
-                ))
-                self.node.publish(self.keys.tool_force, ForceReading(
-                    stamp_ns=r.stamp_ns, seq=self._f_seq.next(), force_n=float(np.clip(r.force_n, -1000, 1000))))
-        finally:
-            while not self.commands.empty():
-                q = self.commands.get_nowait()
-                self.node.reply_error(q, None, "shutdown", "tool head stopping")
-                q.drop()
-            self.sensor.disconnect()
-
-    def _command(self, req: SuctionCommand) -> SuctionReply:
-        if not self._connected:
-            raise RequestFailed("sensor_fault", f"suction board not connected ({self.health.sensor_fault()})")
-        try:
-            pump, vent = self.sensor.send(req.cmd)
-        except SensorError as exc:
-            self.health.set_sensor(f"sensor: {exc}")
-            raise RequestFailed("sensor_fault", str(exc)) from exc
-        log.info("suction %s: pump %s, vent %s", req.cmd.value, pump, vent)
-        return SuctionReply(id=req.id, stamp_ns=self.node.clock.now_ns(), seq=self._rep_seq.next(), cmd=req.cmd,
-                            pump_on=pump, vent_open=vent)
-
-
 class VisionService:
-    """Main thread: routes the inbox (tip poses, suction queries) and publishes the status."""
+    """Main thread: routes the inbox (tip poses, heartbeats, tokens, suction queries), publishes the status."""
 
     def __init__(self, cfg: VisionConfig, node: Node, camera: Camera, sensor: ToolSensor,
                  detector: FiducialDetector, camera_on_tip: np.ndarray) -> None:
@@ -241,18 +148,32 @@ class VisionService:
         self.tips = TipBuffer()
         self.health = Health(self.p.camera_name, type(camera).__name__, type(sensor).__name__,
                              self.p.frame_timeout_s, self.p.reading_timeout_s)
+        self.deadman = Deadman(self.p.deadman_s)
         self.camera_loop = CameraLoop(self.p, node, camera, detector, camera_on_tip, self.tips, self.health)
-        self.sensor_loop = SensorLoop(self.p, node, sensor, self.health)
+        self.suction = SuctionLoop(self.p, node, sensor, self.health, self.deadman)
         self._status_seq = Sequencer()
-        self._bad = 0
+        self._alive_prefix = node.keys.alive("")
+        # Stamps are compared with the local clock only when it is the wall clock: a simulated clock is
+        # driven by whoever owns it, and nothing drives this service's.
+        self._window_ns = int(self.p.stamp_window_s * 1e9) if isinstance(node.clock, WallClock) else None
+        self._bad_kin = ThrottledLog(log, "kinematics state rejected")
+        self._late_kin = ThrottledLog(log, "kinematics state outside the stamp window rejected")
+        self._bad_beat = ThrottledLog(log, "heartbeat rejected")
+        self._dropped = ThrottledLog(log, "inbox full: messages dropped")
+        self._seen_dropped = 0
 
     def declare(self) -> None:
-        self.node.subscribe(self.node.keys.kinematics_state, "kin")
-        self.node.queryable(self.node.keys.tool_suction_cmd, "suction")
+        k = self.node.keys
+        # E-stop first, and raw: it must not wait behind the inbox. The callback only sets a flag.
+        self.node.on_sample(k.safety_estop, self.suction.estop_in.on_sample)
+        self.node.subscribe(k.kinematics_state, "kin")
+        self.node.subscribe(k.safety_heartbeat, "heartbeat")
+        self.node.watch_alive(k.alive_all, "alive")
+        self.node.queryable(k.tool_suction_cmd, "suction")
 
     def run(self, stop: threading.Event) -> None:
         threads = [threading.Thread(target=self.camera_loop.run, args=(stop,), name="camera", daemon=True),
-                   threading.Thread(target=self.sensor_loop.run, args=(stop,), name="sensor", daemon=True)]
+                   threading.Thread(target=self.suction.run, args=(stop,), name="sensor", daemon=True)]
         for t in threads:
             t.start()
         timer = RateTimer(100.0, stop)
@@ -262,7 +183,8 @@ class VisionService:
                 self._drain()
                 now = time.monotonic()
                 status = self.health.status(self.node.clock.now_ns(), 0)
-                key = (status.state, status.fault)
+                # A change is a new problem or one gone, not an age that grew ("no frame for 1.2 s").
+                key = (status.state, AGES.sub("", status.fault or ""))
                 if now >= next_status or key != last_sent:
                     status.seq = self._status_seq.next()
                     self.node.publish(self.node.keys.tool_status, status)
@@ -280,21 +202,40 @@ class VisionService:
             try:
                 item = self.node.inbox.get_nowait()
             except queue.Empty:
-                return
+                break
             if item.tag == "kin":
+                self._on_kinematics(item.item)
+            elif item.tag == "heartbeat":
                 try:
-                    ks = decode(item.item.payload.to_bytes(), KinematicsState)
+                    self.deadman.beat(decode(item.item.payload.to_bytes(), Heartbeat).client)
                 except CodecError as exc:
-                    self._bad += 1
-                    log.error("kinematics state rejected (%d so far): %s", self._bad, exc)
-                    continue
-                self.tips.add(ks.stamp_ns, np.reshape(ks.tip_pose, (4, 4)))
+                    self._bad_beat(exc)
+            elif item.tag == "alive":
+                s: zenoh.Sample = item.item
+                self.deadman.token(str(s.key_expr).removeprefix(self._alive_prefix), s.kind == zenoh.SampleKind.PUT)
             elif item.tag == "suction":
                 try:
-                    self.sensor_loop.commands.put_nowait(item.item)
+                    self.suction.commands.put_nowait(item.item)
                 except queue.Full:
                     self.node.reply_error(item.item, None, "busy", "too many suction commands queued")
                     item.item.drop()
+        if self.node.dropped != self._seen_dropped:
+            self._seen_dropped = self.node.dropped
+            self._dropped(f"{self.node.dropped} in all")
+
+    def _on_kinematics(self, sample: zenoh.Sample) -> None:
+        try:
+            ks = decode(sample.payload.to_bytes(), KinematicsState)
+        except CodecError as exc:
+            self._bad_kin(exc)
+            return
+        if self._window_ns is not None:
+            skew = ks.stamp_ns - self.node.clock.now_ns()
+            if abs(skew) > self._window_ns:
+                self._late_kin(f"stamp {skew * 1e-9:+.3f} s from the local clock "
+                               f"(window +-{self.p.stamp_window_s} s)")
+                return
+        self.tips.add(ks.stamp_ns, np.reshape(ks.tip_pose, (4, 4)))
 
 
 def main(cfg: VisionConfig, config_path: str = "configs/vision.toml") -> None:

@@ -13,7 +13,7 @@ from ..config import (
     SimCameraConfig,
     SimSensorConfig,
 )
-from .base import BackendContext, Camera, CameraError, Frame, SensorError, ToolReading, ToolSensor
+from .base import Applied, BackendContext, Camera, CameraError, Frame, SensorError, ToolReading, ToolSensor
 
 
 def _sim_camera(cfg: CameraConfig, intr: Intrinsics, dictionary: str, ctx: BackendContext) -> Camera:
@@ -73,6 +73,16 @@ def make_sensor(cfg: SensorConfig, ctx: BackendContext) -> ToolSensor:
 
 
 __all__ = [
-    "CAMERAS", "SENSORS", "BackendContext", "Camera", "CameraError", "Frame", "SensorError", "ToolReading",
-    "ToolSensor", "make_camera", "make_sensor",
+    "CAMERAS",
+    "SENSORS",
+    "Applied",
+    "BackendContext",
+    "Camera",
+    "CameraError",
+    "Frame",
+    "SensorError",
+    "ToolReading",
+    "ToolSensor",
+    "make_camera",
+    "make_sensor",
 ]

@@ -40,6 +40,15 @@ class ToolReading:
 
 
 @dataclass(frozen=True)
+class Applied:
+    """A valve command as the device confirmed it, with its newest measurement (None: none yet)."""
+
+    pump_on: bool
+    vent_open: bool
+    reading: ToolReading | None
+
+
+@dataclass(frozen=True)
 class BackendContext:
     """What a backend may use: simulated ones talk to the simulator over the session; real ones ignore it."""
 
@@ -76,10 +85,19 @@ class ToolSensor(ABC):
         """A new reading, or None when there is nothing newer than the last one; raises SensorError."""
 
     @abstractmethod
-    def send(self, cmd: SuctionCmd) -> tuple[bool, bool]:
-        """Set pump and vent for `cmd`; returns (pump_on, vent_open) as confirmed; raises SensorError."""
+    def send(self, cmd: SuctionCmd) -> Applied:
+        """Set pump and vent for `cmd` (on, vent or off); raises SensorError.
+
+        Returns the device's state after applying it: the valves as the device confirms them and its
+        newest pressure and force reading.
+        """
+
+
+VALVES = {SuctionCmd.ON: (True, False), SuctionCmd.VENT: (False, True), SuctionCmd.OFF: (False, False)}
 
 
 def valves(cmd: SuctionCmd) -> tuple[bool, bool]:
-    """(pump_on, vent_open) for a suction command."""
-    return {SuctionCmd.ON: (True, False), SuctionCmd.VENT: (False, True), SuctionCmd.OFF: (False, False)}[cmd]
+    """(pump_on, vent_open) for a valve command (on, vent, off); `clear_fault` never reaches a device."""
+    if cmd not in VALVES:
+        raise ValueError(f"{cmd.value} is not a valve command")
+    return VALVES[cmd]

@@ -16,7 +16,7 @@ from services.motors import protocol as pr
 
 from ..config import SerialSensorConfig
 from ..messages import SuctionCmd
-from .base import BackendContext, SensorError, ToolReading, ToolSensor, valves
+from .base import Applied, BackendContext, SensorError, ToolReading, ToolSensor, valves
 
 log = logging.getLogger(__name__)
 
@@ -105,21 +105,26 @@ class SerialToolSensor(ToolSensor):
         return ToolReading(pressure_kpa=kpa, force_n=n, pump_on=bool(flags & PUMP_ON),
                            vent_open=bool(flags & VENT_OPEN), stamp_ns=stamp)
 
-    def send(self, cmd: SuctionCmd) -> tuple[bool, bool]:
+    def send(self, cmd: SuctionCmd) -> Applied:
         pump, vent = valves(cmd)
         # Close the vent before the pump starts, stop the pump before the vent opens: no wasted flow.
         order = [("VENT", vent), ("PUMP", pump)] if pump else [("PUMP", pump), ("VENT", vent)]
-        flags = 0
+        ts: tuple[int, float, float, int, int] | None = None
         for name, on in order:
             try:
                 line = self._exchange(name, int(on))
             except ExchangeFailed as exc:
                 raise SensorError(f"tool-head board: {exc}") from exc
-            flags = self._ts(line, name)[0]
+            ts = self._ts(line, name)
+        assert ts is not None
+        flags, kpa, n, age, sample = ts
         got = (bool(flags & PUMP_ON), bool(flags & VENT_OPEN))
         if got != (pump, vent):
             raise SensorError(f"tool-head board reports pump {got[0]}, vent {got[1]} after {cmd.value}")
-        return got
+        # The reply's TS is a reading like any other: the next TQ of the same sample is not a new one.
+        self._last_sample = sample
+        return Applied(got[0], got[1], ToolReading(pressure_kpa=kpa, force_n=n, pump_on=got[0], vent_open=got[1],
+                                                   stamp_ns=self.clock.now_ns() - age * 1_000_000))
 
     def _ts(self, line: pr.Line, cmd: str) -> tuple[int, float, float, int, int]:
         if line.cmd == "ERR":

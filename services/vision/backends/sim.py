@@ -17,7 +17,7 @@ from services.sim.messages import PneumaticsReply, PneumaticsRequest, WorldState
 from ..config import Intrinsics, SimCameraConfig, SimSensorConfig
 from ..messages import SuctionCmd
 from ..render import MarkerRenderer, MarkerView
-from .base import BackendContext, Camera, CameraError, Frame, SensorError, ToolReading, ToolSensor, valves
+from .base import Applied, BackendContext, Camera, CameraError, Frame, SensorError, ToolReading, ToolSensor, valves
 
 log = logging.getLogger(__name__)
 
@@ -97,6 +97,7 @@ class SimToolSensor(ToolSensor):
         self.feed = _WorldFeed(ctx)
         self._rng = np.random.default_rng(cfg.seed)
         self._n = 0
+        self._last: ToolReading | None = None
 
     def connect(self) -> None:
         self.feed.open()
@@ -112,13 +113,14 @@ class SimToolSensor(ToolSensor):
         if w is None:
             return None
         t = w.tool
-        return ToolReading(
+        self._last = ToolReading(
             pressure_kpa=float(t.pressure_kpa + self.cfg.noise_kpa * self._rng.standard_normal()),
             force_n=float(t.force_n + self.cfg.noise_n * self._rng.standard_normal()),
             pump_on=t.pump_on, vent_open=t.vent_open, stamp_ns=w.stamp_ns,
         )
+        return self._last
 
-    def send(self, cmd: SuctionCmd) -> tuple[bool, bool]:
+    def send(self, cmd: SuctionCmd) -> Applied:
         pump, vent = valves(cmd)
         self._n += 1
         req = PneumaticsRequest(id=f"vision-{self._n}", stamp_ns=self.ctx.clock.now_ns(), seq=self._n,
@@ -128,4 +130,5 @@ class SimToolSensor(ToolSensor):
                           timeout_s=self.cfg.reply_timeout_s)
         except RequestError as exc:
             raise SensorError(f"simulated pneumatics: {exc}") from exc
-        return rep.pump_on, rep.vent_open
+        # The valves as the simulator applied them; pressure and force from its newest world state.
+        return Applied(rep.pump_on, rep.vent_open, self._last)

@@ -1,0 +1,211 @@
+"""The suction cup and the tip force sensor on one thread, and the cup's place in the safety chain.
+
+Stop category (IEC 60204-1): the suction is a holding function, not a motion, and it is never stopped by
+the safety chain. An e-stop latches it with the pump and the vent exactly as they are (letting a swab go
+in the throat is worse than holding it) and `on`, `vent` and `off` are refused with `estop` until a
+`clear_fault`. A silent commanding client (deadman) is reported in tool/status and changes nothing.
+Nothing is ever sent to the device on the service's own initiative: not at start, not after a restart,
+a reconnect, a fault or an e-stop. docs/toolhead.md has the whole behaviour.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import threading
+import time
+
+import numpy as np
+import zenoh
+
+from services.common.bus import Node, RequestFailed
+from services.common.clock import Clock
+from services.common.deadman import Deadman
+from services.common.messages import CodecError, Sequencer, decode
+from services.common.rate import RateTimer
+from services.common.runtime import ThrottledLog
+from services.interfaces.safety import EStop
+
+from .backends import SensorError, ToolReading, ToolSensor
+from .config import VisionParams
+from .health import Health
+from .link import DeviceLink
+from .messages import ForceReading, SuctionCmd, SuctionCommand, SuctionReply, SuctionState
+
+log = logging.getLogger(__name__)
+
+MAX_COMMAND_BYTES = 4096  # a suction command is ~150 bytes; anything near this is not one
+NEEDS_CLIENT = (SuctionCmd.ON, SuctionCmd.VENT)  # they change what the cup holds
+CLIENT_QUERY_S = 0.3
+
+
+class EStopFlag:
+    """Written by the raw e-stop callback (only the receive time and the payload) and taken by the loop."""
+
+    def __init__(self, clock: Clock) -> None:
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._pending: tuple[int, bytes] | None = None
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        with self._lock:
+            self._pending = (self._clock.now_ns(), sample.payload.to_bytes()[:512])
+
+    def take(self) -> tuple[int, bytes] | None:
+        with self._lock:
+            pending, self._pending = self._pending, None
+            return pending
+
+
+def estop_source(payload: bytes) -> str:
+    try:
+        e = decode(payload, EStop)
+    except CodecError:
+        return "undecodable e-stop message"  # any sample on the key is an e-stop
+    return f"{e.source}: {e.reason}" if e.reason else e.source
+
+
+class SuctionLoop:
+    """Commands and readings on one thread, so the board sees one request at a time."""
+
+    def __init__(self, p: VisionParams, node: Node, sensor: ToolSensor, health: Health, deadman: Deadman) -> None:
+        self.p, self.node, self.sensor, self.health, self.deadman = p, node, sensor, health, deadman
+        self.keys = node.keys
+        self.commands: queue.Queue[zenoh.Query] = queue.Queue(maxsize=64)
+        self.estop_in = EStopFlag(node.clock)
+        self.link = DeviceLink("sensor", "reading", sensor.connect, sensor.disconnect, (SensorError,),
+                               health.set_sensor, p.reading_timeout_s)
+        self.latch: str | None = None  # the e-stop fault while latched
+        self.client: str | None = None  # the commanding client: the last whose on/vent was applied
+        self.last: ToolReading | None = None
+        self._silent: str | None = None
+        self._su_seq, self._f_seq, self._rep_seq = Sequencer(), Sequencer(), Sequencer()
+        self._bad_reading = ThrottledLog(log, "tool-head reading rejected")
+
+    def run(self, stop: threading.Event) -> None:
+        timer = RateTimer(self.p.sensor_rate_hz, stop)
+        try:
+            while timer.wait():
+                now = time.monotonic()
+                self._take_estop()
+                self.link.ready(now)
+                self._serve_queued()
+                r = self.link.poll(now, self.sensor.read)
+                if r is not None and not (math.isfinite(r.pressure_kpa) and math.isfinite(r.force_n)):
+                    self._bad_reading(f"pressure {r.pressure_kpa} kPa, force {r.force_n} N")
+                    r = None
+                if r is not None:
+                    self.last = r
+                    self.health.sensor_ok()
+                    self._publish(r)
+                self._report()
+        finally:
+            while not self.commands.empty():
+                q = self.commands.get_nowait()
+                self.node.reply_error(q, None, "shutdown", "tool head stopping")
+                q.drop()
+            self.link.close()  # closes the device only: the pump and the vent stay as they are
+
+    # --- safety -----------------------------------------------------------------------------------
+    def _take_estop(self) -> None:
+        got = self.estop_in.take()
+        if got is None:
+            return
+        source = estop_source(got[1])
+        if self.latch is None:
+            held = "unknown" if self.last is None else f"pump {'on' if self.last.pump_on else 'off'}, " \
+                                                       f"vent {'open' if self.last.vent_open else 'closed'}"
+            log.warning("e-stop (%s): suction latched and holding (%s, unchanged)", source, held)
+        self.latch = f"suction: e-stop latched ({source}): holding, on/vent/off refused until clear_fault"
+
+    def _report(self) -> None:
+        silent = self.deadman.check(self.client) if self.client is not None else None
+        if (silent is None) != (self._silent is None):
+            if silent is not None:
+                log.warning("commanding %s; the suction holds (pump unchanged)", silent)
+            else:
+                log.info("commanding client %r is back", self.client)
+        self._silent = silent
+        self.health.set_suction(self.latch, self.client, silent)
+
+    def _client_alive(self, client: str) -> bool:
+        if self.deadman.is_alive(client):
+            return True
+        # The token may exist before its liveliness sample reached us: ask the network directly.
+        replies = self.node.session.liveliness().get(self.keys.alive(client), timeout=CLIENT_QUERY_S)
+        found = any(r.ok is not None for r in replies)
+        if found:
+            self.deadman.token(client, True)
+        return found
+
+    # --- commands ---------------------------------------------------------------------------------
+    def _serve_queued(self) -> None:
+        while True:
+            try:
+                q = self.commands.get_nowait()
+            except queue.Empty:
+                return
+            size = len(q.payload.to_bytes()) if q.payload is not None else 0
+            if size > MAX_COMMAND_BYTES:
+                self.node.reply_error(q, None, "too_large", f"suction command of {size} bytes "
+                                      f"(limit {MAX_COMMAND_BYTES}); nothing was done")
+                q.drop()
+                continue
+            self.node.serve(q, SuctionCommand, self._command)
+
+    def _command(self, req: SuctionCommand) -> SuctionReply:
+        self._take_estop()  # an e-stop that arrived while this command waited refuses it
+        if req.cmd is SuctionCmd.CLEAR_FAULT:
+            return self._clear_fault(req)
+        if self.latch is not None:
+            raise RequestFailed("estop", self.latch)
+        if req.cmd in NEEDS_CLIENT and not self._client_alive(req.client):
+            raise RequestFailed("no_client", f"client {req.client!r} has no liveliness token at "
+                                f"{self.keys.alive(req.client)}: declare one before commanding the suction")
+        if not self.link.connected:
+            raise RequestFailed("sensor_fault", f"suction board not connected ({self.health.sensor_fault()})")
+        try:
+            applied = self.sensor.send(req.cmd)
+        except SensorError as exc:
+            self.health.set_sensor(f"sensor: {exc}")
+            raise RequestFailed("sensor_fault", str(exc)) from exc
+        self.deadman.beat(req.client)
+        if req.cmd in NEEDS_CLIENT:
+            self.client = req.client
+        if applied.reading is not None:
+            self.last = applied.reading
+        log.info("suction %s (client %s): pump %s, vent %s", req.cmd.value, req.client, applied.pump_on,
+                 applied.vent_open)
+        return self._reply(req, applied.pump_on, applied.vent_open, applied.reading)
+
+    def _clear_fault(self, req: SuctionCommand) -> SuctionReply:
+        r = self.last
+        if not self.link.connected or r is None:
+            raise RequestFailed("sensor_fault", "cannot confirm the tool head's state (no reading from the board: "
+                                f"{self.health.sensor_fault()}); the e-stop latch stays")
+        if self.latch is not None:
+            log.info("suction e-stop latch cleared by %s (pump %s, vent %s unchanged)", req.client, r.pump_on,
+                     r.vent_open)
+        self.latch = None
+        self._report()
+        return self._reply(req, r.pump_on, r.vent_open, r)
+
+    def _reply(self, req: SuctionCommand, pump: bool, vent: bool, r: ToolReading | None) -> SuctionReply:
+        kpa = None if r is None else float(np.clip(r.pressure_kpa, -200, 1000))
+        return SuctionReply(
+            id=req.id, stamp_ns=self.node.clock.now_ns(), seq=self._rep_seq.next(), cmd=req.cmd, pump_on=pump,
+            vent_open=vent, estop=self.latch is not None, pressure_kpa=kpa,
+            sealed=None if kpa is None else kpa <= self.p.seal_threshold_kpa,
+            measured_stamp_ns=None if r is None else r.stamp_ns,
+        )
+
+    # --- readings ---------------------------------------------------------------------------------
+    def _publish(self, r: ToolReading) -> None:
+        kpa = float(np.clip(r.pressure_kpa, -200, 1000))
+        self.node.publish(self.keys.tool_suction_state, SuctionState(
+            stamp_ns=r.stamp_ns, seq=self._su_seq.next(), pressure_kpa=kpa, sealed=kpa <= self.p.seal_threshold_kpa,
+            pump_on=r.pump_on, vent_open=r.vent_open, estop=self.latch is not None,
+        ))
+        self.node.publish(self.keys.tool_force, ForceReading(
+            stamp_ns=r.stamp_ns, seq=self._f_seq.next(), force_n=float(np.clip(r.force_n, -1000, 1000))))
