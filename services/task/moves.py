@@ -91,8 +91,8 @@ def base(r: Runner, cmd: str, station: str | None = None, delta_mm: np.ndarray |
 def suction(r: Runner, cmd: str) -> Step:
     from services.vision import messages as vm
 
-    rep = yield Query(r.keys.tool_suction_cmd, vm.SuctionCommand(**_hdr(r), cmd=vm.SuctionCmd(cmd)), vm.SuctionReply,
-                      r.params.timeouts.query_s)
+    rep = yield Query(r.keys.tool_suction_cmd, vm.SuctionCommand(**_hdr(r), cmd=vm.SuctionCmd(cmd), client=CLIENT),
+                      vm.SuctionReply, r.params.timeouts.query_s)
     mark(r, rep.stamp_ns)
     return rep
 
