@@ -1,4 +1,4 @@
-"""Messages of the world simulator: ground truth on `sim/world`, the base stage and the simulated pneumatics.
+"""Messages of the world simulator: ground truth on `sim/world` and the simulated pneumatics.
 
 Only simulated backends and tests may decode `WorldState`; the task runner and the vision code never do.
 """
@@ -113,10 +113,6 @@ class WorldState(Message, kw_only=True):
     events: Annotated[list[ShortText], msgspec.Meta(max_length=32)] = msgspec.field(default_factory=list)
 
 
-# --- the base stage: its interface lives in services/common/platform.py (the task runner drives it) ---
-from services.interfaces.platform import BaseCmd, BaseReply, BaseRequest, BaseResult  # noqa: E402
-
-
 # --- the simulated pneumatics: `<prefix>/sim/tool/cmd` (driven by the vision `sim` sensor backend) ---
 class PneumaticsRequest(Request, kw_only=True):
     pump_on: bool
@@ -128,7 +124,9 @@ class PneumaticsReply(Reply, kw_only=True):
     vent_open: bool
 
 
+# The base stage is a device of its own (services/platform); the simulator plays its controller on the link
+# of services/interfaces/sim_stage.py.
 __all__ = [
-    "BaseCmd", "BaseReply", "BaseRequest", "BaseResult", "BaseTruth", "HeadPiece", "MarkerPose", "Mm",
+    "BaseTruth", "HeadPiece", "MarkerPose", "Mm",
     "PneumaticsReply", "PneumaticsRequest", "RobotTruth", "SwabStatus", "SwabTruth", "ToolTruth", "WorldState",
 ]

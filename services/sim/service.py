@@ -1,4 +1,8 @@
-"""The world simulator service: motor states in, physics at a fixed rate, ground truth out on sim/world."""
+"""The world simulator service: motor states in, physics at a fixed rate, ground truth out on sim/world.
+
+It also plays the base stage's motion controller on `<prefix>/sim/stage/cmd` (services/interfaces/sim_stage.py),
+the link that the platform service's `sim` backend drives every control cycle.
+"""
 
 from __future__ import annotations
 
@@ -6,22 +10,24 @@ import logging
 import queue
 import threading
 import time
+from typing import Any
 
-import numpy as np
 import zenoh
 
-from services.common.bus import Node, RequestFailed
+from services.common.bus import Node
 from services.common.clock import make_clock
 from services.common.config import resolve
 from services.common.keys import Keys
 from services.common.messages import CodecError, decode, peek_id
 from services.common.rate import RateTimer
 from services.common.runtime import ThrottledLog, stop_on_signals
+from services.interfaces.sim_stage import SimStageRequest
 from services.kinematics.robot import load_model
 from services.motors.messages import MotorState
 
 from .config import SimConfig
-from .messages import BaseCmd, BaseReply, BaseRequest, BaseResult, PneumaticsReply, PneumaticsRequest
+from .link import StageLink
+from .messages import PneumaticsReply, PneumaticsRequest
 from .stage import StageError
 from .station import load_station
 from .world import World
@@ -34,45 +40,97 @@ MAX_DT_S = 0.02
 
 
 class SimService:
-    """One thread: drain the inbox, step the world, answer deferred stage queries, publish."""
+    """The physics thread (inbox, world step, link deadman, publish) and the stage-link thread.
+
+    The link has its own thread so that the platform's once-per-cycle exchange is answered at once instead
+    of waiting up to a physics period in the inbox; both threads touch the world under one lock.
+    """
 
     def __init__(self, cfg: SimConfig, node: Node, world: World) -> None:
         self.cfg = cfg.sim
         self.node = node
         self.world = world
         self.keys = Keys(cfg.bus.prefix)
-        self._pending: list[tuple[zenoh.Query, BaseRequest]] = []
+        self.lock = threading.Lock()
+        self.link = StageLink(world.stage, cfg.sim.stage.link_timeout_s, node.clock.now_ns())
+        self._link_q: queue.SimpleQueue[zenoh.Query] = queue.SimpleQueue()
+        self._link_qbl: Any = None
         self._bad_state = ThrottledLog(log, "motor state rejected, robot shape unchanged")
 
     def declare(self) -> None:
         self.node.subscribe(self.keys.motors_state, "motor_state")
-        self.node.queryable(self.keys.base_cmd, "base")
         self.node.queryable(self.keys.sim_tool_cmd, "tool")
+        # Not through the inbox: the callback only enqueues, into the link thread's own queue.
+        self._link_qbl = self.node.session.declare_queryable(self.keys.sim_stage_cmd, self._link_q.put)
+
+    def undeclare(self) -> None:
+        if self._link_qbl is not None:
+            try:
+                self._link_qbl.undeclare()
+            except Exception as exc:
+                log.debug("undeclare failed: %s", exc)
+            self._link_qbl = None
 
     def run(self, stop: threading.Event) -> None:
         timer = RateTimer(self.cfg.rate_hz, stop)
         every = max(1, round(self.cfg.rate_hz / self.cfg.publish_hz))
         last = time.monotonic()
         k = 0
-        try:
-            while timer.wait():
-                self._drain()
-                now = time.monotonic()
-                dt, last = min(now - last, MAX_DT_S), now
-                for ev in self.world.step(dt):
-                    log.info("world: %s", ev)
-                if self._pending and not self.world.stage.moving:
-                    self._finish_pending("arrived")
+        while timer.wait():
+            self._drain()
+            now = time.monotonic()
+            dt, last = min(now - last, MAX_DT_S), now
+            with self.lock:
+                stopped = self.link.check()
+                events = self.world.step(dt)
+                if stopped is not None:
+                    events.append(stopped)
+                    self.world.events = [*self.world.events, stopped][-32:]
+                snap = None
                 if k % every == 0:
-                    self.node.publish(self.keys.sim_world, self.world.snapshot(self.node.clock.now_ns(),
-                                                                                self.node.seq(self.keys.sim_world)))
-                k += 1
-        finally:
-            # Nobody may wait forever on a stage reply once the simulator is gone.
-            for q, req in self._pending:
-                self.node.reply_error(q, req.id, "shutdown", "simulator stopping")
+                    snap = self.world.snapshot(self.node.clock.now_ns(), self.node.seq(self.keys.sim_world))
+            for ev in events:
+                log.info("world: %s", ev)
+            if snap is not None:
+                self.node.publish(self.keys.sim_world, snap)
+            k += 1
+
+    def run_link(self, stop: threading.Event) -> None:
+        while not stop.is_set():
+            try:
+                q = self._link_q.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            try:
+                self._link_query(q)
+            except Exception:  # a bug must cost one request, never the link
+                log.exception("stage link request failed")
+            finally:
                 q.drop()
-            self._pending.clear()
+        # Nobody waits on a link request once the simulator is gone.
+        while True:
+            try:
+                q = self._link_q.get_nowait()
+            except queue.Empty:
+                return
+            self.node.reply_error(q, None, "shutdown", "simulator stopping")
+            q.drop()
+
+    def _link_query(self, query: zenoh.Query) -> None:
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        try:
+            req = decode(payload, SimStageRequest)
+        except CodecError as exc:
+            self.node.reply_error(query, peek_id(payload), exc.code, str(exc))
+            return
+        seq = self.node.seq(self.keys.sim_stage_cmd)
+        try:
+            with self.lock:
+                rep = self.link.handle(req, self.node.clock.now_ns(), seq)
+        except StageError as exc:
+            self.node.reply_error(query, req.id, exc.code, str(exc))
+            return
+        self.node.reply(query, rep)
 
     def _drain(self) -> None:
         while True:
@@ -82,84 +140,22 @@ class SimService:
                 return
             if item.tag == "motor_state":
                 self._motor_state(item.item)
-            elif item.tag == "base":
-                self._base_query(item.item)
             elif item.tag == "tool":
                 self.node.serve(item.item, PneumaticsRequest, self._pneumatics)
 
     def _motor_state(self, sample: zenoh.Sample) -> None:
         try:
             ms = decode(sample.payload.to_bytes(), MotorState)
-            self.world.set_cables(ms.cable_mm(), ms.stamp_ns, ms.seq)
+            with self.lock:
+                self.world.set_cables(ms.cable_mm(), ms.stamp_ns, ms.seq)
         except (CodecError, ValueError) as exc:
             self._bad_state(exc)
 
     def _pneumatics(self, req: PneumaticsRequest) -> PneumaticsReply:
-        self.world.set_pneumatics(req.pump_on, req.vent_open)
+        with self.lock:
+            self.world.set_pneumatics(req.pump_on, req.vent_open)
         return PneumaticsReply(id=req.id, stamp_ns=self.node.clock.now_ns(), seq=self.node.seq(self.keys.sim_tool_cmd),
                                pump_on=req.pump_on, vent_open=req.vent_open)
-
-    # --- the base stage -------------------------------------------------------------------------
-    def _base_query(self, query: zenoh.Query) -> None:
-        """Like Node.serve, except that a `wait` request keeps its query until the stage stops."""
-        payload = query.payload.to_bytes() if query.payload is not None else b""
-        try:
-            req = decode(payload, BaseRequest)
-        except CodecError as exc:
-            self.node.reply_error(query, peek_id(payload), exc.code, str(exc))
-            query.drop()
-            return
-        try:
-            rep = self._base(req)
-        except (StageError, RequestFailed) as exc:
-            self.node.reply_error(query, req.id, exc.code, str(exc))
-            query.drop()
-            return
-        if req.wait and self.world.stage.moving:
-            self._pending.append((query, req))
-            return
-        self.node.reply(query, rep)
-        query.drop()
-
-    def _base(self, req: BaseRequest) -> BaseReply:
-        stage = self.world.stage
-        duration = 0.0
-        if req.cmd is BaseCmd.GOTO:
-            if req.station is None:
-                raise RequestFailed("bad_request", "goto needs station")
-            duration = stage.goto(req.station)
-            log.info("stage: goto %s (%.2f s)", req.station, duration)
-        elif req.cmd is BaseCmd.MOVE:
-            if req.delta_mm is None:
-                raise RequestFailed("bad_request", "move needs delta_mm (robot base axes)")
-            duration = stage.move(req.delta_mm, req.speed_mm_s)
-        elif req.cmd is BaseCmd.STOP:
-            stage.stop()
-            self._finish_pending("stopped")
-        result: BaseResult = "accepted"
-        if req.cmd is BaseCmd.STATUS:
-            result = "status"
-        elif req.cmd is BaseCmd.STOP:
-            result = "stopped"
-        elif req.wait and not stage.moving:
-            result = "arrived"
-        return self._reply(req, result, duration)
-
-    def _reply(self, req: BaseRequest, result: BaseResult, duration: float) -> BaseReply:
-        stage = self.world.stage
-        return BaseReply(
-            id=req.id, stamp_ns=self.node.clock.now_ns(), seq=self.node.seq(self.keys.base_cmd),
-            result=result, station=stage.name,
-            offset_mm=[float(v) for v in np.round(stage.offset(), 6)], moving=stage.moving, duration_s=duration,
-        )
-
-    def _finish_pending(self, result: BaseResult) -> None:
-        for q, req in self._pending:
-            try:
-                self.node.reply(q, self._reply(req, result, 0.0))
-            finally:
-                q.drop()
-        self._pending.clear()
 
 
 def main(cfg: SimConfig, config_path: str = "configs/sim.toml") -> None:
@@ -170,12 +166,22 @@ def main(cfg: SimConfig, config_path: str = "configs/sim.toml") -> None:
     stop = threading.Event()
     stop_on_signals(stop)
     node = Node(SERVICE, cfg.bus, make_clock(cfg.sim.clock))
+    svc: SimService | None = None
+    link: threading.Thread | None = None
     try:
         svc = SimService(cfg, node, world)
         svc.declare()
+        link = threading.Thread(target=svc.run_link, args=(stop,), name="sim-stage-link", daemon=True)
+        link.start()
         node.announce()
-        log.info("world simulator up (prefix %s, station %s)", cfg.bus.prefix, cfg.sim.start_station)
+        log.info("world simulator up (prefix %s, station %s, stage link timeout %.3f s)", cfg.bus.prefix,
+                 cfg.sim.start_station, cfg.sim.stage.link_timeout_s)
         svc.run(stop)
     finally:
+        stop.set()
+        if link is not None:
+            link.join(timeout=2.0)
+        if svc is not None:
+            svc.undeclare()
         node.close()
         log.info("world simulator stopped")

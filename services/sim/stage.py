@@ -21,6 +21,9 @@ class StageParams(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     yaw_rate_deg_s: Annotated[float, msgspec.Meta(gt=0.0, le=360.0)] = 90.0
     move_speed_mm_s: Speed = 20.0  # default of a fine move
     max_move_speed_mm_s: Speed = 100.0
+    # The controller side of the deadman: with no request from its host (the platform service) for this
+    # long while moving, the stage stops by itself and latches a `link timeout` fault.
+    link_timeout_s: Annotated[float, msgspec.Meta(ge=0.02, le=10.0)] = 0.1
 
 
 class StageError(ValueError):
@@ -93,7 +96,21 @@ class BaseStage:
         self._speed = speed
         return self._start(target, self.yaw)
 
+    def velocity(self) -> FloatArray:
+        """Velocity (mm/s) along the current station's robot base axes; zero at rest."""
+        if self._target is None:
+            return np.zeros(3)
+        pos, yaw = self._target
+        d = pos - self.pos
+        duration = max(float(np.linalg.norm(d)) / self._speed,
+                       abs(_wrap(yaw - self.yaw)) / math.radians(self.params.yaw_rate_deg_s))
+        if duration <= 0.0:
+            return np.zeros(3)
+        nominal = self.station.station_base(self.name)
+        return np.asarray(nominal[:3, :3].T @ (d / duration))
+
     def stop(self) -> None:
+        """Stop and hold where it is (the simulated drive stops within one physics step)."""
         self._target = None
 
     def _busy(self) -> None:

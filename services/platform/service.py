@@ -1,0 +1,236 @@
+"""The base-stage service: a paced control thread owning the backend, fed by a command thread over Zenoh."""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+
+import msgspec
+import zenoh
+
+from services.common.bus import Node, RequestFailed
+from services.common.clock import make_clock
+from services.common.deadman import Deadman
+from services.common.keys import Keys
+from services.common.messages import CodecError, ErrorBody, ErrorReply, decode, encode, peek_id
+from services.common.rate import RateTimer
+from services.common.runtime import ThrottledLog, stop_on_signals
+from services.interfaces.platform import BaseCmd, BaseReply, BaseRequest
+from services.interfaces.safety import EStop, Heartbeat
+
+from .backends import BackendContext, StageBackend, Stop, backend_type, create_backend
+from .config import PlatformConfig
+from .controller import Controller
+
+log = logging.getLogger(__name__)
+
+SERVICE = "platform"
+MOTION = (BaseCmd.GOTO, BaseCmd.MOVE)
+
+
+class PlatformService:
+    """Command thread: decode, check the client, hand over. Control thread: everything else, once per cycle."""
+
+    def __init__(self, cfg: PlatformConfig, node: Node, backend: StageBackend) -> None:
+        self.cfg = cfg
+        self.node = node
+        self.keys: Keys = node.keys
+        self.backend = backend
+        self.deadman = Deadman(cfg.platform.deadman_s)
+        self.ctl = Controller(cfg.platform, backend, node.clock, backend_type(cfg.backend))
+        self.handoff: queue.SimpleQueue[tuple[zenoh.Query, BaseRequest]] = queue.SimpleQueue()
+        self._estop = threading.Event()
+        self._estop_lock = threading.Lock()
+        self._estop_rx_ns = 0
+        self._estop_payload = b""
+        self._alive_prefix = self.keys.alive("")
+        self._bad_heartbeat = ThrottledLog(log, "bad heartbeat ignored")
+        self._rejected = ThrottledLog(log, "base request rejected")
+
+    def declare(self) -> None:
+        k = self.keys
+        # E-stop first, and raw: it must not wait behind the inbox. It only sets a flag.
+        self.node.on_sample(k.safety_estop, self._on_estop)
+        self.node.queryable(k.base_cmd, "cmd")
+        self.node.subscribe(k.safety_heartbeat, "heartbeat")
+        self.node.watch_alive(k.alive_all, "alive")
+
+    def _on_estop(self, sample: zenoh.Sample) -> None:
+        with self._estop_lock:
+            self._estop.set()
+            self._estop_rx_ns = self.node.clock.now_ns()
+            self._estop_payload = sample.payload.to_bytes()[:512]
+
+    # --- command thread -------------------------------------------------------------------------
+    def run_commands(self, stop: threading.Event) -> None:
+        dropped = 0
+        while not stop.is_set():
+            try:
+                item = self.node.inbox.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            if item.tag == "cmd":
+                self._on_query(item.item)
+            elif item.tag == "heartbeat":
+                try:
+                    self.deadman.beat(decode(item.item.payload.to_bytes(), Heartbeat).client)
+                except CodecError as exc:
+                    self._bad_heartbeat(exc)
+            elif item.tag == "alive":
+                s: zenoh.Sample = item.item
+                self.deadman.token(str(s.key_expr).removeprefix(self._alive_prefix), s.kind == zenoh.SampleKind.PUT)
+            if self.node.dropped != dropped:
+                log.error("inbox full: %d messages dropped so far", self.node.dropped)
+                dropped = self.node.dropped
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        try:
+            req = decode(payload, BaseRequest)
+        except CodecError as exc:
+            self.reply_error(query, peek_id(payload), exc.code, str(exc))
+            return
+        if req.cmd in MOTION:
+            if req.client is None:
+                self.reply_error(query, req.id, "no_client", f"{req.cmd.value} needs `client`: the commanding "
+                                 "client's name, whose heartbeat the stage's deadman follows")
+                return
+            if not self._client_alive(req.client):
+                self.reply_error(query, req.id, "no_client", f"client {req.client!r} has no liveliness token at "
+                                 f"{self.keys.alive(req.client)}: declare one (and heartbeat) before commanding motion")
+                return
+        if req.client is not None:
+            self.deadman.beat(req.client)
+        self.handoff.put((query, req))
+
+    def _client_alive(self, client: str) -> bool:
+        if self.deadman.is_alive(client):
+            return True
+        # The token may exist before its liveliness sample reached us: ask the network directly.
+        found = any(r.ok is not None for r in self.node.session.liveliness().get(self.keys.alive(client), timeout=0.5))
+        if found:
+            self.deadman.token(client, True)
+        return found
+
+    def reply_error(self, query: zenoh.Query, rid: str | None, code: str, message: str) -> None:
+        """An error reply; the log line is throttled (a client repeating a bad request must not flood it)."""
+        self._rejected(f"{rid}: {code}: {message}")
+        err = ErrorReply(id=rid, error=ErrorBody(code=code, message=message[:1024]), stamp_ns=self.node.clock.now_ns(),
+                         seq=self.node.seq(f"{self.keys.base_cmd}#err"))
+        try:
+            query.reply_err(msgspec.json.encode(err))
+        finally:
+            query.drop()
+
+    # --- control thread -------------------------------------------------------------------------
+    def control_loop(self, stop: threading.Event) -> None:
+        timer = RateTimer(self.cfg.platform.rate_hz, stop)
+        try:
+            while timer.wait():
+                self._cycle(timer.overruns)
+        finally:
+            stop.set()
+            self._shutdown()
+            log.info("control loop stopped (%d overruns)", timer.overruns)
+
+    def _cycle(self, overruns: int) -> None:
+        ctl = self.ctl
+        try:
+            if self._estop.is_set():
+                with self._estop_lock:
+                    self._estop.clear()
+                    payload = self._estop_payload
+                    rx = self._estop_rx_ns
+                ctl.estop(rx, _estop_source(payload))
+            while True:
+                try:
+                    query, req = self.handoff.get_nowait()
+                except queue.Empty:
+                    break
+                try:
+                    ctl.apply(req, query)
+                except RequestFailed as exc:
+                    self.reply_error(query, req.id, exc.code, str(exc))
+                except Exception as exc:
+                    log.exception("applying %s %s failed", req.cmd.value, req.id)
+                    self.reply_error(query, req.id, "internal", f"{type(exc).__name__}: {exc}")
+            ctl.watch(self.deadman.check)
+            ctl.cycle()
+        except Exception as exc:  # a backend bug or I/O error must stop the stage, not the loop
+            log.exception("control cycle failed")
+            ctl.set_fault(f"control cycle failed: {type(exc).__name__}: {exc}")
+        stamp = self.node.clock.now_ns()
+        self.node.publish(self.keys.base_state, ctl.state(stamp, self.node.seq(self.keys.base_state),
+                                                          self.cfg.platform.rate_hz, overruns))
+        events, ctl.events = ctl.events, []
+        for ev in events:
+            ev.seq = self.node.seq(self.keys.base_events)
+            self.node.publish(self.keys.base_events, ev)
+        out, ctl.out = ctl.out, []
+        for token, rep in out:
+            self._send(token, rep)
+
+    def _send(self, query: zenoh.Query, rep: BaseReply) -> None:
+        rep.seq = self.node.seq(self.keys.base_cmd)
+        try:
+            query.reply(query.key_expr, encode(rep))
+        except CodecError as exc:
+            log.error("reply %s is invalid: %s", rep.id, exc)
+        finally:
+            query.drop()
+
+    def _shutdown(self) -> None:
+        """Controlled stop (the controller also stops when our keepalive ends); nobody waits forever on us."""
+        try:
+            self.backend.send_command(Stop())
+        except Exception as exc:
+            log.error("final stop failed: %s", exc)
+        pending = [q for q, _ in self._drain()] + [p.token for p in self.ctl.parked]
+        if self.ctl.motion is not None:
+            pending += [q for q, _ in self.ctl.motion.waiters]
+        for q in pending:
+            self.reply_error(q, None, "shutdown", "the platform service is stopping")
+
+    def _drain(self) -> list[tuple[zenoh.Query, BaseRequest]]:
+        items = []
+        while True:
+            try:
+                items.append(self.handoff.get_nowait())
+            except queue.Empty:
+                return items
+
+
+def _estop_source(payload: bytes) -> str:
+    try:
+        e = decode(payload, EStop)
+    except CodecError:
+        return "undecodable e-stop message"
+    return f"{e.source}: {e.reason}" if e.reason else e.source
+
+
+def main(cfg: PlatformConfig, config_path: str = "configs/platform.toml") -> None:
+    stop = threading.Event()
+    stop_on_signals(stop)
+    node = Node(SERVICE, cfg.bus, make_clock(cfg.platform.clock))
+    backend: StageBackend | None = None
+    control: threading.Thread | None = None
+    try:
+        backend = create_backend(cfg.backend, BackendContext(node.session, node.keys))
+        backend.connect()
+        svc = PlatformService(cfg, node, backend)
+        svc.declare()
+        control = threading.Thread(target=svc.control_loop, args=(stop,), name="platform-control", daemon=True)
+        control.start()
+        node.announce()
+        log.info("platform service up: %s backend, %.0f Hz, deadman %.3f s, prefix %s (config %s)",
+                 backend_type(cfg.backend), cfg.platform.rate_hz, cfg.platform.deadman_s, cfg.bus.prefix, config_path)
+        svc.run_commands(stop)
+    finally:
+        stop.set()
+        if control is not None:
+            control.join(timeout=5.0)
+        if backend is not None:
+            backend.disconnect()
+        node.close()
+        log.info("platform service stopped")

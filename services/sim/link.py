@@ -1,0 +1,89 @@
+"""The simulated stage controller: serves its host's link requests and stops by itself when the host is silent."""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+
+from services.interfaces.sim_stage import SimStageCmd, SimStageReply, SimStageRequest
+
+from .stage import BaseStage, StageError
+
+log = logging.getLogger(__name__)
+
+
+class StageLink:
+    """What a real stage controller does, for the simulated stage (docs/motor-protocol.md, "Stage controller").
+
+    Every request from the host is a keepalive. `check()` runs every physics step: a stage that moves while
+    the host has been silent for more than `timeout_s` stops and latches `fault` (the host must `clear` it,
+    so a motion is never resumed by a host that comes back). `estop` latches until `clear` too. Times are
+    local monotonic receive times. Not thread-safe: the simulator calls it under its world lock.
+    """
+
+    def __init__(self, stage: BaseStage, timeout_s: float, boot_ns: int,
+                 monotonic: Callable[[], float] = time.monotonic) -> None:
+        self.stage = stage
+        self.timeout_s = timeout_s
+        self.boot_ns = boot_ns
+        self._now = monotonic
+        self.last_rx: float | None = None
+        self.estop = False
+        self.fault: str | None = None
+        self.requests = 0
+
+    def handle(self, req: SimStageRequest, stamp_ns: int, seq: int) -> SimStageReply:
+        """Apply one request; refusals raise StageError (the caller turns them into error replies)."""
+        self.last_rx = self._now()
+        self.requests += 1
+        duration = 0.0
+        cmd = req.cmd
+        if cmd in (SimStageCmd.GOTO, SimStageCmd.MOVE):
+            if self.estop:
+                raise StageError("estop", "the stage controller's e-stop is latched: send clear first")
+            if self.fault is not None:
+                raise StageError("fault", f"the stage controller has a latched fault ({self.fault}): clear first")
+            if cmd is SimStageCmd.GOTO:
+                if req.station is None:
+                    raise StageError("bad_request", "goto needs station")
+                duration = self.stage.goto(req.station)
+                log.info("stage: goto %s (%.2f s)", req.station, duration)
+            else:
+                if req.delta_mm is None:
+                    raise StageError("bad_request", "move needs delta_mm (robot base axes)")
+                duration = self.stage.move(req.delta_mm, req.speed_mm_s)
+        elif cmd is SimStageCmd.STOP:
+            self.stage.stop()
+        elif cmd is SimStageCmd.ESTOP:
+            self.stage.stop()
+            if not self.estop:
+                log.error("stage: e-stop latched by the host")
+            self.estop = True
+        elif cmd is SimStageCmd.CLEAR:
+            self.estop = False
+            self.fault = None
+        return self.reply(req.id, stamp_ns, seq, duration)
+
+    def reply(self, rid: str, stamp_ns: int, seq: int, duration_s: float = 0.0) -> SimStageReply:
+        st = self.stage
+        return SimStageReply(
+            id=rid, stamp_ns=stamp_ns, seq=seq, station=st.name,
+            offset_mm=[round(float(v), 6) for v in st.offset()],
+            velocity_mm_s=[round(float(v), 6) for v in st.velocity()], moving=st.moving,
+            duration_s=duration_s, estop=self.estop, fault=self.fault, link_timeout_s=self.timeout_s,
+            boot_ns=self.boot_ns,
+        )
+
+    def check(self) -> str | None:
+        """The controller side of the deadman; returns an event text when it stopped the stage."""
+        if not self.stage.moving:
+            return None
+        silent = None if self.last_rx is None else self._now() - self.last_rx
+        if silent is not None and silent <= self.timeout_s:
+            return None
+        self.stage.stop()
+        shown = "ever" if silent is None else f"{silent:.3f} s"
+        self.fault = f"link timeout: no request from the host for {shown} while moving (limit {self.timeout_s} s)"
+        log.error("stage stopped by itself: %s", self.fault)
+        return f"stage stopped: {self.fault}"

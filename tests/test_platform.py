@@ -1,0 +1,342 @@
+"""The platform (base stage) service as a process over Zenoh, driving the simulator's stage over its link."""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from typing import Any
+
+import pytest
+import zenoh
+
+from services.common.bus import RequestError, request
+from services.common.keys import Keys
+from services.common.messages import ErrorReply, decode, encode
+from services.interfaces.platform import (
+    BaseCmd,
+    BaseEvent,
+    BaseEventKind,
+    BaseReply,
+    BaseRequest,
+    BaseState,
+    BaseStatus,
+    DoneReason,
+)
+from services.interfaces.safety import EStop, Heartbeat
+from services.sim.messages import WorldState
+
+pytestmark = pytest.mark.integration
+
+PERIOD_S = 1 / 50.0  # configs/platform.toml rate_hz
+DEADMAN_S = 0.1
+LINK_TIMEOUT_S = 0.1  # configs/sim.toml [sim.stage].link_timeout_s
+
+
+class Watch:
+    """Every sample of some keys, decoded, with waits on predicates (no sleeps)."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys) -> None:
+        self.cv = threading.Condition()
+        self.items: dict[type, list[Any]] = {BaseState: [], BaseEvent: [], WorldState: []}
+        self._subs = [
+            session.declare_subscriber(keys.base_state, lambda s: self._add(s, BaseState)),
+            session.declare_subscriber(keys.base_events, lambda s: self._add(s, BaseEvent)),
+            session.declare_subscriber(keys.sim_world, lambda s: self._add(s, WorldState)),
+        ]
+
+    def _add(self, sample: zenoh.Sample, typ: type) -> None:
+        msg = decode(sample.payload.to_bytes(), typ)
+        with self.cv:
+            self.items[typ].append(msg)
+            self.cv.notify_all()
+
+    def n(self, typ: type) -> int:
+        with self.cv:
+            return len(self.items[typ])
+
+    def wait(self, typ: type, pred: Callable[[Any], bool], timeout: float = 5.0, after: int = 0) -> Any:
+        with self.cv:
+            ok = self.cv.wait_for(lambda: any(pred(x) for x in self.items[typ][after:]), timeout)
+            last = self.items[typ][-1] if self.items[typ] else None
+            assert ok, f"no such {typ.__name__} within {timeout} s; last: {last}"
+            return next(x for x in self.items[typ][after:] if pred(x))
+
+    def since(self, typ: type, k: int) -> list[Any]:
+        with self.cv:
+            return list(self.items[typ][k:])
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+
+
+class Client:
+    """A commanding client: its liveliness token and a heartbeat every 20 ms (the contract) until `silence()`."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, name: str = "task", beat: bool = True) -> None:
+        self.session, self.keys, self.name = session, keys, name
+        self.token = session.liveliness().declare_token(keys.alive(name))
+        self.last_beat_ns = 0
+        self.n = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._beat, daemon=True)
+        if beat:
+            self._thread.start()
+
+    def _beat(self) -> None:
+        pub = self.session.declare_publisher(self.keys.safety_heartbeat)
+        seq = 0
+        try:
+            while not self._stop.wait(0.02):
+                stamp = time.time_ns()
+                pub.put(encode(Heartbeat(stamp_ns=stamp, seq=seq, client=self.name)))
+                self.last_beat_ns = stamp
+                seq += 1
+        finally:
+            pub.undeclare()
+
+    def silence(self) -> int:
+        """Stop beating (the token stays); returns the stamp of the last heartbeat sent."""
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join()
+        return self.last_beat_ns
+
+    def __call__(self, cmd: BaseCmd, timeout: float = 10.0, **kw: Any) -> BaseReply:
+        self.n += 1
+        req = BaseRequest(id=f"{self.name}-{self.n}", stamp_ns=time.time_ns(), seq=self.n, cmd=cmd,
+                          client=kw.pop("client", self.name), **kw)
+        return request(self.session, self.keys.base_cmd, req, BaseReply, timeout_s=timeout)
+
+    def reject(self, cmd: BaseCmd, code: str, **kw: Any) -> RequestError:
+        with pytest.raises(RequestError) as ei:
+            self(cmd, **kw)
+        assert ei.value.code == code, ei.value
+        assert ei.value.rid == f"{self.name}-{self.n}"
+        return ei.value
+
+    def close(self) -> None:
+        self.silence()
+        self.token.undeclare()
+
+
+class Rig:
+    def __init__(self, c: Client, w: Watch, sim: Any, plat: Any) -> None:
+        self.c, self.w, self.sim, self.plat = c, w, sim, plat
+
+
+@contextmanager
+def stage(start_service: Any, session: zenoh.Session, keys: Keys, **client_kw: Any) -> Iterator[Rig]:
+    w = Watch(session, keys)
+    c = Client(session, keys, **client_kw)
+    try:
+        sim = start_service("sim")
+        plat = start_service("platform")
+        yield Rig(c, w, sim, plat)
+    finally:
+        c.close()
+        w.close()
+
+
+def raw_error(session: zenoh.Session, key: str, payload: bytes) -> ErrorReply:
+    replies = list(session.get(key, payload=payload, timeout=5.0))
+    assert len(replies) == 1 and replies[0].err is not None, replies
+    return decode(replies[0].err.payload.to_bytes(), ErrorReply)
+
+
+def moving_move(c: Client, w: Watch, delta: list[float], speed: float = 20.0) -> tuple[BaseReply, BaseState]:
+    """Start a move without waiting and return its reply and the first state that shows it moving."""
+    k = w.n(BaseState)
+    rep = c(BaseCmd.MOVE, delta_mm=delta, speed_mm_s=speed)
+    assert rep.result == "accepted" and rep.status is BaseStatus.MOVING and rep.moving
+    st = w.wait(BaseState, lambda s: s.moving and s.active_cmd_id == rep.id, after=k)
+    return rep, st
+
+
+def still(w: Watch, k: int, cycles: int = 10) -> list[BaseState]:
+    """The next `cycles` states from index k: none moves and the offset does not change."""
+    w.wait(BaseState, lambda s: True, after=k + cycles)
+    states = w.since(BaseState, k)
+    assert states and not any(s.moving for s in states), [s for s in states if s.moving][:1]
+    assert len({tuple(s.offset_mm) for s in states}) == 1, {tuple(s.offset_mm) for s in states}
+    return states
+
+
+# --- life cycle, motion, rejections -------------------------------------------------------------------
+def test_starts_disabled_then_enable_move_goto_stop(start_service, session, keys):
+    with stage(start_service, session, keys) as r:
+        c, w = r.c, r.w
+        st = w.wait(BaseState, lambda s: True)
+        assert st.status is BaseStatus.DISABLED and not st.moving and st.backend == "sim" and st.connected
+        c.reject(BaseCmd.MOVE, "disabled", delta_mm=[0.0, 0.0, 10.0])
+        rep = c(BaseCmd.STATUS)
+        assert rep.result == "status" and rep.status is BaseStatus.DISABLED and rep.station == "home"
+        rep = c(BaseCmd.ENABLE)
+        assert rep.result == "enabled" and rep.status is BaseStatus.IDLE
+        w.wait(BaseEvent, lambda e: e.kind is BaseEventKind.ENABLED)
+
+        rep = c(BaseCmd.MOVE, delta_mm=[5.0, -4.0, 10.0], speed_mm_s=100.0, wait=True)
+        assert rep.result == "arrived" and rep.reason is DoneReason.COMPLETED and not rep.moving
+        assert rep.offset_mm == pytest.approx([5.0, -4.0, 10.0], abs=1e-6) and rep.status is BaseStatus.IDLE
+        assert rep.duration_s == pytest.approx(math.hypot(5.0, 4.0, 10.0) / 100.0, rel=1e-6)
+        ev = w.wait(BaseEvent, lambda e: e.kind is BaseEventKind.DONE and e.cmd_id == rep.id)
+        assert ev.reason is DoneReason.COMPLETED and ev.client == "task"
+        rep = c(BaseCmd.GOTO, station="patient", wait=True)
+        assert rep.result == "arrived" and rep.station == "patient" and rep.offset_mm == pytest.approx([0, 0, 0])
+
+        # A waiting move answered by a stop: both replies come once the stage is at rest.
+        waiting: list[BaseReply] = []
+        mover = threading.Thread(target=lambda: waiting.append(
+            c(BaseCmd.MOVE, delta_mm=[0.0, 0.0, 100.0], speed_mm_s=20.0, wait=True)))
+        k = w.n(BaseState)
+        mover.start()
+        st = w.wait(BaseState, lambda s: s.moving, after=k)
+        assert st.status is BaseStatus.MOVING and st.velocity_mm_s == pytest.approx([0.0, 0.0, 20.0], abs=1e-6)
+        c.reject(BaseCmd.GOTO, "busy", station="home")
+        stop = c(BaseCmd.STOP)
+        assert stop.result == "stopped" and not stop.moving and stop.velocity_mm_s == [0.0, 0.0, 0.0]
+        assert stop.status is BaseStatus.IDLE
+        mover.join(10.0)
+        assert waiting and waiting[0].result == "stopped" and waiting[0].reason is DoneReason.STOPPED
+        assert 0.0 < waiting[0].offset_mm[2] < 100.0 and waiting[0].offset_mm == stop.offset_mm
+        still(w, w.n(BaseState))
+        # A stop at rest is acknowledged the same way.
+        assert c(BaseCmd.STOP).result == "stopped"
+        rep = c(BaseCmd.DISABLE)
+        assert rep.result == "disabled" and rep.status is BaseStatus.DISABLED
+        c.reject(BaseCmd.GOTO, "disabled", station="home")
+
+
+def test_bad_requests_are_rejected_by_name_and_nothing_moves(start_service, session, keys):
+    with stage(start_service, session, keys) as r:
+        c, w = r.c, r.w
+        c(BaseCmd.ENABLE)
+        k = w.n(BaseState)
+        w.wait(BaseState, lambda s: True, after=k)
+        key = keys.base_cmd
+        e = raw_error(session, key, b"{not json")
+        assert e.id is None and e.error.code == "malformed"
+        e = raw_error(session, key, b'{"id":"x1","stamp_ns":1,"seq":0,"cmd":"fly"}')
+        assert e.id == "x1" and e.error.code == "invalid_message" and "cmd" in e.error.message
+        e = raw_error(session, key, b'{"id":"x2","stamp_ns":1,"seq":0,"cmd":"move","client":"task",'
+                                    b'"delta_mm":[0,0,1e999]}')
+        assert e.error.code == "invalid_message" and "delta_mm" in e.error.message
+        e = raw_error(session, key, b'{"id":"x3","stamp_ns":1,"seq":0,"cmd":"move","client":"task",'
+                                    b'"delta_mm":[0,0,NaN]}')
+        assert e.error.code == "malformed"
+        e = raw_error(session, key, b'{"id":"x4","stamp_ns":1,"seq":0,"cmd":"move","client":"task",'
+                                    b'"delta_mm":[0,0,1],"speed_mm_s":0.0}')
+        assert e.error.code == "invalid_message" and "speed_mm_s" in e.error.message
+        e = raw_error(session, key, b'{"id":"x5","stamp_ns":1,"seq":0,"cmd":"move","client":"task",'
+                                    b'"delta_mm":[0,0,1],"speed_mm_s":0.01}')
+        assert e.error.code == "invalid_message" and ">= 0.1" in e.error.message
+        e = raw_error(session, key, b'{"id":"x6","stamp_ns":1,"seq":0,"cmd":"move","client":"task",'
+                                    b'"delta_mm":[0,0,1],"speed_mm_s":' + b"9" * 400 + b"}")
+        assert e.error.code in ("invalid_message", "malformed")
+        e = raw_error(session, key, b'{"id":"x7","stamp_ns":1,"seq":0,"cmd":"move","client":"task",'
+                                    b'"delta_mm":[0,0,1],"warp":9}')
+        assert e.error.code == "invalid_message" and "warp" in e.error.message
+        e = raw_error(session, key, b'{"id":"x8","stamp_ns":1,"seq":0,"cmd":"goto","client":"' + b"a" * 5000 + b'"}')
+        assert e.error.code == "invalid_message" and "client" in e.error.message
+        c.reject(BaseCmd.MOVE, "out_of_range", delta_mm=[0.0, 0.0, 400.0])  # beyond the 150 mm travel
+        c.reject(BaseCmd.MOVE, "out_of_range", delta_mm=[0.0, 0.0, 10.0], speed_mm_s=300.0)  # above max speed
+        err = c.reject(BaseCmd.MOVE, "out_of_range", delta_mm=[0.0, 0.0, 100.0], speed_mm_s=0.1)  # 1000 s
+        assert "max_motion_s" in err.message
+        err = c.reject(BaseCmd.GOTO, "unknown_station", station="kitchen")
+        assert "tube_rack" in err.message
+        c.reject(BaseCmd.GOTO, "bad_request")
+        c.reject(BaseCmd.GOTO, "bad_request", station="home", delta_mm=[1.0, 0.0, 0.0])
+        c.reject(BaseCmd.MOVE, "bad_request")
+        c.reject(BaseCmd.MOVE, "no_client", client=None, delta_mm=[1.0, 0.0, 0.0])
+        c.reject(BaseCmd.MOVE, "no_client", client="ghost", delta_mm=[1.0, 0.0, 0.0])
+        assert c(BaseCmd.STATUS).status is BaseStatus.IDLE
+        states = still(w, k, cycles=5)
+        assert states[-1].offset_mm == [0.0, 0.0, 0.0]
+
+
+# --- safety: e-stop, deadman, clear_fault, no resume ----------------------------------------------------
+def test_estop_latches_within_one_cycle_and_holds_after_clear(start_service, session, keys):
+    with stage(start_service, session, keys) as r:
+        c, w = r.c, r.w
+        c(BaseCmd.ENABLE)
+        rep, _ = moving_move(c, w, [0.0, 0.0, 100.0])
+        sent = time.time_ns()
+        session.put(keys.safety_estop, encode(EStop(stamp_ns=sent, seq=0, source="test", reason="red button")))
+        hit = w.wait(BaseState, lambda s: s.status is BaseStatus.ESTOP)
+        assert hit.estop_ns is not None and not hit.moving and hit.velocity_mm_s == [0.0, 0.0, 0.0]
+        states = w.since(BaseState, 0)
+        i = states.index(hit)
+        # The state before was a moving one from a cycle that started before the e-stop arrived.
+        assert states[i - 1].seq == hit.seq - 1 and states[i - 1].moving
+        latency = (hit.stamp_ns - sent) / 1e9
+        print(f"e-stop sent -> stage stopped and latched: {latency * 1e3:.1f} ms (cycle {PERIOD_S * 1e3:.0f} ms)")
+        assert (hit.stamp_ns - hit.estop_ns) / 1e9 <= PERIOD_S + 0.03
+        ev = w.wait(BaseEvent, lambda e: e.kind is BaseEventKind.DONE and e.cmd_id == rep.id)
+        assert ev.reason is DoneReason.ESTOP
+        w.wait(WorldState, lambda x: not x.base.moving and x.stamp_ns > hit.stamp_ns)
+        c.reject(BaseCmd.MOVE, "estop", delta_mm=[0.0, 0.0, 1.0])
+        c.reject(BaseCmd.ENABLE, "estop")
+        assert c(BaseCmd.STOP).status is BaseStatus.ESTOP  # a stop is always acknowledged
+        rep = c(BaseCmd.CLEAR_FAULT)
+        assert rep.result == "cleared" and rep.status is BaseStatus.IDLE and rep.fault is None
+        w.wait(BaseEvent, lambda e: e.kind is BaseEventKind.CLEARED)
+        still(w, w.n(BaseState))  # holds: the interrupted move never resumes
+        assert c(BaseCmd.MOVE, delta_mm=[0.0, 0.0, -5.0], speed_mm_s=100.0, wait=True).result == "arrived"
+
+
+def test_deadman_stops_the_stage_when_the_heartbeat_stops(start_service, session, keys):
+    with stage(start_service, session, keys) as r:
+        c, w = r.c, r.w
+        c(BaseCmd.ENABLE)
+        waiting: list[BaseReply] = []
+        k = w.n(BaseState)
+        mover = threading.Thread(target=lambda: waiting.append(
+            c(BaseCmd.MOVE, delta_mm=[0.0, 0.0, 100.0], speed_mm_s=20.0, wait=True)))
+        mover.start()
+        w.wait(BaseState, lambda s: s.moving, after=k)
+        last = c.silence()
+        stopped = w.wait(BaseState, lambda s: not s.moving and s.stamp_ns > last, after=k)
+        dt = (stopped.stamp_ns - last) / 1e9
+        print(f"last heartbeat -> stage stopped: {dt * 1e3:.1f} ms (deadman {DEADMAN_S * 1e3:.0f} ms)")
+        assert DEADMAN_S <= dt <= 0.150
+        mover.join(10.0)
+        assert waiting and waiting[0].result == "stopped" and waiting[0].reason is DoneReason.DEADMAN
+        ev = w.wait(BaseEvent, lambda e: e.kind is BaseEventKind.DONE and e.reason is DoneReason.DEADMAN)
+        assert "heartbeat" in ev.detail
+        assert stopped.status is BaseStatus.IDLE  # a deadman stop is not a fault: the client may come back
+        still(w, w.n(BaseState))
+
+
+# --- the sim link: the simulated controller's side of the deadman ---------------------------------------
+def test_sim_stage_stops_by_itself_when_the_platform_freezes_and_holds_after(start_service, session, keys):
+    with stage(start_service, session, keys) as r:
+        c, w = r.c, r.w
+        c(BaseCmd.ENABLE)
+        moving_move(c, w, [0.0, 0.0, 100.0])
+        pid = r.plat.proc.pid
+        kw = w.n(WorldState)
+        w.wait(WorldState, lambda x: x.base.moving, after=kw)
+        os.kill(pid, signal.SIGSTOP)
+        frozen = time.time_ns()
+        try:
+            st = w.wait(WorldState, lambda x: not x.base.moving, after=w.n(WorldState))
+            dt = (st.stamp_ns - frozen) / 1e9
+            text = next(e for e in st.events if "link timeout" in e)
+            print(f"platform frozen -> sim stage stopped: {dt * 1e3:.1f} ms ({text})")
+            silent = float(text.split("for ")[1].split(" s")[0])
+            assert LINK_TIMEOUT_S < silent <= LINK_TIMEOUT_S + 0.05
+            assert dt <= LINK_TIMEOUT_S + 0.1
+        finally:
+            os.kill(pid, signal.SIGCONT)
+        # Back: the platform finds the controller's latched fault and holds until clear_fault.
+        st = w.wait(BaseState, lambda s: s.status is BaseStatus.FAULT, after=w.n(BaseState))
+        assert "link timeout" in (st.fault or "") and not st.moving
+        c.reject(BaseCmd.MOVE, "fault", delta_mm=[0.0, 0.0, 1.0])
+        rep = c(BaseCmd.CLEAR_FAULT)
+        assert rep.status is BaseStatus.IDLE and not rep.moving
+        still(w, w.n(BaseState))
