@@ -52,6 +52,15 @@ services:
     # Real drives: a config with the serial backend (configs/real/motors.toml) and the port, e.g.
     # devices: ["/dev/ttyUSB0:/dev/ttyUSB0"]
 
+  platform:
+    <<: *service
+    environment:
+      SERVICE: platform
+    command: ["python", "-m", "services.platform", "--config", "configs/platform.toml",
+              "--connect", "tcp/zenoh:7447"]
+    # Real stage: configs/real/platform.toml (serial backend) and its port, e.g.
+    # devices: ["/dev/ttyUSB2:/dev/ttyUSB2"]
+
   vision:
     <<: *service
     environment:

@@ -12,6 +12,7 @@ SERVICE_CONFIGS = {
     "vision": "configs/vision.toml",
     "task": "configs/task.toml",
     "sim": "configs/sim.toml",
+    "platform": "configs/platform.toml",
 }
 
 USAGE = """usage: swab <command> [args]
@@ -21,6 +22,7 @@ services (run one in the foreground):
   motors       the eight cable steppers: profiles, limits, homing, e-stop, watchdog
   vision       the tool head: camera + fiducials, suction cup, tip force
   task         the sampling procedure's state machine and ledger
+  platform     the base stage: goto/move/stop, e-stop, deadman; `sim` or `serial` backend
   sim          the simulated station and world (simulation only)
   monitor      logs everything to Rerun
 
