@@ -14,8 +14,9 @@ from typing import Any
 import pytest
 import zenoh
 
-from services.common.bus import RequestError, request
+from services.common.bus import RequestError, request, wait_alive, zenoh_config
 from services.common.keys import Keys
+from services.common.launch import ServiceProcess, open_router
 from services.common.messages import ErrorReply, decode, encode
 from services.interfaces.platform import (
     BaseCmd,
@@ -29,6 +30,8 @@ from services.interfaces.platform import (
 )
 from services.interfaces.safety import EStop, Heartbeat
 from services.sim.messages import WorldState
+
+from .conftest import ROOT, free_port
 
 pytestmark = pytest.mark.integration
 
@@ -340,3 +343,76 @@ def test_sim_stage_stops_by_itself_when_the_platform_freezes_and_holds_after(sta
         rep = c(BaseCmd.CLEAR_FAULT)
         assert rep.status is BaseStatus.IDLE and not rep.moving
         still(w, w.n(BaseState))
+
+
+def test_platform_killed_mid_move_sim_stage_stops_and_a_new_platform_holds(start_service, session, keys):
+    with stage(start_service, session, keys) as r:
+        c, w = r.c, r.w
+        c(BaseCmd.ENABLE)
+        moving_move(c, w, [0.0, 0.0, 100.0])
+        w.wait(WorldState, lambda x: x.base.moving, after=w.n(WorldState))
+        r.plat.kill()
+        killed = time.time_ns()
+        st = w.wait(WorldState, lambda x: not x.base.moving, after=w.n(WorldState))
+        dt = (st.stamp_ns - killed) / 1e9
+        print(f"platform killed -> sim stage stopped: {dt * 1e3:.1f} ms")
+        assert any("link timeout" in e for e in st.events) and dt <= LINK_TIMEOUT_S + 0.1
+        # A new platform process starts disabled, finds the controller's latched fault and holds.
+        k = w.n(BaseState)
+        start_service("platform")
+        st = w.wait(BaseState, lambda s: s.status is BaseStatus.FAULT, after=k)
+        assert "link timeout" in (st.fault or "") and not st.moving
+        c.reject(BaseCmd.ENABLE, "fault")
+        rep = c(BaseCmd.CLEAR_FAULT)
+        assert rep.status is BaseStatus.DISABLED  # it was never enabled: clearing does not enable
+        still(w, w.n(BaseState))
+        c(BaseCmd.ENABLE)
+        assert c(BaseCmd.MOVE, delta_mm=[0.0, 0.0, -5.0], speed_mm_s=100.0, wait=True).result == "arrived"
+
+
+@pytest.fixture
+def own_router() -> Iterator[tuple[str, list[zenoh.Session]]]:
+    """A router this test may kill (and bring back on the same port)."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    routers = [open_router(ep)]
+    try:
+        yield ep, routers
+    finally:
+        for rt in routers:
+            rt.close()
+
+
+def test_router_killed_mid_move_sim_stage_stops(own_router, tmp_path):
+    ep, routers = own_router
+    s = zenoh.open(zenoh_config(ROOT / "configs/zenoh/client.json5", connect=[ep]))
+    keys = Keys("swab")
+    procs: list[ServiceProcess] = []
+    w = Watch(s, keys)
+    c = Client(s, keys)
+    try:
+        for name in ("sim", "platform"):
+            procs.append(ServiceProcess(name, ROOT / f"configs/{name}.toml", ep, log_dir=tmp_path))
+            assert not wait_alive(s, [keys.alive(name)], 20.0), procs[-1].output()
+        c(BaseCmd.ENABLE)
+        moving_move(c, w, [0.0, 0.0, 100.0], speed=20.0)
+        last = w.wait(WorldState, lambda x: x.base.moving, after=w.n(WorldState) + 2)
+        routers.pop().close()
+        # Nobody can see the stage now. The router comes back: the stage stood still since, a few mm after the
+        # last sample before the kill (it travelled 43 mm before the stage had its own deadman).
+        routers.append(open_router(ep))
+        after = w.wait(WorldState, lambda x: x.stamp_ns > last.stamp_ns, timeout=20.0, after=w.n(WorldState))
+        text = next(e for e in after.events if "link timeout" in e)
+        silent = float(text.split("for ")[1].split(" s")[0])
+        moved = after.base.offset_mm[2] - last.base.offset_mm[2]
+        print(f"router closed: {text}; travel after the last sample before: {moved:.2f} mm")
+        assert LINK_TIMEOUT_S < silent <= LINK_TIMEOUT_S + 0.05
+        assert not after.base.moving and 0.0 <= moved <= 20.0 * (LINK_TIMEOUT_S + 0.15)
+        # The platform holds too: the link was lost and the controller latched its fault.
+        st = w.wait(BaseState, lambda x: x.status is BaseStatus.FAULT, timeout=10.0, after=w.n(BaseState))
+        assert not st.moving
+    finally:
+        c.close()
+        w.close()
+        for p in reversed(procs):
+            p.stop()
+        s.close()
