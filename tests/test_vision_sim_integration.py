@@ -1,4 +1,4 @@
-"""Sim + kinematics + vision as processes over Zenoh, with the motor state published by the test."""
+"""Sim + platform + kinematics + vision as processes over Zenoh, with the motor state published by the test."""
 
 from __future__ import annotations
 
@@ -15,6 +15,7 @@ import zenoh
 from services.common.bus import RequestError, request
 from services.common.messages import ErrorReply, decode, encode
 from services.interfaces.platform import BaseCmd, BaseReply, BaseRequest
+from services.interfaces.safety import Heartbeat
 from services.kinematics import model as m
 from services.kinematics.robot import load_model
 from services.motors.messages import MotorReading, MotorState, MotorStatus
@@ -96,12 +97,38 @@ class MotorFeed:
 
 
 def _base(session: zenoh.Session, keys: Any, rid: str, **kw: Any) -> BaseReply:
-    return request(session, keys.base_cmd, BaseRequest(id=rid, stamp_ns=time.time_ns(), seq=0, **kw),
+    """The base stage through the platform service, as the commanding client "test"."""
+    return request(session, keys.base_cmd, BaseRequest(id=rid, stamp_ns=time.time_ns(), seq=0, client="test", **kw),
                    BaseReply, timeout_s=10.0)
 
 
+class Commander:
+    """The commanding client's liveliness token and 20 ms heartbeat, which the stage's deadman follows."""
+
+    def __init__(self, session: zenoh.Session, keys: Any, name: str = "test") -> None:
+        self.token = session.liveliness().declare_token(keys.alive(name))
+        self.pub = session.declare_publisher(keys.safety_heartbeat)
+        self.name = name
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        seq = 0
+        while not self.stop.wait(0.02):
+            self.pub.put(encode(Heartbeat(stamp_ns=time.time_ns(), seq=seq, client=self.name)))
+            seq += 1
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join()
+        self.pub.undeclare()
+        self.token.undeclare()
+
+
 def _suction(session: zenoh.Session, keys: Any, rid: str, cmd: SuctionCmd) -> SuctionReply:
-    return request(session, keys.tool_suction_cmd, SuctionCommand(id=rid, stamp_ns=time.time_ns(), seq=0, cmd=cmd),
+    return request(session, keys.tool_suction_cmd, SuctionCommand(id=rid, stamp_ns=time.time_ns(), seq=0, cmd=cmd,
+                                                                   client="test"),
                    SuctionReply, timeout_s=5.0)
 
 
@@ -123,11 +150,14 @@ def test_sim_and_tool_head_over_zenoh(start_service, session, keys, tmp_path):
     force = Latest(session, keys.tool_force, ForceReading)
     status = Latest(session, keys.tool_status, ToolStatus)
     motors = MotorFeed(session, keys.motors_state)
+    commander = Commander(session, keys)
     try:
         motors.alpha = DOWN.copy()
         sim = start_service("sim", cfg)
+        start_service("platform")
         start_service("kinematics")
         start_service("vision")
+        assert _base(session, keys, "b0", cmd=BaseCmd.ENABLE).result == "enabled"
 
         # Localisation: the holder's marker, in the robot base frame, against the simulator's truth.
         d = dets.wait(lambda x: any(e.object_id == "swab_holder" for e in x.detections), 15.0, "holder detection")
@@ -196,6 +226,7 @@ def test_sim_and_tool_head_over_zenoh(start_service, session, keys, tmp_path):
         status.wait(lambda x: x.seq >= seq + 1, 2.0, "the next status")
         assert suction.count == n, "suction states kept coming without a sensor"
     finally:
+        commander.close()
         motors.close()
         for sub in (world, dets, frames, suction, force, status):
             sub.sub.undeclare()
