@@ -228,3 +228,85 @@ def test_model_error_is_about_a_millimetre():
         _, tip = truth.tip_from_cables(m.cable_lengths(MODEL, a))
         sample.append(float(np.linalg.norm(tip[:3, 3] - m.fk(MODEL, a)[:3, 3])))
     assert max(sample) <= 1.5 and 0.3 <= float(np.median(sample)) <= 1.0
+
+
+def test_tubes_and_slots_are_consumed():
+    """A second run finds a swab in the next slot and must use a free tube: a used one is blocked."""
+    w = world("tube_rack")
+    hold_swab(w, "s1")
+    up = STATION.rack[:3, 2]
+    rim = STATION.tube_rims["t2"]
+    d = g.rot_axis(STATION.rack[:3, 1], math.radians(30)) @ -up
+    place(w, rim - up * 85.0, -up, True)
+    w.step(0.005)
+    place(w, rim + d * 85.0, d, True)
+    assert any("broke at the rim of t2" in e for e in w.step(0.005))
+    w.set_pneumatics(False, True)
+    run(w, 0.3)
+    bp = STATION.cfg.swab.breakpoint_mm
+    assert w.tube_free_depth("t2") == pytest.approx(STATION.cfg.rack.inner_depth_mm - bp)
+    assert w.tube_free_depth("t3") == STATION.cfg.rack.inner_depth_mm
+    # The next swab comes from the next slot: the others still stand in the holder.
+    assert [s.status for s in w.swabs[1:]] == [SwabStatus.IN_HOLDER] * 3
+    place(w, rim + up * 100.0, -up, False)  # away from the rack before the next swab is on the cup
+    hold_swab(w, "s2")
+    # Into the used tube: the head piece in it stops the new swab 80 mm early.
+    place(w, rim - up * 20.0, -up, True)
+    w.step(0.005)
+    assert w.contact == "tube_bottom"
+    assert w.force == pytest.approx(STATION.cfg.rack.bottom_stiffness_n_per_mm * (20.0 - (97.0 - bp)), rel=1e-6)
+    # A free tube takes it to the sampling depth with no bottom contact.
+    place(w, STATION.tube_rims["t3"] - up * 88.0, -up, True)
+    w.step(0.005)
+    assert w.swab("s2").tube == "t3" and w.contact != "tube_bottom" and abs(w.force) < 1e-9
+    # A whole swab released into t3 fills it: nothing else goes in.
+    w.set_pneumatics(False, True)
+    assert "released s2 into tube t3" in run(w, 0.3)
+    assert w.tube_free_depth("t3") == 0.0
+
+
+def test_stage_link_controller_side_of_the_deadman():
+    from services.interfaces.sim_stage import SimStageCmd, SimStageRequest
+    from services.sim.link import StageLink
+
+    now = [0.0]
+    w = world("home")
+    link = StageLink(w.stage, 0.1, boot_ns=7, monotonic=lambda: now[0])
+
+    def req(cmd: SimStageCmd, **kw):
+        return link.handle(SimStageRequest(id="r", stamp_ns=0, seq=0, cmd=cmd, **kw), 0, 0)
+
+    rep = req(SimStageCmd.MOVE, delta_mm=[0.0, 0.0, 100.0], speed_mm_s=20.0)
+    assert rep.moving and rep.duration_s == pytest.approx(5.0) and rep.velocity_mm_s == pytest.approx([0, 0, 20.0])
+    assert rep.boot_ns == 7 and rep.link_timeout_s == 0.1 and not rep.estop and rep.fault is None
+    # Polled within the timeout: keeps moving.
+    for _ in range(10):
+        now[0] += 0.05
+        w.step(0.05)
+        assert link.check() is None
+        req(SimStageCmd.STATUS)
+    assert w.stage.moving and w.stage.offset()[2] == pytest.approx(10.0)
+    # The host falls silent: the stage stops by itself after the timeout and latches the fault.
+    now[0] += 0.099
+    assert link.check() is None
+    now[0] += 0.002
+    text = link.check()
+    assert text is not None and "link timeout" in text and not w.stage.moving
+    with pytest.raises(StageError) as ei:
+        req(SimStageCmd.MOVE, delta_mm=[0.0, 0.0, 1.0])
+    assert ei.value.code == "fault"
+    assert req(SimStageCmd.STATUS).fault is not None
+    assert req(SimStageCmd.CLEAR).fault is None
+    # E-stop: stops and latches until clear; at rest a silent host is no fault.
+    req(SimStageCmd.MOVE, delta_mm=[0.0, 0.0, 10.0])
+    rep = req(SimStageCmd.ESTOP)
+    assert rep.estop and not rep.moving and rep.velocity_mm_s == [0.0, 0.0, 0.0]
+    with pytest.raises(StageError) as ei:
+        req(SimStageCmd.GOTO, station="patient")
+    assert ei.value.code == "estop"
+    req(SimStageCmd.CLEAR)
+    now[0] += 10.0
+    assert link.check() is None and link.fault is None
+    with pytest.raises(StageError) as ei:
+        req(SimStageCmd.GOTO)
+    assert ei.value.code == "bad_request"

@@ -14,15 +14,11 @@ from services.kinematics.robot import RobotModel
 from . import geometry as g
 from .geometry import FloatArray
 from .messages import (
-    BaseTruth,
     HeadPiece,
-    MarkerPose,
-    RobotTruth,
     SwabStatus,
-    SwabTruth,
-    ToolTruth,
     WorldState,
 )
+from .snapshot import snapshot
 from .stage import BaseStage, StageParams
 from .station import Station
 from .truth import ModelError, TrueRobot
@@ -118,6 +114,18 @@ class World:
     def swab(self, sid: str) -> Swab:
         return next(s for s in self.swabs if s.id == sid)
 
+    def tube_free_depth(self, tube: str, exclude: Swab | None = None) -> float:
+        """Rim to the top of what a tube already holds (a broken-off head, a whole swab): tubes are consumed."""
+        fill = 0.0
+        for s in self.swabs:
+            if s is exclude:
+                continue
+            if s.head is not None and s.head.tube == tube:
+                fill = max(fill, s.head.length_mm)
+            elif s.status is SwabStatus.IN_TUBE and s.tube == tube:
+                fill = max(fill, s.insertion)
+        return max(0.0, self.st.cfg.rack.inner_depth_mm - fill)
+
     # --- stepping -------------------------------------------------------------------------------
     def step(self, dt: float) -> list[str]:
         """Advance dt seconds; returns the events of this step (also kept in `events`)."""
@@ -193,7 +201,6 @@ class World:
 
     def _release(self, s: Swab) -> str:
         s.grip = None
-        rk = self.st.cfg.rack
         if s.broken:
             s.status = SwabStatus.DROPPED
             return f"released broken {s.id}"
@@ -201,8 +208,9 @@ class World:
             # It slides down until the head rests on the tube bottom, the handle sticking out.
             rim, up = self.st.tube_rims[s.tube], self.st.rack[:3, 2]
             R = g.frame_from_normal_up(-up, self.st.rack[:3, 1])
-            s.pose = g.transform(R, rim + up * (s.length - rk.inner_depth_mm))
-            s.status, s.insertion, s.bend_deg = SwabStatus.IN_TUBE, rk.inner_depth_mm, 0.0
+            free = self.tube_free_depth(s.tube, s)
+            s.pose = g.transform(R, rim + up * (s.length - free))
+            s.status, s.insertion, s.bend_deg = SwabStatus.IN_TUBE, free, 0.0
             return f"released {s.id} into tube {s.tube}"
         if self._near_slot(s):
             s.pose, s.status = self.st.slots[s.slot].copy(), SwabStatus.IN_HOLDER
@@ -249,8 +257,9 @@ class World:
                 continue
             s.tube, s.insertion = name, s.length - sc
             s.bend_deg = math.degrees(g.angle_between(z, -up))
-            if depth > rk.inner_depth_mm:
-                c.force["tube_bottom"] = rk.bottom_stiffness_n_per_mm * (depth - rk.inner_depth_mm) * -zu
+            free = self.tube_free_depth(name, s)  # a used tube is blocked by what is already in it
+            if depth > free:
+                c.force["tube_bottom"] = rk.bottom_stiffness_n_per_mm * (depth - free) * -zu
             if s.bend_deg > rk.bend_free_deg:
                 c.force["bend"] = rk.bend_stiffness_n_per_deg * (s.bend_deg - rk.bend_free_deg)
             if s.insertion >= self.st.cfg.swab.breakpoint_mm and s.bend_deg >= rk.break_angle_deg:
@@ -263,10 +272,10 @@ class World:
 
     def _break(self, s: Swab, tube: str) -> str:
         bp = self.st.cfg.swab.breakpoint_mm
-        rk = self.st.cfg.rack
         rim, up = self.st.tube_rims[tube], self.st.rack[:3, 2]
         # The head piece drops to the tube bottom; the handle part stays on the cup.
-        pose = g.transform(g.frame_from_normal_up(-up, self.st.rack[:3, 1]), rim - up * (rk.inner_depth_mm - bp))
+        free = self.tube_free_depth(tube, s)
+        pose = g.transform(g.frame_from_normal_up(-up, self.st.rack[:3, 1]), rim - up * (free - bp))
         s.head = HeadPiece(tube=tube, pose_world=g.flat(pose), length_mm=bp)
         s.length -= bp
         s.broken, s.insertion = True, 0.0
@@ -297,35 +306,4 @@ class World:
 
     # --- output ---------------------------------------------------------------------------------
     def snapshot(self, stamp_ns: int, seq: int) -> WorldState:
-        base = self.stage.base_pose()
-        tip_w = base @ self.tip_base
-        model_tip = m.fk(self.model, self.alpha_model)
-        held = self.held()
-        robot = RobotTruth(
-            motor_stamp_ns=self.motor_stamp_ns, motor_seq=self.motor_seq,
-            alpha_model_rad=[float(a) for a in self.alpha_model], alpha_true_rad=[float(a) for a in self.alpha_true],
-            tip_pose_base=g.flat(self.tip_base), tip_pose_world=g.flat(tip_w),
-            camera_pose_world=g.flat(tip_w @ self.model.camera),
-            model_tip_error_mm=float(np.linalg.norm(self.tip_base[:3, 3] - model_tip[:3, 3])),
-        )
-        return WorldState(
-            stamp_ns=stamp_ns, seq=seq, robot=robot,
-            base=BaseTruth(station=self.stage.name, pose_world=g.flat(base),
-                           offset_mm=[float(v) for v in self.stage.offset()], moving=self.stage.moving),
-            tool=ToolTruth(pump_on=self.pump_on, vent_open=self.vent_open, pressure_kpa=float(self.pressure),
-                           sealed=self.sealed, holding=None if held is None else held.id,
-                           force_n=float(np.clip(self.force, -1000.0, 1000.0)), contact=self.contact),
-            swabs=[self._swab_truth(s) for s in self.swabs],
-            markers=[MarkerPose(id=mk.id, object=mk.object, size_mm=mk.size_mm, pose_world=g.flat(mk.pose))
-                     for mk in self.st.markers],
-            collisions=self.collisions, last_collision=self.last_collision, events=list(self.events),
-        )
-
-    @staticmethod
-    def _swab_truth(s: Swab) -> SwabTruth:
-        return SwabTruth(
-            id=s.id, status=s.status, pose_world=g.flat(s.pose), length_mm=s.length, broken=s.broken,
-            head=s.head, tube=s.head.tube if s.head is not None else s.tube, insertion_mm=s.insertion,
-            bend_deg=s.bend_deg, sampled=s.sampled, sample_contact_s=min(s.contact_s, 86_400.0),
-            peak_force_n=float(min(s.peak_force, 1000.0)),
-        )
+        return snapshot(self, stamp_ns, seq)
