@@ -416,3 +416,24 @@ def test_router_killed_mid_move_sim_stage_stops(own_router, tmp_path):
         for p in reversed(procs):
             p.stop()
         s.close()
+
+
+def test_simulator_restart_is_a_fault_and_nothing_resumes(start_service, session, keys):
+    with stage(start_service, session, keys) as r:
+        c, w = r.c, r.w
+        c(BaseCmd.ENABLE)
+        rep, _ = moving_move(c, w, [0.0, 0.0, 100.0])
+        assert r.sim.stop() == 0
+        st = w.wait(BaseState, lambda s: s.status is BaseStatus.FAULT, after=w.n(BaseState))
+        assert "link lost" in (st.fault or "") and not st.connected
+        ev = w.wait(BaseEvent, lambda e: e.kind is BaseEventKind.DONE and e.cmd_id == rep.id)
+        assert ev.reason is DoneReason.FAULT
+        c.reject(BaseCmd.MOVE, "fault", delta_mm=[0.0, 0.0, 1.0])
+        k = w.n(BaseState)
+        start_service("sim")  # a fresh world: the stage is back at home, at rest
+        st = w.wait(BaseState, lambda s: s.connected, after=k)
+        assert st.status is BaseStatus.FAULT and not st.moving  # reconnected, still holding
+        rep = c(BaseCmd.CLEAR_FAULT)
+        assert rep.status is BaseStatus.IDLE and rep.fault is None
+        still(w, w.n(BaseState))
+        assert c(BaseCmd.MOVE, delta_mm=[0.0, 0.0, 5.0], speed_mm_s=100.0, wait=True).result == "arrived"
