@@ -1,0 +1,148 @@
+"""The platform's state machine in-process, on a scripted fake backend: the cases a real stage rarely shows."""
+
+from __future__ import annotations
+
+import pytest
+
+from services.common.bus import RequestFailed
+from services.common.clock import WallClock
+from services.interfaces.platform import BaseCmd, BaseEventKind, BaseRequest, BaseStatus, DoneReason
+from services.platform.backends import Goto, Move, Refused, StageBackend, StageCommand, StageReading, Stop
+from services.platform.config import PlatformParams
+from services.platform.controller import Controller
+
+
+class FakeStage(StageBackend):
+    """Moves only when told; `moving`, `fault` and `connected` are set by the test."""
+
+    def __init__(self) -> None:
+        self.r = StageReading(station="home", offset_mm=[0.0] * 3, velocity_mm_s=[0.0] * 3, moving=False)
+        self.sent: list[object] = []
+        self.stubborn = False  # ignores stops
+        self.refuse: Refused | None = None
+        self.clear_keeps: str | None = None
+
+    def connect(self) -> None: ...
+
+    def disconnect(self) -> None: ...
+
+    def read_state(self) -> StageReading:
+        return StageReading(**{**self.r.__dict__, "offset_mm": list(self.r.offset_mm)})
+
+    def send_command(self, cmd: StageCommand) -> float:
+        if isinstance(cmd, (Goto, Move)):
+            if self.refuse is not None:
+                raise self.refuse  # refused by the controller: nothing started
+            self.r.moving = True
+        self.sent.append(cmd)
+        if isinstance(cmd, (Goto, Move)):
+            return 2.0
+        if isinstance(cmd, Stop) and not self.stubborn:
+            self.r.moving = False
+        return 0.0
+
+    def estop(self) -> None:
+        self.sent.append("estop")
+        self.r.moving = False
+
+    def enable(self) -> None:
+        self.sent.append("enable")
+
+    def disable(self) -> None:
+        self.sent.append("disable")
+
+    def clear_fault(self) -> None:
+        self.sent.append("clear")
+        self.r.fault = self.clear_keeps
+
+
+class Rig:
+    def __init__(self) -> None:
+        self.now = 0.0
+        self.b = FakeStage()
+        self.c = Controller(PlatformParams(stop_timeout_s=0.5), self.b, WallClock(), "fake", lambda: self.now)
+        self.n = 0
+
+    def req(self, cmd: BaseCmd, **kw: object):
+        self.n += 1
+        r = BaseRequest(id=f"r{self.n}", stamp_ns=0, seq=0, cmd=cmd, client="task", **kw)  # type: ignore[arg-type]
+        self.c.apply(r, r.id)
+        return r.id
+
+    def cycle(self, dt: float = 0.02) -> dict[str, object]:
+        self.now += dt
+        self.c.cycle()
+        out, self.c.out = self.c.out, []
+        return {tok: rep for tok, rep in out}
+
+
+def test_motion_the_service_did_not_command_is_a_fault():
+    g = Rig()
+    g.req(BaseCmd.ENABLE)
+    g.cycle()
+    g.b.r.moving = True  # e.g. a goto whose reply was lost, or a controller bug
+    g.cycle()
+    assert g.c.status is BaseStatus.FAULT and "without a command" in (g.c.fault or "") and "estop" in g.b.sent
+    with pytest.raises(RequestFailed) as ei:
+        g.req(BaseCmd.GOTO, station="patient")
+    assert ei.value.code == "fault"
+
+
+def test_a_stage_that_does_not_stop_is_a_fault_and_the_stop_reply_says_so():
+    g = Rig()
+    g.req(BaseCmd.ENABLE)
+    g.cycle()
+    g.req(BaseCmd.MOVE, delta_mm=[0.0, 0.0, 10.0], wait=True)
+    g.cycle()
+    g.b.stubborn = True
+    stop = g.req(BaseCmd.STOP)
+    assert g.cycle() == {}  # no reply while it still moves
+    out = g.cycle(0.6)
+    assert g.c.status is BaseStatus.FAULT and "did not stop" in (g.c.fault or "")
+    assert out[stop].result == "stopped" and out[stop].status is BaseStatus.FAULT  # type: ignore[attr-defined]
+    waited = out["r2"]
+    assert waited.reason is DoneReason.FAULT and waited.result == "stopped"  # type: ignore[attr-defined]
+
+
+def test_disable_ends_the_motion_and_clear_needs_the_cause_gone():
+    g = Rig()
+    g.req(BaseCmd.ENABLE)
+    g.cycle()
+    g.req(BaseCmd.GOTO, station="patient", wait=True)
+    g.cycle()
+    g.req(BaseCmd.DISABLE)
+    out = g.cycle()
+    assert out["r2"].reason is DoneReason.DISABLED and out["r3"].result == "disabled"  # type: ignore[attr-defined]
+    assert g.c.status is BaseStatus.DISABLED
+    g.b.r.fault = "stage controller fault DRV1: axis driver fault on axis y"
+    g.cycle()
+    assert g.c.status is BaseStatus.FAULT and [e.kind for e in g.c.events][-1] is BaseEventKind.FAULT
+    g.b.clear_keeps = g.b.r.fault
+    with pytest.raises(RequestFailed) as ei:
+        g.req(BaseCmd.CLEAR_FAULT)
+    assert ei.value.code == "fault" and "persists" in str(ei.value)
+    g.b.clear_keeps = None
+    g.req(BaseCmd.CLEAR_FAULT)
+    assert g.cycle()["r5"].status is BaseStatus.DISABLED  # type: ignore[attr-defined]
+
+
+def test_refusals_start_nothing():
+    g = Rig()
+    g.req(BaseCmd.ENABLE)
+    g.cycle()
+    g.b.refuse = Refused("out_of_range", "beyond the travel")
+    with pytest.raises(RequestFailed) as ei:
+        g.req(BaseCmd.MOVE, delta_mm=[0.0, 0.0, 10.0])
+    assert ei.value.code == "out_of_range" and g.c.motion is None and g.c.status is BaseStatus.IDLE
+    g.b.refuse = None
+    g.b.r.connected = False
+    g.cycle()
+    with pytest.raises(RequestFailed) as ei:
+        g.req(BaseCmd.MOVE, delta_mm=[0.0, 0.0, 10.0])
+    assert ei.value.code == "unreachable"
+    g.b.r.connected = True
+    g.cycle()
+    with pytest.raises(RequestFailed) as ei:
+        g.c.apply(BaseRequest(id="x", stamp_ns=0, seq=0, cmd=BaseCmd.MOVE, delta_mm=[0.0, 0.0, 1.0]), "x")
+    assert ei.value.code == "no_client"
+    assert not [s for s in g.b.sent if isinstance(s, (Goto, Move))]
