@@ -1,9 +1,13 @@
-"""Motors service benchmark: control rate and jitter at 100/500 Hz, command-to-state vs raw Zenoh latency.
+"""Motors service benchmark: control rate and jitter at 100/500 Hz, command-to-state vs raw Zenoh latency,
+and the serial link's exchange times idle and under CPU load.
 
 Runs the real service (`python -m services.motors`, sim backend) as a process behind an embedded router on
 loopback, observes it through the bus only, and writes bench/results/motors.json. Takes about 30 s.
+The serial part runs the serial backend at 100 Hz against the emulated controller in its own process
+(`python -m tests.motor_emulator`, as firmware would be), first idle, then with two busy-looping Python
+processes hogging the CPUs: the reply timeout of configs/real/motors.toml is derived from it.
 
-  .venv/bin/python bench/motors.py [--seconds 4] [--commands 60]
+  .venv/bin/python bench/motors.py [--seconds 4] [--commands 60] [--only rate|serial]
 """
 
 from __future__ import annotations
@@ -13,6 +17,7 @@ import json
 import os
 import platform
 import socket
+import subprocess
 import sys
 import tempfile
 import threading
@@ -29,6 +34,7 @@ from services.common.bus import request, wait_alive, zenoh_config  # noqa: E402
 from services.common.keys import Keys  # noqa: E402
 from services.common.launch import ServiceProcess, open_router  # noqa: E402
 from services.common.messages import decode, encode  # noqa: E402
+from services.common.rate import RateTimer  # noqa: E402
 from services.interfaces.safety import Heartbeat  # noqa: E402
 from services.motors.messages import Enable, Hold, Home, MotorReply, MotorState, MotorStatus, Move  # noqa: E402
 
@@ -81,7 +87,7 @@ def config_for(rate: float, tmp: Path) -> Path:
     text = (ROOT / "configs/motors.toml").read_text()
     text = text.replace("rate_hz = 100.0", f"rate_hz = {rate}", 1)
     text = text.replace('robot = "configs/robot.toml"', f'robot = "{ROOT / "configs/robot.toml"}"', 1)
-    text = text.replace("heartbeat_timeout_s = 0.5", "heartbeat_timeout_s = 5.0", 1)
+    text = text.replace("deadman_s = 0.1", "deadman_s = 5.0", 1)  # the bench client beats at 20 Hz
     p = tmp / f"motors-{int(rate)}.toml"
     p.write_text(text)
     return p
@@ -196,13 +202,68 @@ def bench_raw_zenoh(endpoint: str, payload_bytes: int, n: int) -> dict:
             "put_to_receive_p50_ms": pct(lat, 50), "put_to_receive_p99_ms": pct(lat, 99)}
 
 
+def bench_serial(seconds: float, hogs: int, timeout_s: float = 2.0, rate: float = 100.0) -> dict:
+    """Exchange times (MOVE out, ST back) of the serial backend at `rate` against the emulator process.
+
+    With the default timeout (far above anything seen) it measures the whole distribution; with a real
+    one it counts the exchanges that would fail (`timeouts`) and the replies found only after the deadline
+    because this process had not run (`late_reads`, which do not fail).
+    """
+    from services.motors.backends.serial import SerialBackend
+    from services.motors.config import SerialBackendConfig, axes, load_config
+
+    emu = subprocess.Popen([sys.executable, "-m", "tests.motor_emulator"], cwd=ROOT, stdin=subprocess.PIPE,
+                           stdout=subprocess.PIPE, text=True)
+    hog = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(hogs)]
+    times: list[float] = []
+    gaps: list[float] = []
+    try:
+        assert emu.stdout is not None
+        port = emu.stdout.readline().strip()
+        ax = axes(load_config(str(ROOT / "configs/motors.toml")).motors)
+        be = SerialBackend(SerialBackendConfig(port=port, reply_timeout_s=timeout_s, max_failures=100,
+                                               controller_watchdog_ms=10_000), ax)
+        be.connect()
+        be.enable()
+        pos = be.read_state().position_steps
+        timer = RateTimer(rate, threading.Event())
+        last = None
+        end = time.monotonic() + seconds
+        while time.monotonic() < end and timer.wait():
+            now = time.monotonic()
+            if last is not None:
+                gaps.append(now - last)
+            last = now
+            t0 = time.perf_counter()
+            be.send_command(pos, 1.0 / rate, pos)
+            times.append(time.perf_counter() - t0)
+        stats = dict(be.stats)
+        be.disconnect()
+    finally:
+        for h in hog:
+            h.kill()
+            h.wait()
+        if emu.stdin is not None:
+            emu.stdin.close()
+        emu.wait(timeout=10)
+    ms = np.array(times) * 1e3
+    return {"hogs": hogs, "timeout_ms": timeout_s * 1e3, "rate_hz": rate, "exchanges": len(ms),
+            "timeouts": stats["timeouts"], "late_reads": stats["late_reads"],
+            "reply_p50_ms": pct(ms, 50), "reply_p99_ms": pct(ms, 99), "reply_p999_ms": pct(ms, 99.9),
+            "reply_max_ms": float(ms.max()), "cycle_gap_max_ms": float(max(gaps) * 1e3)}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=4.0, help="rate/jitter window per rate")
     ap.add_argument("--commands", type=int, default=60, help="command-to-state samples per rate")
+    ap.add_argument("--serial-seconds", type=float, default=20.0, help="serial exchange window per load level")
+    ap.add_argument("--only", choices=["rate", "serial"], help="run one part only")
     ap.add_argument("--out", default=str(ROOT / "bench/results/motors.json"))
     args = ap.parse_args(argv)
     t_start = time.monotonic()
+    if args.only == "serial":
+        return run_serial(args.serial_seconds, str(Path(args.out).with_name("motors-serial.json")))
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = open_router(endpoint)
     s = zenoh.open(zenoh_config(ROOT / "configs/zenoh/client.json5", connect=[endpoint]))
@@ -247,6 +308,30 @@ def main(argv: list[str] | None = None) -> int:
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=2) + "\n")
     print(f"wrote {args.out} in {out['wall_s']:.1f} s")
+    if args.only is None:
+        return run_serial(args.serial_seconds, str(Path(args.out).with_name("motors-serial.json")))
+    return 0
+
+
+def run_serial(seconds: float, out_path: str) -> int:
+    # The distribution idle and under load, then the configured timeout (and the old 20 ms) under load.
+    from services.motors.config import load_config
+
+    real = load_config(str(ROOT / "configs/real/motors.toml")).backend
+    timeout = getattr(real, "reply_timeout_s", 0.05)
+    runs = [bench_serial(seconds, 0), bench_serial(seconds, 2), bench_serial(seconds, 2, timeout),
+            bench_serial(seconds, 2, 0.02)]
+    print(f"\nserial backend vs emulated controller (own process), {seconds:.0f} s at 100 Hz per load level\n")
+    cols = ["hogs", "timeout_ms", "exchanges", "timeouts", "late_reads", "reply_p50_ms", "reply_p99_ms",
+            "reply_p999_ms", "reply_max_ms", "cycle_gap_max_ms"]
+    print(" | ".join(f"{c:>13}" for c in cols))
+    for r in runs:
+        print(" | ".join(f"{r[c]:>13.3f}" if isinstance(r[c], float) else f"{r[c]:>13}" for c in cols))
+    out = {"host": {"python": platform.python_version(), "cpus": os.cpu_count(), "load": os.getloadavg()},
+           "serial": runs}
+    Path(out_path).parent.mkdir(parents=True, exist_ok=True)
+    Path(out_path).write_text(json.dumps(out, indent=2) + "\n")
+    print(f"wrote {out_path}")
     return 0
 
 

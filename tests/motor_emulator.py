@@ -1,4 +1,8 @@
-"""An emulated motor controller on a pseudo-terminal (a test fake): normal, silent and garbage modes."""
+"""An emulated motor controller on a pseudo-terminal (a test fake): normal, silent and garbage modes.
+
+`python -m tests.motor_emulator` serves one on a pty in its own process (as real firmware would be) and
+prints the port; it runs until stdin closes. bench/motors.py uses that to measure exchange times.
+"""
 
 from __future__ import annotations
 
@@ -6,6 +10,7 @@ import contextlib
 import os
 import random
 import select
+import sys
 import threading
 import time
 import tty
@@ -62,8 +67,10 @@ class MotorEmulator:
         self.homed = False
         self.estop = False
         self.fault = "0"
-        self.wdt_s = 0.0
+        self.wdt_s = 0.2  # the documented default after a restart, until the host's WDT command
         self.last_cmd = time.monotonic()
+        self.deadman_at: float | None = None  # when the link deadman last fired (monotonic)
+        self.deadman_silence_s = 0.0  # how long the host had been silent then
         self.commands: list[str] = []
         self.answered = 0
         self._stop = threading.Event()
@@ -118,7 +125,8 @@ class MotorEmulator:
 
     def _freeze(self, now: float) -> None:
         pos, _ = self.seg.at(now)
-        self.seg = Segment(pos, pos, now, 0.0, "L", 0.0)
+        # A standing segment starts when the motors came to rest (the end of the old one, if it has ended).
+        self.seg = Segment(pos, pos, min(now, self.seg.t0 + self.seg.T), 0.0, "L", 0.0)
 
     def _tick(self, now: float) -> None:
         if self.homing_until is not None and now >= self.homing_until:
@@ -126,8 +134,21 @@ class MotorEmulator:
             self.homed = True
             self.seg = Segment([0.0] * self.n, [0.0] * self.n, now, 0.0, "L", 0.0)
         if self.enabled and self.wdt_s > 0 and now - self.last_cmd > self.wdt_s and self.fault == "0":
+            # The link deadman (docs/motor-protocol.md, "Deadman"): stop where the motors are, keep the
+            # drives energised (holding torque), latch WDT until CLR.
             self._freeze(now)
+            self.homing_until = None
             self.fault = "WDT"
+            self.deadman_at, self.deadman_silence_s = now, now - self.last_cmd
+
+    def stopped_since(self) -> float | None:
+        """Since when every motor has been at rest (monotonic), or None while one moves."""
+        with self.lock:
+            now = time.monotonic()
+            seg = self.seg
+            if seg.T > 0 and now < seg.t0 + seg.T and seg.p0 != seg.p1:
+                return None
+            return seg.t0 + seg.T
 
     def _st(self, now: float) -> tuple[object, ...]:
         pos, vel = self.seg.at(now)
@@ -148,6 +169,8 @@ class MotorEmulator:
         if c == "Q":
             return self._st(now)
         if c == "WDT":
+            if len(a) != 1 or not _int(a[0]) or int(a[0]) < 0:
+                return ("ERR", "ARGS")
             self.wdt_s = int(a[0]) / 1000.0
         elif c == "EN":
             if self.fault != "0":
@@ -172,7 +195,7 @@ class MotorEmulator:
             self.homed = False
             self.homing_until = now + self.home_time_s
         elif c == "MOVE":
-            if len(a) != 3 + self.n or a[1] not in pr.SHAPES:
+            if len(a) != 3 + self.n or a[1] not in pr.SHAPES or not all(_int(x) for x in (a[0], a[2], *a[3:])):
                 return ("ERR", "ARGS")
             for cond, code in ((not self.enabled, "DISABLED"), (self.estop, "ESTOP"),
                                (self.fault != "0", "FAULT"), (self.homing_until is not None, "BUSY")):
@@ -226,3 +249,24 @@ class MotorEmulator:
                 if out:
                     with contextlib.suppress(OSError):  # unplugged meanwhile
                         os.write(fd, out)
+
+
+def _int(tok: str) -> bool:
+    try:
+        int(tok)
+    except ValueError:
+        return False
+    return True
+
+
+def main() -> None:
+    emu = MotorEmulator()
+    print(emu.port, flush=True)
+    try:
+        sys.stdin.read()  # until the parent closes our stdin (or dies)
+    finally:
+        emu.close()
+
+
+if __name__ == "__main__":
+    main()

@@ -7,6 +7,7 @@ import pytest
 
 from services.common.bus import RequestFailed
 from services.common.clock import SimClock
+from services.common.deadman import Deadman
 from services.kinematics import model as kin
 from services.kinematics.messages import Setpoint
 from services.kinematics.robot import load_model
@@ -207,17 +208,54 @@ def test_trajectory_follows_setpoints_from_where_the_motors_are():
         r.cmd(Trajectory(id="fast", points=fast, **B))
 
 
-def test_watchdog_stops_the_commanding_clients_motion():
+class FakeTime:
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def test_deadman_stops_the_commanding_clients_motion_with_a_controlled_ramp():
+    now = FakeTime()
+    dm = Deadman(0.1, monotonic=now)
+    dm.token("t", True)
     r = Rig().ready()
     r.cmd(Move(id="m", target_mm=_target([0.5, 0.5, 0.0, 0.0]), **B))
     r.run(10)
-    r.ctl.watchdog(lambda client: None)
+    for _ in range(9):  # beats every 20 ms: never stopped
+        now.t += 0.02
+        dm.beat("t")
+        r.ctl.deadman(dm, 10**9)
+        r.run(1)
+    st = r.states[-1]
+    assert st.status is MotorStatus.MOVING and not st.decelerating and st.client_heard_ns == 10**9
+    now.t += 0.099
+    r.ctl.deadman(dm, 10**9)
+    assert not r.ctl.decelerating
+    now.t += 0.002  # 101 ms of silence
+    r.ctl.deadman(dm, 10**9)
     r.run(1)
-    assert r.states[-1].status is MotorStatus.MOVING
-    r.ctl.watchdog(lambda client: f"client {client!r}: liveliness token disappeared")
+    st = r.states[-1]
+    assert st.decelerating and st.status is MotorStatus.MOVING
+    assert st.client_heard_ns == 10**9 - round(0.101e9)
     r.until(lambda s: s.status is MotorStatus.IDLE, 100)
     done = r.events(EventKind.DONE)[-1]
-    assert done.reason is DoneReason.WATCHDOG and "liveliness" in done.detail
+    assert done.reason is DoneReason.DEADMAN and "no heartbeat for 0.101 s" in done.detail
+    # The ramp respected the acceleration limit (a category 1 stop, not a jump to zero).
+    sp = np.array([[m.setpoint_steps for m in s.motors] for s in r.states[-40:]
+                   if s.motors[0].setpoint_steps is not None], dtype=float)
+    acc = np.abs(np.diff(sp, 2, axis=0)) / 0.01**2
+    assert len(sp) > 10 and (acc <= np.array([a.amax for a in r.axes]) * 1.05 + 2 / 0.01**2).all()
+    # A token that disappears stops the next motion too.
+    r.cmd(Move(id="m2", target_mm=HOME, **B))
+    r.run(5)
+    dm.beat("t")
+    dm.token("t", False)
+    r.ctl.deadman(dm, 0)
+    r.until(lambda s: s.status is MotorStatus.IDLE, 100)
+    done = r.events(EventKind.DONE)[-1]
+    assert done.cmd_id == "m2" and done.reason is DoneReason.DEADMAN and "liveliness" in done.detail
 
 
 def test_a_kinematics_joint_plan_is_accepted_as_a_trajectory():
@@ -248,12 +286,12 @@ def test_homing_finds_the_switches_and_never_moves_before_it_is_asked():
     with pytest.raises(RequestFailed) as ei:
         r.cmd(Move(id="x", target_mm=HOME, **B))
     assert ei.value.code == "busy"
-    # A watchdog trip aborts homing where it is (never "finish it anyway"); homing again completes it.
+    # A deadman trip aborts homing where it is (never "finish it anyway"); homing again completes it.
     r.run(5)
-    r.ctl.watchdog(lambda client: "gone")
+    r.ctl.deadman(Deadman(0.1), 0)  # the client has no token
     r.run(1)
     assert r.states[-1].status is MotorStatus.IDLE and not r.states[-1].homed
-    assert r.events(EventKind.DONE)[-1].reason is DoneReason.WATCHDOG
+    assert r.events(EventKind.DONE)[-1].reason is DoneReason.DEADMAN
     r.run(5)
     assert all(m.velocity_mm_s == 0.0 for m in r.states[-1].motors)
     r.cmd(Home(id="h", **B))

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import os
+import signal
 import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -187,17 +190,30 @@ def test_unplugged_controller_faults_reconnects_and_never_moves_on_its_own(emula
     be.disconnect()
 
 
+def serial_config(tmp_path: Path, emu: MotorEmulator, reply_timeout_s: float = 0.3, wdt_ms: int = 3000) -> Path:
+    """configs/motors.toml with the serial backend on the emulator (generous defaults: it runs in the test)."""
+    text = (ROOT / "configs/motors.toml").read_text()
+    head, _, _ = text.partition("[backend]")
+    cfg = tmp_path / f"motors-serial-{wdt_ms}.toml"
+    cfg.write_text(head.replace('robot = "configs/robot.toml"', f'robot = "{ROOT / "configs/robot.toml"}"')
+                   + f'[backend]\ntype = "serial"\nport = "{emu.port}"\n'
+                   + f"reply_timeout_s = {reply_timeout_s}\ncontroller_watchdog_ms = {wdt_ms}\n")
+    return cfg
+
+
+def wait_until(pred, timeout: float = 5.0, what: str = "condition"):
+    """Poll a condition of the emulator (it has no events to wait on) until it holds."""
+    deadline = time.monotonic() + timeout
+    while not pred():
+        assert time.monotonic() < deadline, f"{what} not reached within {timeout} s"
+        time.sleep(0.005)
+
+
 @pytest.mark.integration
 def test_the_service_runs_the_serial_backend_over_zenoh(start_service, session, keys, emulator, tmp_path):
     from .test_motors_service import Cmd, Watch, client
 
-    text = (ROOT / "configs/motors.toml").read_text()
-    head, _, _ = text.partition("[backend]")
-    cfg = tmp_path / "motors-serial.toml"
-    cfg.write_text(head.replace('robot = "configs/robot.toml"', f'robot = "{ROOT / "configs/robot.toml"}"')
-                   + f'[backend]\ntype = "serial"\nport = "{emulator.port}"\n'
-                   + "reply_timeout_s = 0.3\ncontroller_watchdog_ms = 3000\n")
-    start_service("motors", cfg)
+    start_service("motors", serial_config(tmp_path, emulator))
     w = Watch(session, keys)
     cmd = Cmd(session, keys, "serial-tester")
     try:
@@ -216,6 +232,99 @@ def test_the_service_runs_the_serial_backend_over_zenoh(start_service, session, 
             st = w.state(lambda s: s.status is MotorStatus.FAULT)
             assert st.fault is not None and "stopped answering" in st.fault
             assert all(m.velocity_mm_s == 0.0 for m in st.motors) and not emulator.moving()
+    finally:
+        w.close()
+
+
+@pytest.mark.integration
+def test_a_frozen_service_is_stopped_by_the_controllers_link_deadman(start_service, session, keys, emulator,
+                                                                     tmp_path):
+    """SIGSTOP the motors service mid-move: the controller stops its motors within its link timeout on its
+    own and latches WDT; the service, resumed, reports the fault and holds until clear_fault."""
+    from .test_motors_service import Cmd, Watch, client
+
+    wdt_s = 0.5  # above the host stalls this loaded test machine shows (docs/motor-protocol.md, Timing)
+    sp = start_service("motors", serial_config(tmp_path, emulator, 0.05, int(wdt_s * 1000)))
+    w = Watch(session, keys)
+    cmd = Cmd(session, keys, "frozen")
+    try:
+        with client(session, keys, "frozen"):
+            cmd(Enable)
+            cmd(Home)
+            w.event(lambda e: e.kind is EventKind.HOMED)
+            rep = cmd(Move, target_mm=_goal(), duration_s=3.0)
+            wait_until(emulator.moving, what="the emulator moving")
+            os.kill(sp.proc.pid, signal.SIGSTOP)
+            try:
+                wait_until(lambda: emulator.fault == "WDT", 5.0, "the controller's link deadman")
+                with emulator.lock:
+                    silence, last_cmd, fired = emulator.deadman_silence_s, emulator.last_cmd, emulator.deadman_at
+                stopped = emulator.stopped_since()
+                here = emulator.state()[0]
+                assert stopped is not None and not emulator.moving()
+                print(f"\nlink deadman: host silent {silence * 1e3:.1f} ms when it fired (limit {wdt_s * 1e3:.0f} ms);"
+                      f" motors at rest {(stopped - last_cmd) * 1e3:.1f} ms after the host's last command")
+                assert wdt_s <= silence <= wdt_s + 0.05
+                assert fired is not None and stopped - last_cmd <= wdt_s
+                wait_until(lambda: time.monotonic() > fired + 0.1, what="a while")
+                assert emulator.state()[0] == here and not emulator.moving()  # nothing moves on its own
+            finally:
+                os.kill(sp.proc.pid, signal.SIGCONT)
+            k = len(w.states)
+            st = w.state(lambda s: s.status is MotorStatus.FAULT, after=k)
+            assert st.fault is not None and "WDT" in st.fault, st.fault
+            done = w.event(lambda e: e.kind is EventKind.DONE and e.cmd_id == rep.id)
+            assert done.reason in (DoneReason.FAULT, DoneReason.DEADMAN)
+            assert not emulator.moving()
+            cmd.reject(Move, "fault", target_mm=_goal())
+            k = len(w.states)
+            cleared = cmd(ClearFault)
+            assert cleared.status is MotorStatus.IDLE and not cleared.moving  # held where it stopped
+            w.state(lambda s: True, after=k + 20)
+            assert not emulator.moving() and emulator.state()[0] == here
+            # And it moves again when told to.
+            back = cmd(Move, target_mm=[m.home_mm for m in CFG.motors.motors], duration_s=0.5)
+            assert w.event(lambda e: e.kind is EventKind.DONE and e.cmd_id == back.id).reason is DoneReason.COMPLETED
+    finally:
+        w.close()
+
+
+@pytest.mark.integration
+def test_a_restarted_service_starts_disabled_and_holds(start_service, session, keys, emulator, tmp_path):
+    """The service dies mid-move (SIGKILL): the controller's deadman stops the motors; a new service
+    instance reports the latched fault, and after clear_fault it is disabled (not moving) until `enable`."""
+    from .test_motors_service import Cmd, Watch, client
+
+    cfg = serial_config(tmp_path, emulator, 0.05, 500)
+    sp = start_service("motors", cfg)
+    w = Watch(session, keys)
+    cmd = Cmd(session, keys, "restarter")
+    try:
+        with client(session, keys, "restarter"):
+            cmd(Enable)
+            cmd(Home)
+            w.event(lambda e: e.kind is EventKind.HOMED)
+            cmd(Move, target_mm=_goal(), duration_s=3.0)
+            wait_until(emulator.moving, what="the emulator moving")
+            sp.kill()
+            wait_until(lambda: emulator.fault == "WDT", 5.0, "the controller's link deadman")
+            assert not emulator.moving() and emulator.enabled  # stopped, still energised (holding)
+            here = emulator.state()[0]
+            k = len(w.states)
+            start_service("motors", cfg)
+            first = w.state(lambda s: True, after=k)
+            assert first.status is MotorStatus.FAULT and first.fault and "WDT" in first.fault, first
+            cmd.reject(Move, "fault", target_mm=_goal())
+            cleared = cmd(ClearFault)
+            assert cleared.status is MotorStatus.DISABLED and not cleared.moving
+            cmd.reject(Move, "disabled", target_mm=_goal())
+            k = len(w.states)
+            w.state(lambda s: True, after=k + 20)
+            assert all(s.status is MotorStatus.DISABLED for s in w.states[k:])
+            assert not emulator.moving() and emulator.state()[0] == here
+            cmd(Enable)
+            rep = cmd(Move, target_mm=[m.home_mm for m in CFG.motors.motors], duration_s=0.5)
+            assert w.event(lambda e: e.kind is EventKind.DONE and e.cmd_id == rep.id).reason is DoneReason.COMPLETED
     finally:
         w.close()
 

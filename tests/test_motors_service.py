@@ -1,4 +1,4 @@
-"""The motors service as a process over Zenoh: commands, rejections, e-stop within one cycle, watchdog."""
+"""The motors service as a process over Zenoh: commands, rejections, e-stop within one cycle, deadman."""
 
 from __future__ import annotations
 
@@ -19,6 +19,7 @@ from services.common.keys import Keys
 from services.common.messages import ErrorReply, decode, encode
 from services.interfaces.safety import EStop, Heartbeat
 from services.kinematics import model as kin
+from services.kinematics.messages import Setpoint
 from services.kinematics.robot import load_model
 from services.motors.messages import (
     ClearFault,
@@ -33,6 +34,7 @@ from services.motors.messages import (
     MotorStatus,
     Move,
     Profile,
+    Trajectory,
 )
 
 from .conftest import ROOT
@@ -84,14 +86,14 @@ class Watch:
 
 @contextmanager
 def client(session: zenoh.Session, keys: Keys, name: str, heartbeat: bool = True) -> Iterator[None]:
-    """A commanding client: its liveliness token, and heartbeats at 20 Hz until the block ends."""
+    """A commanding client: its liveliness token, and heartbeats every 20 ms (the contract) until the block ends."""
     token = session.liveliness().declare_token(keys.alive(name))
     stop = threading.Event()
 
     def beat() -> None:
         pub = session.declare_publisher(keys.safety_heartbeat)
         n = 0
-        while not stop.wait(0.05):
+        while not stop.wait(0.02):
             pub.put(encode(Heartbeat(stamp_ns=time.time_ns(), seq=n, client=name)))
             n += 1
         pub.undeclare()
@@ -232,7 +234,7 @@ VICTIM = textwrap.dedent("""
         while True:
             pub.put(encode(Heartbeat(stamp_ns=time.time_ns(), seq=n, client="victim")))
             n += 1
-            time.sleep(0.05)
+            time.sleep(0.02)
     threading.Thread(target=beat, daemon=True).start()
     from services.common.bus import RequestError
     # Until the motors see this client's token they answer `no_client`: that reply is the wait.
@@ -249,7 +251,77 @@ VICTIM = textwrap.dedent("""
 """)
 
 
-def test_watchdog_stops_motion_when_the_client_dies_or_goes_quiet(start_service, session, keys, endpoint):
+def plan_points(goal_alpha: list[float], speed_rad_s: float, rate_hz: float = 50.0) -> list[Setpoint]:
+    from services.kinematics.plan import plan_joint
+
+    p = plan_joint(MODEL, [0.0] * 4, goal_alpha, max_speed=speed_rad_s, max_accel=1.5, rate_hz=rate_hz)
+    return [Setpoint(t_s=float(t), cable_mm=[float(c) for c in cab], alpha_rad=[float(a) for a in al])
+            for t, cab, al in zip(p.t_s, p.cable_mm, p.alpha, strict=True)]
+
+
+class Beats:
+    """A client's token and a heartbeat thread (every 20 ms) that the test can silence."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, name: str) -> None:
+        self.token = session.liveliness().declare_token(keys.alive(name))
+        self.pub = session.declare_publisher(keys.safety_heartbeat)
+        self.name, self.quiet, self.done = name, threading.Event(), threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        n = 0
+        while not self.quiet.is_set():
+            self.pub.put(encode(Heartbeat(stamp_ns=time.time_ns(), seq=n, client=self.name)))
+            n += 1
+            self.quiet.wait(0.02)
+        self.done.set()
+
+    def silence(self) -> None:
+        self.quiet.set()
+        self.thread.join()
+
+    def close(self) -> None:
+        self.silence()
+        self.pub.undeclare()
+        self.token.undeclare()
+
+
+def test_deadman_stops_a_trajectory_within_deadman_s_plus_one_cycle(start_service, session, keys):
+    """Heartbeats stop mid-trajectory: on the motors' own stamps, last beat heard -> ramp started within
+    deadman_s + one cycle, and -> done (every motor at rest) within 150 ms."""
+    start_service("motors")
+    w = Watch(session, keys)
+    cmd = Cmd(session, keys, "runner")
+    beats = Beats(session, keys, "runner")
+    try:
+        cmd(Enable)
+        cmd(Home)
+        w.event(lambda e: e.kind is EventKind.HOMED)
+        pts = plan_points([0.0, 0.0, 0.6, 0.0], 0.25)  # 2.5 s; cables up to ~4 mm/s
+        rep = cmd(Trajectory, points=pts)
+        w.state(lambda s: s.active_cmd_id == rep.id and s.client_heard_ns is not None
+                and any(abs(m.velocity_mm_s) > 2.0 for m in s.motors), after=len(w.states))
+        beats.silence()
+        done = w.event(lambda e: e.kind is EventKind.DONE and e.cmd_id == rep.id)
+        assert done.reason is DoneReason.DEADMAN and "no heartbeat" in done.detail, done
+        with w.cv:
+            mine = [s for s in w.states if s.active_cmd_id == rep.id]
+        heard = max(s.client_heard_ns or 0 for s in mine)
+        ramp = next(s for s in mine if s.decelerating)
+        rest = w.state(lambda s: s.status is MotorStatus.IDLE and s.stamp_ns >= done.stamp_ns)
+        assert all(m.velocity_mm_s == 0.0 for m in rest.motors)
+        assert all(s.stamp_ns > heard + 0.1e9 for s in mine if s.decelerating)  # not before deadman_s
+        to_ramp, to_done = (ramp.stamp_ns - heard) * 1e-6, (done.stamp_ns - heard) * 1e-6
+        print(f"\ndeadman: last heartbeat heard -> ramp {to_ramp:.1f} ms, -> done (at rest) {to_done:.1f} ms")
+        assert to_ramp <= (0.1 + PERIOD_S + 0.02) * 1e3  # deadman_s + one cycle (+ scheduling slack)
+        assert to_done <= 150.0
+    finally:
+        beats.close()
+        w.close()
+
+
+def test_deadman_stops_motion_when_the_client_dies_or_goes_quiet(start_service, session, keys, endpoint):
     start_service("motors")
     w = Watch(session, keys)
     cmd = Cmd(session, keys, "operator")
@@ -274,22 +346,22 @@ def test_watchdog_stops_motion_when_the_client_dies_or_goes_quiet(start_service,
             proc.wait()
         killed = time.monotonic()
         done = w.event(lambda e: e.kind is EventKind.DONE and e.cmd_id == move_id, timeout=5.0)
-        assert done.reason is DoneReason.WATCHDOG and "victim" in done.detail
-        assert time.monotonic() - killed < 4.0
+        assert done.reason is DoneReason.DEADMAN and "victim" in done.detail
+        # The heartbeats stop with the process: far sooner than the 1 s liveliness lease.
+        assert time.monotonic() - killed < 1.0
         rest = w.state(lambda s: s.status is MotorStatus.IDLE, after=len(w.states))
         assert [m.cable_mm for m in rest.motors] != pytest.approx(goal, abs=0.1)  # cut short, not finished
         k = len(w.states)
         w.state(lambda s: True, after=k + 10)
         still_since(w, k)
 
-        # A client that stays alive but stops sending heartbeats is stopped after heartbeat_timeout_s.
+        # A client that stays alive but never sends heartbeats: its command was its last sign of life.
         quiet = Cmd(session, keys, "quiet")
         with client(session, keys, "quiet", heartbeat=False):
             rep = quiet(Move, target_mm=goal, duration_s=5.0)
-            t0 = time.monotonic()
             done = w.event(lambda e: e.kind is EventKind.DONE and e.cmd_id == rep.id, timeout=5.0)
-            assert done.reason is DoneReason.WATCHDOG and "heartbeat" in done.detail
-            assert 0.4 < time.monotonic() - t0 < 2.0
+            assert done.reason is DoneReason.DEADMAN and "heartbeat" in done.detail
+            assert rep.measured_ns is not None and done.stamp_ns - rep.measured_ns < 0.5e9
     finally:
         w.close()
 

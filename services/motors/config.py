@@ -63,7 +63,7 @@ class SerialBackendConfig(
     port: Annotated[str, msgspec.Meta(min_length=1, max_length=256)]
     baud: Annotated[int, msgspec.Meta(ge=1200, le=12_000_000)] = 921_600
     # One exchange (command line out, reply line in) must finish within this.
-    reply_timeout_s: Annotated[float, msgspec.Meta(gt=0.0, le=5.0)] = 0.02
+    reply_timeout_s: Annotated[float, msgspec.Meta(gt=0.0, le=5.0)] = 0.05
     # Consecutive failed exchanges (no reply, or only garbage) before the backend reports a fault.
     max_failures: Annotated[int, msgspec.Meta(ge=1, le=100)] = 3
     # The controller stops on its own when no valid command arrives for this long.
@@ -85,7 +85,9 @@ class MotorsParams(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     trajectory_start_tol_mm: SmallPos = 0.1
     # Relative slack on velocity/acceleration checks of trajectories (sampling noise of the planner).
     trajectory_limit_slack: Annotated[float, msgspec.Meta(ge=0.0, le=0.5)] = 0.02
-    heartbeat_timeout_s: Annotated[float, msgspec.Meta(gt=0.0, le=60.0)] = 0.5
+    # The deadman: a moving (or homing) motor set stops, with a controlled deceleration, when its
+    # commanding client's heartbeat on <prefix>/safety/heartbeat is older than this (or its token is gone).
+    deadman_s: Annotated[float, msgspec.Meta(ge=0.01, le=10.0)] = 0.1
     require_homing: bool = True
     motors: Annotated[list[MotorConfig], msgspec.Meta(min_length=N_CABLES, max_length=N_CABLES)]
 

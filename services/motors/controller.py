@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
 
 import numpy as np
 
 from services.common.bus import RequestFailed
 from services.common.clock import Clock
+from services.common.deadman import Deadman
+from services.common.messages import CodecError, encode
 
 from .backends import BackendState, MotorBackend
 from .config import Axis, MotorsParams
@@ -30,7 +31,7 @@ from .messages import (
     Stop,
     Trajectory,
 )
-from .planning import Motion, Planner, Prepared
+from .planning import Motion, Planner, Prepared, Replan
 
 log = logging.getLogger(__name__)
 MOTION_CMDS = (Move, Trajectory)
@@ -48,7 +49,10 @@ class Controller:
         self.planner = Planner(params, axes)
         self.names = self.planner.names
         self.mps = self.planner.mps
+        # Every start is disabled, whatever the drives report: motion needs an `enable` of this instance
+        # (after a restart the controller may still be energised and holding: it stays so, refusing motion).
         self.status = MotorStatus.DISABLED
+        self.armed = False  # `enable` received and no `disable` since: what clear_fault returns to
         self.fault: str | None = None
         self.estop_ns: int | None = None
         self.motion: Motion | None = None
@@ -58,6 +62,8 @@ class Controller:
         self.prev_setpoint: list[int] | None = None
         self.target_rounding = [0.0] * len(axes)
         self.events: list[MotorEvent] = []
+        self.halts = 0  # motions cut by an e-stop, a fault or the deadman (the service cancels queued ones)
+        self.client_heard_ns: int | None = None
 
     # --- helpers ----------------------------------------------------------------------------------
     def _event(
@@ -103,35 +109,52 @@ class Controller:
             raise RequestFailed("busy", "homing is running: send stop or hold first")
 
     def _reply(self, cmd: MotorCommand, **kw: object) -> MotorReply:
+        kw.setdefault("status", self.status)
         return MotorReply(id=cmd.id, stamp_ns=self.clock.now_ns(), seq=0, cmd=type(cmd).__struct_config__.tag,  # type: ignore[arg-type]
-                          status=self.status, **kw)  # type: ignore[arg-type]
+                          **kw)  # type: ignore[arg-type]
+
+    @property
+    def decelerating(self) -> bool:
+        m = self.motion
+        return self.status is MotorStatus.MOVING and m is not None and m.reason is not DoneReason.COMPLETED
 
     def apply(self, prep: Prepared) -> MotorReply:
-        """Accept or reject against the live state; an accepted motion starts in this very cycle."""
+        """Accept or reject against the live state; an accepted motion starts in this very cycle.
+
+        Raises Replan when the motors moved since `prep` was planned (planning again is the caller's job,
+        off this thread: a long trajectory takes milliseconds to check).
+        """
         cmd = prep.cmd
         if isinstance(cmd, MOTION_CMDS):
             self._require()
             if self.p.require_homing and not self.reading.homed:
                 raise RequestFailed("not_homed", "motors are not homed: send home first")
-            if prep.start != self.hold:  # the motors moved since planning: plan again from here
-                prep = self.prepare(cmd)
+            if prep.start != self.hold:
+                raise Replan(f"{cmd.id}: planned from {prep.start}, the motors are at {self.hold}")
             assert prep.motion is not None
+            tgt = prep.motion.target_steps
+            mm = [a.mm_of(s) for a, s in zip(self.axes, tgt, strict=True)]
+            rep = self._reply(cmd, status=MotorStatus.MOVING, target_steps=tgt, target_mm=mm,
+                              rounding_mm=prep.rounding_mm, duration_s=prep.motion.duration)
+            try:  # the reply must be sendable before anything starts: never a motion whose reply fails
+                encode(rep)
+            except CodecError as exc:
+                raise RequestFailed("bad_request", f"{cmd.id}: {exc}") from exc
             self.motion = prep.motion
             self.status = MotorStatus.MOVING
             self.target_rounding = list(prep.rounding_mm)
             log.info("%s %s from %s accepted: %.3f s", prep.motion.kind, cmd.id, cmd.client, prep.motion.duration)
-            tgt = prep.motion.target_steps
-            mm = [a.mm_of(s) for a, s in zip(self.axes, tgt, strict=True)]
-            return self._reply(cmd, target_steps=tgt, target_mm=mm, rounding_mm=prep.rounding_mm,
-                               duration_s=prep.motion.duration)
+            return rep
         if isinstance(cmd, Enable):
             self._require(enabled=False, idle=False)
+            self.armed = True
             if self.status is MotorStatus.DISABLED:
                 self.backend.enable()
                 self.reading = self.backend.read_state()
                 self._resync_hold(self.reading.position_steps)
                 self.status = MotorStatus.IDLE
         elif isinstance(cmd, Disable):
+            self.armed = False
             self._end_motion(DoneReason.DISABLED, "disable command")
             self.backend.disable()
             if self.status not in (MotorStatus.ESTOP, MotorStatus.FAULT):
@@ -188,7 +211,8 @@ class Controller:
         self.reading = self.backend.read_state()
         if self.reading.fault:
             raise RequestFailed("fault", f"the fault persists: {self.reading.fault}")
-        self.status = MotorStatus.IDLE if self.reading.enabled else MotorStatus.DISABLED
+        # Back to held (IDLE) only if this instance was enabled and the drives still are; never moving.
+        self.status = MotorStatus.IDLE if self.reading.enabled and self.armed else MotorStatus.DISABLED
         self.fault = None
         self.estop_ns = None
         self._resync_hold(self.reading.position_steps)
@@ -201,6 +225,7 @@ class Controller:
         self.backend.estop()
         self.status = MotorStatus.ESTOP
         self.estop_ns = rx_ns
+        self.halts += 1
         self._end_motion(DoneReason.ESTOP, f"e-stop {source}".strip())
         self.reading = self.backend.read_state()
         self._resync_hold(self.reading.position_steps)
@@ -216,6 +241,7 @@ class Controller:
             log.error("stopping after a fault failed: %s", exc)
         self.status = MotorStatus.FAULT
         self.fault = text[:1000]
+        self.halts += 1
         self._end_motion(DoneReason.FAULT, text[:1000])
         try:
             self.reading = self.backend.read_state()
@@ -225,20 +251,25 @@ class Controller:
         self._event(EventKind.FAULT, detail=text[:1000])
         log.error("FAULT: %s", text)
 
-    def watchdog(self, check: Callable[[str], str | None]) -> None:
-        """Stop the active motion (or homing) when its client is gone or silent."""
+    def deadman(self, dm: Deadman, now_ns: int) -> None:
+        """Stop the active motion (decelerate) or homing (halt) when its client is gone or silent."""
         m = self.motion
+        self.client_heard_ns = None
         if self.status not in (MotorStatus.MOVING, MotorStatus.HOMING) or m is None or m.client is None:
             return
+        age = dm.age_s(m.client)
+        if age is not None:
+            self.client_heard_ns = max(0, now_ns - round(age * 1e9))
         if m.reason is not DoneReason.COMPLETED:
             return  # already stopping
-        why = check(m.client)
+        why = dm.check(m.client)
         if why is None:
             return
+        self.halts += 1
         if self.status is MotorStatus.HOMING:
-            self._hold(why, DoneReason.WATCHDOG)
+            self._hold(why, DoneReason.DEADMAN)
         else:
-            self._decelerate(DoneReason.WATCHDOG, why)
+            self._decelerate(DoneReason.DEADMAN, why)
 
     # --- the cycle --------------------------------------------------------------------------------
     def cycle(self, stamp_ns: int, seq: int, overruns: int = 0) -> MotorState:
@@ -293,7 +324,12 @@ class Controller:
         if m.t >= m.duration:
             m.sent_final = True
             return list(m.target_steps)
-        return [round(float(v)) for v in m.sample(m.t)]
+        x = np.asarray(m.sample(m.t), dtype=np.float64)
+        if not np.isfinite(x).all():  # unreachable (every motion is checked before it starts): hold, no fault
+            log.error("%s %s gave a non-finite setpoint at t=%.3f s: holding", m.kind, m.cmd_id, m.t)
+            self._hold("non-finite setpoint", DoneReason.STOPPED)
+            return list(self.hold)
+        return [round(float(v)) for v in x]
 
     def _state(self, stamp_ns: int, seq: int, overruns: int) -> MotorState:
         r = self.reading
@@ -315,5 +351,18 @@ class Controller:
             stamp_ns=stamp_ns, seq=seq, status=self.status, homed=r.homed, motors=readings,
             active_cmd_id=m.cmd_id if m is not None else None, fault=self.fault, enabled=r.enabled,
             active_client=m.client if m is not None else None, estop_ns=self.estop_ns,
-            rate_hz=self.p.rate_hz, overruns=overruns,
+            rate_hz=self.p.rate_hz, overruns=overruns, decelerating=self.decelerating,
+            client_heard_ns=self.client_heard_ns if m is not None else None,
         )
+
+
+def measured(rep: MotorReply, state: MotorState) -> MotorReply:
+    """The reply of a command applied in the cycle that produced `state`, carrying what was measured."""
+    rep.status = state.status
+    rep.state_seq = state.seq
+    rep.measured_ns = state.stamp_ns
+    rep.position_steps = [m.position_steps for m in state.motors]
+    rep.velocity_mm_s = [m.velocity_mm_s for m in state.motors]
+    rep.moving = any(m.velocity_mm_s != 0.0 for m in state.motors)
+    rep.decelerating = state.decelerating
+    return rep

@@ -15,9 +15,10 @@ from services.common.messages import (
     Request,
     RequestId,
     Seconds,
+    Seq,
     ShortText,
-    SpeedMmS,
     StampNs,
+    encode,
 )
 from services.kinematics.messages import Setpoint
 
@@ -28,8 +29,20 @@ Steps8 = Annotated[list[Steps], msgspec.Meta(min_length=8, max_length=8)]
 # Rounding of a commanded length to whole steps: at most half a step, far below a millimetre.
 RoundingMm = Annotated[float, msgspec.Meta(ge=-10.0, le=10.0)]
 Rounding8 = Annotated[list[RoundingMm], msgspec.Meta(min_length=8, max_length=8)]
+Velocity8 = Annotated[list[VelocityMmS], msgspec.Meta(min_length=8, max_length=8)]
 Count = Annotated[int, msgspec.Meta(ge=0, le=2**63 - 1)]
-MoveSeconds = Annotated[float, msgspec.Meta(gt=0.0, le=3600.0)]
+# Every number that reaches the planner's arithmetic is bounded so that no overflow, underflow to zero or
+# division by zero is reachable: a move lasts at least 1 ms and at most an hour (the planner also refuses a
+# move that the speed makes last longer), and a requested speed is at least 0.01 mm/s (a 250 mm cable
+# travel then takes 7 h, which the duration bound refuses cleanly).
+MAX_MOTION_S = 3600.0
+MoveSeconds = Annotated[float, msgspec.Meta(ge=0.001, le=MAX_MOTION_S)]
+MoveSpeedMmS = Annotated[float, msgspec.Meta(ge=0.01, le=1_000.0)]
+# The longest plan the procedure sends is 87 setpoints (the 45 deg joint moves between survey poses at
+# 0.6 rad/s, 1.5 rad/s^2, 50 Hz: 1.72 s). The worst joint move its limits allow (-85 to +85 deg on every
+# section) is 269 setpoints at 50 Hz and 2,674 at 500 Hz, the highest plan rate procedure.toml accepts.
+# 4,000 keeps 1.5x above that worst case and bounds one request to ~1.5 MB and ~10 ms of preparation.
+MAX_TRAJECTORY_POINTS = 4_000
 
 
 class MotorStatus(StrEnum):
@@ -66,6 +79,9 @@ class MotorState(Message, kw_only=True):
 
     `estop_ns` is when the latched e-stop was received (service clock): every state stamped at or after
     it has status `estop` and zero velocity. `overruns` counts control deadlines missed so far.
+    `decelerating`: the active motion is a stop ramp (stop command or deadman). `client_heard_ns`: while
+    a motion runs, when its client was last heard (heartbeat or command; service clock), as the deadman
+    sees it: the deadman stops the motion once that is `deadman_s` old.
     """
 
     status: MotorStatus
@@ -78,6 +94,8 @@ class MotorState(Message, kw_only=True):
     estop_ns: StampNs | None = None
     rate_hz: Annotated[float, msgspec.Meta(gt=0.0, le=10_000.0)] = 100.0
     overruns: Count = 0
+    decelerating: bool = False
+    client_heard_ns: StampNs | None = None
 
     def cable_mm(self) -> list[float]:
         return [m.cable_mm for m in self.motors]
@@ -92,8 +110,9 @@ class Profile(StrEnum):
 class MotorCommandBase(Request, tag_field="cmd", kw_only=True):
     """Every command: `cmd` tag, `id`, `stamp_ns`, `seq`, and the commanding `client`.
 
-    The client name is what the watchdog follows: `<prefix>/alive/<client>` must exist when a motion
-    command arrives, and motion stops when it disappears or `<prefix>/safety/heartbeat` from it stops.
+    The client name is what the deadman follows: `<prefix>/alive/<client>` must exist when a motion
+    command arrives, and motion stops (controlled deceleration) when the token disappears or the client's
+    `Heartbeat` on `<prefix>/safety/heartbeat` is older than `deadman_s`.
     """
 
     client: Name
@@ -120,14 +139,14 @@ class Move(MotorCommandBase, tag="move", kw_only=True):
 
     target_mm: Cables8
     duration_s: MoveSeconds | None = None
-    speed_mm_s: SpeedMmS | None = None
+    speed_mm_s: MoveSpeedMmS | None = None
     profile: Profile = Profile.TRAPEZOID
 
 
 class Trajectory(MotorCommandBase, tag="trajectory", kw_only=True):
     """Time-stamped setpoints (the points of a `kinematics/plan` reply), interpolated at the control rate."""
 
-    points: Annotated[list[Setpoint], msgspec.Meta(min_length=1, max_length=20_000)]
+    points: Annotated[list[Setpoint], msgspec.Meta(min_length=1, max_length=MAX_TRAJECTORY_POINTS)]
 
 
 class Hold(MotorCommandBase, tag="hold"):
@@ -135,7 +154,11 @@ class Hold(MotorCommandBase, tag="hold"):
 
 
 class Stop(MotorCommandBase, tag="stop"):
-    """Controlled deceleration of the active motion to rest, every motor within its acceleration limit."""
+    """Controlled deceleration of the active motion to rest, every motor within its acceleration limit.
+
+    Never waits behind other requests, and cancels every motion command that arrived before it and was
+    not started yet (rejected `cancelled`).
+    """
 
 
 class ClearFault(MotorCommandBase, tag="clear_fault"):
@@ -148,6 +171,13 @@ MotorCommand = Enable | Disable | Home | Move | Trajectory | Hold | Stop | Clear
 class MotorReply(Reply, kw_only=True):
     """An accepted command (a rejection is an `ErrorReply` naming the reason; no motor moved).
 
+    Acknowledged, not just received: the reply is sent after the control cycle that applied the command
+    has commanded the drives and read them back, and carries what was measured in that cycle (`state_seq`
+    and `measured_ns` name that cycle's `MotorState`): `status`, `position_steps` and `velocity_mm_s` per
+    motor, `moving` (any measured velocity non-zero) and `decelerating` (a stop ramp is running). So the
+    reply to `stop` means the ramp to rest has started (`decelerating`; the `done` event with reason
+    `stopped` follows when it ends, `duration_s` from now), or that nothing was moving (`moving` false);
+    the reply to `hold` and `disable` means the motors are held (or de-energised) as measured.
     For `move` and `trajectory`: the applied final target in steps and mm, its step rounding, and the
     duration the motion will take.
     """
@@ -159,6 +189,12 @@ class MotorReply(Reply, kw_only=True):
     target_mm: Cables8 | None = None
     rounding_mm: Rounding8 | None = None
     duration_s: Seconds | None = None
+    state_seq: Seq | None = None
+    measured_ns: StampNs | None = None
+    position_steps: Steps8 | None = None
+    velocity_mm_s: Velocity8 | None = None
+    moving: bool = False
+    decelerating: bool = False
 
 
 # --- events: `<prefix>/motors/events` ---------------------------------------------------------------
@@ -175,7 +211,7 @@ class DoneReason(StrEnum):
     STOPPED = "stopped"
     HELD = "held"
     ESTOP = "estop"
-    WATCHDOG = "watchdog"
+    DEADMAN = "deadman"  # the commanding client's heartbeat is older than deadman_s, or its token went away
     FAULT = "fault"
     DISABLED = "disabled"
 
@@ -189,3 +225,10 @@ class MotorEvent(Message, kw_only=True):
     reason: DoneReason | None = None
     detail: ShortText = ""
     position_steps: Steps8
+
+
+# The largest encoding of one setpoint (the longest float text msgspec writes, in every field), and from
+# it the largest request: a payload above this is refused `too_large` before it is decoded at all.
+_LONGEST = -1.2345678901234567e-300
+MAX_SETPOINT_BYTES = len(encode(Setpoint(t_s=0.0, cable_mm=[_LONGEST] * 8, alpha_rad=[_LONGEST] * 4))) + 24
+MAX_REQUEST_BYTES = 4_096 + MAX_TRAJECTORY_POINTS * (MAX_SETPOINT_BYTES + 1)

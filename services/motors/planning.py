@@ -11,7 +11,15 @@ from services.common.bus import RequestFailed
 
 from . import profile as prof
 from .config import Axis, MotorsParams
-from .messages import DoneReason, MotorCommand, Move, Profile, Trajectory
+from .messages import MAX_MOTION_S, DoneReason, MotorCommand, Move, Profile, Trajectory
+
+# Times at which a new motion is sampled before it is accepted (plus both ends): a cheap proof that it
+# gives finite setpoints inside the limits, so no accepted command can fail later in the control loop.
+SANITY_SAMPLES = 16
+
+
+class Replan(Exception):
+    """The motors moved between planning and acceptance: the command must be planned again from here."""
 
 
 @dataclass
@@ -53,6 +61,10 @@ class Planner:
         self.mps = np.array([a.mm_per_step for a in axes])
         self.lo = np.array([a.min_steps for a in axes])
         self.hi = np.array([a.max_steps for a in axes])
+        self.min_mm = np.array([m.min_mm for m in params.motors])
+        self.max_mm = np.array([m.max_mm for m in params.motors])
+        self.home_mm = np.array([a.home_mm for a in axes])
+        self.sign = np.array([a.direction * a.mm_per_step for a in axes])
 
     def rounded(self, mm: list[float]) -> tuple[list[int], list[float]]:
         """Whole steps for cable lengths, and the rounding (requested minus applied, mm)."""
@@ -72,12 +84,34 @@ class Planner:
                 )
 
     def prepare(self, cmd: MotorCommand, start: tuple[int, ...]) -> Prepared:
-        """Limits, profile and setpoint feasibility from `start`; raises RequestFailed naming the problem."""
-        if isinstance(cmd, Move):
-            return self._move(cmd, start)
-        if isinstance(cmd, Trajectory):
-            return self._trajectory(cmd, start)
-        return Prepared(cmd)
+        """Limits, profile and setpoint feasibility from `start`; raises RequestFailed naming the problem.
+
+        Arithmetic trouble (overflow, division by zero, a non-finite value) is a rejection too, never an
+        exception that escapes: the bounds on the message types should make it unreachable, this is the
+        last resort.
+        """
+        try:
+            with np.errstate(over="raise", divide="raise", invalid="raise"):
+                if isinstance(cmd, Move):
+                    prep = self._move(cmd, start)
+                elif isinstance(cmd, Trajectory):
+                    prep = self._trajectory(cmd, start)
+                else:
+                    return Prepared(cmd)
+                assert prep.motion is not None
+                self._check_motion(prep.motion)
+                return prep
+        except (ArithmeticError, ValueError, FloatingPointError) as exc:
+            raise RequestFailed("bad_request", f"{cmd.id}: cannot be planned ({type(exc).__name__}: {exc})") from exc
+
+    def _check_motion(self, m: Motion) -> None:
+        if not (np.isfinite(m.duration) and 0.0 <= m.duration <= MAX_MOTION_S):
+            raise RequestFailed("bad_request", f"the {m.kind} would take {m.duration:.4g} s, longer than the "
+                                f"{MAX_MOTION_S:.0f} s limit (raise speed_mm_s or shorten duration_s)")
+        for t in np.append(np.linspace(0.0, m.duration, SANITY_SAMPLES), m.duration + 1.0):
+            x = np.asarray(m.sample(float(t)), dtype=np.float64)
+            if not np.isfinite(x).all() or (x < self.lo - 1.0).any() or (x > self.hi + 1.0).any():
+                raise RequestFailed("bad_request", f"the {m.kind} leaves the limits at t={t:.3f} s (planner bug?)")
 
     def _move(self, cmd: Move, start: tuple[int, ...]) -> Prepared:
         if cmd.duration_s is not None and cmd.speed_mm_s is not None:
@@ -94,11 +128,16 @@ class Planner:
         return Prepared(cmd, start, motion, rounding)
 
     def _trajectory(self, cmd: Trajectory, start: tuple[int, ...]) -> Prepared:
+        # Vectorised: a maximal trajectory is prepared in a few milliseconds.
         pts = cmd.points
-        for k, sp in enumerate(pts):
-            self.check_limits(sp.cable_mm, f"setpoint {k} (t_s={sp.t_s})")
-        t = np.array([sp.t_s for sp in pts])
-        x = np.array([[ax.steps_of(v) for ax, v in zip(self.axes, sp.cable_mm, strict=True)] for sp in pts])
+        t = np.fromiter((sp.t_s for sp in pts), dtype=np.float64, count=len(pts))
+        cab = np.array([sp.cable_mm for sp in pts], dtype=np.float64)
+        out = (cab < self.min_mm) | (cab > self.max_mm)
+        if out.any():
+            k, i = (int(v) for v in np.argwhere(out)[0])
+            self.check_limits(pts[k].cable_mm, f"setpoint {k} (t_s={pts[k].t_s})")
+            raise AssertionError("unreachable")  # check_limits raised for setpoint k
+        x = (cab - self.home_mm) / self.sign
         here = np.array(start, dtype=np.float64)
         if t[0] <= 0.0:
             jump_mm = np.abs(x[0] - here) * self.mps

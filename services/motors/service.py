@@ -6,7 +6,6 @@ import logging
 import queue
 import threading
 import time
-from typing import Any, cast
 
 import zenoh
 
@@ -16,46 +15,21 @@ from services.common.deadman import Deadman
 from services.common.keys import Keys
 from services.common.messages import CodecError, decode
 from services.common.rate import RateTimer
-from services.common.runtime import stop_on_signals
+from services.common.runtime import ThrottledLog, stop_on_signals
 from services.interfaces.safety import EStop, Heartbeat
 
 from .backends import MotorBackend, backend_type, create_backend
 from .config import MotorsConfig, axes
-from .controller import MOTION_CMDS, Controller, Prepared
-from .messages import Home, MotorCommand, MotorReply
+from .controller import MOTION_CMDS, Controller, measured
+from .intake import Intake, Job, settle
+from .messages import Disable, Hold, Home, MotorReply, Stop
+from .planning import Replan
 
 log = logging.getLogger(__name__)
 
 SERVICE = "motors"
-REPLY_WAIT_S = 2.0
-
-
-class Pending:
-    """A prepared command handed to the control thread, which accepts or rejects it at a cycle's start."""
-
-    def __init__(self, prep: Prepared) -> None:
-        self.prep = prep
-        self.done = threading.Event()
-        self.reply: MotorReply | None = None
-        self.error: RequestFailed | None = None
-        self._lock = threading.Lock()
-        self._claimed = False
-        self._cancelled = False
-
-    def claim(self) -> bool:
-        with self._lock:
-            if self._cancelled:
-                return False
-            self._claimed = True
-            return True
-
-    def cancel(self) -> bool:
-        """True if cancelled before the control thread took it (so it will never be applied)."""
-        with self._lock:
-            if self._claimed:
-                return False
-            self._cancelled = True
-            return True
+MAX_HEARTBEAT_BYTES = 1_024  # a Heartbeat is ~80 bytes; anything far larger is not one
+HALTING = (Stop, Hold, Disable)  # cancel every motion command that arrived before them
 
 
 class MotorsService:
@@ -64,13 +38,17 @@ class MotorsService:
         self.node = node
         self.keys: Keys = node.keys
         self.backend = backend
-        self.watchdog = Deadman(cfg.motors.heartbeat_timeout_s)
+        self.deadman = Deadman(cfg.motors.deadman_s)
         self.ctl = Controller(cfg.motors, axes(cfg.motors), backend, node.clock)
-        self.handoff: queue.SimpleQueue[Pending] = queue.SimpleQueue()
+        self.intake = Intake(node, self.ctl, self.deadman.beat, self._client_alive)
+        self.cut_before = 0  # control thread: motion commands that arrived before this number are cancelled
         self._estop = threading.Event()
         self._estop_lock = threading.Lock()
         self._estop_rx_ns = 0
         self._estop_payload = b""
+        self._bad_beat_lock = threading.Lock()
+        self._bad_beat = ThrottledLog(log, "bad heartbeat ignored", level=logging.WARNING)
+        self._dropped = ThrottledLog(log, "inbox full: messages dropped")
         self._alive_prefix = self.keys.alive("")
         self.cycle_stats: list[float] = []  # cycle start times (monotonic), kept only when benchmarking
 
@@ -78,8 +56,10 @@ class MotorsService:
         k = self.keys
         # E-stop first, and raw: it must not wait behind the inbox. It only sets a flag.
         self.node.on_sample(k.safety_estop, self._on_estop)
+        # Heartbeats raw too: the deadman must see when a beat arrived, not when a busy thread got to it
+        # (a flood of bad requests ahead of it in the inbox must not stop a live client's motion).
+        self.node.on_sample(k.safety_heartbeat, self._on_heartbeat)
         self.node.queryable(k.motors_cmd, "cmd")
-        self.node.subscribe(k.safety_heartbeat, "heartbeat")
         self.node.watch_alive(k.alive_all, "alive")
 
     def _on_estop(self, sample: zenoh.Sample) -> None:
@@ -88,62 +68,55 @@ class MotorsService:
             self._estop_rx_ns = self.node.clock.now_ns()
             self._estop_payload = sample.payload.to_bytes()[:512]
 
+    def _on_heartbeat(self, sample: zenoh.Sample) -> None:
+        """Decode (bounded) and stamp the deadman: microseconds, on a Zenoh thread; never raises."""
+        try:
+            size = len(sample.payload)
+            if size > MAX_HEARTBEAT_BYTES:
+                self._bad_heartbeat(f"{size} bytes, limit {MAX_HEARTBEAT_BYTES}")
+                return
+            hb = decode(sample.payload.to_bytes(), Heartbeat)
+        except CodecError as exc:
+            self._bad_heartbeat(exc)
+            return
+        except Exception as exc:  # exceptions in Zenoh callbacks are only printed: log them here
+            self._bad_heartbeat(f"{type(exc).__name__}: {exc}")
+            return
+        self.deadman.beat(hb.client)
+
+    def _bad_heartbeat(self, why: object) -> None:
+        with self._bad_beat_lock:
+            self._bad_beat(why)
+
     # --- command thread ---------------------------------------------------------------------------
     def run_commands(self, stop: threading.Event) -> None:
         dropped = 0
         while not stop.is_set():
             try:
-                item = self.node.inbox.get(timeout=0.1)
+                item = self.node.inbox.get(timeout=0.05)
             except queue.Empty:
-                continue
-            if item.tag == "cmd":
-                self.node.serve(item.item, cast(Any, MotorCommand), self.handle)
-            elif item.tag == "heartbeat":
-                self._on_heartbeat(item.item)
-            elif item.tag == "alive":
+                item = None
+            if item is not None and item.tag == "cmd":
+                self.intake.submit(item.item)
+            elif item is not None and item.tag == "alive":
                 s: zenoh.Sample = item.item
                 client = str(s.key_expr).removeprefix(self._alive_prefix)
-                self.watchdog.token(client, s.kind == zenoh.SampleKind.PUT)
+                self.deadman.token(client, s.kind == zenoh.SampleKind.PUT)
+            self.intake.expire()
             if self.node.dropped != dropped:
-                log.error("inbox full: %d messages dropped so far", self.node.dropped)
+                self._dropped(f"{self.node.dropped - dropped} more ({self.node.dropped} in all)")
                 dropped = self.node.dropped
 
-    def _on_heartbeat(self, sample: zenoh.Sample) -> None:
-        try:
-            hb = decode(sample.payload.to_bytes(), Heartbeat)
-        except CodecError as exc:
-            log.warning("bad heartbeat ignored: %s", exc)
-            return
-        self.watchdog.beat(hb.client)
-
     def _client_alive(self, client: str) -> bool:
-        if self.watchdog.is_alive(client):
+        """Runs on the worker: the network query below may take up to half a second."""
+        if self.deadman.is_alive(client):
             return True
         # The token may exist before its liveliness sample reached us: ask the network directly.
         replies = self.node.session.liveliness().get(self.keys.alive(client), timeout=0.5)
         found = any(r.ok is not None for r in replies)
         if found:
-            self.watchdog.token(client, True)
+            self.deadman.token(client, True)
         return found
-
-    def handle(self, cmd: MotorCommand) -> MotorReply:
-        """Prepare on this thread, then let the control thread accept or reject at its next cycle."""
-        if isinstance(cmd, (*MOTION_CMDS, Home)) and not self._client_alive(cmd.client):
-            raise RequestFailed(
-                "no_client", f"client {cmd.client!r} has no liveliness token at {self.keys.alive(cmd.client)}: "
-                "declare one (and send heartbeats) before commanding motion",
-            )
-        self.watchdog.beat(cmd.client)
-        p = Pending(self.ctl.prepare(cmd))
-        self.handoff.put(p)
-        if not p.done.wait(REPLY_WAIT_S) and p.cancel():
-            raise RequestFailed("timeout", "the control loop did not take the command in time; nothing was done")
-        p.done.wait()
-        if p.error is not None:
-            raise p.error
-        assert p.reply is not None
-        p.reply.seq = self.node.seq(self.keys.motors_cmd)
-        return p.reply
 
     # --- control thread ---------------------------------------------------------------------------
     def control_loop(self, stop: threading.Event, record_cycles: bool = False) -> None:
@@ -164,39 +137,62 @@ class MotorsService:
     def _cycle(self, overruns: int) -> None:
         stamp = self.node.clock.now_ns()  # before the e-stop check: see MotorState.estop_ns
         ctl = self.ctl
+        halts = ctl.halts
+        applied: list[tuple[Job, MotorReply]] = []
         try:
             if self._estop.is_set():
                 with self._estop_lock:
                     self._estop.clear()
                     rx, payload = self._estop_rx_ns, self._estop_payload
                 ctl.estop(rx, self._estop_source(payload))
-            while True:
-                try:
-                    p = self.handoff.get_nowait()
-                except queue.Empty:
-                    break
-                if not p.claim():
-                    continue
-                try:
-                    p.reply = ctl.apply(p.prep)
-                except RequestFailed as exc:
-                    p.error = exc
-                except Exception as exc:
-                    log.exception("applying %s failed", type(p.prep.cmd).__name__)
-                    p.error = RequestFailed("internal", f"{type(exc).__name__}: {exc}")
-                finally:
-                    p.done.set()
-            ctl.watchdog(self.watchdog.check)
+            self._take_commands(applied)
+            ctl.deadman(self.deadman, stamp)
             state = ctl.cycle(stamp, self.node.seq(self.keys.motors_state), overruns)
         except Exception as exc:  # a backend bug or I/O error must stop the motors, not the loop
             log.exception("control cycle failed")
             ctl.set_fault(f"control cycle failed: {type(exc).__name__}: {exc}")
             state = ctl._state(stamp, self.node.seq(self.keys.motors_state), overruns)
+        if ctl.halts != halts:  # e-stop, fault or deadman: nothing that arrived so far may start
+            self.cut_before = self.intake.arrived + 1
         self.node.publish(self.keys.motors_state, state)
+        # Acknowledged after the cycle that applied them, with what it measured (MotorReply).
+        for job, rep in applied:
+            settle(job.future, measured(rep, state))
         events, ctl.events = ctl.events, []
         for ev in events:
             ev.seq = self.node.seq(self.keys.motors_events)
             self.node.publish(self.keys.motors_events, ev)
+
+    def _take_commands(self, applied: list[tuple[Job, MotorReply]]) -> None:
+        """Accept or reject every command handed over since the last cycle (at the cycle's start)."""
+        while True:
+            try:
+                job = self.intake.handoff.get_nowait()
+            except queue.Empty:
+                return
+            fut = job.future
+            if not fut.running() and not fut.set_running_or_notify_cancel():
+                continue  # timed out before we took it: its reply already says nothing was done
+            assert job.prep is not None
+            cmd = job.prep.cmd
+            try:
+                if isinstance(cmd, (*MOTION_CMDS, Home)) and job.arrival < self.cut_before:
+                    raise RequestFailed("cancelled", "a stop, hold, disable, e-stop, fault or deadman stop came "
+                                        "after this command: it was not started")
+                rep = self.ctl.apply(job.prep)
+            except Replan:
+                self.intake.replan(job)
+                continue
+            except RequestFailed as exc:
+                settle(fut, exc=exc)
+                continue
+            except Exception as exc:
+                log.exception("applying %s failed", type(cmd).__name__)
+                settle(fut, exc=RequestFailed("internal", f"{type(exc).__name__}: {exc}"))
+                continue
+            if isinstance(cmd, HALTING):
+                self.cut_before = max(self.cut_before, job.arrival)
+            applied.append((job, rep))
 
     @staticmethod
     def _estop_source(payload: bytes) -> str:
@@ -213,6 +209,7 @@ def main(cfg: MotorsConfig, config_path: str = "configs/motors.toml") -> None:
     backend = create_backend(cfg.backend, axes(cfg.motors))
     backend.connect()
     node: Node | None = None
+    svc: MotorsService | None = None
     control: threading.Thread | None = None
     try:
         node = Node(SERVICE, cfg.bus, make_clock(cfg.motors.clock))
@@ -228,6 +225,8 @@ def main(cfg: MotorsConfig, config_path: str = "configs/motors.toml") -> None:
         stop.set()
         if control is not None:
             control.join(timeout=5.0)
+        if svc is not None:
+            svc.intake.close()
         if node is not None:
             node.close()
         backend.disconnect()

@@ -15,6 +15,8 @@ from . import BackendState, MotorBackend
 
 log = logging.getLogger(__name__)
 
+WRITE_TIMEOUT_S = 0.5
+
 
 class ExchangeFailed(RuntimeError):
     pass
@@ -48,7 +50,8 @@ class SerialBackend(MotorBackend):
         self._lines = pr.LineBuffer()
         self._next_try = 0.0
         self._attempted = False
-        self.stats = {"exchanges": 0, "timeouts": 0, "garbage_lines": 0, "stale_replies": 0, "reconnects": 0}
+        self.stats = {"exchanges": 0, "timeouts": 0, "garbage_lines": 0, "stale_replies": 0, "reconnects": 0,
+                      "late_reads": 0}
 
     # --- connection -------------------------------------------------------------------------------
     def connect(self) -> None:
@@ -60,8 +63,10 @@ class SerialBackend(MotorBackend):
 
     def _open(self) -> None:
         # Short reads, looped until the exchange's deadline: the deadline is overshot by a quarter at most.
+        # The write timeout only guards against a port that never drains; pyserial also raises it when this
+        # process merely did not run for a while after writing, so it is far above the host's stalls.
         self.port = serial.Serial(self.cfg.port, self.cfg.baud, timeout=self.cfg.reply_timeout_s / 4,
-                                  write_timeout=self.cfg.reply_timeout_s)
+                                  write_timeout=max(WRITE_TIMEOUT_S, self.cfg.reply_timeout_s))
         self.port.reset_input_buffer()
         self._lines.clear()
         hello = self._exchange("HELLO")
@@ -117,8 +122,12 @@ class SerialBackend(MotorBackend):
         port.write(pr.encode_line(seq, cmd, *args))
         deadline = time.monotonic() + self.cfg.reply_timeout_s
         bad = 0
+        late = False
         while True:
             raw = self._lines.readline(port, deadline)
+            if raw is None and not late:  # once: a controller spewing garbage must not keep us here
+                late = True
+                raw = self._late_line(port)
             if raw is None:
                 break
             try:
@@ -144,6 +153,20 @@ class SerialBackend(MotorBackend):
                                  f"{self.cfg.reply_timeout_s * 1e3:.0f} ms")
         self.stats["timeouts"] += 1
         raise ExchangeFailed(f"{cmd}: no reply within {self.cfg.reply_timeout_s * 1e3:.0f} ms")
+
+    def _late_line(self, port: serial.Serial) -> bytes | None:
+        """A line that is already in the OS buffer when the deadline has passed.
+
+        On a busy host this process may not run for a while (hundreds of ms measured under load, see
+        docs/motor-protocol.md); a reply that arrived meanwhile was in time, and a timeout then would say
+        the link failed when only the host was late. A dead link still has nothing waiting here.
+        """
+        waiting = port.in_waiting
+        if not waiting:
+            return None
+        self._lines.buf += port.read(waiting)
+        self.stats["late_reads"] += 1
+        return self._lines.readline(port, 0.0)
 
     def _state_of(self, line: pr.Line) -> pr.ControllerState:
         if line.cmd == "ERR":
@@ -171,7 +194,7 @@ class SerialBackend(MotorBackend):
             self._state_of(self._exchange(cmd, *args))
             return True
         except Refused as exc:
-            self._latch(f"motor controller refused {cmd}: {exc}")
+            self._latch(f"motor controller refused {cmd} ({exc}){self._fault_detail()}")
         except (OSError, serial.SerialException) as exc:
             self._close()
             self._next_try = time.monotonic() + self.cfg.reconnect_interval_s
@@ -187,6 +210,14 @@ class SerialBackend(MotorBackend):
             self.failures += 1
             self._latch(f"motor controller sent an invalid state: {exc}")
         return False
+
+    def _fault_detail(self) -> str:
+        """The controller's own fault (one Q exchange), to say why it refused: e.g. its link deadman."""
+        try:
+            text = self._state_of(self._exchange("Q")).fault_text()
+        except (ExchangeFailed, Refused, pr.ProtocolError, OSError, serial.SerialException):
+            return ""
+        return f": {text}" if text else ""
 
     def _quiet(self) -> bool:
         """While a communication fault is latched, talk to the controller only every reconnect interval."""
