@@ -332,7 +332,7 @@ def test_sim_stage_stops_by_itself_when_the_platform_freezes_and_holds_after(sta
             text = next(e for e in st.events if "link timeout" in e)
             print(f"platform frozen -> sim stage stopped: {dt * 1e3:.1f} ms ({text})")
             silent = float(text.split("for ")[1].split(" s")[0])
-            assert LINK_TIMEOUT_S < silent <= LINK_TIMEOUT_S + 0.05
+            assert LINK_TIMEOUT_S - 0.001 <= silent <= LINK_TIMEOUT_S + 0.05  # the text rounds to 1 ms
             assert dt <= LINK_TIMEOUT_S + 0.1
         finally:
             os.kill(pid, signal.SIGCONT)
@@ -395,17 +395,20 @@ def test_router_killed_mid_move_sim_stage_stops(own_router, tmp_path):
             assert not wait_alive(s, [keys.alive(name)], 20.0), procs[-1].output()
         c(BaseCmd.ENABLE)
         moving_move(c, w, [0.0, 0.0, 100.0], speed=20.0)
-        last = w.wait(WorldState, lambda x: x.base.moving, after=w.n(WorldState) + 2)
+        w.wait(WorldState, lambda x: x.base.moving, after=w.n(WorldState) + 2)
         routers.pop().close()
+        last = w.since(WorldState, w.n(WorldState) - 1)[0]  # the last sample that made it out
+        assert last.base.moving
         # Nobody can see the stage now. The router comes back: the stage stood still since, a few mm after the
         # last sample before the kill (it travelled 43 mm before the stage had its own deadman).
         routers.append(open_router(ep))
-        after = w.wait(WorldState, lambda x: x.stamp_ns > last.stamp_ns, timeout=20.0, after=w.n(WorldState))
+        back = time.time_ns()
+        after = w.wait(WorldState, lambda x: x.stamp_ns > back, timeout=20.0, after=w.n(WorldState))
         text = next(e for e in after.events if "link timeout" in e)
         silent = float(text.split("for ")[1].split(" s")[0])
         moved = after.base.offset_mm[2] - last.base.offset_mm[2]
         print(f"router closed: {text}; travel after the last sample before: {moved:.2f} mm")
-        assert LINK_TIMEOUT_S < silent <= LINK_TIMEOUT_S + 0.05
+        assert LINK_TIMEOUT_S - 0.001 <= silent <= LINK_TIMEOUT_S + 0.05  # the text rounds to 1 ms
         assert not after.base.moving and 0.0 <= moved <= 20.0 * (LINK_TIMEOUT_S + 0.15)
         # The platform holds too: the link was lost and the controller latched its fault.
         st = w.wait(BaseState, lambda x: x.status is BaseStatus.FAULT, timeout=10.0, after=w.n(BaseState))
