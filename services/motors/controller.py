@@ -11,6 +11,7 @@ from services.common.clock import Clock
 from services.common.deadman import Deadman
 from services.common.messages import CodecError, encode
 
+from . import report
 from .backends import BackendState, MotorBackend
 from .config import Axis, MotorsParams
 from .messages import (
@@ -23,7 +24,6 @@ from .messages import (
     Home,
     MotorCommand,
     MotorEvent,
-    MotorReading,
     MotorReply,
     MotorState,
     MotorStatus,
@@ -290,31 +290,16 @@ class Controller:
         elif commanding and not r.enabled:
             self.set_fault("the drives disabled themselves")
         elif commanding and self.prev_setpoint is not None:
-            self._check_following(r)
+            lag = report.following_fault(self, r)
+            if lag:
+                self.set_fault(lag)
         if self.status is MotorStatus.HOMING and r.homed and not r.homing:
             hm = self.motion
             self.motion = None
             self.status = MotorStatus.IDLE
             self._resync_hold(r.position_steps)
             self._event(EventKind.HOMED, hm)
-        return self._state(stamp_ns, seq, overruns)
-
-    def _check_following(self, r: BackendState) -> None:
-        """Fault when a motor lags its previous setpoint by more than the limit.
-
-        A cycle that starts late makes the next one early, and a motor that was given one period for a
-        segment is then caught short of it by speed x lateness: so the limit grows by one period of the
-        commanded motion (the planned step, not the drive's reported speed, which a catch-up inflates).
-        A stall or a step loss exceeds that within a few cycles.
-        """
-        assert self.prev_setpoint is not None and self.setpoint is not None
-        err = (np.array(self.prev_setpoint) - np.array(r.position_steps)) * self.mps
-        slack = np.abs(np.array(self.setpoint) - np.array(self.prev_setpoint)) * self.mps
-        over = np.abs(err) - slack
-        i = int(np.argmax(over))
-        if over[i] > self.p.max_following_error_mm:
-            self.set_fault(f"following error on {self.names[i]}: {err[i]:+.3f} mm exceeds "
-                           f"{self.p.max_following_error_mm} mm + {slack[i]:.3f} mm timing slack (stall or step loss)")
+        return self.state(stamp_ns, seq, overruns)
 
     def _next_target(self) -> list[int]:
         m = self.motion
@@ -331,38 +316,6 @@ class Controller:
             return list(self.hold)
         return [round(float(v)) for v in x]
 
-    def _state(self, stamp_ns: int, seq: int, overruns: int) -> MotorState:
-        r = self.reading
-        m = self.motion
-        target = m.target_steps if m is not None and self.status is MotorStatus.MOVING else list(self.hold)
-        ref = self.prev_setpoint if self.prev_setpoint is not None else r.position_steps
-        readings = []
-        for i, ax in enumerate(self.axes):
-            sign = ax.direction * ax.mm_per_step
-            readings.append(MotorReading(
-                name=ax.name, cable=ax.cable, position_steps=r.position_steps[i],
-                cable_mm=ax.mm_of(r.position_steps[i]), velocity_mm_s=r.velocity_steps_s[i] * sign,
-                target_mm=ax.mm_of(target[i]), following_error_mm=(ref[i] - r.position_steps[i]) * sign,
-                setpoint_steps=self.setpoint[i] if self.setpoint is not None else None,
-                target_steps=target[i],
-                target_rounding_mm=self.target_rounding[i],
-            ))
-        return MotorState(
-            stamp_ns=stamp_ns, seq=seq, status=self.status, homed=r.homed, motors=readings,
-            active_cmd_id=m.cmd_id if m is not None else None, fault=self.fault, enabled=r.enabled,
-            active_client=m.client if m is not None else None, estop_ns=self.estop_ns,
-            rate_hz=self.p.rate_hz, overruns=overruns, decelerating=self.decelerating,
-            client_heard_ns=self.client_heard_ns if m is not None else None,
-        )
-
-
-def measured(rep: MotorReply, state: MotorState) -> MotorReply:
-    """The reply of a command applied in the cycle that produced `state`, carrying what was measured."""
-    rep.status = state.status
-    rep.state_seq = state.seq
-    rep.measured_ns = state.stamp_ns
-    rep.position_steps = [m.position_steps for m in state.motors]
-    rep.velocity_mm_s = [m.velocity_mm_s for m in state.motors]
-    rep.moving = any(m.velocity_mm_s != 0.0 for m in state.motors)
-    rep.decelerating = state.decelerating
-    return rep
+    def state(self, stamp_ns: int, seq: int, overruns: int) -> MotorState:
+        """What the motors report now (the cycle's state; also after a failed cycle)."""
+        return report.motor_state(self, stamp_ns, seq, overruns)

@@ -20,10 +20,11 @@ from services.interfaces.safety import EStop, Heartbeat
 
 from .backends import MotorBackend, backend_type, create_backend
 from .config import MotorsConfig, axes
-from .controller import MOTION_CMDS, Controller, measured
+from .controller import MOTION_CMDS, Controller
 from .intake import Intake, Job, settle
 from .messages import Disable, Hold, Home, MotorReply, Stop
 from .planning import Replan
+from .report import measured
 
 log = logging.getLogger(__name__)
 
@@ -151,7 +152,7 @@ class MotorsService:
         except Exception as exc:  # a backend bug or I/O error must stop the motors, not the loop
             log.exception("control cycle failed")
             ctl.set_fault(f"control cycle failed: {type(exc).__name__}: {exc}")
-            state = ctl._state(stamp, self.node.seq(self.keys.motors_state), overruns)
+            state = ctl.state(stamp, self.node.seq(self.keys.motors_state), overruns)
         if ctl.halts != halts:  # e-stop, fault or deadman: nothing that arrived so far may start
             self.cut_before = self.intake.arrived + 1
         self.node.publish(self.keys.motors_state, state)
