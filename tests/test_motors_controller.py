@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import event, given, settings
+from hypothesis import strategies as st
 
 from services.common.bus import RequestFailed
 from services.common.clock import SimClock
@@ -299,3 +301,45 @@ def test_homing_finds_the_switches_and_never_moves_before_it_is_asked():
     assert r.states[-1].homed and r.positions() == [0] * 8
     assert r.sim.offset == [0] * 8
     assert [e.cmd_id for e in r.events(EventKind.HOMED)] == ["h"]
+
+
+# Mostly inside the soft limits (so the planner really runs), sometimes anywhere the type allows.
+_inside = st.tuples(*(st.floats(m.min_mm, m.max_mm) for m in CFG.motors.motors)).map(list)
+_anywhere = st.lists(st.floats(-10_000.0, 10_000.0), min_size=8, max_size=8)
+
+
+@settings(max_examples=300, deadline=None)
+@given(_inside | _anywhere, st.none() | st.floats(0.001, 3600.0), st.none() | st.floats(0.01, 1000.0),
+       st.booleans())
+def test_any_move_the_type_admits_is_planned_or_refused_never_an_arithmetic_error(mm, duration, speed, scurve):
+    """Every value the message bounds allow ends in a checked motion or a RequestFailed (never latching)."""
+    r = PLAN_RIG
+    c = Move(id="f", target_mm=[float(v) for v in mm], duration_s=duration,
+             speed_mm_s=None if duration is not None else speed,
+             profile=Profile.SCURVE if scurve else Profile.TRAPEZOID, **B)
+    _prepared_or_refused(r, c)
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.lists(st.tuples(st.floats(0.0, 3600.0), st.floats(-0.05, 0.05)), min_size=1, max_size=30))
+def test_any_trajectory_the_type_admits_is_planned_or_refused(pts):
+    base = np.array(HOME)
+    sps = [Setpoint(t_s=t, cable_mm=[float(v) for v in base + d], alpha_rad=[0.0] * 4) for t, d in pts]
+    _prepared_or_refused(PLAN_RIG, Trajectory(id="t", points=sps, **B))
+
+
+def _prepared_or_refused(r: Rig, c: MotorCommand) -> None:
+    try:
+        prep = r.ctl.prepare(c)
+    except RequestFailed as exc:
+        assert exc.code in ("limit", "too_fast", "bad_request"), exc
+        event(f"refused {exc.code}")
+        return
+    event("planned")
+    m = prep.motion
+    assert m is not None and 0.0 <= m.duration <= 3600.0
+    for t in np.linspace(0.0, m.duration, 7):
+        assert np.isfinite(np.asarray(m.sample(float(t)), dtype=float)).all()
+
+
+PLAN_RIG = Rig().ready()
