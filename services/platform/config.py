@@ -37,7 +37,7 @@ class SerialBackendConfig(
 
     port: Annotated[str, msgspec.Meta(min_length=1, max_length=256)]
     baud: Annotated[int, msgspec.Meta(ge=1200, le=12_000_000)] = 115_200
-    reply_timeout_s: Timeout = 0.02
+    reply_timeout_s: Timeout = 0.05  # as the motors: measured host jitter under load, not the line time
     max_failures: Annotated[int, msgspec.Meta(ge=1, le=100)] = 3
     # The controller's side of the deadman: it stops by itself when the host is silent this long.
     controller_watchdog_ms: Annotated[int, msgspec.Meta(ge=20, le=10_000)] = 100
