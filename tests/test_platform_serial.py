@@ -173,8 +173,7 @@ def test_unplugged_controller_latches_then_reconnects_and_holds(emu):
 def test_platform_service_on_the_serial_stage(start_service, session, keys, emu, tmp_path):
     cfg = tmp_path / "platform.toml"
     text = (Path(__file__).resolve().parents[1] / "configs/real/platform.toml").read_text()
-    cfg.write_text(text.replace('port = "/dev/cruciswab-stage"', f'port = "{emu.port}"')
-                   .replace("reply_timeout_s = 0.02", "reply_timeout_s = 0.05"))
+    cfg.write_text(text.replace('port = "/dev/cruciswab-stage"', f'port = "{emu.port}"'))
     w = Watch(session, keys)
     c = Client(session, keys)
     try:
