@@ -1,0 +1,70 @@
+"""The motors' reports: the per-cycle MotorState, and a command's reply with that cycle's measurement."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from .messages import MotorReading, MotorReply, MotorState, MotorStatus
+
+if TYPE_CHECKING:
+    from .backends import BackendState
+    from .controller import Controller
+
+
+def motor_state(ctl: Controller, stamp_ns: int, seq: int, overruns: int) -> MotorState:
+    r = ctl.reading
+    m = ctl.motion
+    target = m.target_steps if m is not None and ctl.status is MotorStatus.MOVING else list(ctl.hold)
+    ref = ctl.prev_setpoint if ctl.prev_setpoint is not None else r.position_steps
+    readings = []
+    for i, ax in enumerate(ctl.axes):
+        sign = ax.direction * ax.mm_per_step
+        readings.append(MotorReading(
+            name=ax.name, cable=ax.cable, position_steps=r.position_steps[i],
+            cable_mm=ax.mm_of(r.position_steps[i]), velocity_mm_s=r.velocity_steps_s[i] * sign,
+            target_mm=ax.mm_of(target[i]), following_error_mm=(ref[i] - r.position_steps[i]) * sign,
+            setpoint_steps=ctl.setpoint[i] if ctl.setpoint is not None else None,
+            target_steps=target[i],
+            target_rounding_mm=ctl.target_rounding[i],
+        ))
+    return MotorState(
+        stamp_ns=stamp_ns, seq=seq, status=ctl.status, homed=r.homed, motors=readings,
+        active_cmd_id=m.cmd_id if m is not None else None, fault=ctl.fault, enabled=r.enabled,
+        active_client=m.client if m is not None else None, estop_ns=ctl.estop_ns,
+        rate_hz=ctl.p.rate_hz, overruns=overruns, decelerating=ctl.decelerating,
+        client_heard_ns=ctl.client_heard_ns if m is not None else None,
+    )
+
+
+def following_fault(ctl: Controller, r: BackendState) -> str | None:
+    """Why it is a fault (or None): a motor lags its previous setpoint by more than the limit.
+
+    A cycle that starts late makes the next one early, and a motor that was given one period for a
+    segment is then caught short of it by speed x lateness: so the limit grows by one period of the
+    commanded motion (the planned step, not the drive's reported speed, which a catch-up inflates).
+    A stall or a step loss exceeds that within a few cycles.
+    """
+    assert ctl.prev_setpoint is not None and ctl.setpoint is not None
+    err = (np.array(ctl.prev_setpoint) - np.array(r.position_steps)) * ctl.mps
+    slack = np.abs(np.array(ctl.setpoint) - np.array(ctl.prev_setpoint)) * ctl.mps
+    over = np.abs(err) - slack
+    i = int(np.argmax(over))
+    limit = ctl.p.max_following_error_mm
+    if over[i] <= limit:
+        return None
+    return (f"following error on {ctl.names[i]}: {err[i]:+.3f} mm exceeds {limit} mm + {slack[i]:.3f} mm "
+            "timing slack (stall or step loss)")
+
+
+def measured(rep: MotorReply, state: MotorState) -> MotorReply:
+    """The reply of a command applied in the cycle that produced `state`, carrying what was measured."""
+    rep.status = state.status
+    rep.state_seq = state.seq
+    rep.measured_ns = state.stamp_ns
+    rep.position_steps = [m.position_steps for m in state.motors]
+    rep.velocity_mm_s = [m.velocity_mm_s for m in state.motors]
+    rep.moving = any(m.velocity_mm_s != 0.0 for m in state.motors)
+    rep.decelerating = state.decelerating
+    return rep
