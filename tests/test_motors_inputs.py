@@ -24,6 +24,7 @@ from services.motors.messages import (
     EventKind,
     Hold,
     Home,
+    MotorReply,
     MotorStatus,
     Move,
     Stop,
@@ -147,8 +148,9 @@ def test_four_max_size_trajectories_never_delay_a_stop(start_service, session, k
     try:
         with client(session, keys, "runner"):
             cmd = ready(session, keys, w, "runner")
-            big = [encode(Trajectory(id=f"big{i}", stamp_ns=time.time_ns(), seq=i, client="runner",
-                                     points=long_trajectory(MAX_TRAJECTORY_POINTS))) for i in range(4)]
+            pts = long_trajectory(MAX_TRAJECTORY_POINTS)
+            big = [encode(Trajectory(id=f"big{i}", stamp_ns=time.time_ns(), seq=i, client="runner", points=pts))
+                   for i in range(4)]
             mv = cmd(Move, target_mm=target([0.0, 0.0, 0.0, 1.2]), duration_s=5.0)
             w.state(lambda s: s.active_cmd_id == mv.id, after=len(w.states))
             k = len(w.states)
@@ -156,9 +158,16 @@ def test_four_max_size_trajectories_never_delay_a_stop(start_service, session, k
             t0 = time.monotonic()
             pending = [session.get(keys.motors_cmd, payload=b, timeout=10.0) for b in big]
             sent_ms = (time.monotonic() - t0) * 1e3
-            t1 = time.monotonic()
-            rep = cmd(Stop)
+            # The stop goes at real-time priority (as a safety-minded client sends it): it overtakes the
+            # trajectories in transit, and still cancels them, since they were stamped before it.
+            t1, t1_ns = time.monotonic(), time.time_ns()
+            got = list(session.get(keys.motors_cmd, timeout=5.0, priority=zenoh.Priority.REAL_TIME, express=True,
+                                   payload=encode(Stop(id="stop", stamp_ns=t1_ns, seq=0, client="runner"))))
             stop_ms = (time.monotonic() - t1) * 1e3
+            assert len(got) == 1 and got[0].ok is not None, got
+            rep = decode(got[0].ok.payload.to_bytes(), MotorReply)
+            assert rep.measured_ns is not None
+            applied_ms = (rep.measured_ns - t1_ns) * 1e-6  # sent -> start of the cycle that applied it
             answers = []
             for h in pending:
                 r = list(h)
@@ -170,7 +179,8 @@ def test_four_max_size_trajectories_never_delay_a_stop(start_service, session, k
             with w.cv:
                 window = [s for s in w.states[k:]]
             gaps = np.diff([s.stamp_ns for s in window]) * 1e-6
-            print(f"\n4 x {len(big[0])} B trajectories sent in {sent_ms:.1f} ms; stop answered in {stop_ms:.1f} ms; "
+            print(f"\n4 x {len(big[0])} B trajectories sent in {sent_ms:.1f} ms; stop answered in {stop_ms:.1f} ms "
+                  f"(applied in the cycle starting {applied_ms:.1f} ms after it was sent); "
                   f"all 4 answered after {all_ms:.0f} ms ({answers}); control gaps p50 {np.median(gaps):.1f} ms, "
                   f"max {gaps.max():.1f} ms, overruns +{window[-1].overruns - overruns0}")
             assert len(big[0]) > 1_000_000

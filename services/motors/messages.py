@@ -156,8 +156,10 @@ class Hold(MotorCommandBase, tag="hold"):
 class Stop(MotorCommandBase, tag="stop"):
     """Controlled deceleration of the active motion to rest, every motor within its acceleration limit.
 
-    Never waits behind other requests, and cancels every motion command that arrived before it and was
-    not started yet (rejected `cancelled`).
+    Never waits behind other requests, and cancels every motion command not started yet (rejected
+    `cancelled`) that arrived before it, or that its client stamped earlier (sent before it, arriving
+    after: a stop sent at a higher Zenoh priority overtakes a big trajectory in transit). Same for `hold`
+    and `disable`; e-stops, faults and deadman stops cancel what arrived before them.
     """
 
 

@@ -30,7 +30,8 @@ log = logging.getLogger(__name__)
 
 SERVICE = "motors"
 MAX_HEARTBEAT_BYTES = 1_024  # a Heartbeat is ~80 bytes; anything far larger is not one
-HALTING = (Stop, Hold, Disable)  # cancel every motion command that arrived before them
+HALTING = (Stop, Hold, Disable)  # cancel every motion command that arrived or was stamped before them
+MAX_CLIENTS = 256  # clients whose last halt stamp is kept (beyond: the arrival rule alone)
 
 
 class MotorsService:
@@ -42,7 +43,11 @@ class MotorsService:
         self.deadman = Deadman(cfg.motors.deadman_s)
         self.ctl = Controller(cfg.motors, axes(cfg.motors), backend, node.clock)
         self.intake = Intake(node, self.ctl, self.deadman.beat, self._client_alive)
-        self.cut_before = 0  # control thread: motion commands that arrived before this number are cancelled
+        # Control thread: a motion command is cancelled if it arrived before this number, or if its client
+        # has since had a halt applied that it stamped later (sent after it, though it may arrive first:
+        # e.g. a stop sent at a higher Zenoh priority overtakes a big trajectory in transit).
+        self.cut_before = 0
+        self.halt_stamp: dict[str, int] = {}
         self._estop = threading.Event()
         self._estop_lock = threading.Lock()
         self._estop_rx_ns = 0
@@ -177,9 +182,10 @@ class MotorsService:
             assert job.prep is not None
             cmd = job.prep.cmd
             try:
-                if isinstance(cmd, (*MOTION_CMDS, Home)) and job.arrival < self.cut_before:
-                    raise RequestFailed("cancelled", "a stop, hold, disable, e-stop, fault or deadman stop came "
-                                        "after this command: it was not started")
+                if isinstance(cmd, (*MOTION_CMDS, Home)) and (
+                        job.arrival < self.cut_before or cmd.stamp_ns < self.halt_stamp.get(cmd.client, -1)):
+                    raise RequestFailed("cancelled", "a stop, hold or disable sent after this command, or an "
+                                        "e-stop, fault or deadman stop since it arrived, came first: not started")
                 rep = self.ctl.apply(job.prep)
             except Replan:
                 self.intake.replan(job)
@@ -193,6 +199,8 @@ class MotorsService:
                 continue
             if isinstance(cmd, HALTING):
                 self.cut_before = max(self.cut_before, job.arrival)
+                if cmd.client in self.halt_stamp or len(self.halt_stamp) < MAX_CLIENTS:
+                    self.halt_stamp[cmd.client] = max(cmd.stamp_ns, self.halt_stamp.get(cmd.client, -1))
             applied.append((job, rep))
 
     @staticmethod
