@@ -9,6 +9,7 @@ from typing import Any
 import msgspec
 import zenoh
 
+from services.common.bus import Inbound
 from services.common.clock import SimClock
 from services.common.keys import Keys
 from services.common.messages import ErrorBody, ErrorReply, decode, encode
@@ -68,6 +69,7 @@ class FakeNode:
         self.inbox: queue.Queue[Any] = queue.Queue()
         self.published: list[tuple[str, msgspec.Struct]] = []
         self._seq: dict[str, int] = {}
+        self.connected = True  # the session has a router
 
     def seq(self, key: str) -> int:
         self._seq[key] = self._seq.get(key, -1) + 1
@@ -77,7 +79,7 @@ class FakeNode:
         self.published.append((key, msg))
 
     def _enqueue(self, tag: str, item: Any) -> None:
-        self.inbox.put((tag, item))
+        self.inbox.put(Inbound(tag, item))
 
     def queryable(self, *_a: Any) -> None: ...
     def subscribe(self, *_a: Any) -> None: ...

@@ -25,7 +25,8 @@ def test_replay_reproduces_transitions_and_commands(name: str, speed: float, fas
                                                     start_service, session) -> None:
     rec = read_recording(DATA / f"{name}.mcap")
     assert rec.ok, rec.errors
-    cfg = config_dir(tmp_path, SCENARIOS[name])
+    # The recorded stamps are the recording's: the runner's stamp window follows them, not this host's clock.
+    cfg = config_dir(tmp_path, SCENARIOS[name], {"task.toml": {"task": {"clock": "sim"}}})
     # The producers (motors, vision, sim) are absent: their inputs come from the recording.
     start_service("kinematics", cfg / "kinematics.toml")
     start_service("task", cfg / "task.toml")

@@ -1,10 +1,11 @@
 """Lockstep replay of a recorded run into a fresh task runner, to check that it decides exactly as before.
 
-The recording holds the runner's inputs (motor states and events, detections, suction, force, tool status,
-e-stops, liveliness of the producing services, the operator's task commands) and its outputs (every
+The recording holds the runner's inputs (motor and stage states and events, detections, suction, force, tool
+status, e-stops, liveliness of the producing services, the operator's task commands) and its outputs (every
 transition and every command it sent, with the replies it got, on `task/events`). The producers are absent
 in a replay: the inputs are republished, the commands the runner sends to the motors, the base stage and the
-suction cup are answered with the recorded replies, and the kinematics service runs live.
+suction cup are answered with the recorded replies, and the kinematics service runs live. The runner must use
+the `sim` stamp window (`[task] clock = "sim"`): the recorded stamps are not this host's clock.
 
 Order, not timing, carries the decisions: the replay delivers the inputs in recorded order and, at every
 output the runner recorded, waits until the new runner has produced the same output (a barrier). A reply is
@@ -34,9 +35,9 @@ from .schemas import LIVELINESS, QUERY, SAMPLE
 
 log = logging.getLogger(__name__)
 
-INPUTS = ("motors/state", "motors/events", "tool/detections", "tool/suction/state", "tool/force", "tool/status",
-          "safety/estop")
-ABSENT = ("motors", "vision", "sim")  # producers whose tokens are replayed
+INPUTS = ("motors/state", "motors/events", "base/state", "base/events", "tool/detections", "tool/suction/state",
+          "tool/force", "tool/status", "safety/estop")
+ABSENT = ("motors", "vision", "sim", "platform")  # producers whose tokens are replayed
 ANSWERED = ("motors/cmd", "base/cmd", "tool/suction/cmd")  # queries answered from the recording
 LOOKAHEAD_NS = 500_000_000  # how far past an output the replay looks for the inputs that caused it
 

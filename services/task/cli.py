@@ -1,4 +1,4 @@
-"""`swab run|pause|resume|abort|confirm|rearm|status|estop|ledger`: operate the task runner over Zenoh."""
+"""`swab run|pause|resume|abort|confirm|retreat|rearm|refill|status|estop|ledger`: operate the task runner."""
 
 from __future__ import annotations
 
@@ -16,7 +16,20 @@ from services.common.messages import decode, encode
 from services.interfaces.safety import EStop
 
 from .ledger import Ledger
-from .messages import Abort, Confirm, Pause, Rearm, Resume, Start, Status, TaskReply, TaskState, TaskStateName
+from .messages import (
+    Abort,
+    Confirm,
+    Pause,
+    Rearm,
+    Refill,
+    Resume,
+    Retreat,
+    Start,
+    Status,
+    TaskReply,
+    TaskState,
+    TaskStateName,
+)
 
 TERMINAL = {TaskStateName.DONE, TaskStateName.FAULT, TaskStateName.IDLE}
 
@@ -83,8 +96,15 @@ def main(argv: list[str]) -> int:
     run.add_argument("--sample", required=True)
     run.add_argument("--patient", required=True)
     run.add_argument("--max-time", type=float, default=600.0)
-    for name in ("pause", "resume", "confirm", "rearm", "status"):
-        sub.add_parser(name)
+    for name, text in (("pause", "finish the current motion segment, then hold"), ("resume", "go on after a pause"),
+                       ("confirm", "pass the operator's gate in front of the mouth (only while it waits)"),
+                       ("retreat", "after a fault with the swab in the mouth (devices cleared): withdraw it slowly"),
+                       ("rearm", "leave fault for idle (only with the swab out of the mouth)"),
+                       ("status", "the runner's state, the swab and the inventory")):
+        sub.add_parser(name, help=text)
+    rf = sub.add_parser("refill", help="the holder and the rack were reloaded: slots full, tubes free again")
+    rf.add_argument("--slots", type=int, nargs="*", help="only these holder slots (default: all)")
+    rf.add_argument("--tubes", nargs="*", help="only these tubes (default: all)")
     ab = sub.add_parser("abort")
     ab.add_argument("--reason", default="operator abort")
     es = sub.add_parser("estop", help="publish an e-stop (the motors latch it until clear_fault)")
@@ -103,10 +123,12 @@ def main(argv: list[str]) -> int:
             return 1
         lg = Ledger(args.db)
         try:
-            print(f"{'run':<34} {'sample':<12} {'patient':<10} {'tube':<6} {'step':<14} {'outcome':<9} reason")
+            print(f"{'run':<34} {'sample':<12} {'patient':<10} {'slot':<4} {'tube':<6} {'step':<14} {'outcome':<11} "
+                  "reason")
             for r in lg.runs(args.limit):
-                print(f"{r.run_id:<34} {r.sample_id:<12} {r.patient_id:<10} {r.tube_id or '-':<6} {r.step:<14} "
-                      f"{r.outcome:<9} {r.failure_reason or ''}")
+                slot = "-" if r.slot is None else str(r.slot)
+                print(f"{r.run_id:<34} {r.sample_id:<12} {r.patient_id:<10} {slot:<4} {r.tube_id or '-':<6} "
+                      f"{r.step:<14} {r.outcome:<11} {r.failure_reason or ''}")
         finally:
             lg.close()
         return 0
@@ -119,12 +141,15 @@ def main(argv: list[str]) -> int:
             session.put(keys.safety_estop, encode(EStop(stamp_ns=now, seq=0, source="cli", reason=args.reason)))
             print("e-stop published")
             return 0
-        cmds = {"pause": Pause, "resume": Resume, "confirm": Confirm, "rearm": Rearm, "status": Status}
+        cmds = {"pause": Pause, "resume": Resume, "confirm": Confirm, "rearm": Rearm, "status": Status,
+                "retreat": Retreat}
         if args.cmd == "run":
             cmd: object = Start(id=_rid(), stamp_ns=now, seq=0, procedure=args.procedure, sample_id=args.sample,
                                 patient_id=args.patient)
         elif args.cmd == "abort":
             cmd = Abort(id=_rid(), stamp_ns=now, seq=0, reason=args.reason)
+        elif args.cmd == "refill":
+            cmd = Refill(id=_rid(), stamp_ns=now, seq=0, slots=args.slots, tubes=args.tubes)
         else:
             cmd = cmds[args.cmd](id=_rid(), stamp_ns=now, seq=0)
         try:
@@ -139,6 +164,9 @@ def main(argv: list[str]) -> int:
         if args.cmd != "run":
             print(f"{args.cmd}: accepted{' (' + rep.reason + ')' if rep.reason else ''}; state {st.state.value}"
                   f"{' - ' + st.last_error if st.last_error else ''}")
+            if args.cmd == "status":
+                print(f"swab in the mouth: {'maybe' if st.swab_in_mouth else 'no'}; slots full {st.slots_full}; "
+                      f"tubes free {st.tubes_free}")
             return 0
         final = follow(session, keys, st.run_id, args.max_time)
         if final is None:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Literal
 
 import msgspec
 
@@ -11,13 +11,26 @@ from services.common.config import load_toml
 
 from .procedure import ProcedureConfig
 
+WindowS = Annotated[float, msgspec.Meta(gt=0.0, le=3600.0)]
+
 
 class TaskParams(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     procedure: str = "configs/procedure.toml"
     ledger: str = "runs/ledger.sqlite"
     # Where the session recording of a run goes, written into the ledger row (the recorder writes it).
     recording: str | None = None
-    heartbeat_s: Annotated[float, msgspec.Meta(gt=0.0, le=5.0)] = 0.2
+    # Heartbeat period on safety/heartbeat; every actuator's deadman expects one well within its deadman_s.
+    heartbeat_s: Annotated[float, msgspec.Meta(gt=0.0, le=1.0)] = 0.02
+    # The heartbeat stops when the runner's dispatcher has not completed an iteration for this long.
+    stall_s: Annotated[float, msgspec.Meta(gt=0.0, le=5.0)] = 0.3
+    # A stop must be acknowledged (the device's reply) within this; one retry, then the e-stop.
+    stop_ack_s: Annotated[float, msgspec.Meta(gt=0.0, le=5.0)] = 0.25
+    # Input stamp window. `wall`: a stamp must lie in [now - past_s, now + future_s] of this host's wall
+    # clock. `sim` (replay, simulated time): the first stamp anchors the window, later ones may not lie
+    # more than future_s ahead of (or past_s behind) the newest accepted one.
+    clock: Literal["wall", "sim"] = "wall"
+    past_s: WindowS = 30.0
+    future_s: WindowS = 0.5
 
 
 class TaskConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):

@@ -9,16 +9,18 @@ from typing import Any
 import zenoh
 
 from services.common.keys import Keys
-from services.common.messages import decode
+from services.common.messages import CodecError, decode
+from services.common.runtime import ThrottledLog
+from services.interfaces.platform import BaseEvent, BaseState
+from services.interfaces.safety import EStop
 from services.kinematics.messages import KinematicsState
 from services.motors import messages as mm
 from services.vision import messages as vm
 
+from .window import StampWindow
 from .world import World
 
 log = logging.getLogger(__name__)
-
-MAX_EVENTS = 256
 
 
 def SUBSCRIPTIONS(k: Keys) -> list[tuple[str, str]]:
@@ -26,6 +28,8 @@ def SUBSCRIPTIONS(k: Keys) -> list[tuple[str, str]]:
         (k.motors_state, "motors_state"),
         (k.motors_events, "motors_events"),
         (k.kinematics_state, "kin_state"),
+        (k.base_state, "base_state"),
+        (k.base_events, "base_events"),
         (k.tool_detections, "detections"),
         (k.tool_suction_state, "suction"),
         (k.tool_force, "force"),
@@ -34,44 +38,70 @@ def SUBSCRIPTIONS(k: Keys) -> list[tuple[str, str]]:
     ]
 
 
-def on_alive(world: World, sample: zenoh.Sample) -> None:
-    name = str(sample.key_expr).rsplit("/", 1)[-1]
-    if sample.kind == zenoh.SampleKind.PUT:
-        world.alive.add(name)
-    else:
-        world.alive.discard(name)
-
-
-# tag -> (message type, World attribute holding the latest, World history or None)
-STREAMS: dict[str, tuple[type, str, str | None]] = {
+# tag -> (message type, World attribute holding the latest or None, World history or None)
+STREAMS: dict[str, tuple[type, str | None, str | None]] = {
     "motors_state": (mm.MotorState, "motors", "motors_hist"),
     "kin_state": (KinematicsState, "kin", "kin_hist"),
+    "base_state": (BaseState, "base", "base_hist"),
     "suction": (vm.SuctionState, "suction", "suction_hist"),
     "force": (vm.ForceReading, "force", "force_hist"),
     "tool_status": (vm.ToolStatus, "tool_status", None),
+    "motors_events": (mm.MotorEvent, None, "motor_events"),
+    "base_events": (BaseEvent, None, "base_events"),
+    "detections": (vm.Detections, None, None),
 }
 
 
-def on_sample(world: World, tag: str, sample: zenoh.Sample) -> None:
-    data = sample.payload.to_bytes()
-    if tag == "estop":
-        # Any sample on the e-stop key counts, even one that does not decode: fail safe.
-        world.estop = data.decode(errors="replace")[:200] or "e-stop"
-        return
-    if tag in STREAMS:
+class Inputs:
+    """Decodes samples into the World; a sample that does not decode or whose stamp lies outside the
+    window changes nothing (one throttled log line per kind, with a count)."""
+
+    def __init__(self, world: World, window: StampWindow) -> None:
+        self.world = world
+        self.window = window
+        self._bad: dict[str, ThrottledLog] = {}
+
+    def on_alive(self, sample: zenoh.Sample) -> str | None:
+        """Apply a liveliness change; returns the name of a service whose token went away."""
+        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        if sample.kind == zenoh.SampleKind.PUT:
+            self.world.alive.add(name)
+            return None
+        self.world.alive.discard(name)
+        return name
+
+    def on_sample(self, tag: str, sample: zenoh.Sample) -> bool:
+        """Apply one input; False when it was rejected."""
+        data = sample.payload.to_bytes()
+        w = self.world
+        if tag == "estop":
+            # Any sample on the e-stop key counts, even one that does not decode: fail safe.
+            try:
+                e = decode(data, EStop)
+                w.estop = f"{e.source}: {e.reason}" if e.reason else e.source
+            except CodecError:
+                w.estop = data.decode(errors="replace")[:200] or "e-stop"
+            return True
         typ, latest, hist = STREAMS[tag]
-        msg: Any = decode(data, typ)
-        world.stamp(msg.stamp_ns)
-        setattr(world, latest, msg)
+        try:
+            msg: Any = decode(data, typ)
+        except CodecError as exc:
+            self._throttled(tag)(exc)
+            return False
+        if not self.window.accept(msg.stamp_ns, tag):
+            return False
+        w.stamp(msg.stamp_ns)
+        if latest is not None:
+            setattr(w, latest, msg)
         if hist is not None:
-            getattr(world, hist).append(msg)
-    elif tag == "motors_events":
-        ev = decode(data, mm.MotorEvent)
-        world.stamp(ev.stamp_ns)
-        world.motor_events.append(ev)
-        del world.motor_events[:-MAX_EVENTS]
-    elif tag == "detections":
-        det = decode(data, vm.Detections)
-        world.stamp(det.stamp_ns)
-        for d in det.detections:
-            world.detections.setdefault(d.object_id, deque(maxlen=1024)).append((det, d))
+            getattr(w, hist).append(msg)
+        if tag == "detections":
+            for d in msg.detections:
+                w.detections.setdefault(d.object_id, deque(maxlen=1024)).append((msg, d))
+        return True
+
+    def _throttled(self, tag: str) -> ThrottledLog:
+        t = self._bad.get(tag)
+        if t is None:
+            t = self._bad[tag] = ThrottledLog(log, f"bad {tag} sample ignored")
+        return t

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import sqlite3
 import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,12 +22,13 @@ CREATE TABLE IF NOT EXISTS runs (
     outcome TEXT NOT NULL DEFAULT 'running',
     failure_reason TEXT,
     recording_path TEXT,
-    updated_ns INTEGER NOT NULL
+    updated_ns INTEGER NOT NULL,
+    slot INTEGER
 );
 """
 
 COLUMNS = ("run_id", "sample_id", "patient_id", "tube_id", "procedure", "start_ns", "end_ns", "step",
-           "outcome", "failure_reason", "recording_path", "updated_ns")
+           "outcome", "failure_reason", "recording_path", "updated_ns", "slot")
 
 
 @dataclass(frozen=True)
@@ -42,6 +45,7 @@ class Run:
     failure_reason: str | None
     recording_path: str | None
     updated_ns: int
+    slot: int | None = None
 
 
 class Ledger:
@@ -56,16 +60,31 @@ class Ledger:
             self._db.execute("PRAGMA journal_mode=WAL")
             self._db.execute("PRAGMA synchronous=FULL")
             self._db.executescript(SCHEMA)
+            cols = {r[1] for r in self._db.execute("PRAGMA table_info(runs)")}
+            if "slot" not in cols:  # a ledger written before the inventory existed
+                self._db.execute("ALTER TABLE runs ADD COLUMN slot INTEGER")
         except sqlite3.DatabaseError as exc:
             raise ValueError(f"ledger {self.path} is not a usable SQLite database: {exc}") from exc
 
+    @contextmanager
+    def transaction(self) -> Iterator[sqlite3.Connection]:
+        """One atomic transaction on the ledger's database (the inventory shares it)."""
+        with self._lock:
+            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                yield self._db
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
+            self._db.execute("COMMIT")
+
     def start(self, run_id: str, sample_id: str, patient_id: str, procedure: str, now_ns: int,
-              recording_path: str | None = None) -> None:
+              recording_path: str | None = None, tube_id: str | None = None, slot: int | None = None) -> None:
         with self._lock:
             self._db.execute(
                 "INSERT INTO runs (run_id, sample_id, patient_id, procedure, start_ns, step, recording_path,"
-                " updated_ns) VALUES (?, ?, ?, ?, ?, 'preflight', ?, ?)",
-                (run_id, sample_id, patient_id, procedure, now_ns, recording_path, now_ns),
+                " updated_ns, tube_id, slot) VALUES (?, ?, ?, ?, ?, 'preflight', ?, ?, ?, ?)",
+                (run_id, sample_id, patient_id, procedure, now_ns, recording_path, now_ns, tube_id, slot),
             )
 
     def step(self, run_id: str, step: str, now_ns: int, tube_id: str | None = None) -> None:
@@ -81,6 +100,27 @@ class Ledger:
                 "UPDATE runs SET outcome = ?, failure_reason = ?, end_ns = ?, updated_ns = ? WHERE run_id = ?",
                 (outcome, failure_reason, now_ns, now_ns, run_id),
             )
+
+    def annotate(self, run_id: str, text: str, now_ns: int) -> None:
+        """Append to a row's failure reason (what happened after the fault: stops, withdrawal)."""
+        with self._lock:
+            self._db.execute(
+                "UPDATE runs SET failure_reason = CASE WHEN failure_reason IS NULL OR failure_reason = '' THEN ?"
+                " ELSE failure_reason || '; ' || ? END, updated_ns = ? WHERE run_id = ?",
+                (text, text, now_ns, run_id),
+            )
+
+    def interrupt_running(self, now_ns: int, found: str) -> list[str]:
+        """Rows still `running` belong to a runner that died (kill -9, power loss): mark them `interrupted`
+        with when that was found. Returns their run ids."""
+        with self._lock:
+            ids = [r[0] for r in self._db.execute("SELECT run_id FROM runs WHERE outcome = 'running'")]
+            self._db.execute(
+                "UPDATE runs SET outcome = 'interrupted', failure_reason = 'the task runner stopped during step '"
+                " || step || ' (' || ? || ')', end_ns = ?, updated_ns = ? WHERE outcome = 'running'",
+                (found, now_ns, now_ns),
+            )
+        return ids
 
     def runs(self, limit: int = 100) -> list[Run]:
         with self._lock:

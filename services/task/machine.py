@@ -15,15 +15,20 @@ SEQUENCE: tuple[S, ...] = (
     S.HOME, S.DONE,
 )
 ACTIVE: tuple[S, ...] = SEQUENCE[:-1]
+# States that run a step coroutine.
+STEPPING: frozenset[S] = frozenset(ACTIVE) | {S.ABORTING, S.WITHDRAWING}
 # States in which the runner may command motion. Everything else (idle, done, fault) never moves.
-MOTION_ALLOWED: frozenset[S] = frozenset(ACTIVE) | {S.ABORTING}
+MOTION_ALLOWED: frozenset[S] = STEPPING
 
 TRANSITIONS: list[dict[str, Any]] = [
     {"trigger": "start", "source": [S.IDLE, S.DONE], "dest": S.PREFLIGHT},
     *({"trigger": "advance", "source": a, "dest": b} for a, b in itertools.pairwise(SEQUENCE)),
     {"trigger": "abort", "source": list(ACTIVE), "dest": S.ABORTING},
     {"trigger": "aborted", "source": S.ABORTING, "dest": S.IDLE},
-    {"trigger": "fault", "source": [*ACTIVE, S.ABORTING, S.IDLE, S.DONE], "dest": S.FAULT},
+    {"trigger": "fault", "source": [*ACTIVE, S.ABORTING, S.WITHDRAWING, S.IDLE, S.DONE], "dest": S.FAULT},
+    # The swab may be in the patient's mouth: the only motion allowed is the slow withdrawal.
+    {"trigger": "withdraw", "source": S.FAULT, "dest": S.WITHDRAWING},
+    {"trigger": "withdrawn", "source": S.WITHDRAWING, "dest": S.FAULT},
     {"trigger": "rearm", "source": S.FAULT, "dest": S.IDLE},
 ]
 

@@ -26,6 +26,7 @@ class TaskStateName(StrEnum):
     DONE = "done"
     ABORTING = "aborting"
     FAULT = "fault"
+    WITHDRAWING = "withdrawing"  # from fault: the slow withdrawal of the swab out of the mouth
 
 
 # --- commands: one queryable, a tagged union on "cmd" --------------------------------------------
@@ -60,10 +61,30 @@ class Status(_Cmd, tag="status", kw_only=True):
 
 
 class Rearm(_Cmd, tag="rearm", kw_only=True):
-    """Operator acknowledges a fault: the runner goes back to idle (motors stay as the operator left them)."""
+    """Operator acknowledges a fault: the runner goes back to idle (motors stay as the operator left them).
+
+    Accepted only in `fault` with the swab out of the mouth."""
 
 
-TaskCommand = Start | Pause | Resume | Abort | Confirm | Status | Rearm
+class Retreat(_Cmd, tag="retreat", kw_only=True):
+    """Withdraw the swab slowly out of the mouth along the measured insertion axis, to the approach point.
+
+    Accepted only in `fault`, with the swab (possibly) in the mouth and the arm and stage cleared (not
+    faulted, no e-stop latched): the operator's way out after an e-stop or a device fault."""
+
+
+SlotIndex = Annotated[int, msgspec.Meta(ge=0, le=63)]
+
+
+class Refill(_Cmd, tag="refill", kw_only=True):
+    """The operator reloaded the station: the given holder slots are full and the given tubes free again
+    (None: all of them). Accepted only outside a run (idle, done, fault)."""
+
+    slots: Annotated[list[SlotIndex], msgspec.Meta(max_length=64)] | None = None
+    tubes: Annotated[list[Name], msgspec.Meta(max_length=64)] | None = None
+
+
+TaskCommand = Start | Pause | Resume | Abort | Confirm | Status | Rearm | Retreat | Refill
 
 
 class TaskState(Message, kw_only=True):
@@ -81,6 +102,10 @@ class TaskState(Message, kw_only=True):
     waiting_confirm: bool = False
     phase: ShortText = ""
     last_error: ShortText | None = None
+    # The swab may be inside the patient's mouth (measured insertion past the entry, or not known to be out).
+    swab_in_mouth: bool = False
+    slots_full: Annotated[list[SlotIndex], msgspec.Meta(max_length=64)] = msgspec.field(default_factory=list)
+    tubes_free: Annotated[list[Name], msgspec.Meta(max_length=64)] = msgspec.field(default_factory=list)
 
 
 class TaskReply(Reply, kw_only=True):

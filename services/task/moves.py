@@ -2,33 +2,34 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from services.interfaces.platform import BaseCmd, BaseReply, BaseRequest
-from services.kinematics.messages import PlanMode, PlanReply, PlanRequest
+from services.kinematics.messages import FkReply, FkRequest, PlanMode, PlanReply, PlanRequest
 from services.motors import messages as mm
+from services.vision import messages as vm
 
+from .context import RunContext
 from .ops import Query, Step, StepFailed, Until
 from .world import first
 
-if TYPE_CHECKING:
-    from .runner import Runner
-
 CLIENT = "task"
+# A motion ended by the device's own latch is that latch, not a failed step (the runner faults at once).
+DEVICE_CODES = {"estop": "estop", "fault": "device_fault"}
 
 
-def _hdr(r: Runner) -> dict[str, Any]:
+def _hdr(r: RunContext) -> dict[str, Any]:
     return {"id": r.next_id(), "stamp_ns": r.world.now_ns(), "seq": 0}
 
 
-def motors_cmd(r: Runner, cls: type, motion: bool = False, **kw: Any) -> Query:
+def motors_cmd(r: RunContext, cls: type, motion: bool = False, **kw: Any) -> Query:
     return Query(r.keys.motors_cmd, cls(**_hdr(r), client=CLIENT, **kw), mm.MotorReply,
                  r.params.timeouts.query_s, motion=motion)
 
 
-def follow_plan(r: Runner, plan: PlanReply) -> Step:
+def follow_plan(r: RunContext, plan: PlanReply) -> Step:
     """Send a plan's setpoints as one trajectory and wait for its `done` event."""
     q = motors_cmd(r, mm.Trajectory, motion=True, points=plan.points)
     cmd_id = q.msg.id  # type: ignore[attr-defined]
@@ -37,33 +38,21 @@ def follow_plan(r: Runner, plan: PlanReply) -> Step:
                      f"motion {cmd_id} to finish")
     mark(r, ev.stamp_ns)
     if ev.reason != mm.DoneReason.COMPLETED:
-        raise StepFailed("motion_interrupted", f"motion {cmd_id} ended: {ev.reason} {ev.detail}")
+        raise StepFailed(DEVICE_CODES.get(str(ev.reason), "motion_interrupted"),
+                         f"motion {cmd_id} ended: {ev.reason} {ev.detail}".strip())
     r.alpha_cmd = list(plan.points[-1].alpha_rad)
 
 
-def move_tool(r: Runner, target_mm: np.ndarray, direction: np.ndarray | None, swab_held: bool,
-              speed_mm_s: float | None = None) -> Step:
-    """A straight tool-point line from the last commanded configuration (checked against the workspace)."""
-    m = r.params.motion
-    plan = yield Query(r.keys.kinematics_plan, PlanRequest(
-        **_hdr(r), mode=PlanMode.CARTESIAN, start_alpha_rad=r.alpha_cmd,
-        target_mm=[float(v) for v in target_mm],
-        direction=None if direction is None else [float(v) for v in direction / np.linalg.norm(direction)],
-        max_speed_mm_s=speed_mm_s or m.speed_mm_s, max_accel_mm_s2=m.accel_mm_s2, rate_hz=m.rate_hz,
-        swab_held=swab_held), PlanReply, r.params.timeouts.query_s)
-    yield from follow_plan(r, plan)
-
-
-def tool_pose(r: Runner, alpha: list[float], swab_held: bool) -> Step:
+def tool_pose(r: RunContext, alpha: list[float], swab_held: bool) -> Step:
     """The model's tool pose (base frame) for `alpha`: where the tool is when the arm is there."""
-    from services.kinematics.messages import FkReply, FkRequest
-
     rep = yield Query(r.keys.kinematics_fk, FkRequest(**_hdr(r), alpha_rad=alpha, swab_held=swab_held), FkReply,
                       r.params.timeouts.query_s)
     return np.reshape(rep.tool_pose, (4, 4))
 
 
-def move_joints(r: Runner, alpha: list[float]) -> Step:
+def move_joints(r: RunContext, alpha: list[float]) -> Step:
+    """A joint-space move from `alpha_cmd`: the end of the last completed plan, or the measured angles
+    (`arm_at_rest`) after anything interrupted the arm."""
     m = r.params.motion
     plan = yield Query(r.keys.kinematics_plan, PlanRequest(
         **_hdr(r), mode=PlanMode.JOINT, start_alpha_rad=r.alpha_cmd, target_alpha_rad=alpha,
@@ -72,37 +61,43 @@ def move_joints(r: Runner, alpha: list[float]) -> Step:
     yield from follow_plan(r, plan)
 
 
-def base(r: Runner, cmd: str, station: str | None = None, delta_mm: np.ndarray | None = None,
-         speed_mm_s: float | None = None) -> Step:
-    """A base-stage motion, replied to when the stage has stopped; anything but `arrived` fails the step."""
-    req = BaseRequest(**_hdr(r), cmd=BaseCmd(cmd), station=station,
+def base(r: RunContext, cmd: str, station: str | None = None, delta_mm: np.ndarray | None = None,
+         speed_mm_s: float | None = None, motion: bool = True) -> Step:
+    """A base-stage command, replied to when the stage has stopped; a motion that does not arrive fails."""
+    req = BaseRequest(**_hdr(r), cmd=BaseCmd(cmd), client=CLIENT, station=station,
                       delta_mm=None if delta_mm is None else [float(v) for v in delta_mm],
-                      speed_mm_s=speed_mm_s, wait=True)
-    rep = yield Query(r.keys.base_cmd, req, BaseReply, r.params.timeouts.base_s, motion=True)
+                      speed_mm_s=speed_mm_s, wait=motion)
+    rep: BaseReply = yield Query(r.keys.base_cmd, req, BaseReply, r.params.timeouts.base_s, motion=motion)
     # Where the stage is, also after an interrupted move: a retract must know how deep it really went.
     r.base_station = rep.station
     r.base_offset = np.asarray(rep.offset_mm, dtype=float)
-    mark(r, rep.stamp_ns)
-    if rep.result != "arrived":
-        raise StepFailed("base_interrupted", f"base {cmd} ended {rep.result}")
+    r.base_stamp_ns = rep.stamp_ns
+    mark_reply(r, rep.stamp_ns, "base reply")
+    if motion and rep.result != "arrived":
+        code = DEVICE_CODES.get(rep.status.value) or DEVICE_CODES.get(str(rep.reason), "base_interrupted")
+        raise StepFailed(code, f"base {cmd} ended {rep.result} ({rep.reason or rep.fault or ''})")
     return rep
 
 
-def suction(r: Runner, cmd: str) -> Step:
-    from services.vision import messages as vm
-
-    rep = yield Query(r.keys.tool_suction_cmd, vm.SuctionCommand(**_hdr(r), cmd=vm.SuctionCmd(cmd), client=CLIENT),
-                      vm.SuctionReply, r.params.timeouts.query_s)
-    mark(r, rep.stamp_ns)
+def suction(r: RunContext, cmd: str) -> Step:
+    req = vm.SuctionCommand(**_hdr(r), cmd=vm.SuctionCmd(cmd), client=CLIENT)
+    rep = yield Query(r.keys.tool_suction_cmd, req, vm.SuctionReply, r.params.timeouts.query_s)
+    mark_reply(r, rep.stamp_ns, "suction reply")
     return rep
 
 
-def mark(r: Runner, stamp_ns: int) -> None:
+def mark(r: RunContext, stamp_ns: int) -> None:
     """Advance the steps' deterministic time to `stamp_ns` (a reply's or an input's own stamp)."""
     r.mark = max(r.mark, stamp_ns)
 
 
-def wait_input(r: Runner, hist: str, what: str, timeout_s: float, pred: Any = lambda _x: True,
+def mark_reply(r: RunContext, stamp_ns: int, what: str) -> None:
+    """A reply's stamp as the mark, once it passed the stamp window (inputs already did)."""
+    r.check_stamp(stamp_ns, what)
+    mark(r, stamp_ns)
+
+
+def wait_input(r: RunContext, hist: str, what: str, timeout_s: float, pred: Any = lambda _x: True,
                after: bool = False) -> Step:
     """The first input of `hist` stamped at or after the mark (strictly after with `after`) that satisfies
     `pred`, within `timeout_s` of the mark; the mark moves to its stamp."""
@@ -113,7 +108,33 @@ def wait_input(r: Runner, hist: str, what: str, timeout_s: float, pred: Any = la
     return x
 
 
-def locate(r: Runner, object_id: str) -> Step:
+def arm_at_rest(r: RunContext, timeout_s: float) -> Step:
+    """The arm's measured angles once it is at rest (after the mark): the start of any retreat plan.
+
+    The first motor state after the mark with no motion running, then the kinematics state computed
+    from it (same stamp): never the commanded angles, which an interrupted trajectory never reached.
+    """
+    ms = yield from wait_input(r, "motors_hist", "the arm at rest", timeout_s, _arm_still)
+    kin = yield from wait_input(r, "kin_hist", "the arm's measured angles", timeout_s)
+    r.alpha_cmd = list(kin.alpha_rad)
+    return ms
+
+
+def stage_at_rest(r: RunContext, timeout_s: float) -> Step:
+    """The stage's measured state once it is at rest (after the mark), from base/state."""
+    st = yield from wait_input(r, "base_hist", "the stage at rest", timeout_s, lambda s: not s.moving)
+    r.base_station = st.station
+    r.base_offset = np.asarray(st.offset_mm, dtype=float)
+    r.base_stamp_ns = st.stamp_ns
+    return st
+
+
+def _arm_still(s: mm.MotorState) -> bool:
+    return s.status not in (mm.MotorStatus.MOVING, mm.MotorStatus.HOMING) and all(
+        abs(m.velocity_mm_s) < 1e-6 for m in s.motors)
+
+
+def locate(r: RunContext, object_id: str) -> Step:
     """The first good detection of `object_id` in a frame taken after the mark (base frame, 4x4)."""
     p = r.params.locate
     for attempt in range(p.retries + 1):
@@ -140,7 +161,7 @@ def at(pose: np.ndarray, offset_mm: list[float]) -> np.ndarray:
     return np.asarray(pose[:3, :3] @ np.asarray(offset_mm) + pose[:3, 3])
 
 
-def still_at(r: Runner, point: np.ndarray, offset_then: np.ndarray) -> np.ndarray:
+def still_at(r: RunContext, point: np.ndarray, offset_then: np.ndarray) -> np.ndarray:
     """A fixed point seen when the stage was at `offset_then`, in the base frame of now.
 
     Fine moves translate the base along its own axes, so a fixed point shifts by minus the move.

@@ -57,8 +57,9 @@ class Pick(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     survey_alpha_deg: Alpha4 = msgspec.field(default_factory=lambda: [0.0, 45.0, 0.0, 45.0])
     object_id: str = "swab_holder"
     # Handle ends of the swab slots, in the holder marker's frame (z out of the marker face).
-    slots_mm: list[Offset] = msgspec.field(default_factory=lambda: [[-40.0, 0.0, 110.0]])
-    slot: Count = 0
+    # The inventory (ledger database) says which slot a run takes.
+    slots_mm: Annotated[list[Offset], msgspec.Meta(min_length=1, max_length=64)] = msgspec.field(
+        default_factory=lambda: [[-40.0, 0.0, 110.0]])
     approach_mm: Pos = 30.0
     press_mm: NonNeg = 1.0  # past first contact, to compress the cup lip
     seal_kpa: Kpa = -20.0  # at or below this gauge pressure the seal is good
@@ -83,14 +84,17 @@ class Sample(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     strokes: Count = 3
     stroke_mm: NonNeg = 3.0
     dwell_s: NonNeg = 1.2  # contact time per stroke inside the window
+    # The withdrawal after a fault or an abort with the swab in the mouth: slow, along the measured axis.
+    withdraw_speed_mm_s: Pos = 5.0
 
 
 class IntoTube(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     station: str = "tube_rack"
     survey_alpha_deg: Alpha4 = msgspec.field(default_factory=lambda: [0.0, 45.0, 0.0, 45.0])
     object_id: str = "tube_rack"
-    tubes: dict[str, Offset] = msgspec.field(default_factory=lambda: {"t1": [-50.0, 0.0, 40.0]})
-    tube: str = "t1"
+    # Tube rims in the rack marker's frame, in the order runs fill them (the inventory says which are free).
+    tubes: Annotated[dict[str, Offset], msgspec.Meta(min_length=1, max_length=64)] = msgspec.field(
+        default_factory=lambda: {"t1": [-50.0, 0.0, 40.0]})
     approach_mm: Pos = 20.0
     depth_mm: Pos = 88.0  # swab tip below the rim: past the 80 mm break point, above the bottom
 
@@ -109,7 +113,7 @@ class Release(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
 
 class ProcedureConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     name: str = "nucleic-acid"
-    required_services: list[str] = msgspec.field(default_factory=lambda: ["kinematics", "motors", "vision"])
+    required_services: list[str] = msgspec.field(default_factory=lambda: ["kinematics", "motors", "vision", "platform"])
     home_station: str = "home"
     motion: Motion = msgspec.field(default_factory=Motion)
     timeouts: Timeouts = msgspec.field(default_factory=Timeouts)

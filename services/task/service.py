@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import datetime
 import logging
 import threading
+import time
 
 from services.common.bus import Node
 from services.common.clock import SimClock
@@ -23,13 +25,18 @@ SERVICE = "task"
 def main(cfg: TaskConfig, config_path: str = "configs/task.toml") -> None:
     params = load_procedure(str(resolve(config_path, cfg.task.procedure)))
     ledger = Ledger(cfg.task.ledger)
+    # Rows a crashed runner left `running` are not running: say so before taking new runs.
+    now = time.time_ns()
+    found = datetime.datetime.fromtimestamp(now / 1e9, datetime.UTC).isoformat(timespec="seconds")
+    for run_id in ledger.interrupt_running(now, f"found interrupted at start-up, {found}"):
+        log.warning("run %s was interrupted by a crash of the task runner: marked interrupted", run_id)
     stop = threading.Event()
     stop_on_signals(stop)
     # The runner's clock is the newest stamp it has received: decisions replay exactly.
     node = Node(SERVICE, cfg.bus, SimClock())
     try:
-        runner = Runner(node, ledger, params, make_step, heartbeat_s=cfg.task.heartbeat_s,
-                        recording_path=cfg.task.recording)
+        runner = Runner(node, ledger, params, make_step, cfg=cfg.task, recording_path=cfg.task.recording,
+                        connected=lambda: bool(list(node.session.info.routers_zid())))
         runner.declare()
         node.announce()
         log.info("task runner up (procedure %s, ledger %s)", params.name, cfg.task.ledger)

@@ -3,22 +3,22 @@
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
+from services.interfaces.platform import BaseStatus
 from services.motors import messages as mm
 
 from . import moves as mv
+from .context import Mouth, RunContext
 from .messages import TaskStateName as S
 from .ops import Step, StepFailed, Until
-
-if TYPE_CHECKING:
-    from .runner import Runner
+from .recovery import aborting, withdrawing
 
 
-def preflight(r: Runner) -> Step:
-    """Every required service alive, e-stop clear, motors enabled and homed, suction answering."""
+def preflight(r: RunContext) -> Step:
+    """Every required service alive, e-stop clear, motors enabled and homed, stage enabled, suction answering."""
     p = r.params
     need = list(p.required_services)
     yield Until(lambda w: all(s in w.alive for s in need) or None, p.timeouts.services_s,
@@ -27,6 +27,13 @@ def preflight(r: Runner) -> Step:
     if r.world.estop is not None or ms.status in (mm.MotorStatus.ESTOP, mm.MotorStatus.FAULT):
         raise StepFailed("not_ready", f"motors are {ms.status.value} ({ms.fault or r.world.estop}): "
                          "clear the fault and re-arm first")
+    if "platform" in need:
+        st = yield from mv.wait_input(r, "base_hist", "a stage state", p.timeouts.services_s)
+        if st.status in (BaseStatus.ESTOP, BaseStatus.FAULT):
+            raise StepFailed("not_ready", f"the stage is {st.status.value} ({st.fault or ''}): "
+                             "clear the fault and re-arm first")
+        if st.status == BaseStatus.DISABLED:
+            yield from mv.base(r, "enable", motion=False)
     if not ms.enabled:
         yield mv.motors_cmd(r, mm.Enable)
     if not ms.homed:
@@ -39,7 +46,7 @@ def preflight(r: Runner) -> Step:
     yield from mv.wait_input(r, "suction_hist", "a fresh suction reading", p.timeouts.services_s)
 
 
-def _place(r: Runner, target: np.ndarray, swab_held: bool, speed: float | None = None) -> Step:
+def _place(r: RunContext, target: np.ndarray, swab_held: bool, speed: float | None = None) -> Step:
     """Bring the tool point to `target` with a base-stage move; the arm keeps its configuration.
 
     The arm holds the approach orientation (its survey pose) and the stage does the translation: a 4-DOF
@@ -49,7 +56,7 @@ def _place(r: Runner, target: np.ndarray, swab_held: bool, speed: float | None =
     yield from mv.base(r, "move", delta_mm=target - T[:3, 3], speed_mm_s=speed or r.params.motion.base_speed_mm_s)
 
 
-def _check_axis(r: Runner, swab_held: bool, want: np.ndarray, what: str, tol_deg: float = 8.0) -> Step:
+def _check_axis(r: RunContext, swab_held: bool, want: np.ndarray, what: str, tol_deg: float = 8.0) -> Step:
     T = yield from mv.tool_pose(r, r.alpha_cmd, swab_held)
     err = math.degrees(math.acos(float(np.clip(T[:3, 2] @ want, -1.0, 1.0))))
     if err > tol_deg:
@@ -57,13 +64,14 @@ def _check_axis(r: Runner, swab_held: bool, want: np.ndarray, what: str, tol_deg
     r.note(f"tool axis {err:.2f} deg from the {what} axis")
 
 
-def pick_swab(r: Runner) -> Step:
+def pick_swab(r: RunContext) -> Step:
     p, pk = r.params, r.params.pick
+    assert r.slot is not None and r.run_id is not None
     yield from mv.base(r, "goto", station=pk.station)
     yield from mv.move_joints(r, _rad(pk.survey_alpha_deg))
     for attempt in range(pk.retries + 1):
         holder = yield from mv.locate(r, pk.object_id)
-        handle = mv.at(holder, pk.slots_mm[pk.slot])
+        handle = mv.at(holder, pk.slots_mm[r.slot])
         axis = holder[:3, 2]  # out of the holder's top face
         yield from _check_axis(r, False, -axis, "holder")
         yield from _place(r, handle + axis * pk.approach_mm, swab_held=False)
@@ -77,45 +85,53 @@ def pick_swab(r: Runner) -> Step:
             yield from mv.suction(r, "vent")
             yield from mv.base(r, "move", delta_mm=axis * (pk.approach_mm + pk.press_mm))
             if attempt == pk.retries:
-                raise StepFailed("seal_failed", f"no seal after {pk.retries + 1} grasps ({f.message})") from f
+                # That swab will not seal: the next run takes the next slot.
+                r.svc.consume_slot(r.slot, "failed")
+                raise StepFailed("seal_failed", f"no seal on slot {r.slot} after {pk.retries + 1} grasps "
+                                 f"({f.message})") from f
             r.note(f"seal failed, re-grasping (attempt {attempt + 2})")
             continue
-        r.swab_held = True
         yield from mv.base(r, "move", delta_mm=axis * pk.lift_mm, speed_mm_s=p.motion.base_speed_mm_s)
+        r.svc.consume_slot(r.slot, "used")  # the swab is out of its sleeve
         yield from mv.wait_input(r, "suction_hist", "the seal to hold after the lift", p.timeouts.seal_s,
                                  lambda s: _sealed(s, pk.seal_kpa))
         return
 
 
-def go_to_patient(r: Runner) -> Step:
+def go_to_patient(r: RunContext) -> Step:
     sp = r.params.sample
     yield from mv.base(r, "goto", station=sp.station)
     yield from mv.move_joints(r, _rad(sp.survey_alpha_deg))
     mouth = yield from mv.locate(r, sp.object_id)
     entry = mv.at(mouth, sp.entry_mm)
     axis = -mouth[:3, 2]  # into the mouth
-    r.mouth = (entry, axis)
     yield from _check_axis(r, True, axis, "mouth")
     yield from _place(r, entry - axis * sp.approach_mm, swab_held=True)
+    # From here the swab's place relative to the mouth is the measured stage offset along this axis.
+    r.mouth = Mouth(station=sp.station, axis=axis, approach_offset=r.base_offset.copy(), approach_mm=sp.approach_mm)
     if sp.confirm:
+        r.gate.open()
         r.set_phase("waiting for operator confirmation")
-        yield Until(lambda w: w.confirmed or None, r.params.timeouts.confirm_s, "the operator's confirmation")
-        r.set_phase("")
+        try:
+            yield Until(lambda w: r.gate.confirmed or None, r.params.timeouts.confirm_s, "the operator's confirmation")
+        finally:
+            r.gate.close()
+            r.set_phase("")
 
 
-def sample(r: Runner) -> Step:
+def sample(r: RunContext) -> Step:
     """Advance along the mouth axis until the tip force enters the window, then N strokes inside it."""
     sp, m = r.params.sample, r.params.motion
-    _, axis = r.mouth
-    r.entry_offset = r.base_offset.copy()
-    r.in_mouth = True  # from here on, any abort first retracts along the mouth axis
+    assert r.mouth is not None
+    axis = r.mouth.axis
+    r.entered = True  # from here on, any abort or fault first withdraws along the mouth axis
     travel = sp.approach_mm + sp.nominal_depth_mm - 10.0  # fast part: stop short of the wall
     yield from mv.base(r, "move", delta_mm=axis * travel, speed_mm_s=m.base_speed_mm_s)
-    limit = sp.approach_mm + sp.nominal_depth_mm + sp.max_extra_mm
+    limit = sp.nominal_depth_mm + sp.max_extra_mm
     force = yield from _fresh_force(r)
     while force < sp.force_min_n:
-        if _inserted(r) + sp.step_mm > limit:
-            raise StepFailed("no_contact", f"no contact within {limit - sp.approach_mm:.0f} mm of the entry")
+        if r.mouth.insertion_mm(r.base_offset) + sp.step_mm > limit:
+            raise StepFailed("no_contact", f"no contact within {limit:.0f} mm of the entry")
         yield from mv.base(r, "move", delta_mm=axis * sp.step_mm, speed_mm_s=m.slow_speed_mm_s)
         force = yield from _fresh_force(r)
     lateral = np.cross(axis, [0.0, 0.0, 1.0]) if abs(axis[2]) < 0.9 else np.cross(axis, [1.0, 0.0, 0.0])
@@ -129,36 +145,31 @@ def sample(r: Runner) -> Step:
         yield from mv.base(r, "move", delta_mm=-lateral * sp.stroke_mm, speed_mm_s=m.slow_speed_mm_s)
 
 
-def retract(r: Runner) -> Step:
-    """Back out along the mouth axis to where the insertion started (measured, not planned, depth)."""
-    if r.in_mouth:
-        back = r.entry_offset - r.base_offset  # undo every stage move made since the entry, strokes included
+def retract(r: RunContext) -> Step:
+    """Back out along the mouth axis to the approach point (measured, not planned, depth)."""
+    if r.entered and r.mouth is not None:
+        back = r.mouth.approach_offset - r.base_offset  # undo every stage move since the approach, strokes too
         yield from mv.base(r, "move", delta_mm=back, speed_mm_s=r.params.motion.base_speed_mm_s)
-        r.in_mouth = False
+        r.entered = False
 
 
-def _inserted(r: Runner) -> float:
-    _, axis = r.mouth
-    return float((r.base_offset - r.entry_offset) @ axis)
-
-
-def into_tube(r: Runner) -> Step:
+def into_tube(r: RunContext) -> Step:
     tp, m = r.params.into_tube, r.params.motion
+    assert r.tube is not None
     yield from mv.base(r, "goto", station=tp.station)
     yield from mv.move_joints(r, _rad(tp.survey_alpha_deg))
     rack = yield from mv.locate(r, tp.object_id)
-    rim = mv.at(rack, tp.tubes[tp.tube])
+    rim = mv.at(rack, tp.tubes[r.tube])
     up = rack[:3, 2]
-    r.tube_id = tp.tube
     r.rim = (rim, up)
-    rim_offset = r.base_offset.copy()
-    r.rim_offset = rim_offset
+    r.rim_offset = r.base_offset.copy()
     yield from _check_axis(r, True, -up, "tube")
     yield from _place(r, rim + up * tp.approach_mm, swab_held=True)
     yield from mv.base(r, "move", delta_mm=-up * (tp.approach_mm + tp.depth_mm), speed_mm_s=m.slow_speed_mm_s)
+    r.svc.consume_tube(r.tube)  # the swab is in it: whatever happens next, that tube is used
 
 
-def break_off(r: Runner) -> Step:
+def break_off(r: RunContext) -> Step:
     """Bend the swab about the rim in small steps until the bending reaction vanishes: the break.
 
     Each step tilts the tool with the tip section and moves the stage so that the swab still crosses the
@@ -180,12 +191,11 @@ def break_off(r: Runner) -> Step:
         peak = max(peak, f)
         if peak > bp.force_drop_n and f < bp.force_drop_n:
             r.note(f"break detected at {bent:.1f} deg: bending reaction {peak:.2f} N -> {f:.2f} N")
-            r.swab_held = False  # what is left on the cup is the handle part
             return
     raise StepFailed("no_break", f"no break detected up to {bp.max_bend_deg:.0f} deg (peak force {peak:.2f} N)")
 
 
-def release(r: Runner) -> Step:
+def release(r: RunContext) -> Step:
     rl = r.params.release
     yield from mv.suction(r, "vent")
     yield from mv.wait_input(r, "suction_hist", "the handle to be released", r.params.timeouts.release_s,
@@ -194,28 +204,19 @@ def release(r: Runner) -> Step:
     yield from mv.base(r, "move", delta_mm=up * rl.clear_mm, speed_mm_s=r.params.motion.base_speed_mm_s)
 
 
-def home(r: Runner) -> Step:
+def home(r: RunContext) -> Step:
     yield from mv.base(r, "goto", station=r.params.home_station)
     yield from mv.move_joints(r, [0.0, 0.0, 0.0, 0.0])
-
-
-def aborting(r: Runner) -> Step:
-    """Controlled retract to a safe pose, vent, home."""
-    if r.in_mouth:
-        yield from retract(r)
-    yield from mv.suction(r, "vent")
-    r.swab_held = False
-    yield from home(r)
 
 
 STEPS = {
     S.PREFLIGHT: preflight, S.PICK_SWAB: pick_swab, S.GO_TO_PATIENT: go_to_patient, S.SAMPLE: sample,
     S.RETRACT: retract, S.INTO_TUBE: into_tube, S.BREAK_OFF: break_off, S.RELEASE: release, S.HOME: home,
-    S.ABORTING: aborting,
+    S.ABORTING: lambda r: aborting(r, home), S.WITHDRAWING: withdrawing,
 }
 
 
-def make_step(r: Runner, state: S) -> Step:
+def make_step(r: RunContext, state: S) -> Step:
     return STEPS[state](r)
 
 
@@ -228,13 +229,13 @@ def _sealed(s: Any, seal_kpa: float) -> bool:
     return bool(s.sealed and s.pressure_kpa <= seal_kpa)
 
 
-def _fresh_force(r: Runner) -> Step:
+def _fresh_force(r: RunContext) -> Step:
     """The first force reading measured after the mark (the move before it has ended), in N."""
     fo = yield from mv.wait_input(r, "force_hist", "a fresh force reading", 1.0, after=True)
     return float(fo.force_n)
 
 
-def _dwell_in_window(r: Runner, dwell_s: float) -> Step:
+def _dwell_in_window(r: RunContext, dwell_s: float) -> Step:
     """Hold for `dwell_s` (by the readings' own stamps), then check the force of the last reading."""
     sp = r.params.sample
     mv.mark(r, r.mark + int(dwell_s * 1e9))

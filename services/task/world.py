@@ -8,15 +8,21 @@ from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
 from services.common.clock import SimClock
+from services.interfaces.platform import BaseEvent, BaseState
 from services.kinematics.messages import KinematicsState
 from services.motors.messages import MotorEvent, MotorState
 
 T = TypeVar("T")
 HISTORY = 4096  # inputs of each kind kept, newest last (about 80 s at 50 Hz)
+MAX_EVENTS = 256
 
 
 def _hist() -> deque[Any]:
     return deque(maxlen=HISTORY)
+
+
+def _events() -> deque[Any]:
+    return deque(maxlen=MAX_EVENTS)
 
 
 def first(items: Iterable[T], since_ns: int, until_ns: int | None, stamp: Callable[[T], int],
@@ -35,24 +41,27 @@ def first(items: Iterable[T], since_ns: int, until_ns: int | None, stamp: Callab
 
 @dataclass
 class World:
-    """Inputs as received. `clock` is the newest `stamp_ns` seen on any input: decisions use only it."""
+    """Inputs as received (stamps inside the window only). `clock` is the newest accepted `stamp_ns`:
+    decisions use only it."""
 
     clock: SimClock = field(default_factory=SimClock)
     motors: MotorState | None = None
     kin: KinematicsState | None = None
-    detections: dict[str, Any] = field(default_factory=dict)  # object id -> latest detection
+    base: BaseState | None = None
+    detections: dict[str, Any] = field(default_factory=dict)  # object id -> recent (frame, detection)
     suction: Any = None
     force: Any = None
     tool_status: Any = None
     motors_hist: deque[MotorState] = field(default_factory=_hist)
     kin_hist: deque[KinematicsState] = field(default_factory=_hist)
+    base_hist: deque[BaseState] = field(default_factory=_hist)
     suction_hist: deque[Any] = field(default_factory=_hist)
     force_hist: deque[Any] = field(default_factory=_hist)
-    motor_events: list[MotorEvent] = field(default_factory=list)
+    motor_events: deque[MotorEvent] = field(default_factory=_events)
+    base_events: deque[BaseEvent] = field(default_factory=_events)
     alive: set[str] = field(default_factory=set)
     estop: str | None = None
     paused: bool = False
-    confirmed: bool = False
 
     def now_ns(self) -> int:
         return self.clock.now_ns()

@@ -1,0 +1,154 @@
+"""The operator's commands (`task/cmd`): each counts only in the state that expects it, else a reason."""
+
+from __future__ import annotations
+
+import logging
+from typing import TYPE_CHECKING
+
+from services.common.messages import encode
+
+from .machine import ACTIVE
+from .messages import (
+    Abort,
+    Confirm,
+    Pause,
+    Rearm,
+    Refill,
+    Resume,
+    Retreat,
+    Start,
+    Status,
+    TaskCommand,
+    TaskEventKind,
+    TaskReply,
+)
+from .messages import TaskStateName as S
+from .supervisor import Cause, devices_ready
+
+if TYPE_CHECKING:
+    from .runner import Runner
+
+log = logging.getLogger(__name__)
+
+IN_MOUTH = "the swab may still be in the patient's mouth"
+
+
+def handle(rn: Runner, cmd: TaskCommand) -> TaskReply:
+    """Apply a command, announce it on task/events, and reply with the state after it."""
+    try:
+        ok, reason = apply(rn, cmd)
+    except Exception as exc:
+        log.exception("command %s failed", type(cmd).__name__)
+        rn.fail(Cause("bug", f"internal error in the task runner on {type(cmd).__name__.lower()}: {exc!r}"))
+        ok, reason = False, f"internal error: {exc!r}"
+    rn.status.note(TaskEventKind.COMMAND, trigger=f"task/{type(cmd).__name__.lower()}",
+                   reason="accepted" if ok else "rejected: " + reason, request=encode(cmd).decode())
+    return TaskReply(id=cmd.id, stamp_ns=rn.world.now_ns(), seq=rn.node.seq(rn.keys.task_cmd),
+                     accepted=ok, reason=reason[:1024], state=rn.snapshot())
+
+
+def apply(rn: Runner, cmd: TaskCommand) -> tuple[bool, str]:
+    """Accept (True, note) or reject (False, why) `cmd`, acting on the runner when accepted."""
+    st = rn.state
+    if isinstance(cmd, Status):
+        return True, ""
+    if isinstance(cmd, Start):
+        return _start(rn, cmd)
+    if isinstance(cmd, Abort):
+        if st in ACTIVE:
+            rn.fail(Cause("abort", cmd.reason), S.ABORTING)
+            return True, ""
+        if st == S.FAULT:
+            if not rn.ctx.may_be_in_mouth():
+                return False, "nothing to abort: the run has ended in fault; re-arm with `swab rearm`"
+            return _withdraw(rn, f"operator abort in fault: {cmd.reason}")
+        if st == S.ABORTING:
+            return False, "already aborting"
+        if st == S.WITHDRAWING:
+            return False, "the withdrawal from the mouth is running; `swab estop` stops everything"
+        return False, f"no active run to abort (state {st.value})"
+    if isinstance(cmd, Pause):
+        if st not in ACTIVE:
+            return False, f"no active run to pause (state {st.value})"
+        if rn.world.paused:
+            return False, "already paused"
+        rn.world.paused = True
+        rn.status.dirty = True
+        return True, "the current motion segment finishes, then the run holds"
+    if isinstance(cmd, Resume):
+        if st not in ACTIVE:
+            return False, f"cannot resume in state {st.value}"
+        if not rn.world.paused:
+            return False, "not paused"
+        rn.world.paused = False
+        rn.status.dirty = True
+        rn.engine.release()
+        return True, ""
+    if isinstance(cmd, Confirm):
+        if not rn.ctx.gate.waiting or st != S.GO_TO_PATIENT:
+            # Never latched: a confirmation counts only for the gate that is waiting now.
+            return False, f"no confirmation is awaited (state {st.value})"
+        rn.ctx.gate.confirmed = True
+        rn.engine.poll()
+        return True, ""
+    if isinstance(cmd, Retreat):
+        if st != S.FAULT:
+            return False, f"retreat only from fault (state {st.value})"
+        if not rn.ctx.may_be_in_mouth():
+            return False, "the swab is not in the mouth: nothing to withdraw"
+        return _withdraw(rn, "operator retreat")
+    if isinstance(cmd, Rearm):
+        if st != S.FAULT:
+            return False, f"not in fault (state {st.value})"
+        if rn.ctx.may_be_in_mouth():
+            return False, f"{IN_MOUTH}: withdraw it first (`swab retreat`)"
+        rn.world.estop = None
+        rn.fire("rearm", "operator re-armed")
+        return True, ""
+    if isinstance(cmd, Refill):
+        if st not in (S.IDLE, S.DONE, S.FAULT):
+            return False, f"a run is active (state {st.value}): refill between runs"
+        why = rn.inventory.refill(rn.world.now_ns(), cmd.slots, cmd.tubes)
+        if why is not None:
+            return False, why
+        rn.status.dirty = True
+        s = rn.inventory.stock()
+        return True, f"slots full {s.slots_full}, tubes free {s.tubes_free}"
+    return False, "unknown command"
+
+
+def _start(rn: Runner, cmd: Start) -> tuple[bool, str]:
+    st = rn.state
+    if st not in (S.IDLE, S.DONE):
+        return False, f"a run is active or not re-armed (state {st.value})"
+    if cmd.procedure not in rn.procedures:
+        return False, f"unknown procedure {cmd.procedure!r} (known: {', '.join(rn.procedures)})"
+    if rn.ctx.may_be_in_mouth():
+        return False, f"{IN_MOUTH}: withdraw it first"
+    why = rn.window.reason(cmd.stamp_ns)
+    if why is not None:
+        return False, f"command {why}"
+    took = rn.inventory.take()
+    if isinstance(took, str):
+        return False, took
+    slot, tube = took
+    rn.window.accept(cmd.stamp_ns, "start")
+    rn.world.stamp(cmd.stamp_ns)
+    try:
+        rn.begin_run(cmd, slot, tube)
+    except Exception as exc:  # sqlite3.IntegrityError and friends: no run without a ledger row
+        return False, f"ledger: {exc}"
+    rn.fire("start", f"start {cmd.procedure} sample {cmd.sample_id} patient {cmd.patient_id} "
+                     f"(slot {slot}, tube {tube})")
+    return True, ""
+
+
+def _withdraw(rn: Runner, why: str) -> tuple[bool, str]:
+    not_ready = devices_ready(rn.world)
+    if not_ready is not None:
+        return False, f"cannot withdraw: {not_ready}"
+    if not rn.stops.settled():
+        return False, "cannot withdraw: a stop is still waiting for its acknowledgement"
+    rn.world.estop = None  # the devices were cleared by the operator: only a new e-stop counts now
+    rn.fire("withdraw", why)
+    return True, "withdrawing the swab slowly along the measured insertion axis"

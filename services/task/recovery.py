@@ -1,0 +1,64 @@
+"""Leaving a run safely: the withdrawal out of the mouth and the abort, both from the measured state.
+
+Whatever interrupted the run, its stops were acknowledged first, and every retreat starts from what the
+devices measured after them (base/state for the stage, kinematics/state for the arm), never from what
+was last commanded: an interrupted motion never reached its target.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from . import moves as mv
+from .context import MOUTH_MARGIN_MM, RunContext
+from .ops import Step, StepFailed, Until
+
+
+def wait_stops(r: RunContext) -> Step:
+    """Until every stop the runner sent is acknowledged; an unacknowledged one (the e-stop went out) fails."""
+    yield Until(lambda w: r.svc.stops_settled() or None, r.params.timeouts.query_s, "the stops to be acknowledged")
+    failed = r.svc.stops_failed()
+    if failed:
+        raise StepFailed("stop_unacked", f"stop not acknowledged ({'; '.join(failed)}): e-stop published")
+    for stamp in r.svc.stop_stamps():
+        mv.mark_reply(r, stamp, "stop reply")
+
+
+def withdraw_move(r: RunContext) -> Step:
+    """If the measured stage offset puts the swab inside the mouth, withdraw it slowly to the approach
+    point along the measured insertion: the only motion allowed with the swab in the mouth."""
+    m, sp = r.mouth, r.params.sample
+    if m is None:
+        return False
+    st = yield from mv.stage_at_rest(r, r.params.timeouts.services_s)
+    offset = np.asarray(st.offset_mm, dtype=float)
+    depth = m.insertion_mm(offset)
+    if st.station != m.station or depth <= -MOUTH_MARGIN_MM:
+        r.entered = False
+        return False
+    back = m.approach_offset - offset
+    r.note(f"withdrawing: measured insertion {depth:.1f} mm past the entry; {float(np.linalg.norm(back)):.1f} mm "
+           f"back to the approach point at {sp.withdraw_speed_mm_s:g} mm/s")
+    yield from mv.base(r, "move", delta_mm=back, speed_mm_s=sp.withdraw_speed_mm_s)
+    r.entered = False
+    r.note(f"withdrawn: the tool point is {-m.insertion_mm(r.base_offset):.1f} mm in front of the mouth")
+    return True
+
+
+def withdrawing(r: RunContext) -> Step:
+    """From fault: the withdrawal alone. The run stays failed (re-arm required) once the swab is out."""
+    yield from wait_stops(r)
+    yield from withdraw_move(r)
+
+
+def aborting(r: RunContext, home: Callable[[RunContext], Step]) -> Step:
+    """Controlled retreat: withdraw from the mouth if inside, home from the measured arm angles, vent."""
+    yield from wait_stops(r)
+    if r.mouth is not None and r.base_station == r.mouth.station:
+        yield from withdraw_move(r)
+    yield from mv.arm_at_rest(r, r.params.timeouts.services_s)
+    yield from home(r)
+    # Vented at home, not in front of the patient: the swab drops where nobody is.
+    yield from mv.suction(r, "vent")
