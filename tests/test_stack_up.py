@@ -56,22 +56,43 @@ def _up(cfg_dir: Path, ep: str, tmp_path: Path) -> subprocess.Popen[str]:
 
 
 class _Reader(threading.Thread):
-    """Collects the stack's output and signals when a line containing `needle` appears."""
+    """Collects the stack's output and signals when a line containing `needle` appears; `wait` for a pattern."""
 
     def __init__(self, proc: subprocess.Popen[str], needle: str) -> None:
         super().__init__(daemon=True)
         self.proc, self.needle, self.lines = proc, needle, []
         self.seen = threading.Event()
+        self._cv = threading.Condition()
+        self.ended = False
 
     def run(self) -> None:
         assert self.proc.stdout is not None
         for line in self.proc.stdout:
-            self.lines.append(line)
+            with self._cv:
+                self.lines.append(line)
+                self._cv.notify_all()
             if self.needle in line:
                 self.seen.set()
+        with self._cv:
+            self.ended = True
+            self._cv.notify_all()
 
     def text(self) -> str:
-        return "".join(self.lines)
+        with self._cv:
+            return "".join(self.lines)
+
+    def wait(self, pattern: str, timeout_s: float, count: int = 1) -> list[re.Match[str]]:
+        """The first `count` matches of `pattern` in the output, waiting for new lines up to `timeout_s`."""
+        rx = re.compile(pattern)
+
+        def found() -> list[re.Match[str]] | None:
+            ms = [m for m in (rx.search(ln) for ln in self.lines) if m]
+            return ms[:count] if len(ms) >= count or self.ended else None
+
+        with self._cv:
+            ms = self._cv.wait_for(found, timeout_s) or []
+        assert len(ms) >= count, f"{pattern!r} x{count} not in the output within {timeout_s} s:\n{self.text()}"
+        return ms
 
 
 def test_up_starts_every_service_and_stops_cleanly(tmp_path: Path):

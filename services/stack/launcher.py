@@ -1,21 +1,23 @@
-"""Start the embedded router and every service as a process; wait for their tokens; stop them all."""
+"""Start the router (or join an external one) and every service as a process; wait for their tokens; stop them."""
 
 from __future__ import annotations
 
 import logging
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import zenoh
 
-from services.common.bus import BusConfig, open_session
+from services.common.bus import BusConfig, BusError, open_session
 from services.common.keys import Keys
 from services.common.launch import ServiceProcess, open_router
 from services.common.messages import CodecError, decode
 from services.task.messages import TaskState
 
-from .config import Backend, StackConfig, service_config_path
+from .config import Backend, RouterMode, StackConfig, service_config_path
+from .supervise import RestartPolicy, Supervisor
 
 log = logging.getLogger(__name__)
 
@@ -25,17 +27,23 @@ class StackError(RuntimeError):
 
 
 class Stack:
-    """The running stack. `start()` raises StackError naming the service that failed to come up."""
+    """The running stack. `start()` raises StackError naming the service that failed to come up.
+
+    `router` overrides `[stack].router`: `embedded` opens the router in this process, `external` connects to
+    one already listening on `endpoint`. `supervise()` (what `swab up` does) restarts services that die.
+    """
 
     def __init__(
         self, cfg: StackConfig, config_dir: str | Path, backend: Backend, log_dir: str | Path,
         endpoint: str | None = None, extra_args: dict[str, list[str]] | None = None,
+        router: RouterMode | None = None,
     ) -> None:
         self.cfg = cfg
         self.config_dir = Path(config_dir)
         self.backend = backend
         self.log_dir = Path(log_dir)
         self.endpoint = endpoint or cfg.stack.router_endpoint
+        self.router_mode: RouterMode = router or cfg.stack.router
         self.keys = Keys(cfg.bus.prefix)
         self.names = [s.name for s in cfg.stack.services if backend in s.backends]
         self.extra_args = extra_args or {}
@@ -43,19 +51,22 @@ class Stack:
         self.router: zenoh.Session | None = None
         self.session: zenoh.Session | None = None
         self.alive: set[str] = set()
-        self._cv = threading.Condition()
+        # One condition for tokens, process exits and the supervisor; `stopping` is set under it.
+        self.cv = threading.Condition()
+        self.stopping = False
+        self.supervisor: Supervisor | None = None
         self._token_sub: object | None = None
         self._task_sub: object | None = None
         self.task_state: TaskState | None = None
 
     def _on_token(self, sample: zenoh.Sample) -> None:
         name = str(sample.key_expr).rsplit("/", 1)[-1]
-        with self._cv:
+        with self.cv:
             if sample.kind == zenoh.SampleKind.PUT:
                 self.alive.add(name)
             else:
                 self.alive.discard(name)
-            self._cv.notify_all()
+            self.cv.notify_all()
 
     def _on_task(self, sample: zenoh.Sample) -> None:
         try:
@@ -65,36 +76,54 @@ class Stack:
 
     def start(self) -> None:
         self.log_dir.mkdir(parents=True, exist_ok=True)
-        router_cfg = self.cfg.stack.router_config
+        if self.router_mode == "embedded":
+            try:
+                self.router = open_router(self.endpoint, self.cfg.stack.router_config)
+            except Exception as exc:
+                raise StackError(f"cannot start the embedded router on {self.endpoint}: {exc}") from exc
         try:
-            self.router = open_router(self.endpoint, router_cfg)
-        except Exception as exc:
-            raise StackError(f"cannot start the embedded router on {self.endpoint}: {exc}") from exc
-        self.session = open_session(BusConfig(prefix=self.cfg.bus.prefix, zenoh=self.cfg.bus.zenoh,
-                                              connect=[self.endpoint]))
+            self.session = open_session(BusConfig(prefix=self.cfg.bus.prefix, zenoh=self.cfg.bus.zenoh,
+                                                  connect=[self.endpoint]))
+        except BusError as exc:
+            raise StackError(f"cannot reach the {self.router_mode} router at {self.endpoint}: {exc}") from exc
         self._token_sub = self.session.liveliness().declare_subscriber(
             self.keys.alive("*"), self._on_token, history=True)
         self._task_sub = self.session.declare_subscriber(self.keys.task_state, self._on_task)
         for name in self.names:
-            cfg_path = service_config_path(self.config_dir, name, self.backend)
-            if not cfg_path.is_file():
-                raise StackError(f"service {name}: config {cfg_path} does not exist")
-            self.procs[name] = ServiceProcess(
-                name, cfg_path, self.endpoint, extra=["--prefix", self.cfg.bus.prefix, *self.extra_args.get(name, [])],
-                log_dir=self.log_dir)
-            log.info("started %s (pid %d, config %s)", name, self.procs[name].proc.pid, cfg_path)
+            self.spawn(name)
         self._wait_all()
+
+    def spawn(self, name: str, header: str | None = None) -> ServiceProcess:
+        """Start (or, with a `header` for its log, restart) one service; its exit wakes the condition."""
+        cfg_path = service_config_path(self.config_dir, name, self.backend)
+        if not cfg_path.is_file():
+            raise StackError(f"service {name}: config {cfg_path} does not exist")
+        old = self.procs.get(name)
+        if old is not None:
+            old.wait_stopped()  # already dead: reaps it and closes its log handle
+        sp = ServiceProcess(name, cfg_path, self.endpoint,
+                            extra=["--prefix", self.cfg.bus.prefix, *self.extra_args.get(name, [])],
+                            log_dir=self.log_dir, append=header is not None, header=header)
+        self.procs[name] = sp
+        threading.Thread(target=self._reap, args=(sp,), name=f"reap-{name}", daemon=True).start()
+        log.info("%s %s (pid %d, config %s)", "restarted" if header else "started", name, sp.proc.pid, cfg_path)
+        return sp
+
+    def _reap(self, sp: ServiceProcess) -> None:
+        sp.proc.wait()
+        with self.cv:
+            self.cv.notify_all()
 
     def _wait_all(self) -> None:
         deadline = time.monotonic() + self.cfg.stack.start_timeout_s
-        with self._cv:
+        with self.cv:
             while True:
                 dead = self.dead()
                 if dead:
                     name = dead[0]
-                    tail = "\n".join(self.procs[name].output().splitlines()[-15:])
-                    raise StackError(f"service {name} exited with code {self.procs[name].proc.returncode} "
-                                     f"during start-up; its log ({self.procs[name].log_path}) ends:\n{tail}")
+                    sp = self.procs[name]
+                    raise StackError(f"service {name} exited with code {sp.proc.returncode} during start-up; "
+                                     f"its log ({sp.log_path}) ends:\n{sp.tail(self.cfg.stack.log_tail_lines)}")
                 missing = [n for n in self.names if n not in self.alive]
                 if not missing:
                     return
@@ -102,13 +131,35 @@ class Stack:
                 if left <= 0:
                     raise StackError(f"service(s) {', '.join(missing)} not alive within "
                                      f"{self.cfg.stack.start_timeout_s:.0f} s (logs in {self.log_dir})")
-                self._cv.wait(min(left, 0.2))
+                self.cv.wait(min(left, 1.0))
 
     def dead(self) -> list[str]:
         return [n for n, p in self.procs.items() if not p.alive()]
 
+    def supervise(self, on_failure: Callable[[str], None]) -> Supervisor:
+        """Restart services that die (after `start()`); `on_failure(message)` once the restart limit is hit."""
+        p = self.cfg.stack
+        self.supervisor = Supervisor(
+            self, RestartPolicy(p.restart_initial_s, p.restart_max_s, p.restart_limit, p.restart_window_s),
+            on_failure, p.start_timeout_s, p.log_tail_lines)
+        self.supervisor.start()
+        return self.supervisor
+
+    def status(self, name: str) -> str:
+        if self.supervisor is not None:
+            return self.supervisor.status(name)
+        return "up" if name in self.alive else "DOWN"
+
     def stop(self) -> dict[str, int]:
-        """Stop services in reverse start order; returns each exit code. Safe to call twice."""
+        """Stop services in reverse start order, each with its own SIGTERM grace; returns each exit code.
+
+        Safe to call twice. A slow or overrun shutdown is logged with the service's name (common.launch).
+        """
+        with self.cv:
+            self.stopping = True
+            self.cv.notify_all()
+        if self.supervisor is not None:
+            self.supervisor.join()
         codes: dict[str, int] = {}
         for name in reversed(list(self.procs)):
             codes[name] = self.procs[name].stop(self.cfg.stack.stop_timeout_s)

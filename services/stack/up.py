@@ -19,7 +19,7 @@ log = logging.getLogger("swab.up")
 
 
 def status_line(stack: Stack) -> str:
-    marks = " ".join(f"{n}:{'up' if n in stack.alive else 'DOWN'}" for n in stack.names)
+    marks = " ".join(f"{n}:{stack.status(n)}" for n in stack.names)
     t = stack.task_state
     task = "" if t is None else (f" | task {t.state.value} {t.step}/{t.n_steps}"
                                  f"{' paused' if t.paused else ''}{' - ' + t.last_error if t.last_error else ''}")
@@ -31,6 +31,8 @@ def cli(argv: list[str] | None = None) -> int:
     ap.add_argument("--backend", choices=["sim", "real"], default="sim", help="simulated or real hardware")
     ap.add_argument("--config", default="configs", metavar="DIR", help="configuration set (default configs)")
     ap.add_argument("--endpoint", default=None, help="router endpoint (default from stack.toml)")
+    ap.add_argument("--router", choices=["embedded", "external"], default=None,
+                    help="run the router here (embedded) or join one on --endpoint (external); default stack.toml")
     ap.add_argument("--log-dir", default=None, help="service logs (default runs/up-<time>)")
     ap.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     args = ap.parse_args(argv)
@@ -43,24 +45,30 @@ def cli(argv: list[str] | None = None) -> int:
     log_dir = Path(args.log_dir or f"runs/up-{time.strftime('%Y%m%d-%H%M%S')}")
     stop = threading.Event()
     stop_on_signals(stop)
-    stack = Stack(cfg, args.config, args.backend, log_dir, args.endpoint)
+    stack = Stack(cfg, args.config, args.backend, log_dir, args.endpoint, router=args.router)
+    failures: list[str] = []
+
+    def give_up(message: str) -> None:
+        failures.append(message)
+        stop.set()
+
     rc = 0
     try:
         stack.start()
-        log.info("stack up on %s: %s (logs in %s); Ctrl-C stops it", stack.endpoint, ", ".join(stack.names), log_dir)
+        log.info("stack up on %s (%s router): %s (logs in %s); Ctrl-C stops it", stack.endpoint,
+                 stack.router_mode, ", ".join(stack.names), log_dir)
+        # A dead service is restarted: every actuator starts disabled and the task runner faults on the lost
+        # token until a re-arm, so a restart never moves anything (docs/timing.md, services/stack/supervise.py).
+        stack.supervise(give_up)
         last = ""
         while not stop.wait(1.0):
             line = status_line(stack)
             if line.split("] ", 1)[1] != last:
                 log.info("%s", line)
                 last = line.split("] ", 1)[1]
-            dead = stack.dead()
-            if dead:
-                # A dead service cannot be trusted to restart into a safe state on its own: stop everything.
-                log.error("service %s exited (code %s): stopping the stack", dead[0],
-                          stack.procs[dead[0]].proc.returncode)
-                rc = 1
-                break
+        if failures:
+            log.error("%s", failures[0])
+            rc = 1
     except StackError as exc:
         log.error("%s", exc)
         rc = 1
