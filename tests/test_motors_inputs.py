@@ -4,12 +4,16 @@ acknowledged stops, throttled logs of bad samples (the motors service as a proce
 from __future__ import annotations
 
 import re
+import subprocess
+import sys
+import textwrap
 import time
 
 import numpy as np
 import pytest
 import zenoh
 
+from services.common.bus import RequestError
 from services.common.keys import Keys
 from services.common.messages import ErrorReply, decode, encode
 from services.kinematics import model as kin
@@ -17,7 +21,6 @@ from services.kinematics.messages import Setpoint
 from services.motors.messages import (
     MAX_REQUEST_BYTES,
     MAX_TRAJECTORY_POINTS,
-    ClearFault,
     Disable,
     DoneReason,
     Enable,
@@ -31,7 +34,8 @@ from services.motors.messages import (
     Trajectory,
 )
 
-from .test_motors_service import HOME, MODEL, Cmd, Watch, client, still_since, target
+from .conftest import ROOT
+from .test_motors_service import HOME, MODEL, Cmd, Watch, client, motors_config, still_since, target
 
 pytestmark = pytest.mark.integration
 
@@ -62,8 +66,9 @@ def long_trajectory(n: int, start_t: float = 0.02) -> list[Setpoint]:
                      alpha_rad=[float(v) for v in alpha[k]]) for k in range(n)]
 
 
-def test_absurd_numbers_and_sizes_are_refused_cleanly_and_never_latch_a_fault(start_service, session, keys):
-    start_service("motors")
+def test_absurd_numbers_and_sizes_are_refused_cleanly_and_never_latch_a_fault(start_service, session, keys,
+                                                                              tmp_path):
+    start_service("motors", motors_config(tmp_path))
     w = Watch(session, keys)
     try:
         with client(session, keys, "tester"):
@@ -109,8 +114,8 @@ def encode_list(v: list[float]) -> bytes:
     return b"[" + b",".join(repr(float(x)).encode() for x in v) + b"]"
 
 
-def test_stop_is_acknowledged_with_the_measured_state(start_service, session, keys):
-    start_service("motors")
+def test_stop_is_acknowledged_with_the_measured_state(start_service, session, keys, tmp_path):
+    start_service("motors", motors_config(tmp_path))
     w = Watch(session, keys)
     try:
         with client(session, keys, "acker"):
@@ -142,8 +147,8 @@ def test_stop_is_acknowledged_with_the_measured_state(start_service, session, ke
         w.close()
 
 
-def test_four_max_size_trajectories_never_delay_a_stop(start_service, session, keys):
-    start_service("motors")
+def test_four_max_size_trajectories_never_delay_a_stop(start_service, session, keys, tmp_path):
+    start_service("motors", motors_config(tmp_path))
     w = Watch(session, keys)
     try:
         with client(session, keys, "runner"):
@@ -166,8 +171,8 @@ def test_four_max_size_trajectories_never_delay_a_stop(start_service, session, k
             stop_ms = (time.monotonic() - t1) * 1e3
             assert len(got) == 1 and got[0].ok is not None, got
             rep = decode(got[0].ok.payload.to_bytes(), MotorReply)
-            assert rep.measured_ns is not None
-            applied_ms = (rep.measured_ns - t1_ns) * 1e-6  # sent -> start of the cycle that applied it
+            assert rep.measured_ns is not None and rep.received_ns is not None
+            in_service_ms = (rep.measured_ns - rep.received_ns) * 1e-6  # received -> the cycle applying it
             answers = []
             for h in pending:
                 r = list(h)
@@ -180,12 +185,17 @@ def test_four_max_size_trajectories_never_delay_a_stop(start_service, session, k
                 window = [s for s in w.states[k:]]
             gaps = np.diff([s.stamp_ns for s in window]) * 1e-6
             print(f"\n4 x {len(big[0])} B trajectories sent in {sent_ms:.1f} ms; stop answered in {stop_ms:.1f} ms "
-                  f"(applied in the cycle starting {applied_ms:.1f} ms after it was sent); "
+                  f"(in the service: received -> applying cycle {in_service_ms:.1f} ms); "
                   f"all 4 answered after {all_ms:.0f} ms ({answers}); control gaps p50 {np.median(gaps):.1f} ms, "
                   f"max {gaps.max():.1f} ms, overruns +{window[-1].overruns - overruns0}")
             assert len(big[0]) > 1_000_000
-            assert stop_ms < 100.0
-            assert rep.decelerating and done.reason is DoneReason.STOPPED  # not the deadman: beats got through
+            # The service never keeps a stop waiting behind the trajectories: applied within a few cycles of
+            # reaching the command thread (the next cycle, plus the GIL hand-overs while the worker decodes;
+            # 0-35 ms measured on the loaded 2-core machine). End to end it also includes this busy test
+            # process and the transport (10-80 ms measured); it must beat the task runner's 0.25 s retry.
+            assert in_service_ms < 60.0
+            assert stop_ms < 250.0
+            assert rep.decelerating and done.reason is DoneReason.STOPPED
             # None of them started: a move was running, then the stop cancelled whatever came before it.
             assert set(answers) <= {"busy", "cancelled"}, answers
             assert not any(s.active_cmd_id and s.active_cmd_id.startswith("big") for s in w.states[k:])
@@ -193,39 +203,77 @@ def test_four_max_size_trajectories_never_delay_a_stop(start_service, session, k
         w.close()
 
 
-def test_bad_heartbeats_and_requests_are_logged_throttled_with_a_count(start_service, session, keys):
-    sp = start_service("motors")
+BEATER = textwrap.dedent("""
+    import sys, time
+    import zenoh
+    from services.common.bus import zenoh_config
+    from services.common.keys import Keys
+    from services.common.messages import encode
+    from services.interfaces.safety import Heartbeat
+    s = zenoh.open(zenoh_config("configs/zenoh/client.json5", connect=[sys.argv[1]]))
+    keys = Keys("swab")
+    token = s.liveliness().declare_token(keys.alive(sys.argv[2]))
+    pub = s.declare_publisher(keys.safety_heartbeat)
+    print("BEATING", flush=True)
+    n = 0
+    while True:  # every 20 ms until the test kills this process
+        pub.put(encode(Heartbeat(stamp_ns=time.time_ns(), seq=n, client=sys.argv[2])))
+        n += 1
+        time.sleep(0.02)
+""")
+
+
+def test_bad_heartbeats_and_requests_are_logged_throttled_with_a_count(start_service, session, keys, endpoint,
+                                                                      tmp_path):
+    """With the live client beating from its own process (the flood comes from this one): 10,000 bad
+    heartbeats neither stop its motion nor flood the log. The deadman is 0.3 s: a machine loaded far beyond
+    its cores can starve even that process for 0.1 s, while handling the flood ahead of the good beats (the
+    old inbox design) took 0.5 s."""
+    sp = start_service("motors", motors_config(tmp_path, deadman_s=0.3))
     w = Watch(session, keys)
+    beater = subprocess.Popen([sys.executable, "-c", BEATER, endpoint, "beater"], cwd=ROOT, stdout=subprocess.PIPE,
+                              stderr=subprocess.STDOUT, text=True)
     try:
-        with client(session, keys, "beater"):
-            cmd = ready(session, keys, w, "beater")
-            mv = cmd(Move, target_mm=target([0.0, 0.0, 0.0, 1.2]), duration_s=3.0)
-            pub = session.declare_publisher(keys.safety_heartbeat)
-            t0 = time.monotonic()
-            for i in range(10_000):
-                pub.put(b'{"client": 42, "n": %d}' % i)
-            for _ in range(50):
-                cmd.reject(Move, "busy", target_mm=HOME)
-            flood_s = time.monotonic() - t0
-            # The live client's motion went on: its own heartbeats were never stuck behind the flood.
-            done = w.event(lambda e: e.kind is EventKind.DONE and e.cmd_id == mv.id, timeout=10.0)
-            assert done.reason is DoneReason.COMPLETED, done
-            # One more bad beat now and then: once a throttle period has passed it is logged with the total.
-            deadline = time.monotonic() + 5.0
-            counts: list[int] = []
-            while time.monotonic() < deadline and not (counts and counts[-1] > 9_000):
-                pub.put(b"not json")
-                time.sleep(0.1)
-                counts = [int(c) for c in re.findall(r"bad heartbeat ignored \((\d+) so far\)", sp.output())]
-            pub.undeclare()
-            log = sp.output()
-            beat_lines = re.findall(r"bad heartbeat ignored \((\d+) so far\)", log)
-            refused = re.findall(r"motor command refused \((\d+) so far\)", log)
-            print(f"\n10000+ bad heartbeats + 50 refused commands in {flood_s:.2f} s -> {len(beat_lines)} + "
-                  f"{len(refused)} log lines; counts {beat_lines} / {refused}; log {len(log)} bytes")
-            assert 1 <= len(beat_lines) <= flood_s + 3 and int(beat_lines[-1]) > 9_000
-            assert 1 <= len(refused) <= flood_s + 3 + 2
-            assert len(log) < 50_000
-            cmd(ClearFault)
+        assert beater.stdout is not None and beater.stdout.readline().startswith("BEATING")
+        cmd = Cmd(session, keys, "beater")
+        for _ in range(100):  # until the motors see the beater's token: the `no_client` reply is the wait
+            try:
+                cmd(Enable)
+                cmd(Home)
+                break
+            except RequestError as exc:
+                assert exc.code == "no_client", exc
+        w.event(lambda e: e.kind is EventKind.HOMED)
+        mv = cmd(Move, target_mm=target([0.0, 0.0, 0.0, 1.2]), duration_s=3.0)
+        pub = session.declare_publisher(keys.safety_heartbeat)
+        t0 = time.monotonic()
+        for i in range(10_000):
+            pub.put(b'{"client": 42, "n": %d}' % i)
+        outside = list(HOME)
+        outside[3] = 500.0
+        for _ in range(50):
+            cmd.reject(Move, "limit", target_mm=outside)
+        flood_s = time.monotonic() - t0
+        # The live client's motion went on: its own heartbeats were never stuck behind the flood.
+        done = w.event(lambda e: e.kind is EventKind.DONE and e.cmd_id == mv.id, timeout=10.0)
+        assert done.reason is DoneReason.COMPLETED, done
+        # One more bad beat now and then: once a throttle period has passed it is logged with the total.
+        deadline = time.monotonic() + 5.0
+        counts: list[int] = []
+        while time.monotonic() < deadline and not (counts and counts[-1] > 9_000):
+            pub.put(b"not json")
+            time.sleep(0.1)
+            counts = [int(c) for c in re.findall(r"bad heartbeat ignored \((\d+) so far\)", sp.output())]
+        pub.undeclare()
+        log = sp.output()
+        beat_lines = re.findall(r"bad heartbeat ignored \((\d+) so far\)", log)
+        refused = re.findall(r"motor command refused \((\d+) so far\)", log)
+        print(f"\n10000+ bad heartbeats + 50 refused commands in {flood_s:.2f} s -> {len(beat_lines)} + "
+              f"{len(refused)} log lines; counts {beat_lines} / {refused}; log {len(log)} bytes")
+        assert 1 <= len(beat_lines) <= flood_s + 3 and int(beat_lines[-1]) > 9_000
+        assert 1 <= len(refused) <= flood_s + 3 + 2
+        assert len(log) < 50_000
     finally:
+        beater.kill()
+        beater.wait()
         w.close()

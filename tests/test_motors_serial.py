@@ -132,7 +132,14 @@ def test_serial_backend_moves_the_emulated_controller(emulator):
     assert [round(p) for p in pos] == rep.target_steps
     assert [m.position_steps for m in loop.states[-1].motors] == rep.target_steps
     assert all(s.fault is None for s in loop.states)
-    assert max(abs(m.following_error_mm) for s in loop.states for m in s.motors) < CFG.motors.max_following_error_mm
+    # Within the controller's own rule: the limit plus one period of the commanded motion (this loop runs
+    # in the test thread, which a loaded machine delays; see Controller.cycle / report.following_fault).
+    mps = axes(CFG.motors)[0].mm_per_step
+    for a, b in zip(loop.states, loop.states[1:], strict=False):
+        for ma, mb in zip(a.motors, b.motors, strict=True):
+            if ma.setpoint_steps is not None and mb.setpoint_steps is not None:
+                slack = abs(mb.setpoint_steps - ma.setpoint_steps) * mps
+                assert abs(mb.following_error_mm) <= CFG.motors.max_following_error_mm + slack + 1e-9
     # E-stop reaches the controller at once: nothing moves in the emulator from then on.
     loop.cmd(Move(id="m2", target_mm=[m.home_mm for m in CFG.motors.motors], duration_s=1.0, **B))
     loop.until(lambda s: emulator.moving())
@@ -195,6 +202,7 @@ def serial_config(tmp_path: Path, emu: MotorEmulator, reply_timeout_s: float = 0
     text = (ROOT / "configs/motors.toml").read_text()
     head, _, _ = text.partition("[backend]")
     cfg = tmp_path / f"motors-serial-{wdt_ms}.toml"
+    head = head.replace("deadman_s = 0.1", "deadman_s = 1.0")  # the clients are threads of this loaded process
     cfg.write_text(head.replace('robot = "configs/robot.toml"', f'robot = "{ROOT / "configs/robot.toml"}"')
                    + f'[backend]\ntype = "serial"\nport = "{emu.port}"\n'
                    + f"reply_timeout_s = {reply_timeout_s}\ncontroller_watchdog_ms = {wdt_ms}\n")

@@ -9,6 +9,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -48,6 +49,23 @@ PERIOD_S = 0.01
 
 def target(alpha: list[float]) -> list[float]:
     return [float(v) for v in kin.cable_lengths(MODEL, alpha)]
+
+
+# The clients of these tests are threads of a test process on a loaded machine, which can be starved for
+# longer than the 0.1 s deadman; tests about something else run the service with this one. The deadman
+# has its own tests, at the configured 0.1 s.
+LENIENT_DEADMAN_S = 1.0
+
+
+def motors_config(tmp_path: Path, deadman_s: float = LENIENT_DEADMAN_S, rate_hz: float = 100.0) -> Path:
+    text = (ROOT / "configs/motors.toml").read_text()
+    for old, new in (("deadman_s = 0.1", f"deadman_s = {deadman_s}"), ("rate_hz = 100.0", f"rate_hz = {rate_hz}"),
+                     ('robot = "configs/robot.toml"', f'robot = "{ROOT / "configs/robot.toml"}"')):
+        assert old in text
+        text = text.replace(old, new, 1)
+    cfg = tmp_path / f"motors-{deadman_s}-{rate_hz}.toml"
+    cfg.write_text(text)
+    return cfg
 
 
 class Watch:
@@ -161,8 +179,8 @@ def check_estop(session: zenoh.Session, keys: Keys, w: Watch, cmd: Cmd, period_s
     assert ev.reason is DoneReason.ESTOP
 
 
-def test_commands_rejections_motion_and_estop(start_service, session, keys):
-    start_service("motors")
+def test_commands_rejections_motion_and_estop(start_service, session, keys, tmp_path):
+    start_service("motors", motors_config(tmp_path))
     w = Watch(session, keys)
     cmd = Cmd(session, keys, "tester")
     try:
@@ -367,10 +385,7 @@ def test_deadman_stops_motion_when_the_client_dies_or_goes_quiet(start_service, 
 
 
 def test_500_hz_control_rate(start_service, session, keys, tmp_path):
-    text = (ROOT / "configs/motors.toml").read_text().replace("rate_hz = 100.0", "rate_hz = 500.0", 1)
-    cfg = tmp_path / "motors-500.toml"
-    cfg.write_text(text.replace('robot = "configs/robot.toml"', f'robot = "{ROOT / "configs/robot.toml"}"', 1))
-    start_service("motors", cfg)
+    start_service("motors", motors_config(tmp_path, rate_hz=500.0))
     w = Watch(session, keys)
     cmd = Cmd(session, keys, "fast")
     try:

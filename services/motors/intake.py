@@ -47,6 +47,7 @@ class Job:
     rid: str | None = None
     prep: Prepared | None = None
     replans: int = 0
+    received_ns: int = 0
 
 
 def settle(fut: Future[MotorReply], result: MotorReply | None = None, exc: BaseException | None = None) -> None:
@@ -88,7 +89,7 @@ class Intake:
     # --- command thread ---------------------------------------------------------------------------
     def submit(self, query: zenoh.Query) -> None:
         self.arrived += 1
-        job = Job(query, self.arrived, time.monotonic() + HANDOFF_WAIT_S)
+        job = Job(query, self.arrived, time.monotonic() + HANDOFF_WAIT_S, received_ns=self.node.clock.now_ns())
         job.future.add_done_callback(self._finished_cb(job))
         self.pending.append(job)
         payload = query.payload

@@ -176,7 +176,9 @@ class MotorReply(Reply, kw_only=True):
     Acknowledged, not just received: the reply is sent after the control cycle that applied the command
     has commanded the drives and read them back, and carries what was measured in that cycle (`state_seq`
     and `measured_ns` name that cycle's `MotorState`): `status`, `position_steps` and `velocity_mm_s` per
-    motor, `moving` (any measured velocity non-zero) and `decelerating` (a stop ramp is running). So the
+    motor, `moving` (any measured velocity non-zero) and `decelerating` (a stop ramp is running);
+    `received_ns` is when the command reached the service's command thread (so `measured_ns -
+    received_ns` is the time the service itself took to apply it, transport excluded). So the
     reply to `stop` means the ramp to rest has started (`decelerating`; the `done` event with reason
     `stopped` follows when it ends, `duration_s` from now), or that nothing was moving (`moving` false);
     the reply to `hold` and `disable` means the motors are held (or de-energised) as measured.
@@ -191,6 +193,7 @@ class MotorReply(Reply, kw_only=True):
     target_mm: Cables8 | None = None
     rounding_mm: Rounding8 | None = None
     duration_s: Seconds | None = None
+    received_ns: StampNs | None = None
     state_seq: Seq | None = None
     measured_ns: StampNs | None = None
     position_steps: Steps8 | None = None

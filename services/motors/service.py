@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import queue
+import sys
 import threading
 import time
 
@@ -31,7 +32,8 @@ log = logging.getLogger(__name__)
 SERVICE = "motors"
 MAX_HEARTBEAT_BYTES = 1_024  # a Heartbeat is ~80 bytes; anything far larger is not one
 HALTING = (Stop, Hold, Disable)  # cancel every motion command that arrived or was stamped before them
-MAX_CLIENTS = 256  # clients whose last halt stamp is kept (beyond: the arrival rule alone)
+MAX_CLIENTS = 256
+SWITCH_INTERVAL_S = 0.001  # clients whose last halt stamp is kept (beyond: the arrival rule alone)
 
 
 class MotorsService:
@@ -163,6 +165,7 @@ class MotorsService:
         self.node.publish(self.keys.motors_state, state)
         # Acknowledged after the cycle that applied them, with what it measured (MotorReply).
         for job, rep in applied:
+            rep.received_ns = job.received_ns
             settle(job.future, measured(rep, state))
         events, ctl.events = ctl.events, []
         for ev in events:
@@ -213,6 +216,9 @@ class MotorsService:
 
 
 def main(cfg: MotorsConfig, config_path: str = "configs/motors.toml") -> None:
+    # The control thread must get the GIL promptly while the worker checks a big trajectory in Python:
+    # a 1 ms switch interval (default 5 ms) bounds that wait to about a millisecond per hand-over.
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     stop = threading.Event()
     stop_on_signals(stop)
     backend = create_backend(cfg.backend, axes(cfg.motors))
