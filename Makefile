@@ -23,6 +23,11 @@ test: $(STAMP)
 	$(VENV)/bin/mypy
 	$(PY) -m pytest -q tests
 
+# The suite on a busy machine: one CPU hog per core for the whole session (tests/conftest.py cpu_hog).
+.PHONY: test-hog
+test-hog: $(STAMP)
+	SWAB_CPU_HOG=1 $(PY) -m pytest -q tests
+
 lint: $(STAMP)
 	$(VENV)/bin/ruff check services tests bench
 	$(VENV)/bin/mypy
@@ -32,6 +37,7 @@ bench: $(STAMP)
 	$(PY) bench/motors.py
 	$(PY) bench/vision.py
 	$(PY) bench/recorder.py
+	$(PY) bench/jitter.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import os
+import shutil
 import socket
+import subprocess
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -20,6 +24,34 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+@pytest.fixture(scope="session", autouse=True)
+def cpu_hog() -> Iterator[None]:
+    """`SWAB_CPU_HOG=1` (`make test-hog`): one CPU hog per core for the whole session, so the suite proves it
+    holds on a busy machine; stopped at the end, even on failure. Busy Python loops that also quit when pytest
+    is gone (`SWAB_CPU_HOG=stress-ng`: `stress-ng --cpu N` instead)."""
+    mode = os.environ.get("SWAB_CPU_HOG", "")
+    if mode in ("", "0"):
+        yield
+        return
+    n = os.cpu_count() or 1
+    if mode == "stress-ng" and shutil.which("stress-ng"):
+        hogs = [subprocess.Popen(["stress-ng", "--cpu", str(n), "--timeout", "4h", "-q"])]
+    else:
+        loop = "import os\np = os.getppid()\nwhile os.getppid() == p:\n    for _ in range(2_000_000):\n        pass\n"
+        hogs = [subprocess.Popen([sys.executable, "-c", loop]) for _ in range(n)]
+    try:
+        yield
+    finally:
+        for h in hogs:
+            h.terminate()
+        for h in hogs:
+            try:
+                h.wait(10)
+            except subprocess.TimeoutExpired:
+                h.kill()
+                h.wait()
 
 
 @pytest.fixture
