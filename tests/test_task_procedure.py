@@ -22,13 +22,14 @@ NOMINAL = ["preflight", "pick_swab", "go_to_patient", "sample", "retract", "into
 
 def _ledger(tmp: Path) -> list[tuple]:
     with sqlite3.connect(tmp / "ledger.sqlite") as db:
-        return db.execute("SELECT sample_id, tube_id, outcome, failure_reason, step FROM runs").fetchall()
+        return db.execute("SELECT sample_id, tube_id, outcome, failure_reason, step FROM runs ORDER BY start_ns"
+                          ).fetchall()
 
 
 @pytest.fixture
 def stack(tmp_path: Path, request: pytest.FixtureRequest):
     overrides = dict(getattr(request, "param", {}))
-    services = overrides.pop("_services", ["sim", "kinematics", "motors", "vision", "task"])
+    services = overrides.pop("_services", ["sim", "platform", "kinematics", "motors", "vision", "task"])
     extra = {k: [a.replace("{tmp}", str(tmp_path)) for a in v] for k, v in overrides.pop("_extra", {}).items()}
     ep = f"tcp/127.0.0.1:{free_port()}"
     st = up(config_dir(tmp_path, overrides, services=services), ep, tmp_path / "logs", extra)
@@ -48,17 +49,24 @@ RRD = "{tmp}/monitor.rrd"
 
 
 @pytest.mark.parametrize("stack", [{
-    "_services": ["sim", "kinematics", "motors", "vision", "task", "monitor"],
+    "_services": ["sim", "platform", "kinematics", "motors", "vision", "task", "monitor"],
     "_extra": {"monitor": ["--save", RRD, "--no-serve", "--no-spawn", "--recording-id", "nominal"]},
 }], indirect=True)
-def test_nominal_procedure_end_to_end(stack, tmp_path: Path):
+def test_two_runs_in_a_row_end_to_end(stack, tmp_path: Path):
+    """The whole procedure twice on one stack: the second run takes the next swab (slot 1) and tube (t2)."""
     st, session, watch = stack
     keys = Keys("swab")
     start_run(session, keys)
     watch.wait(lambda: watch.reached(S.DONE) or watch.reached(S.FAULT) or watch.reached(S.IDLE), 240, "the run to end")
     assert watch.transitions() == NOMINAL, (watch.transitions(), watch.last_error())
     assert any("break detected" in e.reason for e in watch.events if e.kind == "note")
-    assert _ledger(tmp_path) == [("S1", "t1", "success", None, "home")]
+    n = len(watch.transitions())
+    rep = start_run(session, keys, "S2")
+    assert rep.state.slots_full == [1, 2, 3] and rep.state.tubes_free == ["t2", "t3", "t4"], rep.state
+    watch.wait(lambda: watch.transitions()[-1:] in (["done"], ["fault"], ["idle"]) and len(watch.transitions()) > n,
+               240, "the second run to end")
+    assert watch.transitions()[n:] == NOMINAL, (watch.transitions()[n:], watch.last_error())
+    assert _ledger(tmp_path) == [("S1", "t1", "success", None, "home"), ("S2", "t2", "success", None, "home")]
     # The monitor's recording of the run, read back (it is flushed when the monitor stops).
     assert st.procs["monitor"].stop() == 0
     from rerun.chunk import RrdReader
@@ -132,17 +140,42 @@ def test_seal_always_fails_aborts(stack, tmp_path: Path):
 # presses into the pharynx and the force passes the limit.
 @pytest.mark.parametrize("stack", [{"station.toml": {"patient": {"stiffness_n_per_mm": 1.0}},
                                     "procedure.toml": {"sample": {"nominal_depth_mm": 115.0}}}], indirect=True)
-def test_over_force_retracts_and_faults(stack, tmp_path: Path):
+def test_over_force_in_the_throat_withdraws_without_contact(stack, tmp_path: Path):
+    """A fault during sampling: stop, then the slow withdrawal along the measured axis, with no collision."""
+    import numpy as np
+
+    from services.common.messages import decode
+    from services.sim.messages import WorldState
+    from services.sim.station import load_station
+
     _, session, watch = stack
-    start_run(session, Keys("swab"))
-    last = _end(watch)
-    assert watch.transitions()[-3:] == ["sample", "aborting", "fault"], watch.transitions()
+    worlds: list[WorldState] = []
+    sub = session.declare_subscriber(Keys("swab").sim_world, lambda s: worlds.append(decode(s.payload.to_bytes(),
+                                                                                          WorldState)))
+    try:
+        start_run(session, Keys("swab"))
+        watch.wait(lambda: watch.reached(S.SAMPLE), 120, "sampling")
+        at_sample = worlds[-1].collisions
+        last = _end(watch, 120)
+        watch.wait(lambda: watch.transitions()[-2:] == ["withdrawing", "fault"], 60, "the withdrawal")
+        n = len(worlds)
+        watch.wait(lambda: len(worlds) > n + 5, 5, "the world after the withdrawal")
+    finally:
+        sub.undeclare()
+    assert watch.transitions()[-4:] == ["sample", "fault", "withdrawing", "fault"], watch.transitions()
     assert "over-force" in (last.last_error or "")
+    # No collision in the mouth, on the way in or out (the simulator counts bite block, oral cavity, face).
+    assert worlds[-1].collisions == at_sample, (worlds[-1].collisions, worlds[-1].last_collision)
+    # The swab is still held, its tip in front of the bite block (patient frame x < 0: outside the mouth).
+    held = [s for s in worlds[-1].swabs if s.status == "held"]
+    assert len(held) == 1
+    patient = load_station(tmp_path / "configs/station.toml").patient
+    tip = np.reshape(held[0].pose_world, (4, 4)) @ np.array([0.0, 0.0, held[0].length_mm, 1.0])
+    assert (np.linalg.inv(patient) @ tip)[0] < 0.0
+    assert not watch.states[-1].swab_in_mouth
     (row,) = _ledger(tmp_path)
-    assert row[2] == "fault" and "over-force" in row[3]
-    # Retracted out of the mouth and homed before the fault: the base is back home.
-    cmds = [e for e in watch.events if e.kind == "command" and "goto" in e.request and "home" in e.request]
-    assert cmds, "no retract-and-home after the over-force"
+    assert row[2] == "fault" and "over-force" in row[3] and "withdrawn" in row[3], row
+    assert any(n.startswith("withdrawing: measured insertion") for n in _notes(watch))
 
 
 def test_service_killed_mid_step_stops_safely(stack, tmp_path: Path):

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-from collections import deque
 from typing import Any
 
 import zenoh
@@ -18,7 +17,7 @@ from services.motors import messages as mm
 from services.vision import messages as vm
 
 from .window import StampWindow
-from .world import World
+from .world import History, World
 
 log = logging.getLogger(__name__)
 
@@ -97,7 +96,7 @@ class Inputs:
             getattr(w, hist).append(msg)
         if tag == "detections":
             for d in msg.detections:
-                w.detections.setdefault(d.object_id, deque(maxlen=1024)).append((msg, d))
+                w.detections.setdefault(d.object_id, History(1024)).append((msg, d))
         return True
 
     def _throttled(self, tag: str) -> ThrottledLog:

@@ -13,7 +13,7 @@ from services.vision import messages as vm
 
 from .context import RunContext
 from .ops import Query, Step, StepFailed, Until
-from .world import first
+from .world import Scan
 
 CLIENT = "task"
 # A motion ended by the device's own latch is that latch, not a failed step (the runner faults at once).
@@ -103,7 +103,8 @@ def wait_input(r: RunContext, hist: str, what: str, timeout_s: float, pred: Any 
     `pred`, within `timeout_s` of the mark; the mark moves to its stamp."""
     since = r.mark + (1 if after else 0)
     until = since + int(timeout_s * 1e9)
-    x = yield Until(lambda w: first(getattr(w, hist), since, until, lambda m: m.stamp_ns, pred), timeout_s, what)
+    scan = Scan(since, until, lambda m: m.stamp_ns, pred)
+    x = yield Until(lambda w: scan(getattr(w, hist)), timeout_s, what)
     mark(r, x.stamp_ns)
     return x
 
@@ -141,9 +142,11 @@ def locate(r: RunContext, object_id: str) -> Step:
         since = r.mark
         until = since + int(p.max_age_s * 1e9)
 
-        def fresh(w: Any, since: int = since, until: int = until) -> tuple[Any, Any] | None:
-            return first(w.detections.get(object_id, ()), since, until, lambda fd: fd[0].frame_stamp_ns,
-                         lambda fd: fd[1].reprojection_error_px <= p.max_reprojection_px)
+        scan = Scan(since, until, lambda fd: fd[0].frame_stamp_ns,
+                    lambda fd: fd[1].reprojection_error_px <= p.max_reprojection_px)
+
+        def fresh(w: Any, scan: Scan = scan) -> tuple[Any, Any] | None:
+            return scan(w.detections.get(object_id))
 
         try:
             frame, det = yield Until(fresh, r.params.timeouts.locate_s, f"a fresh detection of {object_id}")

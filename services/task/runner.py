@@ -45,6 +45,7 @@ log = logging.getLogger(__name__)
 StepFactory = Callable[[RunContext, S], Step]
 TURN_S = 0.05  # the dispatcher turns at least this often with an empty inbox (heartbeat liveness, ticks)
 STATE_PERIOD_S = 0.5
+SLOW_S = 0.1  # a dispatch this slow eats most of the actuators' deadman: say so
 
 
 class Runner:
@@ -126,7 +127,10 @@ class Runner:
                     item = self.node.inbox.get(timeout=TURN_S)
                 except queue.Empty:
                     continue
+                t0 = time.monotonic()
                 self.dispatch(item.tag, item.item)
+                if (took := time.monotonic() - t0) > SLOW_S:
+                    log.warning("dispatching %s took %.3f s", item.tag, took)
         finally:
             hb.close()
             self.shutdown("the task runner stopped")

@@ -3,40 +3,81 @@
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from typing import Any, TypeVar
+from typing import Any
 
 from services.common.clock import SimClock
 from services.interfaces.platform import BaseEvent, BaseState
 from services.kinematics.messages import KinematicsState
 from services.motors.messages import MotorEvent, MotorState
 
-T = TypeVar("T")
 HISTORY = 4096  # inputs of each kind kept, newest last (about 80 s at 50 Hz)
 MAX_EVENTS = 256
 
 
-def _hist() -> deque[Any]:
-    return deque(maxlen=HISTORY)
+class History:
+    """Inputs of one kind in arrival order, newest last, each with its arrival number (bounded)."""
+
+    def __init__(self, maxlen: int = HISTORY) -> None:
+        self._items: deque[tuple[int, Any]] = deque(maxlen=maxlen)
+        self._n = 0
+
+    def append(self, x: Any) -> None:
+        self._n += 1
+        self._items.append((self._n, x))
+
+    def __iter__(self) -> Iterator[Any]:
+        return (x for _, x in self._items)
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def __getitem__(self, i: int) -> Any:
+        return self._items[i][1]
+
+    def after(self, n: int) -> list[tuple[int, Any]]:
+        """The items that arrived after arrival number `n`, oldest first (only those are walked)."""
+        out = []
+        for item in reversed(self._items):
+            if item[0] <= n:
+                break
+            out.append(item)
+        out.reverse()
+        return out
+
+
+def _hist() -> History:
+    return History()
 
 
 def _events() -> deque[Any]:
     return deque(maxlen=MAX_EVENTS)
 
 
-def first(items: Iterable[T], since_ns: int, until_ns: int | None, stamp: Callable[[T], int],
-          pred: Callable[[T], bool] = lambda _x: True) -> T | None:
-    """The earliest input stamped in [since_ns, until_ns] that satisfies `pred`.
+class Scan:
+    """The earliest input of a history stamped in [since_ns, until_ns] that satisfies `pred`.
 
     Decisions pick inputs by their stamps relative to a deterministic mark, never "the latest one when I
-    looked": when it looked depends on arrival timing, which a replay does not reproduce.
+    looked": when it looked depends on arrival timing, which a replay does not reproduce. A wait calls the
+    scan on every input; each input is examined once (one that failed stays failed), so a long wait costs
+    the same per input as a short one.
     """
-    for x in items:
-        s = stamp(x)
-        if s >= since_ns and (until_ns is None or s <= until_ns) and pred(x):
-            return x
-    return None
+
+    def __init__(self, since_ns: int, until_ns: int | None, stamp: Callable[[Any], int],
+                 pred: Callable[[Any], bool] = lambda _x: True) -> None:
+        self.since, self.until, self.stamp, self.pred = since_ns, until_ns, stamp, pred
+        self._seen = 0
+
+    def __call__(self, hist: History | None) -> Any:
+        if hist is None:
+            return None
+        for n, x in hist.after(self._seen):
+            self._seen = n
+            s = self.stamp(x)
+            if s >= self.since and (self.until is None or s <= self.until) and self.pred(x):
+                return x
+        return None
 
 
 @dataclass
@@ -48,15 +89,15 @@ class World:
     motors: MotorState | None = None
     kin: KinematicsState | None = None
     base: BaseState | None = None
-    detections: dict[str, Any] = field(default_factory=dict)  # object id -> recent (frame, detection)
+    detections: dict[str, History] = field(default_factory=dict)  # object id -> recent (frame, detection)
     suction: Any = None
     force: Any = None
     tool_status: Any = None
-    motors_hist: deque[MotorState] = field(default_factory=_hist)
-    kin_hist: deque[KinematicsState] = field(default_factory=_hist)
-    base_hist: deque[BaseState] = field(default_factory=_hist)
-    suction_hist: deque[Any] = field(default_factory=_hist)
-    force_hist: deque[Any] = field(default_factory=_hist)
+    motors_hist: History = field(default_factory=_hist)
+    kin_hist: History = field(default_factory=_hist)
+    base_hist: History = field(default_factory=_hist)
+    suction_hist: History = field(default_factory=_hist)
+    force_hist: History = field(default_factory=_hist)
     motor_events: deque[MotorEvent] = field(default_factory=_events)
     base_events: deque[BaseEvent] = field(default_factory=_events)
     alive: set[str] = field(default_factory=set)
