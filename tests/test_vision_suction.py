@@ -190,6 +190,9 @@ def test_restart_unplug_and_power_cycle_send_nothing(head, start_service, sessio
         assert sp.stop() == 0
         n = state.count
         start_service("vision", head["cfg"])
+        # A clear_fault the moment the token appears is answered with the board's state, never refused.
+        rep = suction(session, keys, "clr-0", SuctionCmd.CLEAR_FAULT)
+        assert rep.pump_on and not rep.vent_open and not rep.estop and rep.measured_stamp_ns is not None
         st = state.wait(lambda s: True, 10.0, "a state from the restarted service", after=n)
         assert st.pump_on and st.sealed and board.valve_commands(mark) == []
         assert "HELLO" in board.commands[mark:]

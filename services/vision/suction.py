@@ -180,7 +180,7 @@ class SuctionLoop:
         return self._reply(req, applied.pump_on, applied.vent_open, applied.reading)
 
     def _clear_fault(self, req: SuctionCommand) -> SuctionReply:
-        r = self.last
+        r = self.last if self.last is not None else self._first_reading()
         if not self.link.connected or r is None:
             raise RequestFailed("sensor_fault", "cannot confirm the tool head's state (no reading from the board: "
                                 f"{self.health.sensor_fault()}); the e-stop latch stays")
@@ -190,6 +190,21 @@ class SuctionLoop:
         self.latch = None
         self._report()
         return self._reply(req, r.pump_on, r.vent_open, r)
+
+    def _first_reading(self) -> ToolReading | None:
+        """Just after a (re)start nothing has been read yet: read now, for up to `reading_timeout_s`, so a
+        clear_fault sent the moment the token appears is answered with the measured state, not refused."""
+        deadline = time.monotonic() + self.p.reading_timeout_s
+        while self.last is None and time.monotonic() < deadline:
+            now = time.monotonic()
+            r = self.link.poll(now, self.sensor.read)
+            if r is not None and math.isfinite(r.pressure_kpa) and math.isfinite(r.force_n):
+                self.last = r
+                self.health.sensor_ok()
+                self._publish(r)
+            elif r is None:
+                time.sleep(1.0 / self.p.sensor_rate_hz)  # the sensor loop's own pace while it waits
+        return self.last
 
     def _reply(self, req: SuctionCommand, pump: bool, vent: bool, r: ToolReading | None) -> SuctionReply:
         kpa = None if r is None else float(np.clip(r.pressure_kpa, -200, 1000))
