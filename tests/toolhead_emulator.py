@@ -6,7 +6,7 @@ import math
 import time
 from pathlib import Path
 
-from services.motors import protocol as pr
+from services.common import lineproto as pr
 
 from .motor_emulator import MotorEmulator
 

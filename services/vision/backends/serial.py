@@ -1,18 +1,15 @@
 """The tool-head board on a serial port: pump, vent valve, pressure and force sensors (docs/motor-protocol.md).
 
-The line format, checksum and sequence numbers are the motor controller's (`services/motors/protocol.py`);
-the commands are the "Tool-head commands" section of that document.
+The line format, checksum and sequence numbers are every controller's (`services/common/lineproto.py`), the
+exchanges `services/common/seriallink.py`'s; the commands are the "Tool-head commands" section of that document.
 """
 
 from __future__ import annotations
 
-import contextlib
 import logging
-import time
 
-import serial
-
-from services.motors import protocol as pr
+from services.common import lineproto as pr
+from services.common.seriallink import LINK_ERRORS, PORT_ERRORS, ExchangeFailed, SerialLink
 
 from ..config import SerialSensorConfig
 from ..messages import SuctionCmd
@@ -20,14 +17,12 @@ from .base import Applied, BackendContext, SensorError, ToolReading, ToolSensor,
 
 log = logging.getLogger(__name__)
 
+VERSION = 1  # the protocol version a tool-head board reports in its HI reply
+
 # TS flags (hex bit field).
 PUMP_ON = 0x01
 VENT_OPEN = 0x02
 SENSOR_FAULT = 0x10
-
-
-class ExchangeFailed(RuntimeError):
-    pass
 
 
 def parse_ts(line: pr.Line) -> tuple[int, float, float, int, int]:
@@ -56,45 +51,36 @@ class SerialToolSensor(ToolSensor):
     def __init__(self, cfg: SerialSensorConfig, ctx: BackendContext) -> None:
         self.cfg = cfg
         self.clock = ctx.clock
-        self.port: serial.Serial | None = None
-        self.seq = 0
-        self.failures = 0
-        self.garbage = 0  # undecodable lines during the current run of failed exchanges
-        self._lines = pr.LineBuffer()
+        # Only the exchanges: reconnecting is the tool head's DeviceLink policy (services/vision/link.py).
+        self.link = SerialLink("tool-head board", cfg, self._handshake)
         self._last_sample: int | None = None
 
     def connect(self) -> None:
         try:
-            self.port = serial.Serial(self.cfg.port, self.cfg.baud, timeout=self.cfg.reply_timeout_s / 4,
-                                      write_timeout=self.cfg.reply_timeout_s)
-            self.port.reset_input_buffer()
-            self._lines.clear()
-            self.failures = 0
-            hello = self._exchange("HELLO")
-            if hello.cmd != "HI" or not hello.args or hello.args[0] != str(pr.VERSION):
-                raise SensorError(f"tool-head board on {self.cfg.port} speaks {hello.cmd} {' '.join(hello.args)}, "
-                                  f"want HI {pr.VERSION}")
-        except (OSError, serial.SerialException, ExchangeFailed) as exc:
+            self.link.open()
+        except LINK_ERRORS as exc:
             self.disconnect()
             raise SensorError(f"tool-head board on {self.cfg.port} not reachable: {exc}") from exc
         except SensorError:
             self.disconnect()
             raise
+
+    def _handshake(self) -> None:
+        hello = self.link.exchange("HELLO")
+        if hello.cmd != "HI" or not hello.args or hello.args[0] != str(VERSION):
+            raise SensorError(f"tool-head board on {self.cfg.port} speaks {hello.cmd} {' '.join(hello.args)}, "
+                              f"want HI {VERSION}")
         log.info("tool-head board on %s: firmware %s", self.cfg.port, " ".join(hello.args[2:]) or "?")
 
     def disconnect(self) -> None:
-        if self.port is not None:
-            with contextlib.suppress(OSError, serial.SerialException):
-                self.port.close()
-        self.port = None
+        self.link.close()
 
     def read(self) -> ToolReading | None:
         try:
             line = self._exchange("TQ")
         except ExchangeFailed as exc:
-            if self.failures >= self.cfg.max_failures:
-                what = "answers garbage" if self.garbage else "stopped answering"
-                raise SensorError(f"tool-head board {what} ({self.failures} failed exchanges; last: {exc})") from exc
+            if self.link.failures >= self.cfg.max_failures:
+                raise SensorError(self.link.failed_text(exc)) from exc
             return None  # one lost reply is not yet a fault; the next cycle asks again
         flags, kpa, n, age, sample = self._ts(line, "TQ")
         # The same sample again (the sensor froze while the board answers) is not a new reading.
@@ -139,30 +125,8 @@ class SerialToolSensor(ToolSensor):
 
     # --- exchanges ------------------------------------------------------------------------------
     def _exchange(self, cmd: str, *args: object) -> pr.Line:
-        port = self.port
-        if port is None:
-            raise ExchangeFailed("not connected")
-        self.seq = (self.seq + 1) % pr.SEQ_MOD
-        seq = self.seq
         try:
-            port.write(pr.encode_line(seq, cmd, *args))
-            deadline = time.monotonic() + self.cfg.reply_timeout_s
-            bad = 0
-            while (raw := self._lines.readline(port, deadline)) is not None:
-                try:
-                    line = pr.decode_line(raw)
-                except pr.ProtocolError:
-                    bad += 1
-                    continue
-                if line.seq == seq:
-                    self.failures = self.garbage = 0
-                    return line
-            port.reset_input_buffer()
-        except (OSError, serial.SerialException) as exc:
-            self.failures = self.cfg.max_failures
+            return self.link.exchange(cmd, *args)
+        except PORT_ERRORS as exc:
+            self.link.failures = self.cfg.max_failures  # a lost port is a fault at once
             raise ExchangeFailed(f"{cmd}: serial port lost: {exc}") from exc
-        self._lines.clear()
-        self.failures += 1
-        self.garbage += bad
-        what = f"{bad} undecodable line(s) and no valid reply" if bad else "no reply"
-        raise ExchangeFailed(f"{cmd}: {what} within {self.cfg.reply_timeout_s * 1e3:.0f} ms")
