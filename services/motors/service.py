@@ -8,16 +8,12 @@ import sys
 import threading
 import time
 
-import zenoh
-
 from services.common.bus import Node, RequestFailed
 from services.common.clock import make_clock
-from services.common.deadman import Deadman
 from services.common.keys import Keys
-from services.common.messages import CodecError, decode
 from services.common.rate import RateTimer
 from services.common.runtime import ThrottledLog, stop_on_signals
-from services.interfaces.safety import EStop, Heartbeat
+from services.common.safety import ALIVE, SafetyInputs
 
 from .backends import MotorBackend, backend_type, create_backend
 from .config import MotorsConfig, axes
@@ -30,7 +26,6 @@ from .report import measured
 log = logging.getLogger(__name__)
 
 SERVICE = "motors"
-MAX_HEARTBEAT_BYTES = 1_024  # a Heartbeat is ~80 bytes; anything far larger is not one
 HALTING = (Stop, Hold, Disable)  # cancel every motion command that arrived or was stamped before them
 MAX_CLIENTS = 256
 SWITCH_INTERVAL_S = 0.001  # clients whose last halt stamp is kept (beyond: the arrival rule alone)
@@ -42,59 +37,23 @@ class MotorsService:
         self.node = node
         self.keys: Keys = node.keys
         self.backend = backend
-        self.deadman = Deadman(cfg.motors.deadman_s)
+        self.safety = SafetyInputs(node, cfg.motors.deadman_s, log)
+        self.deadman = self.safety.deadman
         self.ctl = Controller(cfg.motors, axes(cfg.motors), backend, node.clock)
-        self.intake = Intake(node, self.ctl, self.deadman.beat, self._client_alive)
+        # The client check runs on the worker: its network query may take up to half a second.
+        self.intake = Intake(node, self.ctl, self.deadman.beat, self.safety.client_alive)
         # Control thread: a motion command is cancelled if it arrived before this number, or if its client
         # has since had a halt applied that it stamped later (sent after it, though it may arrive first:
         # e.g. a stop sent at a higher Zenoh priority overtakes a big trajectory in transit).
         self.cut_before = 0
         self.halt_stamp: dict[str, int] = {}
-        self._estop = threading.Event()
-        self._estop_lock = threading.Lock()
-        self._estop_rx_ns = 0
-        self._estop_payload = b""
-        self._bad_beat_lock = threading.Lock()
-        self._bad_beat = ThrottledLog(log, "bad heartbeat ignored", level=logging.WARNING)
         self._dropped = ThrottledLog(log, "inbox full: messages dropped")
-        self._alive_prefix = self.keys.alive("")
         self.cycle_stats: list[float] = []  # cycle start times (monotonic), kept only when benchmarking
 
     def declare(self) -> None:
-        k = self.keys
-        # E-stop first, and raw: it must not wait behind the inbox. It only sets a flag.
-        self.node.on_sample(k.safety_estop, self._on_estop)
-        # Heartbeats raw too: the deadman must see when a beat arrived, not when a busy thread got to it
-        # (a flood of bad requests ahead of it in the inbox must not stop a live client's motion).
-        self.node.on_sample(k.safety_heartbeat, self._on_heartbeat)
-        self.node.queryable(k.motors_cmd, "cmd")
-        self.node.watch_alive(k.alive_all, "alive")
-
-    def _on_estop(self, sample: zenoh.Sample) -> None:
-        with self._estop_lock:
-            self._estop.set()
-            self._estop_rx_ns = self.node.clock.now_ns()
-            self._estop_payload = sample.payload.to_bytes()[:512]
-
-    def _on_heartbeat(self, sample: zenoh.Sample) -> None:
-        """Decode (bounded) and stamp the deadman: microseconds, on a Zenoh thread; never raises."""
-        try:
-            size = len(sample.payload)
-            if size > MAX_HEARTBEAT_BYTES:
-                self._bad_heartbeat(f"{size} bytes, limit {MAX_HEARTBEAT_BYTES}")
-                return
-            hb = decode(sample.payload.to_bytes(), Heartbeat)
-        except CodecError as exc:
-            self._bad_heartbeat(exc)
-            return
-        except Exception as exc:  # exceptions in Zenoh callbacks are only printed: log them here
-            self._bad_heartbeat(f"{type(exc).__name__}: {exc}")
-            return
-        self.deadman.beat(hb.client)
-
-    def _bad_heartbeat(self, why: object) -> None:
-        with self._bad_beat_lock:
-            self._bad_beat(why)
+        # E-stop and heartbeats raw (services/common/safety.py), then the commands.
+        self.safety.declare()
+        self.node.queryable(self.keys.motors_cmd, "cmd")
 
     # --- command thread ---------------------------------------------------------------------------
     def run_commands(self, stop: threading.Event) -> None:
@@ -106,25 +65,12 @@ class MotorsService:
                 item = None
             if item is not None and item.tag == "cmd":
                 self.intake.submit(item.item)
-            elif item is not None and item.tag == "alive":
-                s: zenoh.Sample = item.item
-                client = str(s.key_expr).removeprefix(self._alive_prefix)
-                self.deadman.token(client, s.kind == zenoh.SampleKind.PUT)
+            elif item is not None and item.tag == ALIVE:
+                self.safety.on_token(item.item)
             self.intake.expire()
             if self.node.dropped != dropped:
                 self._dropped(f"{self.node.dropped - dropped} more ({self.node.dropped} in all)")
                 dropped = self.node.dropped
-
-    def _client_alive(self, client: str) -> bool:
-        """Runs on the worker: the network query below may take up to half a second."""
-        if self.deadman.is_alive(client):
-            return True
-        # The token may exist before its liveliness sample reached us: ask the network directly.
-        replies = self.node.session.liveliness().get(self.keys.alive(client), timeout=0.5)
-        found = any(r.ok is not None for r in replies)
-        if found:
-            self.deadman.token(client, True)
-        return found
 
     # --- control thread ---------------------------------------------------------------------------
     def control_loop(self, stop: threading.Event, record_cycles: bool = False) -> None:
@@ -148,11 +94,9 @@ class MotorsService:
         halts = ctl.halts
         applied: list[tuple[Job, MotorReply]] = []
         try:
-            if self._estop.is_set():
-                with self._estop_lock:
-                    self._estop.clear()
-                    rx, payload = self._estop_rx_ns, self._estop_payload
-                ctl.estop(rx, self._estop_source(payload))
+            estop = self.safety.take_estop()
+            if estop is not None:
+                ctl.estop(*estop)
             self._take_commands(applied)
             ctl.deadman(self.deadman, stamp)
             state = ctl.cycle(stamp, self.node.seq(self.keys.motors_state), overruns)
@@ -205,14 +149,6 @@ class MotorsService:
                 if cmd.client in self.halt_stamp or len(self.halt_stamp) < MAX_CLIENTS:
                     self.halt_stamp[cmd.client] = max(cmd.stamp_ns, self.halt_stamp.get(cmd.client, -1))
             applied.append((job, rep))
-
-    @staticmethod
-    def _estop_source(payload: bytes) -> str:
-        try:
-            e = decode(payload, EStop)
-        except CodecError:
-            return "undecodable e-stop message"
-        return f"{e.source}: {e.reason}" if e.reason else e.source
 
 
 def main(cfg: MotorsConfig, config_path: str = "configs/motors.toml") -> None:

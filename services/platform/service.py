@@ -11,13 +11,12 @@ import zenoh
 
 from services.common.bus import Node, RequestFailed
 from services.common.clock import make_clock
-from services.common.deadman import Deadman
 from services.common.keys import Keys
 from services.common.messages import CodecError, ErrorBody, ErrorReply, decode, encode, peek_id
 from services.common.rate import RateTimer
 from services.common.runtime import ThrottledLog, stop_on_signals
+from services.common.safety import ALIVE, SafetyInputs
 from services.interfaces.platform import BaseCmd, BaseReply, BaseRequest
-from services.interfaces.safety import EStop, Heartbeat
 
 from .backends import BackendContext, StageBackend, Stop, backend_type, create_backend
 from .config import PlatformConfig
@@ -37,30 +36,16 @@ class PlatformService:
         self.node = node
         self.keys: Keys = node.keys
         self.backend = backend
-        self.deadman = Deadman(cfg.platform.deadman_s)
+        self.safety = SafetyInputs(node, cfg.platform.deadman_s, log)
+        self.deadman = self.safety.deadman
         self.ctl = Controller(cfg.platform, backend, node.clock, backend_type(cfg.backend))
         self.handoff: queue.SimpleQueue[tuple[zenoh.Query, BaseRequest]] = queue.SimpleQueue()
-        self._estop = threading.Event()
-        self._estop_lock = threading.Lock()
-        self._estop_rx_ns = 0
-        self._estop_payload = b""
-        self._alive_prefix = self.keys.alive("")
-        self._bad_heartbeat = ThrottledLog(log, "bad heartbeat ignored")
         self._rejected = ThrottledLog(log, "base request rejected")
 
     def declare(self) -> None:
-        k = self.keys
-        # E-stop first, and raw: it must not wait behind the inbox. It only sets a flag.
-        self.node.on_sample(k.safety_estop, self._on_estop)
-        self.node.queryable(k.base_cmd, "cmd")
-        self.node.subscribe(k.safety_heartbeat, "heartbeat")
-        self.node.watch_alive(k.alive_all, "alive")
-
-    def _on_estop(self, sample: zenoh.Sample) -> None:
-        with self._estop_lock:
-            self._estop.set()
-            self._estop_rx_ns = self.node.clock.now_ns()
-            self._estop_payload = sample.payload.to_bytes()[:512]
+        # E-stop and heartbeats raw (services/common/safety.py), then the commands.
+        self.safety.declare()
+        self.node.queryable(self.keys.base_cmd, "cmd")
 
     # --- command thread -------------------------------------------------------------------------
     def run_commands(self, stop: threading.Event) -> None:
@@ -72,14 +57,8 @@ class PlatformService:
                 continue
             if item.tag == "cmd":
                 self._on_query(item.item)
-            elif item.tag == "heartbeat":
-                try:
-                    self.deadman.beat(decode(item.item.payload.to_bytes(), Heartbeat).client)
-                except CodecError as exc:
-                    self._bad_heartbeat(exc)
-            elif item.tag == "alive":
-                s: zenoh.Sample = item.item
-                self.deadman.token(str(s.key_expr).removeprefix(self._alive_prefix), s.kind == zenoh.SampleKind.PUT)
+            elif item.tag == ALIVE:
+                self.safety.on_token(item.item)
             if self.node.dropped != dropped:
                 log.error("inbox full: %d messages dropped so far", self.node.dropped)
                 dropped = self.node.dropped
@@ -96,22 +75,13 @@ class PlatformService:
                 self.reply_error(query, req.id, "no_client", f"{req.cmd.value} needs `client`: the commanding "
                                  "client's name, whose heartbeat the stage's deadman follows")
                 return
-            if not self._client_alive(req.client):
+            if not self.safety.client_alive(req.client):
                 self.reply_error(query, req.id, "no_client", f"client {req.client!r} has no liveliness token at "
                                  f"{self.keys.alive(req.client)}: declare one (and heartbeat) before commanding motion")
                 return
         if req.client is not None:
             self.deadman.beat(req.client)
         self.handoff.put((query, req))
-
-    def _client_alive(self, client: str) -> bool:
-        if self.deadman.is_alive(client):
-            return True
-        # The token may exist before its liveliness sample reached us: ask the network directly.
-        found = any(r.ok is not None for r in self.node.session.liveliness().get(self.keys.alive(client), timeout=0.5))
-        if found:
-            self.deadman.token(client, True)
-        return found
 
     def reply_error(self, query: zenoh.Query, rid: str | None, code: str, message: str) -> None:
         """An error reply; the log line is throttled (a client repeating a bad request must not flood it)."""
@@ -137,12 +107,9 @@ class PlatformService:
     def _cycle(self, overruns: int) -> None:
         ctl = self.ctl
         try:
-            if self._estop.is_set():
-                with self._estop_lock:
-                    self._estop.clear()
-                    payload = self._estop_payload
-                    rx = self._estop_rx_ns
-                ctl.estop(rx, _estop_source(payload))
+            estop = self.safety.take_estop()
+            if estop is not None:
+                ctl.estop(*estop)
             while True:
                 try:
                     query, req = self.handoff.get_nowait()
@@ -199,14 +166,6 @@ class PlatformService:
                 items.append(self.handoff.get_nowait())
             except queue.Empty:
                 return items
-
-
-def _estop_source(payload: bytes) -> str:
-    try:
-        e = decode(payload, EStop)
-    except CodecError:
-        return "undecodable e-stop message"
-    return f"{e.source}: {e.reason}" if e.reason else e.source
 
 
 def main(cfg: PlatformConfig, config_path: str = "configs/platform.toml") -> None:

@@ -17,12 +17,11 @@ import zenoh
 from services.common.bus import Node
 from services.common.clock import WallClock, make_clock
 from services.common.config import resolve
-from services.common.deadman import Deadman
 from services.common.keys import Keys
 from services.common.messages import CodecError, Sequencer, decode, encode
 from services.common.rate import RateTimer
 from services.common.runtime import ThrottledLog, stop_on_signals
-from services.interfaces.safety import Heartbeat
+from services.common.safety import ALIVE, SafetyInputs
 from services.kinematics.messages import KinematicsState
 from services.kinematics.robot import load_model
 
@@ -148,27 +147,23 @@ class VisionService:
         self.tips = TipBuffer()
         self.health = Health(self.p.camera_name, type(camera).__name__, type(sensor).__name__,
                              self.p.frame_timeout_s, self.p.reading_timeout_s)
-        self.deadman = Deadman(self.p.deadman_s)
+        self.safety = SafetyInputs(node, self.p.deadman_s, log)
         self.camera_loop = CameraLoop(self.p, node, camera, detector, camera_on_tip, self.tips, self.health)
-        self.suction = SuctionLoop(self.p, node, sensor, self.health, self.deadman)
+        self.suction = SuctionLoop(self.p, node, sensor, self.health, self.safety)
         self._status_seq = Sequencer()
-        self._alive_prefix = node.keys.alive("")
         # Stamps are compared with the local clock only when it is the wall clock: a simulated clock is
         # driven by whoever owns it, and nothing drives this service's.
         self._window_ns = int(self.p.stamp_window_s * 1e9) if isinstance(node.clock, WallClock) else None
         self._bad_kin = ThrottledLog(log, "kinematics state rejected")
         self._late_kin = ThrottledLog(log, "kinematics state outside the stamp window rejected")
-        self._bad_beat = ThrottledLog(log, "heartbeat rejected")
         self._dropped = ThrottledLog(log, "inbox full: messages dropped")
         self._seen_dropped = 0
 
     def declare(self) -> None:
         k = self.node.keys
-        # E-stop first, and raw: it must not wait behind the inbox. The callback only sets a flag.
-        self.node.on_sample(k.safety_estop, self.suction.estop_in.on_sample)
+        # E-stop and heartbeats raw (services/common/safety.py): the sensor loop takes the e-stop flag.
+        self.safety.declare()
         self.node.subscribe(k.kinematics_state, "kin")
-        self.node.subscribe(k.safety_heartbeat, "heartbeat")
-        self.node.watch_alive(k.alive_all, "alive")
         self.node.queryable(k.tool_suction_cmd, "suction")
 
     def run(self, stop: threading.Event) -> None:
@@ -205,14 +200,8 @@ class VisionService:
                 break
             if item.tag == "kin":
                 self._on_kinematics(item.item)
-            elif item.tag == "heartbeat":
-                try:
-                    self.deadman.beat(decode(item.item.payload.to_bytes(), Heartbeat).client)
-                except CodecError as exc:
-                    self._bad_beat(exc)
-            elif item.tag == "alive":
-                s: zenoh.Sample = item.item
-                self.deadman.token(str(s.key_expr).removeprefix(self._alive_prefix), s.kind == zenoh.SampleKind.PUT)
+            elif item.tag == ALIVE:
+                self.safety.on_token(item.item)
             elif item.tag == "suction":
                 try:
                     self.suction.commands.put_nowait(item.item)

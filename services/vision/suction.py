@@ -20,12 +20,10 @@ import numpy as np
 import zenoh
 
 from services.common.bus import Node, RequestFailed
-from services.common.clock import Clock
-from services.common.deadman import Deadman
-from services.common.messages import CodecError, Sequencer, decode
+from services.common.messages import Sequencer
 from services.common.rate import RateTimer
 from services.common.runtime import ThrottledLog
-from services.interfaces.safety import EStop
+from services.common.safety import SafetyInputs
 
 from .backends import SensorError, ToolReading, ToolSensor
 from .config import VisionParams
@@ -40,40 +38,14 @@ NEEDS_CLIENT = (SuctionCmd.ON, SuctionCmd.VENT)  # they change what the cup hold
 CLIENT_QUERY_S = 0.3
 
 
-class EStopFlag:
-    """Written by the raw e-stop callback (only the receive time and the payload) and taken by the loop."""
-
-    def __init__(self, clock: Clock) -> None:
-        self._clock = clock
-        self._lock = threading.Lock()
-        self._pending: tuple[int, bytes] | None = None
-
-    def on_sample(self, sample: zenoh.Sample) -> None:
-        with self._lock:
-            self._pending = (self._clock.now_ns(), sample.payload.to_bytes()[:512])
-
-    def take(self) -> tuple[int, bytes] | None:
-        with self._lock:
-            pending, self._pending = self._pending, None
-            return pending
-
-
-def estop_source(payload: bytes) -> str:
-    try:
-        e = decode(payload, EStop)
-    except CodecError:
-        return "undecodable e-stop message"  # any sample on the key is an e-stop
-    return f"{e.source}: {e.reason}" if e.reason else e.source
-
-
 class SuctionLoop:
     """Commands and readings on one thread, so the board sees one request at a time."""
 
-    def __init__(self, p: VisionParams, node: Node, sensor: ToolSensor, health: Health, deadman: Deadman) -> None:
-        self.p, self.node, self.sensor, self.health, self.deadman = p, node, sensor, health, deadman
+    def __init__(self, p: VisionParams, node: Node, sensor: ToolSensor, health: Health, safety: SafetyInputs) -> None:
+        self.p, self.node, self.sensor, self.health, self.safety = p, node, sensor, health, safety
+        self.deadman = safety.deadman
         self.keys = node.keys
         self.commands: queue.Queue[zenoh.Query] = queue.Queue(maxsize=64)
-        self.estop_in = EStopFlag(node.clock)
         self.link = DeviceLink("sensor", "reading", sensor.connect, sensor.disconnect, (SensorError,),
                                health.set_sensor, p.reading_timeout_s)
         self.latch: str | None = None  # the e-stop fault while latched
@@ -109,10 +81,10 @@ class SuctionLoop:
 
     # --- safety -----------------------------------------------------------------------------------
     def _take_estop(self) -> None:
-        got = self.estop_in.take()
+        got = self.safety.take_estop()
         if got is None:
             return
-        source = estop_source(got[1])
+        source = got[1]
         if self.latch is None:
             held = "unknown" if self.last is None else f"pump {'on' if self.last.pump_on else 'off'}, " \
                                                        f"vent {'open' if self.last.vent_open else 'closed'}"
@@ -128,16 +100,6 @@ class SuctionLoop:
                 log.info("commanding client %r is back", self.client)
         self._silent = silent
         self.health.set_suction(self.latch, self.client, silent)
-
-    def _client_alive(self, client: str) -> bool:
-        if self.deadman.is_alive(client):
-            return True
-        # The token may exist before its liveliness sample reached us: ask the network directly.
-        replies = self.node.session.liveliness().get(self.keys.alive(client), timeout=CLIENT_QUERY_S)
-        found = any(r.ok is not None for r in replies)
-        if found:
-            self.deadman.token(client, True)
-        return found
 
     # --- commands ---------------------------------------------------------------------------------
     def _serve_queued(self) -> None:
@@ -160,7 +122,7 @@ class SuctionLoop:
             return self._clear_fault(req)
         if self.latch is not None:
             raise RequestFailed("estop", self.latch)
-        if req.cmd in NEEDS_CLIENT and not self._client_alive(req.client):
+        if req.cmd in NEEDS_CLIENT and not self.safety.client_alive(req.client, CLIENT_QUERY_S):
             raise RequestFailed("no_client", f"client {req.client!r} has no liveliness token at "
                                 f"{self.keys.alive(req.client)}: declare one before commanding the suction")
         if not self.link.connected:
