@@ -80,16 +80,11 @@ def wait_end(obs: Observer, mark: int, timeout_s: float) -> str | None:
     return t[-1] if t else None
 
 
-def settled(obs: Observer, since_ns: int, timeout_s: float) -> dict[str, Any]:
-    """The first task state received after `since_ns` in an end state (or the newest one at the timeout)."""
-    def fresh() -> Any:
-        return next((d for d in reversed(obs.task) if d.get("stamp_ns", 0) >= since_ns
-                     and d.get("state") in ENDS), None)
-    obs.wait(lambda: fresh() is not None, timeout_s)
-    return fresh() or {**obs.task_now(), "unsettled": True}
+def reason(ok: bool, rep: dict[str, Any]) -> str:
+    return "ok" if ok and rep.get("accepted", True) else str(rep.get("reason") or rep.get("error"))
 
 
-def recover(obs: Observer, stack: ChaosStack, run_timeout_s: float) -> dict[str, Any]:
+def recover(obs: Observer, stack: ChaosStack, a: argparse.Namespace, run_timeout_s: float) -> dict[str, Any]:
     """The operator's way back: clear every latch, withdraw if needed, re-arm, and a new run to its end."""
     k, out = obs.keys, {}
     clears = {}
@@ -97,17 +92,21 @@ def recover(obs: Observer, stack: ChaosStack, run_timeout_s: float) -> dict[str,
         ok, rep = obs.query(key, {"cmd": "clear_fault", "client": "bench"})
         clears[name] = "ok" if ok else rep.get("error", {}).get("code", "?")
     out["clear_fault"] = clears
-    st = obs.task_now()
-    if st.get("state") == "fault" and st.get("swab_in_mouth"):
-        ok, rep = obs.query(k.task_cmd, {"cmd": "retreat"})
-        out["retreat"] = "ok" if ok and rep.get("accepted") else str(rep.get("reason") or rep.get("error"))
-        t0 = time.time_ns()
-        st = settled(obs, t0, run_timeout_s)
-    if st.get("state") == "fault":
-        ok, rep = obs.query(k.task_cmd, {"cmd": "rearm"})
-        out["rearm"] = "ok" if ok and rep.get("accepted") else str(rep.get("reason") or rep.get("error"))
-        t0 = time.time_ns()
-        obs.wait(lambda: any(d.get("state") == "idle" and d.get("stamp_ns", 0) >= t0 for d in obs.task), 10.0)
+
+    def command(cmd: str) -> str:
+        mark = obs.marks()["events"]
+        ok, rep = obs.query(k.task_cmd, {"cmd": cmd})
+        out[cmd] = reason(ok, rep)
+        if out[cmd] == "ok":
+            obs.quiet_end(mark, a.quiet, run_timeout_s)
+        return out[cmd]
+
+    if obs.task_now().get("state") == "fault":
+        if obs.task_now().get("swab_in_mouth"):
+            command("retreat")
+        if command("rearm") != "ok" and "retreat" in out["rearm"]:
+            command("retreat")  # the runner knows better than its last state said: withdraw, then again
+            command("rearm")
     mark = obs.marks()["events"]
     ok, why = start_run(obs, "S2")
     if not ok:
@@ -175,14 +174,32 @@ def run_case(tmp: Path, target: str | None, mode: str | None, step: str | None, 
         restore(stack, target, mode)
         t_r = time.time_ns()
         row["alive_again"] = bool(obs.wait(lambda: set(stack.names) <= obs.alive, a.start_timeout))
-        final = settled(obs, t_r, a.settle_timeout)
+        # Back on the bus: the first state of each actuator's publisher received after the restore.
+        row["resumed_ms"] = {"motors": obs.fresh_ms(obs.motors, t_r, 10.0)}
+        if obs.base or "platform" in stack.names:
+            row["resumed_ms"]["platform"] = obs.fresh_ms(obs.base, t_r, 10.0)
+        # Settled: the runner's last transition is an end state and stays so for --quiet seconds; a runner
+        # that was itself restarted only publishes its state (idle, its dead predecessor's row interrupted).
+        if target == "task" and mode == "kill":
+            events_at = obs.marks()["events"]
+            obs.wait(lambda: any(d["_rx"] >= t_r for d in obs.task), a.settle_timeout)
+            state = obs.task_now().get("state")
+            end = state if state in ENDS else obs.quiet_end(events_at, a.quiet, a.settle_timeout, t_r)
+        else:
+            end = obs.quiet_end(mark, a.quiet, a.settle_timeout, t_r)
         t_end = time.time_ns()
+        final = obs.task_now()
         row["final"] = {"state": final.get("state"), "error": final.get("last_error"),
-                        "unsettled": final.get("unsettled", False),
-                        "settle_s": (t_end - t_r) / 1e9}
+                        "unsettled": end is None, "settle_s": (t_end - t_r) / 1e9}
         row["arm"] = stop_time(obs.motors, t_f, t_end)
+        # The stage as its device reports it (base/state: the platform service) and as the simulator's
+        # truth (sim/world) has it: the truth still shows a stage whose own service is down.
         base_src = "base/state" if obs.base else "sim/world"
-        row["stage"] = {"source": base_src, **stop_time(obs.base if obs.base else obs.world_base, t_f, t_end)}
+        row["stage"] = {"source": base_src, **stop_time(obs.base if obs.base else obs.world_base, t_f, t_end),
+                        "last_state": {x: obs.last_base.get(x) for x in ("status", "moving", "velocity_mm_s")}}
+        row["stage_truth"] = stop_time(obs.world_base, t_f, t_end)
+        row["arm"]["last_state"] = {x: obs.last_motors.get(x) for x in ("status", "fault", "estop_ns")}
+        row["estops_ms"] = [round((t - t_f) / 1e6, 1) for t in obs.estops if t >= t_f]
         row["at_fault"]["moving"] = row["arm"]["moving_at_fault"] or row["stage"]["moving_at_fault"]
         if target == ROUTER:
             # The bus was down: a state after the restore only bounds the stop. The services' own logs
@@ -203,7 +220,7 @@ def run_case(tmp: Path, target: str | None, mode: str | None, step: str | None, 
                           "estop_latched": any(d.get("estop") for d in after)}
         rows = ledger(stack.ledger)
         row["ledger"] = rows[0] if rows else None
-        row["recovery"] = recover(obs, stack, run_timeout_s)
+        row["recovery"] = recover(obs, stack, a, run_timeout_s)
         return row
     except Exception as exc:  # a broken case is a row with its error, never the end of the matrix
         row["error"] = f"{type(exc).__name__}: {exc}"
@@ -249,16 +266,21 @@ def table(rows: list[dict[str, Any]]) -> str:
         again = [p for p in ("arm", "stage") if r.get(p, {}).get("moved_again")]
         src = " (log)" if "log" in r.get("arm", {}).get("source", "") else ""
         src += " (no state)" if r.get("arm", {}).get("states_after") == 0 else ""
+        moving = [p for p in ("arm", "stage") if r.get(p, {}).get("moving_at_fault")]
+        stage = r.get("stage", {})
+        stage_ms = ("<=" if stage.get("upper_bound") else "") + fmt_ms(stage.get("stop_ms")) \
+            + (" (log)" if "log" in stage.get("source", "") else "")
+        if stage.get("stop_ms") is None and r.get("stage_truth", {}).get("stop_ms") is not None:
+            stage_ms = f"{fmt_ms(r['stage_truth']['stop_ms'])} (sim truth)"
         lines.append([
-            r["target"], r["mode"], r["step"], f"{at.get('step', '-')}{' moving' if at.get('moving') else ''}",
+            r["target"], r["mode"], r["step"], f"{at.get('step', '-')} ({'+'.join(moving) or 'at rest'})",
             fmt_ms(r.get("arm", {}).get("stop_ms")) + src,
-            ("<=" if r.get("stage", {}).get("upper_bound") else "") + fmt_ms(r.get("stage", {}).get("stop_ms"))
-            + (" (log)" if "log" in r.get("stage", {}).get("source", "") else ""),
+            stage_ms,
             fmt_ms(all_stopped_ms(r)), ",".join(again) or "no",
             "?" if su.get("pump_changed") is None else ("no" if su["pump_changed"] else "yes"),
             f"{fin.get('state')}{' (unsettled)' if fin.get('unsettled') else ''}",
             f"{led.get('outcome', '-')}/{led.get('step', '-')}",
-            f"{rec.get('rearm', '-')}, {rec.get('run2', '-')}", f"{r.get('case_s', 0):.0f}"])
+            f"{rec.get('rearm', '-')[:28]}, {rec.get('run2', '-')}", f"{r.get('case_s', 0):.0f}"])
     w = [max(len(str(x)) for x in col) for col in zip(head, *lines, strict=True)]
     out = ["  ".join(f"{h:<{n}}" for h, n in zip(head, w, strict=True))]
     out += ["  ".join(f"{x!s:<{n}}" for x, n in zip(ln, w, strict=True)) for ln in lines]
@@ -274,7 +296,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="every target, kill, at sample (overrides the filters)")
     ap.add_argument("--hold", type=float, default=3.0, help="s between the fault and the restart / SIGCONT")
     ap.add_argument("--moving-wait", type=float, default=5.0, help="s in the step to wait for a motion to hit")
-    ap.add_argument("--settle-timeout", type=float, default=60.0, help="s for the runner to settle after the fault")
+    ap.add_argument("--settle-timeout", type=float, default=90.0, help="s for the runner to settle after the fault")
+    ap.add_argument("--quiet", type=float, default=2.0, help="s without a transition that count as settled")
     ap.add_argument("--start-timeout", type=float, default=90.0, help="s for every service token")
     ap.add_argument("--no-baseline", action="store_true", help="skip the fault-free run")
     ap.add_argument("--keep", action="store_true", help="keep every case's directory (configs, logs, ledger)")

@@ -52,15 +52,20 @@ class Observer:
         self.events: list[dict[str, Any]] = []
         self.alive: set[str] = set()
         self.last_motors: dict[str, Any] = {}
+        self.last_base: dict[str, Any] = {}
+        self._state_since = 0  # local receive time of the first task state with the current `state`
         k = self.keys
         self._subs = [
             self.session.declare_subscriber(k.motors_state, self._on(self._motors)),
             self.session.declare_subscriber(k.sim_world, self._on(self._world)),
             self.session.declare_subscriber(k.tool_suction_state, self._on(self._suction)),
-            self.session.declare_subscriber(k.task_state, self._on(lambda d, _s, _r: self.task.append(d))),
-            self.session.declare_subscriber(k.task_events, self._on(lambda d, _s, _r: self.events.append(d))),
+            self.session.declare_subscriber(k.task_state, self._on(self._task)),
+            self.session.declare_subscriber(k.task_events, self._on(self._event)),
             self.session.liveliness().declare_subscriber(k.alive("*"), self._on_token, history=True),
         ]
+        self.estops: list[int] = []  # local receive times of every e-stop sample
+        self._subs.append(self.session.declare_subscriber(
+            k.safety_estop, lambda _s: self.estops.append(time.time_ns())))
         if hasattr(k, "base_state"):  # the platform service's stream (older stacks: only the sim's truth)
             self._subs.append(self.session.declare_subscriber(k.base_state, self._on(self._base)))
         self._token = self.session.liveliness().declare_token(k.alive(CLIENT))
@@ -86,9 +91,20 @@ class Observer:
 
     def _base(self, d: dict[str, Any], stamp: int, rx: int) -> None:
         self.base.append((stamp, rx, _moving_base(d)))
+        self.last_base = d
 
     def _world(self, d: dict[str, Any], stamp: int, rx: int) -> None:
         self.world_base.append((stamp, rx, bool(d.get("base", {}).get("moving"))))
+
+    def _task(self, d: dict[str, Any], _stamp: int, rx: int) -> None:
+        d["_rx"] = rx  # local receive time: the runner stamps with its message clock, not the wall
+        if not self.task or self.task[-1].get("state") != d.get("state"):
+            self._state_since = rx
+        self.task.append(d)
+
+    def _event(self, d: dict[str, Any], _stamp: int, rx: int) -> None:
+        d["_rx"] = rx  # local receive time
+        self.events.append(d)
 
     def _suction(self, d: dict[str, Any], stamp: int, rx: int) -> None:
         self.suction.append((stamp, rx, d))
@@ -110,6 +126,34 @@ class Observer:
     def transitions(self, since: int = 0) -> list[str]:
         with self.cv:
             return [e["dest"] for e in self.events[since:] if e.get("kind") == "transition" and e.get("dest")]
+
+    def quiet_end(self, mark: int, quiet_s: float, timeout_s: float, not_before_ns: int = 0) -> str | None:
+        """Wait until the runner is in an end state and has made no transition for `quiet_s`, counted from
+        `not_before_ns` at the earliest (a fault may still lead to an automatic withdrawal, and a thawed
+        runner may still act on what it missed); that state, or None at the timeout.
+
+        Transitions after event `mark` and task states both count: an event published while the router
+        was down is lost, the state is published again every half second.
+        """
+        ends = ("done", "fault", "idle")
+
+        def quiet() -> bool:
+            tr = [e for e in self.events[mark:] if e.get("kind") == "transition" and e.get("dest")]
+            if not self.task or self.task[-1].get("state") not in ends:
+                return False
+            if tr and tr[-1]["dest"] != self.task[-1].get("state"):
+                return False
+            since = max([not_before_ns, self._state_since] + ([tr[-1]["_rx"]] if tr else []))
+            return time.time_ns() - since >= quiet_s * 1e9
+
+        ok = self.wait(quiet, timeout_s)
+        return self.task_now().get("state") if ok else None
+
+    def fresh_ms(self, series: list[tuple[int, int, bool]], since_ns: int, timeout_s: float) -> float | None:
+        """ms from `since_ns` to the first state of `series` received after it (None: none within the timeout)."""
+        self.wait(lambda: bool(series) and series[-1][1] >= since_ns, timeout_s)
+        got = [rx for _s, rx, _m in series if rx >= since_ns]
+        return (min(got) - since_ns) / 1e6 if got else None
 
     def task_now(self) -> dict[str, Any]:
         with self.cv:
@@ -149,8 +193,9 @@ def stop_time(series: list[tuple[int, int, bool]], t_fault_ns: int, t_end_ns: in
 
     `stop_ms`: from the fault to the stamp of the state at rest that follows its last moving state, i.e.
     at rest for good (0: it never moved after the fault; None: its last state moves, or no state came
-    although it was moving: the publisher was down). `moved_again`: it was at rest after the fault and
-    then moved (a motion started after the fault). `first_state_ms`: the first state after the fault.
+    although it was moving: the publisher was down). `moved_again`: a motion started after the fault (it
+    was at rest at the fault, or came to rest after it, and then moved). `first_state_ms`: the first state
+    after the fault.
     """
     before = [s for s in series if s[0] < t_fault_ns]
     after = [s for s in series if t_fault_ns <= s[0] <= t_end_ns]
@@ -164,8 +209,11 @@ def stop_time(series: list[tuple[int, int, bool]], t_fault_ns: int, t_end_ns: in
         stop_ms = (after[last_moving + 1][0] - t_fault_ns) / 1e6
     else:
         stop_ms = None
-    first_rest = next((i for i, s in enumerate(after) if not s[2]), None)
-    again = first_rest is not None and any(s[2] for s in after[first_rest:])
+    if moving:
+        first_rest = next((i for i, s in enumerate(after) if not s[2]), None)
+        again = first_rest is not None and any(s[2] for s in after[first_rest:])
+    else:
+        again = last_moving is not None
     return {"moving_at_fault": moving, "stop_ms": stop_ms, "moved_again": again, "states_after": len(after),
             "first_state_ms": (after[0][0] - t_fault_ns) / 1e6 if after else None}
 
