@@ -7,6 +7,7 @@ from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
+from services.common.registry import pick, type_tag
 from services.motors.config import Axis, BackendConfig, SerialBackendConfig, SimBackendConfig
 
 
@@ -120,13 +121,8 @@ REGISTRY: dict[str, Callable[[BackendConfig, list[Axis]], MotorBackend]] = {
 
 
 def backend_type(cfg: BackendConfig) -> str:
-    return str(type(cfg).__struct_config__.tag)
+    return type_tag(cfg)
 
 
 def create_backend(cfg: BackendConfig, axes: list[Axis]) -> MotorBackend:
-    kind = backend_type(cfg)
-    try:
-        factory = REGISTRY[kind]
-    except KeyError:
-        raise BackendError(f"unknown motor backend type {kind!r}; known: {sorted(REGISTRY)}") from None
-    return factory(cfg, axes)
+    return pick(REGISTRY, cfg, "motor backend", BackendError)(cfg, axes)

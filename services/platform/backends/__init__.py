@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from services.common.keys import Keys
+from services.common.registry import pick, type_tag
 from services.platform.config import BackendConfig, SerialBackendConfig, SimBackendConfig
 
 
@@ -127,13 +128,8 @@ REGISTRY: dict[str, Callable[[BackendConfig, BackendContext], StageBackend]] = {
 
 
 def backend_type(cfg: BackendConfig) -> str:
-    return str(type(cfg).__struct_config__.tag)
+    return type_tag(cfg)
 
 
 def create_backend(cfg: BackendConfig, ctx: BackendContext) -> StageBackend:
-    kind = backend_type(cfg)
-    try:
-        factory = REGISTRY[kind]
-    except KeyError:
-        raise BackendError(f"unknown stage backend type {kind!r}; known: {sorted(REGISTRY)}") from None
-    return factory(cfg, ctx)
+    return pick(REGISTRY, cfg, "stage backend", BackendError)(cfg, ctx)

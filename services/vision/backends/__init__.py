@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+from services.common.registry import pick
+
 from ..config import (
     CameraConfig,
     Intrinsics,
@@ -54,22 +56,12 @@ SENSORS: dict[str, Callable[[SensorConfig, BackendContext], ToolSensor]] = {
 }
 
 
-def _type(cfg: object) -> str:
-    return str(type(cfg).__struct_config__.tag)  # type: ignore[attr-defined]
-
-
 def make_camera(cfg: CameraConfig, intr: Intrinsics, dictionary: str, ctx: BackendContext) -> Camera:
-    kind = _type(cfg)
-    if kind not in CAMERAS:
-        raise ValueError(f"unknown camera type {kind!r}; known: {sorted(CAMERAS)}")
-    return CAMERAS[kind](cfg, intr, dictionary, ctx)
+    return pick(CAMERAS, cfg, "camera")(cfg, intr, dictionary, ctx)
 
 
 def make_sensor(cfg: SensorConfig, ctx: BackendContext) -> ToolSensor:
-    kind = _type(cfg)
-    if kind not in SENSORS:
-        raise ValueError(f"unknown sensor type {kind!r}; known: {sorted(SENSORS)}")
-    return SENSORS[kind](cfg, ctx)
+    return pick(SENSORS, cfg, "sensor")(cfg, ctx)
 
 
 __all__ = [
