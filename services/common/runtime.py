@@ -2,13 +2,19 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import signal
 import threading
+from collections.abc import Callable, Iterator
 from types import FrameType
 
+from services.common.rate import RateTimer
+
 log = logging.getLogger(__name__)
+
+JOIN_S = 5.0  # how long a stopping service waits for its control thread (it ends within a cycle or two)
 
 
 def stop_on_signals(stop: threading.Event) -> None:
@@ -40,6 +46,36 @@ def watch_parent(stop: threading.Event) -> None:
                 stop.set()
 
     threading.Thread(target=run, name="watch-parent", daemon=True).start()
+
+
+@contextlib.contextmanager
+def control_thread(name: str, loop: Callable[[threading.Event], None], stop: threading.Event) -> Iterator[None]:
+    """`loop(stop)` on its own thread for the body of the `with`; leaving it sets `stop` and joins the thread."""
+    thread = threading.Thread(target=loop, args=(stop,), name=name, daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join(timeout=JOIN_S)
+
+
+def run_paced(rate_hz: float, stop: threading.Event, cycle: Callable[[int], None], final: Callable[[], None],
+              logger: logging.Logger = log) -> None:
+    """An actuator's control loop: `cycle(overruns)` at `rate_hz` until `stop`. However it ends, `stop` is
+    then set (the service's other threads end with it) and `final()` brings the device to rest; a failing
+    `final` is logged, never raised."""
+    timer = RateTimer(rate_hz, stop)
+    try:
+        while timer.wait():
+            cycle(timer.overruns)
+    finally:
+        stop.set()
+        try:
+            final()
+        except Exception as exc:
+            logger.error("final stop failed: %s", exc)
+        logger.info("control loop stopped (%d overruns)", timer.overruns)
 
 
 class ThrottledLog:

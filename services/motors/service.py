@@ -11,8 +11,7 @@ import time
 from services.common.bus import Node, RequestFailed
 from services.common.clock import make_clock
 from services.common.keys import Keys
-from services.common.rate import RateTimer
-from services.common.runtime import ThrottledLog, stop_on_signals
+from services.common.runtime import ThrottledLog, control_thread, run_paced, stop_on_signals
 from services.common.safety import ALIVE, SafetyInputs
 
 from .backends import MotorBackend, backend_type, create_backend
@@ -74,19 +73,12 @@ class MotorsService:
 
     # --- control thread ---------------------------------------------------------------------------
     def control_loop(self, stop: threading.Event, record_cycles: bool = False) -> None:
-        timer = RateTimer(self.cfg.motors.rate_hz, stop)
-        try:
-            while timer.wait():
-                if record_cycles:
-                    self.cycle_stats.append(time.monotonic())
-                self._cycle(timer.overruns)
-        finally:
-            stop.set()
-            try:
-                self.backend.estop()
-            except Exception as exc:
-                log.error("final stop failed: %s", exc)
-            log.info("control loop stopped (%d overruns)", timer.overruns)
+        def cycle(overruns: int) -> None:
+            if record_cycles:
+                self.cycle_stats.append(time.monotonic())
+            self._cycle(overruns)
+
+        run_paced(self.cfg.motors.rate_hz, stop, cycle, self.backend.estop, log)
 
     def _cycle(self, overruns: int) -> None:
         stamp = self.node.clock.now_ns()  # before the e-stop check: see MotorState.estop_ns
@@ -161,21 +153,17 @@ def main(cfg: MotorsConfig, config_path: str = "configs/motors.toml") -> None:
     backend.connect()
     node: Node | None = None
     svc: MotorsService | None = None
-    control: threading.Thread | None = None
     try:
         node = Node(SERVICE, cfg.bus, make_clock(cfg.motors.clock))
         svc = MotorsService(cfg, node, backend)
         svc.declare()
-        control = threading.Thread(target=svc.control_loop, args=(stop,), name="motors-control", daemon=True)
-        control.start()
-        node.announce()
-        log.info("motors service up: %s backend, %.0f Hz, prefix %s (config %s)",
-                 backend_type(cfg.backend), cfg.motors.rate_hz, cfg.bus.prefix, config_path)
-        svc.run_commands(stop)
+        with control_thread("motors-control", svc.control_loop, stop):
+            node.announce()
+            log.info("motors service up: %s backend, %.0f Hz, prefix %s (config %s)",
+                     backend_type(cfg.backend), cfg.motors.rate_hz, cfg.bus.prefix, config_path)
+            svc.run_commands(stop)
     finally:
         stop.set()
-        if control is not None:
-            control.join(timeout=5.0)
         if svc is not None:
             svc.intake.close()
         if node is not None:

@@ -13,8 +13,7 @@ from services.common.bus import Node, RequestFailed
 from services.common.clock import make_clock
 from services.common.keys import Keys
 from services.common.messages import CodecError, ErrorBody, ErrorReply, decode, encode, peek_id
-from services.common.rate import RateTimer
-from services.common.runtime import ThrottledLog, stop_on_signals
+from services.common.runtime import ThrottledLog, control_thread, run_paced, stop_on_signals
 from services.common.safety import ALIVE, SafetyInputs
 from services.interfaces.platform import BaseCmd, BaseReply, BaseRequest
 
@@ -95,14 +94,7 @@ class PlatformService:
 
     # --- control thread -------------------------------------------------------------------------
     def control_loop(self, stop: threading.Event) -> None:
-        timer = RateTimer(self.cfg.platform.rate_hz, stop)
-        try:
-            while timer.wait():
-                self._cycle(timer.overruns)
-        finally:
-            stop.set()
-            self._shutdown()
-            log.info("control loop stopped (%d overruns)", timer.overruns)
+        run_paced(self.cfg.platform.rate_hz, stop, self._cycle, self._shutdown, log)
 
     def _cycle(self, overruns: int) -> None:
         ctl = self.ctl
@@ -173,22 +165,19 @@ def main(cfg: PlatformConfig, config_path: str = "configs/platform.toml") -> Non
     stop_on_signals(stop)
     node = Node(SERVICE, cfg.bus, make_clock(cfg.platform.clock))
     backend: StageBackend | None = None
-    control: threading.Thread | None = None
     try:
         backend = create_backend(cfg.backend, BackendContext(node.session, node.keys))
         backend.connect()
         svc = PlatformService(cfg, node, backend)
         svc.declare()
-        control = threading.Thread(target=svc.control_loop, args=(stop,), name="platform-control", daemon=True)
-        control.start()
-        node.announce()
-        log.info("platform service up: %s backend, %.0f Hz, deadman %.3f s, prefix %s (config %s)",
-                 backend_type(cfg.backend), cfg.platform.rate_hz, cfg.platform.deadman_s, cfg.bus.prefix, config_path)
-        svc.run_commands(stop)
+        with control_thread("platform-control", svc.control_loop, stop):
+            node.announce()
+            log.info("platform service up: %s backend, %.0f Hz, deadman %.3f s, prefix %s (config %s)",
+                     backend_type(cfg.backend), cfg.platform.rate_hz, cfg.platform.deadman_s, cfg.bus.prefix,
+                     config_path)
+            svc.run_commands(stop)
     finally:
         stop.set()
-        if control is not None:
-            control.join(timeout=5.0)
         if backend is not None:
             backend.disconnect()
         node.close()
