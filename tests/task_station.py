@@ -132,7 +132,8 @@ class FakeStation:
             a0, a1 = list(req.start_alpha_rad), list(req.target_alpha_rad)
             dur = max(0.1, max(abs(x - y) for x, y in zip(a0, a1, strict=True)) / 0.6)
             pts = [Setpoint(t_s=0.0, cable_mm=CABLES, alpha_rad=a0), Setpoint(t_s=dur, cable_mm=CABLES, alpha_rad=a1)]
-            self._reply(q, PlanReply(**self._hdr(q), rate_hz=50.0, duration_s=dur, points=pts, max_cable_speed_mm_s=1.0))
+            self._reply(q, PlanReply(**self._hdr(q), rate_hz=50.0, duration_s=dur, points=pts,
+                                     max_cable_speed_mm_s=1.0))
         elif k.endswith("kinematics/fk"):
             self._reply(q, FkReply(**self._hdr(q), alpha_rad=[0.0] * 4, cable_mm=CABLES, tip_pose=POSE, tool_pose=POSE,
                                    backbone_mm=[[0.0, 0.0, 0.0]], section_end_index=[0, 0, 0, 0]))

@@ -26,7 +26,11 @@ def test_replay_reproduces_transitions_and_commands(name: str, speed: float, fas
     rec = read_recording(DATA / f"{name}.mcap")
     assert rec.ok, rec.errors
     # The recorded stamps are the recording's: the runner's stamp window follows them, not this host's clock.
-    cfg = config_dir(tmp_path, SCENARIOS[name], {"task.toml": {"task": {"clock": "sim"}}})
+    # At full speed one key's samples overtake another's by up to a second (seen: a motors event 0.78 s ahead
+    # of the newest motor state), so the window's future bound is wider than live. The stops' replies come from
+    # the recording at the barriers' pace, not from a device within 0.25 s: their deadline is the replay's.
+    cfg = config_dir(tmp_path, SCENARIOS[name],
+                     {"task.toml": {"task": {"clock": "sim", "future_s": 10.0, "stop_ack_s": 5.0}}})
     # The producers (motors, vision, sim) are absent: their inputs come from the recording.
     start_service("kinematics", cfg / "kinematics.toml")
     start_service("task", cfg / "task.toml")

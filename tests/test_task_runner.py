@@ -3,6 +3,7 @@ the heartbeat follows the dispatcher, stamps are windowed, fault reasons are tru
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import sqlite3
 import threading
@@ -25,7 +26,7 @@ from services.task.ops import Query, StepFailed, Until
 from services.task.steps import make_step
 
 from .task_fakes import FakeNode, sample, token
-from .task_station import cmd, events, make, notes, queries, start, transitions
+from .task_station import cmd, make, notes, queries, start, transitions
 from .test_task_machine import GATED
 
 
@@ -41,10 +42,8 @@ def _buggy(path: str):
         elif path == "input":
             yield from mv.wait_input(r, "force_hist", "a force reading", 5.0, after=True)
         elif path == "timeout":
-            try:
+            with contextlib.suppress(StepFailed):
                 yield Until(lambda w: None, 0.5, "something that never comes")
-            except StepFailed:
-                pass
         elif path == "confirm":
             r.gate.open()
             yield Until(lambda w: r.gate.confirmed or None, 300.0, "the operator")

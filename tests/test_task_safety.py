@@ -167,7 +167,7 @@ def test_two_runs_in_a_row_take_the_next_slot_and_tube(tmp_path: Path):
 
 
 def test_the_inventory_survives_a_restart_refuses_when_empty_and_refills(tmp_path: Path):
-    r, st = make(tmp_path)
+    r, _ = make(tmp_path)
     for slot in range(4):
         r.inventory.use_slot(slot, "x", 1)
     r.ledger.close()

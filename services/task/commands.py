@@ -56,12 +56,12 @@ def apply(rn: Runner, cmd: TaskCommand) -> tuple[bool, str]:
         return _start(rn, cmd)
     if isinstance(cmd, Abort):
         if st in ACTIVE:
-            rn.fail(Cause("abort", cmd.reason), S.ABORTING)
+            rn.fail(Cause("abort", cmd.reason), S.ABORTING, cmd.stamp_ns)
             return True, ""
         if st == S.FAULT:
             if not rn.ctx.may_be_in_mouth():
                 return False, "nothing to abort: the run has ended in fault; re-arm with `swab rearm`"
-            return _withdraw(rn, f"operator abort in fault: {cmd.reason}")
+            return _withdraw(rn, f"operator abort in fault: {cmd.reason}", cmd.stamp_ns)
         if st == S.ABORTING:
             return False, "already aborting"
         if st == S.WITHDRAWING:
@@ -82,6 +82,7 @@ def apply(rn: Runner, cmd: TaskCommand) -> tuple[bool, str]:
             return False, "not paused"
         rn.world.paused = False
         rn.status.dirty = True
+        rn.advance_mark(cmd.stamp_ns)  # the held motion's wait is timed from the resume, not the pause
         rn.engine.release()
         return True, ""
     if isinstance(cmd, Confirm):
@@ -89,6 +90,7 @@ def apply(rn: Runner, cmd: TaskCommand) -> tuple[bool, str]:
             # Never latched: a confirmation counts only for the gate that is waiting now.
             return False, f"no confirmation is awaited (state {st.value})"
         rn.ctx.gate.confirmed = True
+        rn.advance_mark(cmd.stamp_ns)
         rn.engine.poll()
         return True, ""
     if isinstance(cmd, Retreat):
@@ -96,7 +98,7 @@ def apply(rn: Runner, cmd: TaskCommand) -> tuple[bool, str]:
             return False, f"retreat only from fault (state {st.value})"
         if not rn.ctx.may_be_in_mouth():
             return False, "the swab is not in the mouth: nothing to withdraw"
-        return _withdraw(rn, "operator retreat")
+        return _withdraw(rn, "operator retreat", cmd.stamp_ns)
     if isinstance(cmd, Rearm):
         if st != S.FAULT:
             return False, f"not in fault (state {st.value})"
@@ -143,12 +145,13 @@ def _start(rn: Runner, cmd: Start) -> tuple[bool, str]:
     return True, ""
 
 
-def _withdraw(rn: Runner, why: str) -> tuple[bool, str]:
+def _withdraw(rn: Runner, why: str, stamp_ns: int) -> tuple[bool, str]:
     not_ready = devices_ready(rn.world)
     if not_ready is not None:
         return False, f"cannot withdraw: {not_ready}"
     if not rn.stops.settled():
         return False, "cannot withdraw: a stop is still waiting for its acknowledgement"
     rn.world.estop = None  # the devices were cleared by the operator: only a new e-stop counts now
+    rn.advance_mark(stamp_ns)
     rn.fire("withdraw", why)
     return True, "withdrawing the swab slowly along the measured insertion axis"

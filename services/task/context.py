@@ -112,7 +112,7 @@ class RunContext:
 
     def check_stamp(self, stamp_ns: int, what: str) -> None:
         """A reply's stamp becomes the mark: one outside the window fails the step instead."""
-        why = self.svc.window.reason(stamp_ns)
+        why = self.svc.window.reason(stamp_ns, reply=True)
         if why is not None:
             raise StepFailed("bad_stamp", f"{what}: {why}")
 

@@ -72,10 +72,10 @@ class StepEngine:
             if not isinstance(op, Until):
                 self._bug(TypeError(f"a step yielded {type(op).__name__}, not a Query or an Until"))
                 return
-            # The wait's timeout runs from when it started on the message clock: the newest stamp received,
-            # or the mark if that is newer. Never from the mark alone: a mark left behind by a long wait (the
-            # operator's confirmation, a service coming up) would expire the new wait at once.
-            op.started_ns = max(self._mark(), self.world.now_ns())
+            # The wait starts at the mark: the deterministic "now" of the steps (see moves.mark), so a replay
+            # times it out on the same input. The runner keeps the mark from going stale: an operator's
+            # command or a fault moves it to its own stamp (Runner.advance_mark).
+            op.started_ns = self._mark()
             ok, got = self._guard(op.check, self.world)
             if not ok or got is None or got is False:
                 return

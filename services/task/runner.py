@@ -250,7 +250,7 @@ class Runner:
     def _step_failed(self, f: StepFailed) -> None:
         log.error("step %s failed: %s", self.state.value, f)
         cause, dest, self.last_error = step_failure(self.state, f, self.last_error)
-        self.fail(cause, dest)
+        self.fail(cause, dest, self.ctx.mark)  # the step's own mark is current
 
     def _step_bug(self, exc: BaseException) -> None:
         self.fail(Cause("bug", f"internal error in step {self.state.value}: {exc!r}"))
@@ -267,11 +267,21 @@ class Runner:
                 self.engine.cancel()  # nothing resumes while the loss is judged
             cause = self.supervisor.verdict()
         if cause is not None:
-            self.fail(cause)
+            self.fail(cause, stamp_ns=cause.stamp_ns)
 
-    def fail(self, cause: Cause, dest: S = S.FAULT) -> None:
-        """Stop the arm and the stage now, then go to `dest` (aborting: a controlled retreat; fault: hold)."""
+    def advance_mark(self, stamp_ns: int | None) -> None:
+        """An event from outside the steps (a command, a fault) moves the steps' mark to its stamp: what
+        waits next is timed from then, not from whenever a step last acted (a long pause, the gate)."""
+        if stamp_ns is None or self.window.reason(stamp_ns) is not None:
+            stamp_ns = self.world.now_ns()  # a command stamped far off this host's clock must not move it
+        self.ctx.mark = max(self.ctx.mark, stamp_ns)
+
+    def fail(self, cause: Cause, dest: S = S.FAULT, stamp_ns: int | None = None) -> None:
+        """Stop the arm and the stage now, then go to `dest` (aborting: a controlled retreat; fault: hold).
+        `stamp_ns`: of the input or command that caused it (None: the message clock now)."""
         st = self.state
+        if st in STEPPING:
+            self.advance_mark(stamp_ns)
         if self.last_error is None:
             self.last_error = cause.reason
         if dest == S.FAULT or self.cause is None:

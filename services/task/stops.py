@@ -101,15 +101,18 @@ class Stopper:
             return  # a late answer to an attempt already given up
         if reply.ok is not None:
             data = reply.ok.payload.to_bytes()
-            self._note(TaskEventKind.COMMAND, key=d.key, trigger="reply", reply=data.decode(errors="replace"))
+            ms = (self._mono() - d.sent_s) * 1e3
+            # The latency goes with the reply event (a replay compares notes, and timing is not a decision).
+            self._note(TaskEventKind.COMMAND, key=d.key, trigger="reply", reason=f"acknowledged in {ms:.0f} ms",
+                       reply=data.decode(errors="replace"))
             try:
                 d.reply = decode(data, d.reply_type)
             except CodecError as exc:
                 self._failed(d, f"bad reply: {exc}")
                 return
             d.status = "acked"
-            ms = (self._mono() - d.sent_s) * 1e3
-            self._note(TaskEventKind.NOTE, reason=f"{name} stop acknowledged in {ms:.0f} ms: {_state(d.reply)}")
+            log.info("%s stop acknowledged in %.0f ms", name, ms)
+            self._note(TaskEventKind.NOTE, reason=f"{name} stop acknowledged: {_state(d.reply)}")
             return
         data = reply.err.payload.to_bytes()
         self._note(TaskEventKind.COMMAND, key=d.key, trigger="error", reply=data.decode(errors="replace"))

@@ -35,6 +35,7 @@ class Cause:
     kind: str
     reason: str
     lost: tuple[str, ...] = ()
+    stamp_ns: int | None = None  # of the input that showed it (None: no stamped input did)
 
     @property
     def auto_withdraw(self) -> bool:
@@ -109,12 +110,13 @@ class Supervisor:
         if w.estop is not None:
             return Cause("estop", f"e-stop: {w.estop}")
         if w.motors is not None and w.motors.status in (mm.MotorStatus.FAULT, mm.MotorStatus.ESTOP):
-            return Cause("device", f"motors {w.motors.status.value}: {w.motors.fault or ''}")
+            return Cause("device", f"motors {w.motors.status.value}: {w.motors.fault or ''}", (), w.motors.stamp_ns)
         if w.base is not None and w.base.status in (BaseStatus.FAULT, BaseStatus.ESTOP):
-            return Cause("device", f"stage {w.base.status.value}: {w.base.fault or ''}")
+            return Cause("device", f"stage {w.base.status.value}: {w.base.fault or ''}", (), w.base.stamp_ns)
         limit = self.params.sample.force_limit_n
         if state == S.SAMPLE and w.force is not None and abs(w.force.force_n) > limit:
-            return Cause("over_force", f"over-force {w.force.force_n:.2f} N > {limit:.2f} N in the throat")
+            return Cause("over_force", f"over-force {w.force.force_n:.2f} N > {limit:.2f} N in the throat", (),
+                         w.force.stamp_ns)
         return None
 
     def missing(self, state: S) -> list[str]:

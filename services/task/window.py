@@ -32,14 +32,20 @@ class StampWindow:
         self.rejected = 0
         self._log = ThrottledLog(log, "input stamped outside the window, ignored")
 
-    def reason(self, stamp_ns: int) -> str | None:
-        """None when `stamp_ns` is acceptable, else why not (does not change the window)."""
+    def reason(self, stamp_ns: int, reply: bool = False) -> str | None:
+        """None when `stamp_ns` is acceptable, else why not (does not change the window).
+
+        `reply`: the stamp of a reply to the runner's own query. In `sim` mode a reply can overtake the
+        inputs published before it (another path through the router), so its future bound is past_s there:
+        still far from the end of time, which is what the check is for.
+        """
         ref = self._wall() if self.mode == "wall" else self.newest
         if ref is None:
             return None
-        if stamp_ns > ref + self.future_ns:
+        future = self.past_ns if reply and self.mode == "sim" else self.future_ns
+        if stamp_ns > ref + future:
             return f"stamp {stamp_ns} is {(stamp_ns - ref) * 1e-9:.3f} s ahead of the {self.mode} clock " \
-                   f"(limit {self.future_ns * 1e-9:.3f} s)"
+                   f"(limit {future * 1e-9:.3f} s)"
         if stamp_ns < ref - self.past_ns:
             return f"stamp {stamp_ns} is {(ref - stamp_ns) * 1e-9:.3f} s behind the {self.mode} clock " \
                    f"(limit {self.past_ns * 1e-9:.1f} s)"

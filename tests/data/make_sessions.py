@@ -5,7 +5,8 @@ Each runs the whole simulated stack with the tests' fast procedure, records the 
 - nominal.mcap: the full procedure, done;
 - seal_retry.mcap: the first grasp does not seal, the second does; aborted by the operator in front of the
   patient (the rest repeats the nominal run);
-- over_force.mcap: the patient sits closer than assumed: over-force in the throat, retract, fault.
+- over_force.mcap: the patient sits closer than assumed: over-force in the throat, fault, the automatic
+  withdrawal out of the mouth, fault.
 """
 
 from __future__ import annotations
@@ -41,8 +42,8 @@ def record(name: str, overrides: dict, out: Path) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         t = Path(tmp)
         ep = f"tcp/127.0.0.1:{free_port()}"
-        st = up(config_dir(t, SLOW_MOTORS, overrides, services=["sim", "kinematics", "motors", "vision", "task"]),
-                ep, t / "logs")
+        st = up(config_dir(t, SLOW_MOTORS, overrides,
+                           services=["sim", "platform", "kinematics", "motors", "vision", "task"]), ep, t / "logs")
         session = open_session(BusConfig(connect=[ep]))
         keys = Keys("swab")
         watch = Watch(session, keys)
@@ -58,6 +59,9 @@ def record(name: str, overrides: dict, out: Path) -> None:
                                                           reason="end of the recorded scenario"), TaskReply)
                 watch.wait(lambda: watch.states and watch.states[-1].state in END
                            and watch.reached(TaskStateName.PREFLIGHT), 240, "the run to end")
+                if name == "over_force":
+                    watch.wait(lambda: watch.transitions()[-2:] == ["withdrawing", "fault"]
+                               and watch.states[-1].state in END, 120, "the withdrawal")
                 # The final task state and events reach the recorder before it closes.
                 n = len(watch.events)
                 watch.wait(lambda: len(watch.events) >= n, 1, "events")
