@@ -235,3 +235,20 @@ class SerialLink:
         if not ok:
             self.fault = self.fault or saved
         return ok
+
+
+class OnSerialLink:
+    """What a backend on a `SerialLink` shows of it: the latched fault, the exchange counts; and its end."""
+
+    link: SerialLink
+
+    @property
+    def fault(self) -> str | None:
+        return self.link.fault
+
+    @property
+    def stats(self) -> dict[str, int]:
+        return self.link.stats
+
+    def disconnect(self) -> None:
+        self.link.close()

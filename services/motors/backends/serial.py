@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import logging
 
-from services.common.seriallink import PORT_ERRORS, ExchangeFailed, SerialLink
+from services.common.seriallink import PORT_ERRORS, ExchangeFailed, OnSerialLink, SerialLink
 from services.motors import protocol as pr
 from services.motors.config import Axis, SerialBackendConfig
 
@@ -17,7 +17,7 @@ class Refused(RuntimeError):
     """The controller answered ERR: it is not in the state the service believes, which is a fault."""
 
 
-class SerialBackend(MotorBackend):
+class SerialBackend(OnSerialLink, MotorBackend):
     """The motor controller on a `SerialLink` (services/common/seriallink.py): one exchange per cycle.
 
     Every failure of the link (no reply, garbage, a lost port) and every refusal latches a fault until
@@ -32,20 +32,9 @@ class SerialBackend(MotorBackend):
         self.last: pr.ControllerState = pr.ControllerState(0, "0", (0,) * self.n, (0,) * self.n)
         self._fresh = False
 
-    @property
-    def fault(self) -> str | None:
-        return self.link.fault
-
-    @property
-    def stats(self) -> dict[str, int]:
-        return self.link.stats
-
     # --- connection -------------------------------------------------------------------------------
     def connect(self) -> None:
         self.link.connect()
-
-    def disconnect(self) -> None:
-        self.link.close()
 
     def _handshake(self) -> None:
         hello = self.link.exchange("HELLO")

@@ -6,7 +6,7 @@ import logging
 import math
 
 from services.common import lineproto as lp
-from services.common.seriallink import ExchangeFailed, SerialLink
+from services.common.seriallink import ExchangeFailed, OnSerialLink, SerialLink
 from services.platform import protocol as sp
 from services.platform.config import SerialBackendConfig
 
@@ -19,7 +19,7 @@ ERR_CODES = {"DISABLED": "disabled", "ESTOP": "estop", "FAULT": "fault", "ARGS":
              "BUSY": "busy"}
 
 
-class SerialStageBackend(StageBackend):
+class SerialStageBackend(OnSerialLink, StageBackend):
     """The stage controller on a `SerialLink` (services/common/seriallink.py): one exchange per cycle.
 
     A failing link (no reply, garbage, a lost port) latches a fault until `clear_fault`; the stage holds.
@@ -33,14 +33,6 @@ class SerialStageBackend(StageBackend):
         self.link = SerialLink("stage controller", cfg, self._handshake)
         self.st = sp.StageState(0, "0", (0, 0, 0), (0, 0, 0))
         self._fresh = False
-
-    @property
-    def fault(self) -> str | None:
-        return self.link.fault
-
-    @property
-    def stats(self) -> dict[str, int]:
-        return self.link.stats
 
     # --- connection -------------------------------------------------------------------------------
     def connect(self) -> None:
@@ -60,9 +52,6 @@ class SerialStageBackend(StageBackend):
         self._state_of(wdt)
         log.info("stage controller on %s: firmware %s, link timeout %d ms", self.cfg.port,
                  " ".join(hi.args[2:]) or "?", self.cfg.controller_watchdog_ms)
-
-    def disconnect(self) -> None:
-        self.link.close()
 
     # --- exchanges --------------------------------------------------------------------------------
     def _state_of(self, line: lp.Line) -> sp.StageState:

@@ -9,7 +9,7 @@ from __future__ import annotations
 import logging
 
 from services.common import lineproto as pr
-from services.common.seriallink import LINK_ERRORS, PORT_ERRORS, ExchangeFailed, SerialLink
+from services.common.seriallink import LINK_ERRORS, PORT_ERRORS, ExchangeFailed, OnSerialLink, SerialLink
 
 from ..config import SerialSensorConfig
 from ..messages import SuctionCmd
@@ -39,7 +39,7 @@ def parse_ts(line: pr.Line) -> tuple[int, float, float, int, int]:
     return flags, pa / 1000.0, mn / 1000.0, age, n
 
 
-class SerialToolSensor(ToolSensor):
+class SerialToolSensor(OnSerialLink, ToolSensor):
     """One command line out, one reply line in; stale and undecodable lines are skipped.
 
     A reading is stamped with the time the board took the sample (reply time minus its age); a reply that
@@ -71,9 +71,6 @@ class SerialToolSensor(ToolSensor):
             raise SensorError(f"tool-head board on {self.cfg.port} speaks {hello.cmd} {' '.join(hello.args)}, "
                               f"want HI {VERSION}")
         log.info("tool-head board on %s: firmware %s", self.cfg.port, " ".join(hello.args[2:]) or "?")
-
-    def disconnect(self) -> None:
-        self.link.close()
 
     def read(self) -> ToolReading | None:
         try:
