@@ -5,6 +5,7 @@ from __future__ import annotations
 import binascii
 import re
 import time
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -13,6 +14,7 @@ SEQ_MOD = 65536
 
 _TOKEN = re.compile(rb"^[A-Za-z0-9_.+\-]+$")
 _CMD = re.compile(r"^[A-Z]{1,8}$")
+_FAULT = re.compile(r"^([A-Z]+)(\d*)$")
 
 
 class ProtocolError(ValueError):
@@ -72,6 +74,18 @@ def decode_line(raw: bytes) -> Line:
     if not 0 <= seq < SEQ_MOD:
         raise ProtocolError(f"sequence number {seq} out of range")
     return Line(seq, toks[1].decode("ascii"), tuple(t.decode("ascii") for t in toks[2:]))
+
+
+def fault_text(what: str, code: str, texts: Mapping[str, str], unit: Callable[[int], str]) -> str | None:
+    """A controller's fault code in words: `0` is none; `<KIND><i>` (e.g. `DRV3`) names the unit `i`
+    (0-based) with `unit(i)` in the text of its kind (`{unit}` in `texts[KIND]`; `?` without an index)."""
+    if code == "0":
+        return None
+    m = _FAULT.match(code)
+    if not m or m.group(1) not in texts:
+        return f"{what} fault {code}"
+    name = unit(int(m.group(2))) if m.group(2) else "?"
+    return f"{what} fault {code}: " + texts[m.group(1)].format(unit=name)
 
 
 class LineBuffer:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass
 
 # The framing (line format, CRC, sequence numbers, line reader) is shared with every serial controller.
@@ -15,6 +14,7 @@ from services.common.lineproto import (
     crc16,
     decode_line,
     encode_line,
+    fault_text,
 )
 
 VERSION = 1
@@ -30,10 +30,10 @@ ESTOP = 0x20
 SHAPES = ("L", "T", "S")  # linear (constant speed), trapezoid, S-curve: see services/motors/profile.py
 
 FAULT_TEXT = {
-    "DRV": "driver fault (overcurrent or overtemperature) on motor {m}",
-    "STALL": "stall detected on motor {m}",
+    "DRV": "driver fault (overcurrent or overtemperature) on motor {unit}",
+    "STALL": "stall detected on motor {unit}",
     "WDT": "controller watchdog: no valid command from the host in time",
-    "LIM": "hard limit switch on motor {m}",
+    "LIM": "hard limit switch on motor {unit}",
     "RESET": "controller restarted",
 }
 
@@ -51,13 +51,7 @@ class ControllerState:
         return bool(self.flags & flag)
 
     def fault_text(self) -> str | None:
-        if self.fault == "0":
-            return None
-        m = re.match(r"^([A-Z]+)(\d*)$", self.fault)
-        if not m or m.group(1) not in FAULT_TEXT:
-            return f"controller fault {self.fault}"
-        motor = f"m{int(m.group(2)) + 1}" if m.group(2) else "?"
-        return f"controller fault {self.fault}: " + FAULT_TEXT[m.group(1)].format(m=motor)
+        return fault_text("controller", self.fault, FAULT_TEXT, lambda i: f"m{i + 1}")
 
     def args(self) -> tuple[object, ...]:
         return (f"{self.flags:02X}", self.fault, *self.positions, *self.velocities)

@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass
 
-from services.common.lineproto import Line, ProtocolError
+from services.common.lineproto import Line, ProtocolError, fault_text
 
 VERSION = 1
 AXES = 3
@@ -17,9 +16,9 @@ FAULT = 0x10
 ESTOP = 0x20
 
 FAULT_TEXT = {
-    "DRV": "axis driver fault on axis {a}",
-    "LIM": "hard limit switch on axis {a}",
-    "FOLLOW": "following error on axis {a}",
+    "DRV": "axis driver fault on axis {unit}",
+    "LIM": "hard limit switch on axis {unit}",
+    "FOLLOW": "following error on axis {unit}",
     "WDT": "link timeout: the host was silent while the stage moved, the controller stopped it",
     "RESET": "controller restarted",
 }
@@ -38,13 +37,7 @@ class StageState:
         return bool(self.flags & flag)
 
     def fault_text(self) -> str | None:
-        if self.fault == "0":
-            return None
-        m = re.match(r"^([A-Z]+)(\d*)$", self.fault)
-        if not m or m.group(1) not in FAULT_TEXT:
-            return f"stage controller fault {self.fault}"
-        axis = "xyz"[int(m.group(2))] if m.group(2) and int(m.group(2)) < AXES else "?"
-        return f"stage controller fault {self.fault}: " + FAULT_TEXT[m.group(1)].format(a=axis)
+        return fault_text("stage controller", self.fault, FAULT_TEXT, lambda i: "xyz"[i] if i < AXES else "?")
 
     def args(self) -> tuple[object, ...]:
         return (f"{self.flags:02X}", self.fault, *self.position_um, *self.velocity_um_s)
