@@ -51,6 +51,7 @@ KEYS = Keys(PREFIX)
 ECHO = f"{PREFIX}/bench/echo"
 STATE = f"{PREFIX}/bench/state"
 HEARTBEAT_S = 0.02
+RT_PRIORITY = 10  # SCHED_FIFO priority of every party in the `hog+rt` condition (--rt)
 
 
 class Echo(Request, kw_only=True):
@@ -158,9 +159,10 @@ def role_victim(ep: str, name: str) -> None:
 class Child:
     """A role process; `line(prefix)` waits for one of its stdout lines without blocking forever."""
 
-    def __init__(self, *args: str) -> None:
-        self.proc = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--role", *args], cwd=ROOT,
-                                     stdout=subprocess.PIPE, bufsize=0)
+    def __init__(self, *args: str, rt: bool = False) -> None:
+        prio = ["chrt", "-f", str(RT_PRIORITY)] if rt else []
+        self.proc = subprocess.Popen([*prio, sys.executable, str(Path(__file__).resolve()), "--role", *args],
+                                     cwd=ROOT, stdout=subprocess.PIPE, bufsize=0)
         self._buf = b""
         self.label = " ".join(args[:1])
 
@@ -217,12 +219,12 @@ class Hog:
                 p.wait()
 
 
-def measure(ep: str, seconds: float, queries: int, kills: int) -> dict[str, object]:
+def measure(ep: str, seconds: float, queries: int, kills: int, rt: bool = False) -> dict[str, object]:
     out: dict[str, object] = {"loadavg_before": os.getloadavg()}
     for hz in (100.0, 50.0):
-        hb = Child("heartbeat", ep)  # beating before the receiver's window opens
+        hb = Child("heartbeat", ep, rt=rt)  # beating before the receiver's window opens
         hb.line("READY", 30)
-        act = Child("actuator", ep, str(hz), str(seconds))
+        act = Child("actuator", ep, str(hz), str(seconds), rt=rt)
         try:
             act.line("READY", 30)
             res = json.loads(act.line("RESULT", seconds + 60))
@@ -235,7 +237,7 @@ def measure(ep: str, seconds: float, queries: int, kills: int) -> dict[str, obje
     session = open_session(BusConfig(prefix=PREFIX, connect=[ep]))
     try:
         for label, hz in (("query_rtt_direct", 0.0), ("query_rtt_100hz_loop", 100.0)):
-            rep = Child("replier", ep, str(hz))
+            rep = Child("replier", ep, str(hz), rt=rt)
             rep.line("READY", 30)
             try:
                 rtt, fails = [], 0
@@ -251,13 +253,15 @@ def measure(ep: str, seconds: float, queries: int, kills: int) -> dict[str, obje
             finally:
                 rep.stop()
             out[label] = {**stats_ms(rtt[5:]), "failed": fails}
-        out.update(token_loss(session, ep, kills))
+        out.update(token_loss(session, ep, kills, rt))
     finally:
         session.close()
+    # The machine is shared: the 1-minute load at the end is about the phase's mean run queue.
+    out["loadavg_after"] = os.getloadavg()
     return out
 
 
-def token_loss(session: zenoh.Session, ep: str, kills: int) -> dict[str, object]:
+def token_loss(session: zenoh.Session, ep: str, kills: int, rt: bool) -> dict[str, object]:
     events: dict[str, dict[str, float]] = {}
     cv = threading.Condition()
 
@@ -278,11 +282,13 @@ def token_loss(session: zenoh.Session, ep: str, kills: int) -> dict[str, object]
             for i in range(n):
                 name = f"victim-{sig.name.lower()}-{i}"
                 key = KEYS.alive(name)
-                v = Child("victim", ep, name)
+                v = Child("victim", ep, name, rt=rt)
                 try:
                     v.line("READY", 30)
                     with cv:
-                        assert cv.wait_for(functools.partial(seen, key, "PUT"), 10), f"no token from {name}"
+                        if not cv.wait_for(functools.partial(seen, key, "PUT"), 10):
+                            print(f"  {name}: its token never arrived (counted as missed)", flush=True)
+                            continue
                         t0 = time.monotonic()
                         os.kill(v.proc.pid, sig)
                         if cv.wait_for(functools.partial(seen, key, "DELETE"), 10):
@@ -294,6 +300,17 @@ def token_loss(session: zenoh.Session, ep: str, kills: int) -> dict[str, object]
     finally:
         sub.undeclare()
     return res
+
+
+def measure_rt(router: RouterProcess, ep: str, args: argparse.Namespace) -> dict[str, object]:
+    """`measure` with the router's threads, this process's new threads and every role at SCHED_FIFO."""
+    subprocess.run(["chrt", "-a", "-f", "-p", str(RT_PRIORITY), str(router.proc.pid)], check=True)
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(RT_PRIORITY))
+    try:
+        return measure(ep, args.seconds, args.queries, args.kills, rt=True)
+    finally:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        subprocess.run(["chrt", "-a", "-o", "-p", "0", str(router.proc.pid)], check=True)
 
 
 ROWS = [
@@ -312,15 +329,15 @@ NOTES = ("overruns", "failed", "missed", "lost")
 
 
 def table(results: dict[str, dict[str, dict[str, float]]]) -> str:
-    lines = [f"{'measurement (ms)':<56} {'load':<5} {'n':>6} {'p50':>8} {'p99':>8} {'p99.9':>8} {'max':>8}  notes"]
+    lines = [f"{'measurement (ms)':<56} {'load':<7} {'n':>6} {'p50':>8} {'p99':>8} {'p99.9':>8} {'max':>8}  notes"]
     for key, label in ROWS:
         for cond, res in results.items():
             r = res.get(key, {})
             if not r or not r.get("n"):
-                lines.append(f"{label:<56} {cond:<5} {'-':>6}")
+                lines.append(f"{label:<56} {cond:<7} {'-':>6}")
                 continue
             notes = ", ".join(f"{k} {int(v)}" for k, v in r.items() if k in NOTES and v)
-            lines.append(f"{label:<56} {cond:<5} {r['n']:>6} {r['p50']:>8.2f} {r['p99']:>8.2f} {r['p99.9']:>8.2f} "
+            lines.append(f"{label:<56} {cond:<7} {r['n']:>6} {r['p50']:>8.2f} {r['p99']:>8.2f} {r['p99.9']:>8.2f} "
                          f"{r['max']:>8.2f}  {notes}")
     return "\n".join(lines)
 
@@ -332,6 +349,8 @@ def main() -> int:
     ap.add_argument("--queries", type=int, default=1000, help="per query variant (default 1000)")
     ap.add_argument("--kills", type=int, default=10, help="kill -9 victims (half as many SIGSTOP) (default 10)")
     ap.add_argument("--hog", choices=["auto", "stress-ng", "python"], default="auto")
+    ap.add_argument("--rt", action="store_true",
+                    help="also measure under the hog with every party (router included) at SCHED_FIFO (needs root)")
     ap.add_argument("--out", default=str(ROOT / "bench/results/jitter.json"))
     args = ap.parse_args()
     if args.role:
@@ -357,6 +376,9 @@ def main() -> int:
         try:
             print(f"hog ({hog.what}) ...", flush=True)
             results["hog"] = measure(ep, args.seconds, args.queries, args.kills)
+            if args.rt:
+                print(f"hog+rt (SCHED_FIFO {RT_PRIORITY}) ...", flush=True)
+                results["hog+rt"] = measure_rt(router, ep, args)
         finally:
             hog.stop()
     finally:
@@ -368,6 +390,8 @@ def main() -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"meta": meta, "results": results}, indent=1) + "\n")
     print(table(results))  # type: ignore[arg-type]
+    for cond, res in results.items():
+        print(f"{cond}: load average (1/5/15 min) before {res['loadavg_before']}, after {res['loadavg_after']}")
     print(f"written {out}")
     return 0
 
