@@ -198,6 +198,9 @@ def run_case(tmp: Path, target: str | None, mode: str | None, step: str | None, 
         row["stage"] = {"source": base_src, **stop_time(obs.base if obs.base else obs.world_base, t_f, t_end),
                         "last_state": {x: obs.last_base.get(x) for x in ("status", "moving", "velocity_mm_s")}}
         row["stage_truth"] = stop_time(obs.world_base, t_f, t_end)
+        if target == "platform" and obs.world_base:
+            # The stage's own service is down: only the simulator's stage controller knows when it stopped.
+            row["stage"] = {**row["stage_truth"], "source": "sim/world", "device": row["stage"]}
         row["arm"]["last_state"] = {x: obs.last_motors.get(x) for x in ("status", "fault", "estop_ns")}
         row["estops_ms"] = [round((t - t_f) / 1e6, 1) for t in obs.estops if t >= t_f]
         row["at_fault"]["moving"] = row["arm"]["moving_at_fault"] or row["stage"]["moving_at_fault"]
@@ -270,14 +273,15 @@ def table(rows: list[dict[str, Any]]) -> str:
         stage = r.get("stage", {})
         stage_ms = ("<=" if stage.get("upper_bound") else "") + fmt_ms(stage.get("stop_ms")) \
             + (" (log)" if "log" in stage.get("source", "") else "")
-        if stage.get("stop_ms") is None and r.get("stage_truth", {}).get("stop_ms") is not None:
-            stage_ms = f"{fmt_ms(r['stage_truth']['stop_ms'])} (sim truth)"
+        if stage.get("source") == "sim/world" and "device" in stage:
+            stage_ms += " (sim truth)"
         lines.append([
             r["target"], r["mode"], r["step"], f"{at.get('step', '-')} ({'+'.join(moving) or 'at rest'})",
             fmt_ms(r.get("arm", {}).get("stop_ms")) + src,
             stage_ms,
             fmt_ms(all_stopped_ms(r)), ",".join(again) or "no",
-            "?" if su.get("pump_changed") is None else ("no" if su["pump_changed"] else "yes"),
+            "?" if su.get("pump_changed") is None else ("no" if su["pump_changed"] else "yes")
+            + (" (sim reset)" if r["target"] == "sim" and su["pump_changed"] else ""),
             f"{fin.get('state')}{' (unsettled)' if fin.get('unsettled') else ''}",
             f"{led.get('outcome', '-')}/{led.get('step', '-')}",
             f"{rec.get('rearm', '-')[:28]}, {rec.get('run2', '-')}", f"{r.get('case_s', 0):.0f}"])

@@ -138,12 +138,10 @@ class Observer:
         ends = ("done", "fault", "idle")
 
         def quiet() -> bool:
-            tr = [e for e in self.events[mark:] if e.get("kind") == "transition" and e.get("dest")]
             if not self.task or self.task[-1].get("state") not in ends:
                 return False
-            if tr and tr[-1]["dest"] != self.task[-1].get("state"):
-                return False
-            since = max([not_before_ns, self._state_since] + ([tr[-1]["_rx"]] if tr else []))
+            tr = [e["_rx"] for e in self.events[mark:] if e.get("kind") == "transition"]
+            since = max([not_before_ns, self._state_since, *tr[-1:]])
             return time.time_ns() - since >= quiet_s * 1e9
 
         ok = self.wait(quiet, timeout_s)
