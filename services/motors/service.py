@@ -10,8 +10,9 @@ import time
 
 from services.common.bus import Node, RequestFailed
 from services.common.clock import make_clock
+from services.common.inbox import Inbox
 from services.common.keys import Keys
-from services.common.runtime import ThrottledLog, control_thread, run_paced, stop_on_signals
+from services.common.runtime import control_thread, run_paced, stop_on_signals
 from services.common.safety import ALIVE, SafetyInputs
 
 from .backends import MotorBackend, backend_type, create_backend
@@ -46,7 +47,6 @@ class MotorsService:
         # e.g. a stop sent at a higher Zenoh priority overtakes a big trajectory in transit).
         self.cut_before = 0
         self.halt_stamp: dict[str, int] = {}
-        self._dropped = ThrottledLog(log, "inbox full: messages dropped")
         self.cycle_stats: list[float] = []  # cycle start times (monotonic), kept only when benchmarking
 
     def declare(self) -> None:
@@ -56,20 +56,10 @@ class MotorsService:
 
     # --- command thread ---------------------------------------------------------------------------
     def run_commands(self, stop: threading.Event) -> None:
-        dropped = 0
+        inbox = Inbox(self.node, {"cmd": self.intake.submit, ALIVE: self.safety.on_token}, log)
         while not stop.is_set():
-            try:
-                item = self.node.inbox.get(timeout=0.05)
-            except queue.Empty:
-                item = None
-            if item is not None and item.tag == "cmd":
-                self.intake.submit(item.item)
-            elif item is not None and item.tag == ALIVE:
-                self.safety.on_token(item.item)
+            inbox.pump(0.05, limit=1)
             self.intake.expire()
-            if self.node.dropped != dropped:
-                self._dropped(f"{self.node.dropped - dropped} more ({self.node.dropped} in all)")
-                dropped = self.node.dropped
 
     # --- control thread ---------------------------------------------------------------------------
     def control_loop(self, stop: threading.Event, record_cycles: bool = False) -> None:

@@ -11,6 +11,7 @@ import zenoh
 
 from services.common.bus import Node, RequestFailed
 from services.common.clock import make_clock
+from services.common.inbox import Inbox
 from services.common.keys import Keys
 from services.common.messages import CodecError, ErrorBody, ErrorReply, decode, encode, peek_id
 from services.common.runtime import ThrottledLog, control_thread, run_paced, stop_on_signals
@@ -48,19 +49,9 @@ class PlatformService:
 
     # --- command thread -------------------------------------------------------------------------
     def run_commands(self, stop: threading.Event) -> None:
-        dropped = 0
+        inbox = Inbox(self.node, {"cmd": self._on_query, ALIVE: self.safety.on_token}, log)
         while not stop.is_set():
-            try:
-                item = self.node.inbox.get(timeout=0.1)
-            except queue.Empty:
-                continue
-            if item.tag == "cmd":
-                self._on_query(item.item)
-            elif item.tag == ALIVE:
-                self.safety.on_token(item.item)
-            if self.node.dropped != dropped:
-                log.error("inbox full: %d messages dropped so far", self.node.dropped)
-                dropped = self.node.dropped
+            inbox.pump(0.1)
 
     def _on_query(self, query: zenoh.Query) -> None:
         payload = query.payload.to_bytes() if query.payload is not None else b""

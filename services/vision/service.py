@@ -17,6 +17,7 @@ import zenoh
 from services.common.bus import Node
 from services.common.clock import WallClock, make_clock
 from services.common.config import resolve
+from services.common.inbox import Inbox
 from services.common.keys import Keys
 from services.common.messages import CodecError, Sequencer, decode, encode
 from services.common.rate import RateTimer
@@ -156,8 +157,8 @@ class VisionService:
         self._window_ns = int(self.p.stamp_window_s * 1e9) if isinstance(node.clock, WallClock) else None
         self._bad_kin = ThrottledLog(log, "kinematics state rejected")
         self._late_kin = ThrottledLog(log, "kinematics state outside the stamp window rejected")
-        self._dropped = ThrottledLog(log, "inbox full: messages dropped")
-        self._seen_dropped = 0
+        self.inbox = Inbox(node, {"kin": self._on_kinematics, ALIVE: self.safety.on_token, "suction": self._on_suction},
+                           log)
 
     def declare(self) -> None:
         k = self.node.keys
@@ -175,7 +176,7 @@ class VisionService:
         next_status, last_sent = 0.0, None
         try:
             while timer.wait():
-                self._drain()
+                self.inbox.pump()
                 now = time.monotonic()
                 status = self.health.status(self.node.clock.now_ns(), 0)
                 # A change is a new problem or one gone, not an age that grew ("no frame for 1.2 s").
@@ -192,25 +193,12 @@ class VisionService:
             for t in threads:
                 t.join(timeout=5.0)
 
-    def _drain(self) -> None:
-        while True:
-            try:
-                item = self.node.inbox.get_nowait()
-            except queue.Empty:
-                break
-            if item.tag == "kin":
-                self._on_kinematics(item.item)
-            elif item.tag == ALIVE:
-                self.safety.on_token(item.item)
-            elif item.tag == "suction":
-                try:
-                    self.suction.commands.put_nowait(item.item)
-                except queue.Full:
-                    self.node.reply_error(item.item, None, "busy", "too many suction commands queued")
-                    item.item.drop()
-        if self.node.dropped != self._seen_dropped:
-            self._seen_dropped = self.node.dropped
-            self._dropped(f"{self.node.dropped} in all")
+    def _on_suction(self, query: zenoh.Query) -> None:
+        try:
+            self.suction.commands.put_nowait(query)
+        except queue.Full:
+            self.node.reply_error(query, None, "busy", "too many suction commands queued")
+            query.drop()
 
     def _on_kinematics(self, sample: zenoh.Sample) -> None:
         try:
