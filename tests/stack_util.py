@@ -33,16 +33,17 @@ FAST: dict[str, dict[str, Any]] = {
         "sample": {"strokes": 1, "dwell_s": 1.0},
         "break_off": {"step_deg": 5.0},
     },
-    # The actuators' deadman at its production 0.1 s trips on this shared test machine (load average ~10 on 2
-    # cores: heartbeat gaps of 110 ms seen at the receiver with the stack idle). These tests are about the
-    # procedure; the deadman itself is tested by each actuator's own tests at 0.1 s.
-    "motors.toml": {"motors": {"deadman_s": 0.5}},
-    "platform.toml": {"platform": {"deadman_s": 0.5}, "backend": {"reply_timeout_s": 0.25, "max_failures": 5}},
-    "vision.toml": {"vision": {"camera_rate_hz": 15.0, "deadman_s": 0.5}},
-    # The platform's link to the simulated stage controller at its production timing (50 ms exchanges, 0.1 s
-    # link timeout) latches a stage fault on this shared, loaded test machine; these tests are about the
-    # procedure (tests/test_platform*.py test the link's own timing).
-    "sim.toml": {"sim": {"stage": {"transfer_speed_mm_s": 400.0, "link_timeout_s": 0.5}}},
+    # Safety timing for a shared, overloaded test machine (load average 10-16 on 2 cores: heartbeat gaps of
+    # 110 ms at the receiver with the stack idle, single dispatches descheduled for 0.27 s, the platform's
+    # 50 ms link exchanges to the simulated stage timing out). At production timing the deadmen, the stage
+    # link and the stop acknowledgements trip on load alone. These tests are about the procedure; each
+    # service's own tests check its timing (motors, platform and vision deadman at 0.1 s, the task runner's
+    # stop acknowledgement and heartbeat in tests/test_task_runner.py and tests/test_task_service.py).
+    "motors.toml": {"motors": {"deadman_s": 1.0}},
+    "platform.toml": {"platform": {"deadman_s": 1.0}, "backend": {"reply_timeout_s": 0.5, "max_failures": 5}},
+    "vision.toml": {"vision": {"camera_rate_hz": 15.0, "deadman_s": 1.0}},
+    "sim.toml": {"sim": {"stage": {"transfer_speed_mm_s": 400.0, "link_timeout_s": 2.0}}},
+    "task.toml": {"task": {"stop_ack_s": 1.0}},
 }
 
 

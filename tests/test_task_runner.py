@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import sqlite3
+import tempfile
 import threading
 from pathlib import Path
 
@@ -93,7 +94,8 @@ def test_dead_code_is_gone():
     import services.task.runner as runner
 
     assert not hasattr(moves, "move_tool") and not hasattr(runner.Runner, "_stamp")
-    assert isinstance(runner.Runner.__init__.__code__.co_consts, tuple)
+    r, _ = make(Path(tempfile.mkdtemp()))
+    assert r.motion_log.maxlen is not None  # a bounded test hook, not a list growing for ever
 
 
 # --- B: the heartbeat beats only while the dispatcher turns ---------------------------------------
