@@ -13,11 +13,24 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from services.common import realtime
 from services.common.bus import wait_alive, zenoh_config
 from services.common.keys import Keys
 from services.common.launch import ServiceProcess, open_router
 
 ROOT = Path(__file__).resolve().parents[1]
+# The test process's Zenoh runtime (its in-process routers and client sessions) at real-time priority,
+# as the robot's router is (docs/timing.md); its Python threads, the tests themselves, stay normal. The
+# runtime starts with the first session of the process and is shared by every later one.
+def _start_zenoh_runtime() -> None:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    with realtime.elevated("router"):
+        open_router(f"tcp/127.0.0.1:{port}").close()
+
+
+_start_zenoh_runtime()
 
 
 def free_port() -> int:
@@ -37,9 +50,11 @@ def cpu_hog() -> Iterator[None]:
         return
     n = os.cpu_count() or 1
     if mode == "stress-ng" and shutil.which("stress-ng"):
-        hogs = [subprocess.Popen(["stress-ng", "--cpu", str(n), "--timeout", "4h", "-q"])]
+        hogs = [subprocess.Popen(["chrt", "--other", "0", "stress-ng", "--cpu", str(n), "--timeout", "4h", "-q"])]
     else:
-        loop = "import os\np = os.getppid()\nwhile os.getppid() == p:\n    for _ in range(2_000_000):\n        pass\n"
+        # At normal priority, whatever the test process runs at: the hog competes with every normal process.
+        loop = ("import os\nos.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))\np = os.getppid()\n"
+                "while os.getppid() == p:\n    for _ in range(2_000_000):\n        pass\n")
         hogs = [subprocess.Popen([sys.executable, "-c", loop]) for _ in range(n)]
     try:
         yield

@@ -12,6 +12,8 @@ from typing import Any, TypeVar
 
 import msgspec
 
+from services.common import realtime
+
 T = TypeVar("T")
 
 
@@ -95,6 +97,7 @@ def run_service_cli(
     """Shared body of every service's `__main__`: parse, load the config, apply overrides, run."""
     args = service_argparser(name, default_config).parse_args(argv)
     setup_logging(args.log_level)
+    realtime.apply(name)  # before any Zenoh session: its threads inherit the policy
     try:
         cfg = apply_overrides(load(args.config), args.overrides)
     except (ConfigError, ValueError) as exc:

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import zenoh
 
+from services.common import realtime
 from services.common.bus import BusConfig, BusError, open_session
 from services.common.keys import Keys
 from services.common.launch import ServiceProcess, open_router
@@ -78,7 +79,10 @@ class Stack:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         if self.router_mode == "embedded":
             try:
-                self.router = open_router(self.endpoint, self.cfg.stack.router_config)
+                # The process's first Zenoh session: its runtime threads (all our traffic) at the router's
+                # real-time priority, this process's Python threads at normal priority.
+                with realtime.elevated("router"):
+                    self.router = open_router(self.endpoint, self.cfg.stack.router_config)
             except Exception as exc:
                 raise StackError(f"cannot start the embedded router on {self.endpoint}: {exc}") from exc
         try:

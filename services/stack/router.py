@@ -7,6 +7,7 @@ import logging
 import sys
 import threading
 
+from services.common import realtime
 from services.common.config import setup_logging
 from services.common.launch import ROOT, RouterProcess, open_router
 from services.common.runtime import stop_on_signals
@@ -23,6 +24,7 @@ def cli(argv: list[str] | None = None) -> int:
     ap.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     args = ap.parse_args(argv)
     setup_logging(args.log_level)
+    realtime.apply("router")
     stop = threading.Event()
     stop_on_signals(stop)
     try:
