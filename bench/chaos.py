@@ -70,14 +70,27 @@ def start_run(obs: Observer, sample: str) -> tuple[bool, str]:
     return True, ""
 
 
-def wait_end(obs: Observer, mark: int, timeout_s: float) -> str | None:
-    """The run started after event `mark` ends (done / fault / idle after preflight); its last transition."""
-    def ended() -> bool:
+def wait_end(obs: Observer, mark: int, timeout_s: float) -> str:
+    """The run started after event `mark` ends: its end state (done / fault / idle), or `timeout (<state>)`.
+
+    Ended: the transitions since `mark` went through preflight to an end state, or the task states since
+    the call went through a running state to an end state (an event published while the router was down
+    is lost; the state is published again every half second).
+    """
+    t0 = time.time_ns()
+
+    def by_state() -> str | None:
+        states = [d.get("state") for d in obs.task[-400:] if d["_rx"] >= t0]
+        running = [i for i, st in enumerate(states) if st not in ENDS]
+        return states[-1] if running and states[-1] in ENDS and running[-1] < len(states) - 1 else None
+
+    def by_event() -> str | None:
         t = obs.transitions(mark)
-        return "preflight" in t and t[-1] in ENDS
-    obs.wait(ended, timeout_s)
-    t = obs.transitions(mark)
-    return t[-1] if t else None
+        return t[-1] if "preflight" in t and t[-1] in ENDS else None
+
+    if obs.wait(lambda: by_event() or by_state(), timeout_s):
+        return str(by_event() or by_state())
+    return f"timeout ({obs.task_now().get('state')})"
 
 
 def reason(ok: bool, rep: dict[str, Any]) -> str:
@@ -86,8 +99,9 @@ def reason(ok: bool, rep: dict[str, Any]) -> str:
 
 def recover(obs: Observer, stack: ChaosStack, a: argparse.Namespace, run_timeout_s: float) -> dict[str, Any]:
     """The operator's way back: clear every latch, withdraw if needed, re-arm, and a new run to its end."""
-    k, out = obs.keys, {}
-    clears = {}
+    k = obs.keys
+    out: dict[str, Any] = {}
+    clears: dict[str, str] = {}
     for name, key in (("motors", k.motors_cmd), ("stage", k.base_cmd), ("suction", k.tool_suction_cmd)):
         ok, rep = obs.query(key, {"cmd": "clear_fault", "client": "bench"})
         clears[name] = "ok" if ok else rep.get("error", {}).get("code", "?")
@@ -112,7 +126,7 @@ def recover(obs: Observer, stack: ChaosStack, a: argparse.Namespace, run_timeout
     if not ok:
         out.update(run2="refused", run2_reason=why)
         return out
-    out["run2"] = wait_end(obs, mark, run_timeout_s) or "timeout"
+    out["run2"] = wait_end(obs, mark, run_timeout_s)
     out["run2_error"] = obs.task_now().get("last_error")
     rows = ledger(stack.ledger)
     out["run2_ledger"] = rows[-1] if len(rows) >= 2 else None
@@ -153,16 +167,17 @@ def run_case(tmp: Path, target: str | None, mode: str | None, step: str | None, 
             return row
         t_run = time.monotonic()
         if target is None:  # the baseline: one run without a fault
-            row["final"] = wait_end(obs, mark, run_timeout_s) or "timeout"
+            row["final"] = wait_end(obs, mark, run_timeout_s)
             row["run_s"] = time.monotonic() - t_run
             row["transitions"] = obs.transitions(mark)
-            row["ledger"] = (ledger(stack.ledger) or [None])[-1]
+            rows = ledger(stack.ledger)
+            row["ledger"] = rows[-1] if rows else None
             return row
         assert mode is not None and step is not None
         obs.wait(lambda: step in obs.transitions(mark) or (obs.transitions(mark) or ["-"])[-1] in ENDS,
                  run_timeout_s)
         if step not in obs.transitions(mark):
-            row["error"] = f"step not reached: {obs.transitions(mark)}"
+            row["error"] = f"step not reached: {obs.transitions(mark)}: {obs.task_now().get('last_error')}"
             return row
         obs.wait(lambda: obs.moving_now() or obs.transitions(mark)[-1] != step, a.moving_wait)
         step_at = obs.transitions(mark)[-1]
@@ -318,7 +333,7 @@ def main(argv: list[str] | None = None) -> int:
     base_dir = Path(tempfile.mkdtemp(prefix="swab-chaos-"))
     print(f"{len(cases)} case(s); case directories under {base_dir}", flush=True)
     rows: list[dict[str, Any]] = []
-    baseline: dict[str, Any] | None = None
+    baseline: dict[str, Any] | None = None  # the fault-free run
     run_timeout = 300.0
     if not a.no_baseline:
         baseline = run_case(base_dir / "baseline", None, None, None, a, run_timeout)

@@ -180,7 +180,8 @@ class Observer:
         return False, {"error": {"code": "timeout", "message": f"no reply from {key} within {timeout_s} s"}}
 
     def close(self) -> None:
-        for s in [self._token, *self._subs]:
+        ents: list[Any] = [self._token, *self._subs]
+        for s in ents:
             with contextlib.suppress(zenoh.ZError):
                 s.undeclare()
         self.session.close()
