@@ -76,6 +76,20 @@ def decode_line(raw: bytes) -> Line:
     return Line(seq, toks[1].decode("ascii"), tuple(t.decode("ascii") for t in toks[2:]))
 
 
+def state_fields(line: Line, reply: str, n_numbers: int) -> tuple[int, str, list[int]]:
+    """A state reply `<reply> <flags hex> <fault> <n integers>` -> (flags, fault code, integers)."""
+    if line.cmd != reply:
+        raise ProtocolError(f"expected an {reply} reply, got {line.cmd}")
+    if len(line.args) != 2 + n_numbers:
+        raise ProtocolError(f"{reply} reply has {len(line.args)} fields, expected {2 + n_numbers}")
+    try:
+        flags = int(line.args[0], 16)
+        nums = [int(a) for a in line.args[2:]]
+    except ValueError as exc:
+        raise ProtocolError(f"{reply} reply: {exc}") from None
+    return flags, line.args[1], nums
+
+
 def fault_text(what: str, code: str, texts: Mapping[str, str], unit: Callable[[int], str]) -> str | None:
     """A controller's fault code in words: `0` is none; `<KIND><i>` (e.g. `DRV3`) names the unit `i`
     (0-based) with `unit(i)` in the text of its kind (`{unit}` in `texts[KIND]`; `?` without an index)."""

@@ -15,6 +15,7 @@ from services.common.lineproto import (
     decode_line,
     encode_line,
     fault_text,
+    state_fields,
 )
 
 VERSION = 1
@@ -58,16 +59,8 @@ class ControllerState:
 
 
 def parse_state(line: Line, n_motors: int) -> ControllerState:
-    if line.cmd != "ST":
-        raise ProtocolError(f"expected an ST reply, got {line.cmd}")
-    if len(line.args) != 2 + 2 * n_motors:
-        raise ProtocolError(f"ST reply has {len(line.args)} fields, expected {2 + 2 * n_motors}")
-    try:
-        flags = int(line.args[0], 16)
-        nums = [int(a) for a in line.args[2:]]
-    except ValueError as exc:
-        raise ProtocolError(f"ST reply: {exc}") from None
-    return ControllerState(flags, line.args[1], tuple(nums[:n_motors]), tuple(nums[n_motors:]))
+    flags, fault, nums = state_fields(line, "ST", 2 * n_motors)
+    return ControllerState(flags, fault, tuple(nums[:n_motors]), tuple(nums[n_motors:]))
 
 
 __all__ = [

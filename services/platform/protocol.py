@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from services.common.lineproto import Line, ProtocolError, fault_text
+from services.common.lineproto import Line, ProtocolError, fault_text, state_fields
 
 VERSION = 1
 AXES = 3
@@ -49,18 +49,10 @@ MAX_UM_S = 10_000_000
 
 
 def parse_stage_state(line: Line) -> StageState:
-    if line.cmd != "SS":
-        raise ProtocolError(f"expected an SS reply, got {line.cmd}")
-    if len(line.args) != 2 + 2 * AXES:
-        raise ProtocolError(f"SS reply has {len(line.args)} fields, expected {2 + 2 * AXES}")
-    try:
-        flags = int(line.args[0], 16)
-        nums = [int(a) for a in line.args[2:]]
-    except ValueError as exc:
-        raise ProtocolError(f"SS reply: {exc}") from None
+    flags, fault, nums = state_fields(line, "SS", 2 * AXES)
     if not 0 <= flags <= 0xFF:
         raise ProtocolError(f"SS reply: flags {line.args[0]} out of range")
     if any(abs(v) > MAX_UM for v in nums[:AXES]) or any(abs(v) > MAX_UM_S for v in nums[AXES:]):
         raise ProtocolError(f"SS reply: numbers out of range: {nums}")
     p, v = nums[:AXES], nums[AXES:]
-    return StageState(flags, line.args[1], (p[0], p[1], p[2]), (v[0], v[1], v[2]))
+    return StageState(flags, fault, (p[0], p[1], p[2]), (v[0], v[1], v[2]))
