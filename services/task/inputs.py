@@ -37,6 +37,15 @@ def SUBSCRIPTIONS(k: Keys) -> list[tuple[str, str]]:
     ]
 
 
+def declare(node: Any) -> None:
+    """The runner's queryable, its subscriptions and the liveliness of every service."""
+    k = node.keys
+    node.queryable(k.task_cmd, "cmd")
+    for key, tag in SUBSCRIPTIONS(k):
+        node.subscribe(key, tag)
+    node.watch_alive(k.alive("*"), "alive")
+
+
 # tag -> (message type, World attribute holding the latest or None, World history or None)
 STREAMS: dict[str, tuple[type, str | None, str | None]] = {
     "motors_state": (mm.MotorState, "motors", "motors_hist"),

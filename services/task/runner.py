@@ -24,11 +24,11 @@ from .config import TaskParams
 from .context import RunContext, Services
 from .engine import StepEngine
 from .heartbeat import HeartbeatThread, Liveness
-from .inputs import SUBSCRIPTIONS, Inputs
+from .inputs import Inputs, declare
 from .inventory import Inventory
 from .ledger import Ledger
 from .machine import ACTIVE, SEQUENCE, STEPPING, Procedure, build_machine
-from .messages import Start, TaskCommand, TaskEventKind, TaskReply, TaskState
+from .messages import Start, TaskCommand, TaskEventKind, TaskReply
 from .messages import TaskStateName as S
 from .ops import Step, StepFailed
 from .outbox import Outbox, Transport, zenoh_transport
@@ -108,11 +108,7 @@ class Runner:
 
     # --- bus ----------------------------------------------------------------------------------------
     def declare(self) -> None:
-        k = self.keys
-        self.node.queryable(k.task_cmd, "cmd")
-        for key, tag in SUBSCRIPTIONS(k):
-            self.node.subscribe(key, tag)
-        self.node.watch_alive(k.alive("*"), "alive")
+        declare(self.node)
 
     def run(self, stop: threading.Event) -> None:
         self.heartbeat = hb = HeartbeatThread(self.keys, self.node.publish, self.node.seq, self.liveness,
@@ -197,7 +193,7 @@ class Runner:
 
     def _consume_slot(self, slot: int, state: str) -> None:
         self.records.used_slot(self.ctx.run_id, slot, state, self.world.now_ns())
-        self.status.dirty = True
+        self.status.dirty = True  # task/state carries the inventory
 
     def _consume_tube(self, tube: str) -> None:
         self.records.used_tube(self.ctx.run_id, tube, self.state, self.world.now_ns())
@@ -308,5 +304,4 @@ class Runner:
             self.stops.stop_all(why)
         self.records.interrupted(self.ctx.run_id, self.state, why, self.world.now_ns())
 
-    def snapshot(self) -> TaskState:
-        return status_snapshot(self)
+    snapshot = status_snapshot
