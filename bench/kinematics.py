@@ -18,9 +18,13 @@ from scipy.optimize import least_squares
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from services.kinematics import ik, paper, plan  # noqa: E402
-from services.kinematics import model as m  # noqa: E402
-from services.kinematics.robot import DEFAULT_CONFIG, load_model  # noqa: E402
+from services.robot_model import (  # noqa: E402
+    ik,
+    paper,
+    plan,
+)
+from services.robot_model import model as m  # noqa: E402
+from services.robot_model.robot import DEFAULT_CONFIG, load_model  # noqa: E402
 
 
 def timed(fn: Callable[[], Any], repeat: int = 1) -> tuple[float, Any]:

@@ -35,8 +35,8 @@ from services.common.keys import Keys  # noqa: E402
 from services.common.launch import ServiceProcess, open_router  # noqa: E402
 from services.common.messages import decode, encode  # noqa: E402
 from services.common.rate import RateTimer  # noqa: E402
+from services.interfaces.motors import Enable, Hold, Home, MotorReply, MotorState, MotorStatus, Move  # noqa: E402
 from services.interfaces.safety import Heartbeat  # noqa: E402
-from services.motors.messages import Enable, Hold, Home, MotorReply, MotorState, MotorStatus, Move  # noqa: E402
 
 KEYS = Keys("swab")
 CLIENT = "bench"

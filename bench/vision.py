@@ -19,13 +19,13 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from services.common.messages import decode, encode  # noqa: E402
-from services.kinematics import model as m  # noqa: E402
-from services.kinematics.robot import load_model  # noqa: E402
-from services.sim import geometry as g  # noqa: E402
+from services.robot_model import model as m  # noqa: E402
+from services.robot_model.robot import load_model  # noqa: E402
 from services.sim.stage import StageParams  # noqa: E402
-from services.sim.station import load_station  # noqa: E402
 from services.sim.truth import ModelError  # noqa: E402
 from services.sim.world import World  # noqa: E402
+from services.station import geometry as g  # noqa: E402
+from services.station.station import load_station  # noqa: E402
 from services.vision.config import DetectorConfig, Intrinsics, MarkerConfig, RenderParams  # noqa: E402
 from services.vision.detector import FiducialDetector  # noqa: E402
 from services.vision.render import MarkerRenderer, MarkerView  # noqa: E402
@@ -87,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
     st = load_station(ROOT / "configs/station.toml")
     world = World(st, model, ModelError(), StageParams(), "swab_holder")
     world.set_cables(m.cable_lengths(model, np.radians([0.0, 45.0, 0.0, 45.0])))
-    from services.sim.messages import WorldState
+    from services.interfaces.sim import WorldState
 
     wire = encode(world.snapshot(1, 0))
     station_det = FiducialDetector(intr, DetectorConfig(), {mk.id: MarkerConfig(mk.id, mk.object, mk.size_mm)

@@ -82,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
 
         return kdemo_main(rest)
     if cmd == "workspace":
-        from services.kinematics.workspace import main as ws_main
+        from services.robot_model.workspace import main as ws_main
 
         return int(ws_main(rest) or 0)
     sys.stderr.write(f"swab: unknown command {cmd!r}\n\n{USAGE}")

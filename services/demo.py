@@ -15,12 +15,12 @@ from pathlib import Path
 from services.common.bus import BusConfig, RequestError, open_session, request
 from services.common.config import ConfigError, setup_logging
 from services.common.keys import Keys
+from services.interfaces.task import Start, TaskReply, TaskStateName
 from services.record.recorder import Recorder
 from services.stack.config import load_stack
 from services.stack.launcher import Stack, StackError
 from services.task.cli import follow
 from services.task.ledger import Ledger
-from services.task.messages import Start, TaskReply, TaskStateName
 
 log = logging.getLogger("demo")
 

@@ -19,9 +19,9 @@ import zenoh
 from services.common.bus import request
 from services.common.keys import Keys
 from services.common.messages import decode
+from services.interfaces.task import Start, TaskEvent, TaskReply, TaskState, TaskStateName
 from services.stack.config import load_stack
 from services.stack.launcher import Stack
-from services.task.messages import Start, TaskEvent, TaskReply, TaskState, TaskStateName
 
 from .conftest import ROOT
 

@@ -15,11 +15,11 @@ from typing import Any
 import numpy as np
 
 from services.common.messages import decode
+from services.interfaces import motors as mm
+from services.interfaces import toolhead as vm
+from services.interfaces.kinematics import FkReply, KinematicsState, PlanReply, PlanRequest, Setpoint
 from services.interfaces.platform import BaseReply, BaseRequest, BaseState, BaseStatus
 from services.interfaces.safety import EStop
-from services.kinematics.messages import FkReply, KinematicsState, PlanReply, PlanRequest, Setpoint
-from services.motors import messages as mm
-from services.vision import messages as vm
 
 from .task_fakes import FakeNode, SentQuery, Transport, err_reply, ok_reply, sample, token
 
@@ -360,7 +360,7 @@ def cmd(r: Any, st: FakeStation, cls: type, **kw: Any) -> Any:
 
 
 def start(r: Any, st: FakeStation, sample_id: str = "S1") -> Any:
-    from services.task.messages import Start
+    from services.interfaces.task import Start
 
     rep = cmd(r, st, Start, sample_id=sample_id, patient_id="P1")
     assert rep.accepted, rep.reason

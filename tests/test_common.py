@@ -62,8 +62,8 @@ def test_peek_id_recovers_the_request_id_from_bad_payloads():
 
 
 def test_every_message_type_carries_stamp_and_seq():
-    import services.kinematics.messages as km
-    import services.motors.messages as mm
+    import services.interfaces.kinematics as km
+    import services.interfaces.motors as mm
 
     for mod in (km, mm):
         for name in dir(mod):

@@ -10,8 +10,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from services.kinematics import model as m
-from services.kinematics.robot import DEFAULT_CONFIG, RobotModel, load_model, load_robot
+from services.robot_model import model as m
+from services.robot_model.robot import DEFAULT_CONFIG, RobotModel, load_model, load_robot
 
 MODEL = load_model(DEFAULT_CONFIG)
 S, D1, D2, R = 50.0, 10.0, 14.0, 15.0

@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from services.kinematics import paper
-from services.kinematics import workspace as ws
-from services.kinematics.robot import DEFAULT_CONFIG, load_model
+from services.robot_model import paper
+from services.robot_model import workspace as ws
+from services.robot_model.robot import DEFAULT_CONFIG, load_model
 
 MODEL = load_model(DEFAULT_CONFIG)
 FITS = paper.fit_paper(MODEL)

@@ -11,8 +11,7 @@ import zenoh
 
 from services.common.bus import RequestError, request
 from services.common.messages import ErrorReply, decode, encode
-from services.kinematics import model as m
-from services.kinematics.messages import (
+from services.interfaces.kinematics import (
     FkReply,
     FkRequest,
     IkReply,
@@ -22,8 +21,9 @@ from services.kinematics.messages import (
     PlanReply,
     PlanRequest,
 )
-from services.kinematics.robot import load_model
-from services.motors.messages import MotorReading, MotorState, MotorStatus
+from services.interfaces.motors import MotorReading, MotorState, MotorStatus
+from services.robot_model import model as m
+from services.robot_model.robot import load_model
 
 from .conftest import ROOT
 

@@ -17,17 +17,15 @@ import zenoh
 from rerun.chunk import RrdReader
 
 from services.common.messages import decode, encode
-from services.kinematics import model as m
-from services.kinematics.messages import KinematicsState
-from services.kinematics.robot import load_model
-from services.monitor.decode import resolve_type
+from services.interfaces.kinematics import IkRequest, KinematicsState
+from services.interfaces.monitor import MonitorStats
+from services.interfaces.motors import MotorReading, MotorState, MotorStatus
+from services.interfaces.task import TaskEvent, TaskEventKind, TaskState, TaskStateName
+from services.interfaces.toolhead import Detection, Detections, ForceReading, FrameHeader, SuctionState
 from services.monitor.handlers import MonitorLogger, log_sample
 from services.monitor.layout import static_scene
-from services.monitor.messages import MonitorStats
-from services.monitor.tool_handlers import VISION
-from services.motors.messages import MotorReading, MotorState, MotorStatus
-from services.task.messages import TaskEvent, TaskEventKind, TaskState, TaskStateName
-from services.vision.messages import Detection, Detections, ForceReading, FrameHeader, SuctionState
+from services.robot_model import model as m
+from services.robot_model.robot import load_model
 
 from .conftest import ROOT
 
@@ -60,7 +58,7 @@ def kin_state(i: int, stamp_ns: int) -> KinematicsState:
         stamp_ns=stamp_ns, seq=i, source_seq=i, alpha_rad=alpha.tolist(),
         cable_mm=m.cable_lengths(MODEL, alpha).tolist(), tip_pose=m.fk(MODEL, alpha).reshape(-1).tolist(),
         tool_pose=m.tool_pose(MODEL, alpha, held).reshape(-1).tolist(), backbone_mm=pts.tolist(),
-        section_end_index=[int(j) for j in idx[1:]], cable_residual_mm=0.0, swab_held=held,
+        section_end_index=[int(j) for j in idx[1:]], cable_residual_mm=0.0,
     )
 
 
@@ -126,7 +124,8 @@ def test_monitor_records_everything_to_rrd(start_service, session, keys, tmp_pat
         put(session, keys.kinematics_state, encode(kin_state(i, stamp)))
     for i in range(len(TASK_STATES)):
         put(session, keys.task_state, encode(task_state(i, t0 + i)))
-    ik_req = '{"id":"ik-1","target_mm":[10.0,20.0,180.0],"direction":[0.0,0.0,1.0]}'
+    ik_req = encode(IkRequest(id="ik-1", stamp_ns=t0, seq=0, target_mm=[10.0, 20.0, 180.0],
+                              direction=[0.0, 0.0, 1.0])).decode()
     events = [
         TaskEvent(stamp_ns=t0, seq=0, kind=TaskEventKind.TRANSITION, source=TaskStateName.IDLE,
                   dest=TaskStateName.PREFLIGHT, trigger="start"),
@@ -161,7 +160,7 @@ def test_monitor_records_everything_to_rrd(start_service, session, keys, tmp_pat
     assert rows["world/robot/backbone"] == N
     assert rows["world/robot/sections"] == N
     assert rows["world/robot/tip"] == N + 1 and rows["world/robot/tool"] == N + 1  # + the static axes
-    assert rows["world/robot/swab"] == N - N // 2  # only while the swab is held
+    assert "world/robot/swab" not in rows  # the swab is drawn from the simulator's truth, not guessed
     # Eight series per plot entity (named c1..c8 by a static SeriesLines row).
     assert rows["plots/cable_mm"] == N + 1 and rows["plots/following_error_mm"] == N + 1
     chunks = {str(c.entity_path): c for c in RrdReader(out).stream().to_chunks()}
@@ -244,7 +243,7 @@ def test_log_sample_for_replay_and_bad_input(tmp_path):
     station.write_text(STATION)  # not the simulator's schema: shown as generic objects
     static_scene(rec, station)
     lg = MonitorLogger(rec)
-    # Tool-head messages decode with their own type when it exists, else as plain JSON with the same fields.
+    # Every key decodes with its type from the topic registry.
     lg.log_sample("tool/force", b'{"stamp_ns": 5, "seq": 0, "force_n": 0.4}', t0)
     rec.flush()
     rec.disconnect()
@@ -253,5 +252,4 @@ def test_log_sample_for_replay_and_bad_input(tmp_path):
     assert rows["plots/alpha_deg"] == 5 + 1
     assert rows["plots/cable_mm"] == 1  # only its static series style
     assert rows["world/station/swab_holder"] == 1 and rows["world/station/tubes/t1"] == 1
-    if resolve_type(VISION, ("ForceReading",)) is None:  # plain JSON while the type does not exist
-        assert rows["plots/force/tip_n"] == 1
+    assert rows["plots/force/tip_n"] == 1

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 from services.common.config import ConfigError
-from services.kinematics import model as kin
-from services.kinematics.robot import load_model
 from services.motors.backends import REGISTRY, create_backend
 from services.motors.backends.sim import SimBackend
 from services.motors.config import Axis, SerialBackendConfig, axes, cable_ranges, load_config
+from services.robot_model import model as kin
+from services.robot_model.robot import load_model
 
 from .conftest import ROOT
 

@@ -10,13 +10,8 @@ from hypothesis import strategies as st
 from services.common.bus import RequestFailed
 from services.common.clock import SimClock
 from services.common.deadman import Deadman
-from services.kinematics import model as kin
-from services.kinematics.messages import Setpoint
-from services.kinematics.robot import load_model
-from services.motors.backends.sim import SimBackend
-from services.motors.config import FaultSpec, SimBackendConfig, axes, load_config
-from services.motors.controller import Controller
-from services.motors.messages import (
+from services.interfaces.kinematics import Setpoint
+from services.interfaces.motors import (
     ClearFault,
     DoneReason,
     Enable,
@@ -30,6 +25,11 @@ from services.motors.messages import (
     Stop,
     Trajectory,
 )
+from services.motors.backends.sim import SimBackend
+from services.motors.config import FaultSpec, SimBackendConfig, axes, load_config
+from services.motors.controller import Controller
+from services.robot_model import model as kin
+from services.robot_model.robot import load_model
 
 from .conftest import ROOT
 
@@ -261,7 +261,7 @@ def test_deadman_stops_the_commanding_clients_motion_with_a_controlled_ramp():
 
 
 def test_a_kinematics_joint_plan_is_accepted_as_a_trajectory():
-    from services.kinematics.plan import plan_joint
+    from services.robot_model.plan import plan_joint
 
     r = Rig().ready()
     goal = [0.4, -0.3, 0.5, 0.6]

@@ -16,9 +16,8 @@ import zenoh
 from services.common.bus import RequestError
 from services.common.keys import Keys
 from services.common.messages import ErrorReply, decode, encode
-from services.kinematics import model as kin
-from services.kinematics.messages import Setpoint
-from services.motors.messages import (
+from services.interfaces.kinematics import Setpoint
+from services.interfaces.motors import (
     MAX_REQUEST_BYTES,
     MAX_TRAJECTORY_POINTS,
     Disable,
@@ -33,6 +32,7 @@ from services.motors.messages import (
     Stop,
     Trajectory,
 )
+from services.robot_model import model as kin
 
 from .conftest import ROOT
 from .test_motors_service import HOME, MODEL, Cmd, Watch, client, motors_config, still_since, target

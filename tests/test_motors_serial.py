@@ -17,13 +17,13 @@ from hypothesis import strategies as st
 from services.common.bus import RequestFailed
 from services.common.clock import WallClock
 from services.common.rate import RateTimer
-from services.kinematics import model as kin
-from services.kinematics.robot import load_model
+from services.interfaces.motors import ClearFault, DoneReason, Enable, EventKind, Home, MotorStatus, Move
 from services.motors import protocol as pr
 from services.motors.backends.serial import SerialBackend
 from services.motors.config import SerialBackendConfig, axes, load_config
 from services.motors.controller import Controller
-from services.motors.messages import ClearFault, DoneReason, Enable, EventKind, Home, MotorStatus, Move
+from services.robot_model import model as kin
+from services.robot_model.robot import load_model
 
 from .conftest import ROOT
 from .motor_emulator import MotorEmulator

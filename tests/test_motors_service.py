@@ -18,11 +18,8 @@ import zenoh
 from services.common.bus import RequestError, request
 from services.common.keys import Keys
 from services.common.messages import ErrorReply, decode, encode
-from services.interfaces.safety import EStop, Heartbeat
-from services.kinematics import model as kin
-from services.kinematics.messages import Setpoint
-from services.kinematics.robot import load_model
-from services.motors.messages import (
+from services.interfaces.kinematics import Setpoint
+from services.interfaces.motors import (
     ClearFault,
     DoneReason,
     Enable,
@@ -37,6 +34,9 @@ from services.motors.messages import (
     Profile,
     Trajectory,
 )
+from services.interfaces.safety import EStop, Heartbeat
+from services.robot_model import model as kin
+from services.robot_model.robot import load_model
 
 from .conftest import ROOT
 
@@ -241,7 +241,7 @@ VICTIM = textwrap.dedent("""
     from services.common.keys import Keys
     from services.common.messages import encode
     from services.interfaces.safety import Heartbeat
-    from services.motors.messages import Move, MotorReply
+    from services.interfaces.motors import Move, MotorReply
     endpoint, goal = sys.argv[1], [float(v) for v in sys.argv[2].split(",")]
     keys = Keys("swab")
     s = zenoh.open(zenoh_config("configs/zenoh/client.json5", connect=[endpoint]))
@@ -270,7 +270,7 @@ VICTIM = textwrap.dedent("""
 
 
 def plan_points(goal_alpha: list[float], speed_rad_s: float, rate_hz: float = 50.0) -> list[Setpoint]:
-    from services.kinematics.plan import plan_joint
+    from services.robot_model.plan import plan_joint
 
     p = plan_joint(MODEL, [0.0] * 4, goal_alpha, max_speed=speed_rad_s, max_accel=1.5, rate_hz=rate_hz)
     return [Setpoint(t_s=float(t), cable_mm=[float(c) for c in cab], alpha_rad=[float(a) for a in al])

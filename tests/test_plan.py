@@ -9,10 +9,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from services.kinematics import ik
-from services.kinematics import model as m
-from services.kinematics import plan as pl
-from services.kinematics.robot import DEFAULT_CONFIG, load_model
+from services.robot_model import ik
+from services.robot_model import model as m
+from services.robot_model import plan as pl
+from services.robot_model.robot import DEFAULT_CONFIG, load_model
 
 MODEL = load_model(DEFAULT_CONFIG)
 LIM = math.radians(85.0)

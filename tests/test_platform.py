@@ -29,7 +29,7 @@ from services.interfaces.platform import (
     DoneReason,
 )
 from services.interfaces.safety import EStop, Heartbeat
-from services.sim.messages import WorldState
+from services.interfaces.sim import WorldState
 
 from .conftest import ROOT, free_port
 

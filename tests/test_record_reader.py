@@ -54,7 +54,7 @@ def test_round_trip_and_standard_reader_agree(tmp_path: Path) -> None:
     assert kinds == {"swab/alive/motors": "liveliness", "swab/task/cmd": "query", "swab/safety/heartbeat": "sample"}
     assert next(m for m in res.messages if m.kind == "query").publish_time == 5
     ch = {c.topic: c for c in res.channels.values()}
-    assert ch["swab/safety/heartbeat"].schema_name == "services.interfaces.safety.Heartbeat"
+    assert ch["swab/safety/heartbeat"].schema_name == "cruciswab.safety.Heartbeat"
     assert ch["swab/safety/heartbeat"].schema_encoding == "jsonschema"
     assert res.prefix == "swab"
     with open(p, "rb") as f:

@@ -17,6 +17,7 @@ import zenoh
 from services.common.bus import wait_alive, zenoh_config
 from services.common.keys import Keys
 from services.common.messages import encode
+from services.interfaces.platform import BaseCmd, BaseRequest
 from services.interfaces.safety import Heartbeat
 from services.record.cli import main as cli_main
 from services.record.reader import read_recording
@@ -75,7 +76,7 @@ def test_records_samples_liveliness_queries_and_frames(
         for f in frames:
             cam.put(f)
         # A request still gets its reply while the recorder's (silent) queryable sees the query.
-        got = [r.ok.payload.to_bytes() for r in session.get(keys.base_cmd, payload=b'{"q":1}', timeout=2)
+        got = [r.ok.payload.to_bytes() for r in session.get(keys.base_cmd, payload=STATUS_REQ, timeout=2)
                if r.ok is not None]
         assert got == [b"pong"]
         token.undeclare()
@@ -96,12 +97,15 @@ def test_records_samples_liveliness_queries_and_frames(
     assert [m.data for m in by["sample", keys.tool_camera_frame]] == frames
     assert by["sample", keys.tool_camera_frame][0].encoding == "jpeg"
     assert [json.loads(m.data)["kind"] for m in by["liveliness", keys.alive("motors")]] == ["put", "delete"]
-    assert [m.data for m in by["query", keys.base_cmd]] == [b'{"q":1}']
+    assert [m.data for m in by["query", keys.base_cmd]] == [STATUS_REQ]
     assert ("liveliness", keys.alive("recorder")) not in by
     assert res.recorder["prefix"] == "swab" and json.loads(res.recorder["keys"]) == ["swab/**"]
     chans = {c.topic: c for c in res.channels.values() if c.kind == "sample"}
     assert chans[keys.safety_heartbeat].schema_encoding == "jsonschema"
     assert chans[keys.tool_camera_frame].schema_name == ""
+
+
+STATUS_REQ = encode(BaseRequest(id="q1", stamp_ns=1, seq=0, cmd=BaseCmd.STATUS))
 
 
 def _start_cli(endpoint: str, path: Path, log: Path) -> subprocess.Popen:

@@ -11,10 +11,10 @@ import pytest
 
 from services.common.messages import encode
 from services.interfaces.safety import Heartbeat
+from services.interfaces.task import TaskState
 from services.record.cli import main as cli_main
 from services.record.recorder import McapSink
 from services.record.schemas import SAMPLE
-from services.task.messages import TaskState
 
 handlers = pytest.importorskip("services.monitor.handlers")
 rr = pytest.importorskip("rerun")

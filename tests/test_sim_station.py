@@ -6,9 +6,9 @@ import msgspec
 import numpy as np
 import pytest
 
-from services.kinematics.robot import load_model
+from services.robot_model.robot import load_model
 from services.sim import reach
-from services.sim.station import StationConfig, build, load_station
+from services.station.station import StationConfig, build, load_station
 
 from .conftest import ROOT
 

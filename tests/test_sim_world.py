@@ -7,15 +7,15 @@ import math
 import numpy as np
 import pytest
 
-from services.kinematics import model as m
-from services.kinematics.robot import load_model
-from services.sim import geometry as g
-from services.sim.messages import SwabStatus
+from services.interfaces.sim import SwabStatus
+from services.robot_model import model as m
+from services.robot_model.robot import load_model
 from services.sim.reach import pose_for
 from services.sim.stage import StageError, StageParams
-from services.sim.station import load_station
 from services.sim.truth import ModelError, TrueRobot
 from services.sim.world import World
+from services.station import geometry as g
+from services.station.station import load_station
 
 from .conftest import ROOT
 

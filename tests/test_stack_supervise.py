@@ -16,10 +16,10 @@ import zenoh
 from services.common.bus import zenoh_config
 from services.common.keys import Keys
 from services.common.messages import decode
-from services.motors.messages import MotorState, MotorStatus
+from services.interfaces.motors import MotorState, MotorStatus
+from services.interfaces.task import TaskStateName
 from services.stack.config import load_stack
 from services.stack.supervise import RestartPolicy
-from services.task.messages import TaskStateName
 
 from .conftest import ROOT, free_port
 from .stack_util import Watch, config_dir, start_run, up

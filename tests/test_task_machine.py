@@ -12,11 +12,11 @@ from hypothesis import HealthCheck, settings
 from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, rule
 
+from services.interfaces.task import Abort, Confirm, Pause, Rearm, Refill, Resume, Retreat, Start, Status, TaskReply
+from services.interfaces.task import TaskStateName as S
 from services.task import diagram
 from services.task.config import load_procedure
 from services.task.machine import ACTIVE, MOTION_ALLOWED
-from services.task.messages import Abort, Confirm, Pause, Rearm, Refill, Resume, Retreat, Start, Status, TaskReply
-from services.task.messages import TaskStateName as S
 from services.task.supervisor import devices_ready
 
 from .conftest import ROOT
@@ -189,7 +189,7 @@ TestRunnerAPI.settings = settings(max_examples=30, stateful_step_count=20, deadl
 
 def test_procedure_geometry_matches_the_station_design():
     """The procedure's part offsets (in each object's marker frame) are the station drawings' numbers."""
-    from services.sim.station import load_station
+    from services.station.station import load_station
 
     st = load_station(ROOT / "configs/station.toml")
     markers = {m.object: m.pose for m in st.markers}

@@ -9,7 +9,7 @@ import pytest
 
 from services.common.bus import BusConfig, open_session
 from services.common.keys import Keys
-from services.task.messages import TaskStateName as S
+from services.interfaces.task import TaskStateName as S
 
 from .conftest import free_port
 from .stack_util import Watch, config_dir, start_run, up
@@ -86,7 +86,7 @@ def _cmd(session, keys, cls, **kw):
     import uuid
 
     from services.common.bus import request
-    from services.task.messages import TaskReply
+    from services.interfaces.task import TaskReply
 
     return request(session, keys.task_cmd, cls(id=f"t-{uuid.uuid4().hex[:8]}", stamp_ns=time.time_ns(), seq=0, **kw),
                    TaskReply)
@@ -112,7 +112,7 @@ def _notes(watch) -> list[str]:
 
 @pytest.mark.parametrize("stack", [{"sim.toml": {"sim": {"seal_failures": 1}}}], indirect=True)
 def test_seal_fails_once_then_holds(stack, tmp_path: Path):
-    from services.task.messages import Abort
+    from services.interfaces.task import Abort
 
     _, session, watch = stack
     keys = Keys("swab")
@@ -145,8 +145,8 @@ def test_over_force_in_the_throat_withdraws_without_contact(stack, tmp_path: Pat
     import numpy as np
 
     from services.common.messages import decode
-    from services.sim.messages import WorldState
-    from services.sim.station import load_station
+    from services.interfaces.sim import WorldState
+    from services.station.station import load_station
 
     _, session, watch = stack
     worlds: list[WorldState] = []
@@ -189,7 +189,7 @@ def test_service_killed_mid_step_stops_safely(stack, tmp_path: Path):
     assert last.state == S.FAULT and "required service lost: vision" in (last.last_error or "")
     assert any(e.kind == "command" and e.trigger == "Stop" for e in watch.events)
     # Nothing moves on its own afterwards: a start is refused until the operator re-arms.
-    from services.task.messages import Start
+    from services.interfaces.task import Start
 
     assert not _cmd(session, keys, Start, sample_id="S2", patient_id="P1").accepted
     del st.procs["vision"]  # killed on purpose: its exit code is not a failure
@@ -200,8 +200,8 @@ def test_estop_faults_and_latches(stack, tmp_path: Path):
     import time
 
     from services.common.messages import decode, encode
+    from services.interfaces.motors import MotorState, MotorStatus
     from services.interfaces.safety import EStop
-    from services.motors.messages import MotorState, MotorStatus
 
     _, session, watch = stack
     keys = Keys("swab")
@@ -231,8 +231,8 @@ def test_pause_holds_after_the_segment_and_resume_continues(stack, tmp_path: Pat
     import threading
 
     from services.common.messages import decode
-    from services.motors.messages import MotorEvent
-    from services.task.messages import Abort, Pause, Resume
+    from services.interfaces.motors import MotorEvent
+    from services.interfaces.task import Abort, Pause, Resume
 
     _, session, watch = stack
     keys = Keys("swab")

@@ -14,15 +14,15 @@ import msgspec
 import numpy as np
 import pytest
 
+from services.interfaces import motors as mm
 from services.interfaces.platform import BaseCmd, BaseRequest
 from services.interfaces.safety import EStop, Heartbeat
-from services.motors import messages as mm
+from services.interfaces.task import Confirm, Pause, Rearm, Resume, Start
+from services.interfaces.task import TaskStateName as S
 from services.task import moves as mv
 from services.task.config import TaskParams
 from services.task.heartbeat import HeartbeatThread, Liveness
 from services.task.ledger import Ledger
-from services.task.messages import Confirm, Pause, Rearm, Resume, Start
-from services.task.messages import TaskStateName as S
 from services.task.ops import Query, StepFailed, Until
 from services.task.steps import make_step
 
@@ -279,7 +279,7 @@ def test_a_wait_times_out_from_when_it_started_not_from_an_old_mark(tmp_path: Pa
     start(r, st)
     assert st.run(lambda: r.ctx.gate.waiting, 120)
     st.run(lambda: False, 30.0)  # the operator takes 30 s
-    from services.task.messages import Abort
+    from services.interfaces.task import Abort
 
     assert cmd(r, st, Abort).accepted
     assert st.run(lambda: r.state in (S.IDLE, S.FAULT), 60) and r.state == S.IDLE, r.last_error

@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.kinematics.messages import PlanRequest
+from services.interfaces.kinematics import PlanRequest
+from services.interfaces.task import Abort, Confirm, Rearm, Refill, Retreat, Start
+from services.interfaces.task import TaskStateName as S
 from services.task.ledger import Ledger
-from services.task.messages import Abort, Confirm, Rearm, Refill, Retreat, Start
-from services.task.messages import TaskStateName as S
 from services.task.steps import make_step
 
 from .task_fakes import token

@@ -13,7 +13,7 @@ from services.common.bus import request
 from services.common.keys import Keys
 from services.common.messages import decode
 from services.interfaces.safety import Heartbeat
-from services.task.messages import Start, TaskReply
+from services.interfaces.task import Start, TaskReply
 
 from .stack_util import config_dir
 

@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from services.kinematics import model as m
-from services.kinematics.robot import load_model
-from services.sim import geometry as g
-from services.sim.station import load_station
+from services.robot_model import model as m
+from services.robot_model.robot import load_model
+from services.station import geometry as g
+from services.station.station import load_station
 from services.vision.config import DetectorConfig, Intrinsics, MarkerConfig, RenderParams, load_config
 from services.vision.detector import FiducialDetector, to_base
 from services.vision.render import MarkerRenderer, MarkerView

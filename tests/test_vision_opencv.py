@@ -14,13 +14,13 @@ import pytest
 from services.common.clock import WallClock
 from services.common.keys import Keys
 from services.common.messages import ErrorReply, decode, encode
-from services.kinematics import model as m
-from services.kinematics.messages import KinematicsState
-from services.kinematics.robot import load_model
-from services.sim import geometry as g
+from services.interfaces.kinematics import KinematicsState
+from services.interfaces.toolhead import Detections, Health, SuctionCmd, SuctionState, ToolStatus
+from services.robot_model import model as m
+from services.robot_model.robot import load_model
+from services.station import geometry as g
 from services.vision.backends import BackendContext, CameraError, make_camera
 from services.vision.config import Intrinsics, OpenCvCameraConfig, RenderParams
-from services.vision.messages import Detections, Health, SuctionCmd, SuctionState, ToolStatus
 from services.vision.render import MarkerRenderer, MarkerView
 
 from .conftest import ROOT
@@ -164,7 +164,7 @@ def test_vision_service_with_video_and_serial_board(start_service, session, keys
 
 
 def encode_cmd(rid: str) -> bytes:
-    from services.vision.messages import SuctionCommand
+    from services.interfaces.toolhead import SuctionCommand
 
     return encode(SuctionCommand(id=rid, stamp_ns=time.time_ns(), seq=0, cmd=SuctionCmd.ON, client=CLIENT))
 

@@ -9,10 +9,10 @@ import pytest
 
 from services.common.clock import WallClock
 from services.common.keys import Keys
+from services.interfaces.toolhead import SuctionCmd
 from services.vision.backends import BackendContext, SensorError, ToolReading, make_sensor
 from services.vision.backends.serial import SerialToolSensor
 from services.vision.config import SerialSensorConfig
-from services.vision.messages import SuctionCmd
 
 from .toolhead_emulator import ToolheadEmulator
 

@@ -14,14 +14,11 @@ import zenoh
 
 from services.common.bus import RequestError, request
 from services.common.messages import ErrorReply, decode, encode
+from services.interfaces.motors import MotorReading, MotorState, MotorStatus
 from services.interfaces.platform import BaseCmd, BaseReply, BaseRequest
 from services.interfaces.safety import Heartbeat
-from services.kinematics import model as m
-from services.kinematics.robot import load_model
-from services.motors.messages import MotorReading, MotorState, MotorStatus
-from services.sim import geometry as g
-from services.sim.messages import SwabStatus, WorldState
-from services.vision.messages import (
+from services.interfaces.sim import SwabStatus, WorldState
+from services.interfaces.toolhead import (
     Detections,
     ForceReading,
     FrameHeader,
@@ -32,6 +29,9 @@ from services.vision.messages import (
     SuctionState,
     ToolStatus,
 )
+from services.robot_model import model as m
+from services.robot_model.robot import load_model
+from services.station import geometry as g
 
 from .conftest import ROOT
 

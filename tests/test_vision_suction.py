@@ -20,7 +20,7 @@ from services.common.bus import RequestError, request
 from services.common.keys import Keys
 from services.common.messages import ErrorReply, decode, encode
 from services.interfaces.safety import EStop, Heartbeat
-from services.vision.messages import SuctionCmd, SuctionCommand, SuctionReply, SuctionState, ToolStatus
+from services.interfaces.toolhead import SuctionCmd, SuctionCommand, SuctionReply, SuctionState, ToolStatus
 
 from .conftest import ROOT
 from .toolhead_emulator import ToolheadEmulator

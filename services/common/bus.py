@@ -14,6 +14,8 @@ from typing import Any, TypeVar
 import msgspec
 import zenoh
 
+from services.interfaces import topics
+
 from .clock import Clock, WallClock
 from .keys import Keys
 from .messages import CodecError, ErrorBody, ErrorReply, Reply, Request, Sequencer, decode, encode, peek_id
@@ -22,25 +24,25 @@ log = logging.getLogger(__name__)
 
 MAX_LEASE_MS = 1000
 
-# Delivery policy by key suffix. Events and low-rate states must not be lost under load (the task runner's
-# decisions and the recordings depend on them), so their publishers block on congestion. High-rate
-# streams (motor and kinematics states at the control rate, camera frames, simulator truth) drop instead:
-# a stale sample is worth less than a stalled control loop, and the next one is a cycle away.
-BLOCKING_SUFFIXES = (
-    "/events", "task/state", "tool/detections", "tool/suction/state", "tool/force", "tool/status",
-    "safety/estop",
-)
-# Safety traffic goes first and unbatched. A heartbeat drops instead of blocking: a late heartbeat is
-# worth nothing to a deadman, and a stalled commander must look silent, not queue up old beats.
-URGENT_SUFFIXES = ("safety/estop", "safety/heartbeat")
+def publisher_options(key: str, prefix: str) -> dict[str, Any]:
+    """Zenoh publisher options of `key` from its delivery policy in the topic registry.
+
+    A key the registry does not know is refused: every topic is declared once, in
+    services/interfaces/topics.py, so the recorder, the monitor and the docs know it too.
+    """
+    suffix = key.removeprefix(prefix.rstrip("/") + "/")
+    topic = topics.lookup(suffix)
+    if topic is None or suffix == key:
+        raise BusError(f"key {key!r} is not in the topic registry (services/interfaces/topics.py)")
+    d = topic.delivery
+    block = d in (topics.Delivery.BLOCK, topics.Delivery.URGENT_BLOCK)
+    opts: dict[str, Any] = {
+        "congestion_control": zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP}
+    if d in (topics.Delivery.URGENT_BLOCK, topics.Delivery.URGENT_DROP):
+        opts.update(priority=zenoh.Priority.REAL_TIME, express=True)
+    return opts
 
 
-def blocks(key: str) -> bool:
-    return key.endswith(BLOCKING_SUFFIXES)
-
-
-def urgent(key: str) -> bool:
-    return key.endswith(URGENT_SUFFIXES)
 T = TypeVar("T")
 
 
@@ -156,12 +158,7 @@ class Node:
     def _publisher(self, key: str) -> zenoh.Publisher:
         pub = self._publishers.get(key)
         if pub is None:
-            cc = zenoh.CongestionControl.BLOCK if blocks(key) else zenoh.CongestionControl.DROP
-            if urgent(key):
-                pub = self.session.declare_publisher(key, congestion_control=cc, priority=zenoh.Priority.REAL_TIME,
-                                                     express=True)
-            else:
-                pub = self.session.declare_publisher(key, congestion_control=cc)
+            pub = self.session.declare_publisher(key, **publisher_options(key, self.keys.prefix))
             self._publishers[key] = pub
             self._declared.append(pub)
         return pub

@@ -18,7 +18,7 @@ from services.common.bus import BusConfig, RequestError, open_session, request, 
 from services.common.config import setup_logging
 from services.common.keys import Keys
 from services.common.launch import ROOT, ServiceProcess, open_router
-from services.kinematics.messages import (
+from services.interfaces.kinematics import (
     FkReply,
     FkRequest,
     IkReply,

@@ -15,13 +15,7 @@ from services.common.clock import make_clock
 from services.common.config import resolve
 from services.common.messages import CodecError, decode
 from services.common.runtime import ThrottledLog, stop_on_signals
-from services.motors.messages import MotorState
-
-from . import ik as ik_mod
-from . import model as m
-from . import plan as plan_mod
-from .config import KinematicsConfig
-from .messages import (
+from services.interfaces.kinematics import (
     FkReply,
     FkRequest,
     IkReply,
@@ -32,7 +26,13 @@ from .messages import (
     PlanRequest,
     Setpoint,
 )
-from .robot import RobotModel, load_model
+from services.interfaces.motors import MotorState
+from services.robot_model import ik as ik_mod
+from services.robot_model import model as m
+from services.robot_model import plan as plan_mod
+from services.robot_model.robot import RobotModel, load_model
+
+from .config import KinematicsConfig
 
 log = logging.getLogger(__name__)
 

@@ -9,14 +9,26 @@ from collections import Counter
 from collections.abc import Callable
 from typing import Any
 
-import msgspec
 import numpy as np
 import rerun as rr
 
 from services.common.messages import CodecError, decode
+from services.interfaces import kinematics as kin
+from services.interfaces import motors as mot
+from services.interfaces import task as tsk
+from services.interfaces import topics
 
-from .decode import field, is_vec3, pose4
-from .tool_handlers import camera_frame, detections, sim_world, suction_state, tool_force, tool_status
+from .decode import pose4
+from .tool_handlers import (
+    base_state,
+    camera_frame,
+    detections,
+    new_event_window,
+    sim_world,
+    suction_state,
+    tool_force,
+    tool_status,
+)
 
 log = logging.getLogger(__name__)
 
@@ -42,8 +54,9 @@ class MonitorLogger:
         self.unhandled: Counter[str] = Counter()
         self._task_state: str | None = None
         self._motor_status: str | None = None
-        self._swab_shown = False
         self._tool_health: str | None = None
+        self._base_status: str | None = None
+        self._sim_events = new_event_window()
         self._base_logged = False
 
     # --- helpers used by the handlers ---------------------------------------------------------
@@ -71,15 +84,18 @@ class MonitorLogger:
     def log_sample(self, key_suffix: str, payload: bytes, stamp_ns: int) -> bool:
         """Log one sample of `<prefix>/<key_suffix>`; `stamp_ns` (receive time) is used when the message has none.
 
+        The payload is decoded with the key's type from the topic registry (binary keys are passed as bytes).
         Returns False for a key without a handler or a payload that does not decode (counted, never raised).
         """
         handler = HANDLERS.get(key_suffix)
-        if handler is None:
+        topic = topics.lookup(key_suffix)
+        if handler is None or topic is None:
             self.unhandled[key_suffix] += 1
             return False
         try:
-            handler(self, payload, stamp_ns)
-        except (CodecError, ValueError, TypeError, KeyError, IndexError) as exc:
+            msg: Any = payload if topic.type is None else decode(payload, topic.type)
+            handler(self, msg, stamp_ns)
+        except (CodecError, ValueError) as exc:
             self.invalid[key_suffix] += 1
             if self.invalid[key_suffix] in (1, 10, 100, 1000):
                 log.warning("monitor: %s sample not logged (%d so far): %s", key_suffix, self.invalid[key_suffix], exc)
@@ -89,10 +105,7 @@ class MonitorLogger:
 
 
 # --- handlers: one per key suffix ----------------------------------------------------------------
-def kinematics_state(lg: MonitorLogger, payload: bytes, stamp_ns: int) -> None:
-    from services.kinematics.messages import KinematicsState
-
-    st = decode(payload, KinematicsState)
+def kinematics_state(lg: MonitorLogger, st: kin.KinematicsState, stamp_ns: int) -> None:
     lg.time(st.stamp_ns)
     pts = np.asarray(st.backbone_mm, dtype=float)
     lg.log("world/robot/backbone", rr.LineStrips3D([pts], radii=1.5, colors=[[230, 160, 40]]))
@@ -101,20 +114,10 @@ def kinematics_state(lg: MonitorLogger, payload: bytes, stamp_ns: int) -> None:
                                                labels=["base", *SECTION_NAMES[: len(ends)]]))
     lg.log("world/robot/tip", _transform(st.tip_pose))
     lg.log("world/robot/tool", _transform(st.tool_pose))
-    if st.swab_held:
-        tip, tool = pose4(st.tip_pose)[:3, 3], pose4(st.tool_pose)[:3, 3]
-        lg.log("world/robot/swab", rr.LineStrips3D([[tip, tool]], radii=1.0, colors=[[245, 245, 235]]))
-        lg._swab_shown = True
-    elif lg._swab_shown:
-        lg.log("world/robot/swab", rr.Clear(recursive=False))
-        lg._swab_shown = False
     lg.log("plots/alpha_deg", rr.Scalars([math.degrees(a) for a in st.alpha_rad]))
 
 
-def motors_state(lg: MonitorLogger, payload: bytes, stamp_ns: int) -> None:
-    from services.motors.messages import MotorState
-
-    st = decode(payload, MotorState)
+def motors_state(lg: MonitorLogger, st: mot.MotorState, stamp_ns: int) -> None:
     lg.time(st.stamp_ns)
     # One entity per quantity with eight series (named c1..c8 by the static SeriesLines): 2 log calls, not 16.
     lg.log("plots/cable_mm", rr.Scalars([m.cable_mm for m in st.motors]))
@@ -125,22 +128,16 @@ def motors_state(lg: MonitorLogger, payload: bytes, stamp_ns: int) -> None:
         lg._motor_status = status
 
 
-def motors_events(lg: MonitorLogger, payload: bytes, stamp_ns: int) -> None:
-    from services.motors.messages import MotorEvent
-
-    ev = decode(payload, MotorEvent)
+def motors_events(lg: MonitorLogger, ev: mot.MotorEvent, stamp_ns: int) -> None:
     lg.time(ev.stamp_ns)
     level = "WARN" if str(ev.kind) in ("fault", "estop") else "INFO"
     reason = f" ({ev.reason})" if ev.reason else ""
     lg.log("motors/events", rr.TextLog(f"{ev.kind}{reason} {ev.cmd or ''} {ev.detail}".strip(), level=level))
 
 
-def task_state(lg: MonitorLogger, payload: bytes, stamp_ns: int) -> None:
-    from services.task.messages import TaskState, TaskStateName
-
-    st = decode(payload, TaskState)
+def task_state(lg: MonitorLogger, st: tsk.TaskState, stamp_ns: int) -> None:
     lg.time(st.stamp_ns)
-    names = list(TaskStateName)
+    names = list(tsk.TaskStateName)
     lg.scalar("task/state_index", names.index(st.state))
     lg.scalar("task/progress", st.progress)
     if str(st.state) != lg._task_state:
@@ -148,10 +145,7 @@ def task_state(lg: MonitorLogger, payload: bytes, stamp_ns: int) -> None:
         lg._task_state = str(st.state)
 
 
-def task_events(lg: MonitorLogger, payload: bytes, stamp_ns: int) -> None:
-    from services.task.messages import TaskEvent
-
-    ev = decode(payload, TaskEvent)
+def task_events(lg: MonitorLogger, ev: tsk.TaskEvent, stamp_ns: int) -> None:
     lg.time(ev.stamp_ns)
     kind = str(ev.kind)
     if kind == "transition":
@@ -171,22 +165,24 @@ def _log_target(lg: MonitorLogger, key: str, request: str) -> None:
     if not key.endswith(("kinematics/ik", "kinematics/plan")) or not request:
         return
     try:
-        req = msgspec.json.decode(request)
-    except msgspec.DecodeError:
+        req: kin.IkRequest | kin.PlanRequest = (
+            decode(request.encode(), kin.IkRequest) if key.endswith("kinematics/ik")
+            else decode(request.encode(), kin.PlanRequest))
+    except CodecError:
         return
-    target = field(req, "target_mm")
-    if not is_vec3(target):
+    target = req.target_mm
+    if target is None:
         return
     lg.log("world/robot/targets", rr.Points3D([target], radii=3.0, colors=[[230, 40, 40]], labels=["target"]))
-    direction = field(req, "direction")
-    if is_vec3(direction):
+    direction = req.direction
+    if direction is not None:
         lg.log("world/robot/targets/direction",
                rr.Arrows3D(origins=[target], vectors=[[20.0 * v for v in direction]], colors=[[230, 40, 40]]))
 
 
-Handler = Callable[[MonitorLogger, bytes, int], None]
+Handler = Callable[[MonitorLogger, Any, int], None]
 
-# Key suffix (after `<prefix>/`) -> handler. Adjust here when a message type changes.
+# Key suffix (after `<prefix>/`) -> handler of its decoded message; the types come from the topic registry.
 HANDLERS: dict[str, Handler] = {
     "kinematics/state": kinematics_state,
     "motors/state": motors_state,
@@ -199,6 +195,7 @@ HANDLERS: dict[str, Handler] = {
     "tool/force": tool_force,
     "tool/status": tool_status,
     "sim/world": sim_world,
+    "base/state": base_state,
 }
 
 _base_poses: weakref.WeakKeyDictionary[rr.RecordingStream, list[float]] = weakref.WeakKeyDictionary()

@@ -41,7 +41,7 @@ def _box(rec: rr.RecordingStream, entity: str, T: np.ndarray, size: list[float],
 
 def _sim_station(rec: rr.RecordingStream, path: Path) -> tuple[int, np.ndarray | None]:
     """The station through `services.sim.station` (world frame, z up): objects, tubes, swabs, markers."""
-    from services.sim.station import load_station
+    from services.station.station import load_station
 
     st = load_station(path)
     cfg = st.cfg

@@ -17,11 +17,11 @@ from services.common.bus import Node
 from services.common.config import resolve
 from services.common.messages import encode
 from services.common.runtime import stop_on_signals
+from services.interfaces.monitor import MonitorStats
 
 from .config import MonitorConfig
 from .handlers import HANDLERS, MonitorLogger
 from .layout import blueprint, static_scene
-from .messages import MonitorStats
 from .sinks import Sinks
 
 log = logging.getLogger(__name__)

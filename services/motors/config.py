@@ -11,8 +11,8 @@ import numpy as np
 
 from services.common.bus import BusConfig
 from services.common.config import ConfigError, load_toml, resolve
-from services.kinematics import model as kin
-from services.kinematics.robot import N_CABLES, RobotModel, load_model
+from services.robot_model import model as kin
+from services.robot_model.robot import N_CABLES, RobotModel, load_model
 
 PosMm = Annotated[float, msgspec.Meta(ge=0.0, le=2_000.0)]
 PosFloat = Annotated[float, msgspec.Meta(gt=0.0, le=1e6)]

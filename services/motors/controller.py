@@ -10,11 +10,7 @@ from services.common.bus import RequestFailed
 from services.common.clock import Clock
 from services.common.deadman import Deadman
 from services.common.messages import CodecError, encode
-
-from . import report
-from .backends import BackendState, MotorBackend
-from .config import Axis, MotorsParams
-from .messages import (
+from services.interfaces.motors import (
     ClearFault,
     Disable,
     DoneReason,
@@ -31,6 +27,10 @@ from .messages import (
     Stop,
     Trajectory,
 )
+
+from . import report
+from .backends import BackendState, MotorBackend
+from .config import Axis, MotorsParams
 from .planning import Motion, Planner, Prepared, Replan
 
 log = logging.getLogger(__name__)

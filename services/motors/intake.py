@@ -17,9 +17,17 @@ import zenoh
 from services.common.bus import Node, RequestFailed
 from services.common.messages import CodecError, ErrorBody, ErrorReply, decode, peek_id
 from services.common.runtime import ThrottledLog
+from services.interfaces.motors import (
+    MAX_REQUEST_BYTES,
+    MAX_TRAJECTORY_POINTS,
+    Home,
+    MotorCommand,
+    MotorReply,
+    Move,
+    Trajectory,
+)
 
 from .controller import Controller
-from .messages import MAX_REQUEST_BYTES, MAX_TRAJECTORY_POINTS, Home, MotorCommand, MotorReply, Move, Trajectory
 from .planning import Prepared
 
 log = logging.getLogger(__name__)

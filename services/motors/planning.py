@@ -8,10 +8,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from services.common.bus import RequestFailed
+from services.interfaces.motors import MAX_MOTION_S, DoneReason, MotorCommand, Move, Profile, Trajectory
 
 from . import profile as prof
 from .config import Axis, MotorsParams
-from .messages import MAX_MOTION_S, DoneReason, MotorCommand, Move, Profile, Trajectory
 
 # Times at which a new motion is sampled before it is accepted (plus both ends): a cheap proof that it
 # gives finite setpoints inside the limits, so no accepted command can fail later in the control loop.

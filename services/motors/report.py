@@ -6,7 +6,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .messages import MotorReading, MotorReply, MotorState, MotorStatus
+from services.interfaces.motors import MotorReading, MotorReply, MotorState, MotorStatus
 
 if TYPE_CHECKING:
     from .backends import BackendState

@@ -14,12 +14,12 @@ from services.common.inbox import Inbox
 from services.common.keys import Keys
 from services.common.runtime import control_thread, run_paced, stop_on_signals
 from services.common.safety import ALIVE, SafetyInputs
+from services.interfaces.motors import Disable, Hold, Home, MotorReply, Stop
 
 from .backends import MotorBackend, backend_type, create_backend
 from .config import MotorsConfig, axes
 from .controller import MOTION_CMDS, Controller
 from .intake import Intake, Job, settle
-from .messages import Disable, Hold, Home, MotorReply, Stop
 from .planning import Replan
 from .report import measured
 

@@ -26,7 +26,8 @@ import zenoh
 
 from services.common.keys import Keys
 from services.common.messages import decode, peek_id
-from services.task.messages import TaskEvent
+from services.interfaces import topics
+from services.interfaces.task import TaskEvent
 
 from .reader import read_recording
 from .replay import Replayer
@@ -35,10 +36,13 @@ from .schemas import LIVELINESS, QUERY, SAMPLE
 
 log = logging.getLogger(__name__)
 
-INPUTS = ("motors/state", "motors/events", "base/state", "base/events", "tool/detections", "tool/suction/state",
-          "tool/force", "tool/status", "safety/estop")
 ABSENT = ("motors", "vision", "sim", "platform")  # producers whose tokens are replayed
-ANSWERED = ("motors/cmd", "base/cmd", "tool/suction/cmd")  # queries answered from the recording
+# From the topic registry: the runner's inputs that an absent producer (or anyone: the e-stop) publishes,
+# and the runner's queries that an absent producer serves (answered from the recording).
+INPUTS = tuple(t.suffix for t in topics.TOPICS if t.kind is topics.Kind.SAMPLE and "task" in t.consumers
+               and (t.publisher in ABSENT or t.publisher == "anyone"))
+ANSWERED = tuple(t.suffix for t in topics.TOPICS if t.kind is topics.Kind.QUERY and "task" in t.consumers
+                 and t.publisher in ABSENT)
 LOOKAHEAD_NS = 500_000_000  # how far past an output the replay looks for the inputs that caused it
 
 

@@ -17,6 +17,7 @@ import zenoh
 
 from services.common.bus import undeclare_all
 from services.common.keys import Keys
+from services.interfaces.record import RecordStatus
 
 from .schemas import LIVELINESS, QUERY, SAMPLE, LivelinessEvent
 from .sink import CHANNEL_META, RECORDER_END_META, RECORDER_META, McapSink
@@ -214,9 +215,10 @@ class Recorder:
         for q, need, deadline in self._status:
             if final or self.stats.written >= need or now >= deadline:
                 try:
-                    body = {"path": str(self.path), "received": self.stats.received, "written": self.stats.written,
-                            "dropped": self.stats.dropped, "chunks": self._sink.chunks if self._sink else 0}
-                    q.reply(self.status_key, json.dumps(body))
+                    body = RecordStatus(path=str(self.path), received=self.stats.received,
+                                        written=self.stats.written, dropped=self.stats.dropped,
+                                        chunks=self._sink.chunks if self._sink else 0)
+                    q.reply(self.status_key, msgspec.json.encode(body))
                 finally:
                     q.drop()
             else:

@@ -17,13 +17,12 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import least_squares
 
-from services.kinematics import ik
-from services.kinematics import model as m
-from services.kinematics.robot import DEFAULT_CONFIG, RobotModel, load_model
-
-from . import geometry as g
-from .geometry import FloatArray
-from .station import Station, load_station
+from services.robot_model import ik
+from services.robot_model import model as m
+from services.robot_model.robot import DEFAULT_CONFIG, RobotModel, load_model
+from services.station import geometry as g
+from services.station.geometry import FloatArray
+from services.station.station import Station, load_station
 
 ROOT = Path(__file__).resolve().parents[2]
 STANDOFF_MM = 20.0  # the nominal poses stop this far before each contact

@@ -21,15 +21,15 @@ from services.common.keys import Keys
 from services.common.messages import CodecError, decode, peek_id
 from services.common.rate import RateTimer
 from services.common.runtime import ThrottledLog, stop_on_signals
+from services.interfaces.motors import MotorState
+from services.interfaces.sim import PneumaticsReply, PneumaticsRequest
 from services.interfaces.sim_stage import SimStageRequest
-from services.kinematics.robot import load_model
-from services.motors.messages import MotorState
+from services.robot_model.robot import load_model
+from services.station.station import load_station
 
 from .config import SimConfig
 from .link import StageLink
-from .messages import PneumaticsReply, PneumaticsRequest
 from .stage import StageError
-from .station import load_station
 from .world import World
 
 log = logging.getLogger(__name__)

@@ -6,10 +6,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from services.kinematics import model as m
-
-from . import geometry as g
-from .messages import BaseTruth, MarkerPose, RobotTruth, SwabTruth, ToolTruth, WorldState
+from services.interfaces.sim import BaseTruth, MarkerPose, RobotTruth, SwabTruth, ToolTruth, WorldState
+from services.robot_model import model as m
+from services.station import geometry as g
 
 if TYPE_CHECKING:
     from .world import Swab, World

@@ -9,9 +9,9 @@ import msgspec
 import numpy as np
 import numpy.typing as npt
 
-from . import geometry as g
-from .geometry import FloatArray
-from .station import Station
+from services.station import geometry as g
+from services.station.geometry import FloatArray
+from services.station.station import Station
 
 Speed = Annotated[float, msgspec.Meta(gt=0.0, le=500.0)]
 

@@ -8,11 +8,10 @@ import msgspec
 import numpy as np
 import numpy.typing as npt
 
-from services.kinematics import model as m
-from services.kinematics.robot import N_CABLES, RobotModel
-
-from . import geometry as g
-from .geometry import FloatArray
+from services.robot_model import model as m
+from services.robot_model.robot import N_CABLES, RobotModel
+from services.station import geometry as g
+from services.station.geometry import FloatArray
 
 # Gravity in the robot base frame: base y points down (configs/station.toml, [stage]).
 GRAVITY_BASE = np.array([0.0, 1.0, 0.0])

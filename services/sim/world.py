@@ -8,19 +8,19 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
-from services.kinematics import model as m
-from services.kinematics.robot import RobotModel
-
-from . import geometry as g
-from .geometry import FloatArray
-from .messages import (
+from services.interfaces.sim import (
     HeadPiece,
     SwabStatus,
     WorldState,
 )
+from services.robot_model import model as m
+from services.robot_model.robot import RobotModel
+from services.station import geometry as g
+from services.station.geometry import FloatArray
+from services.station.station import Station
+
 from .snapshot import snapshot
 from .stage import BaseStage, StageParams
-from .station import Station
 from .truth import ModelError, TrueRobot
 
 # A released swab whose head is at least this deep in a tube stays in it.

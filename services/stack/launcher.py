@@ -15,7 +15,7 @@ from services.common.bus import BusConfig, BusError, open_session
 from services.common.keys import Keys
 from services.common.launch import ServiceProcess, open_router
 from services.common.messages import CodecError, decode
-from services.task.messages import TaskState
+from services.interfaces.task import TaskState
 
 from .config import Backend, RouterMode, StackConfig, service_config_path
 from .supervise import RestartPolicy, Supervisor

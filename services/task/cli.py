@@ -14,9 +14,7 @@ from services.common.bus import BusConfig, RequestError, open_session, request
 from services.common.keys import Keys
 from services.common.messages import decode, encode
 from services.interfaces.safety import EStop
-
-from .ledger import Ledger
-from .messages import (
+from services.interfaces.task import (
     Abort,
     Confirm,
     Pause,
@@ -30,6 +28,8 @@ from .messages import (
     TaskState,
     TaskStateName,
 )
+
+from .ledger import Ledger
 
 TERMINAL = {TaskStateName.DONE, TaskStateName.FAULT, TaskStateName.IDLE}
 

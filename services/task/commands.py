@@ -6,9 +6,7 @@ import logging
 from typing import TYPE_CHECKING
 
 from services.common.messages import encode
-
-from .machine import ACTIVE
-from .messages import (
+from services.interfaces.task import (
     Abort,
     Confirm,
     Pause,
@@ -22,7 +20,9 @@ from .messages import (
     TaskEventKind,
     TaskReply,
 )
-from .messages import TaskStateName as S
+from services.interfaces.task import TaskStateName as S
+
+from .machine import ACTIVE
 from .supervisor import Cause, devices_ready
 
 if TYPE_CHECKING:

@@ -10,11 +10,8 @@ import zenoh
 from services.common.keys import Keys
 from services.common.messages import CodecError, decode
 from services.common.runtime import ThrottledLog
-from services.interfaces.platform import BaseEvent, BaseState
+from services.interfaces import topics
 from services.interfaces.safety import EStop
-from services.kinematics.messages import KinematicsState
-from services.motors import messages as mm
-from services.vision import messages as vm
 
 from .window import StampWindow
 from .world import History, World
@@ -23,18 +20,8 @@ log = logging.getLogger(__name__)
 
 
 def SUBSCRIPTIONS(k: Keys) -> list[tuple[str, str]]:
-    return [
-        (k.motors_state, "motors_state"),
-        (k.motors_events, "motors_events"),
-        (k.kinematics_state, "kin_state"),
-        (k.base_state, "base_state"),
-        (k.base_events, "base_events"),
-        (k.tool_detections, "detections"),
-        (k.tool_suction_state, "suction"),
-        (k.tool_force, "force"),
-        (k.tool_status, "tool_status"),
-        (k.safety_estop, "estop"),
-    ]
+    """(key, inbox tag) of every input: the streams below and the e-stop."""
+    return [(f"{k.prefix}/{suffix}", tag) for tag, (suffix, _, _) in STREAMS.items()] + [(k.safety_estop, "estop")]
 
 
 def declare(node: Any) -> None:
@@ -46,18 +33,20 @@ def declare(node: Any) -> None:
     node.watch_alive(k.alive("*"), "alive")
 
 
-# tag -> (message type, World attribute holding the latest or None, World history or None)
-STREAMS: dict[str, tuple[type, str | None, str | None]] = {
-    "motors_state": (mm.MotorState, "motors", "motors_hist"),
-    "kin_state": (KinematicsState, "kin", "kin_hist"),
-    "base_state": (BaseState, "base", "base_hist"),
-    "suction": (vm.SuctionState, "suction", "suction_hist"),
-    "force": (vm.ForceReading, "force", "force_hist"),
-    "tool_status": (vm.ToolStatus, "tool_status", None),
-    "motors_events": (mm.MotorEvent, None, "motor_events"),
-    "base_events": (BaseEvent, None, "base_events"),
-    "detections": (vm.Detections, None, None),
+# inbox tag -> (key suffix, World attribute holding the latest or None, World history or None). The
+# message type of each comes from the topic registry, never from a table here.
+STREAMS: dict[str, tuple[str, str | None, str | None]] = {
+    "motors_state": ("motors/state", "motors", "motors_hist"),
+    "kin_state": ("kinematics/state", "kin", "kin_hist"),
+    "base_state": ("base/state", "base", "base_hist"),
+    "suction": ("tool/suction/state", "suction", "suction_hist"),
+    "force": ("tool/force", "force", "force_hist"),
+    "tool_status": ("tool/status", "tool_status", None),
+    "motors_events": ("motors/events", None, "motor_events"),
+    "base_events": ("base/events", None, "base_events"),
+    "detections": ("tool/detections", None, None),
 }
+TYPES: dict[str, Any] = {tag: topics.BY_SUFFIX[suffix].type for tag, (suffix, _, _) in STREAMS.items()}
 
 
 class Inputs:
@@ -90,9 +79,9 @@ class Inputs:
             except CodecError:
                 w.estop = data.decode(errors="replace")[:200] or "e-stop"
             return True
-        typ, latest, hist = STREAMS[tag]
+        _, latest, hist = STREAMS[tag]
         try:
-            msg: Any = decode(data, typ)
+            msg: Any = decode(data, TYPES[tag])
         except CodecError as exc:
             self._throttled(tag)(exc)
             return False

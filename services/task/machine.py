@@ -7,7 +7,7 @@ from typing import Any
 
 from transitions import Machine
 
-from .messages import TaskStateName as S
+from services.interfaces.task import TaskStateName as S
 
 # The nominal procedure, in order; `advance` moves one step along it.
 SEQUENCE: tuple[S, ...] = (

@@ -6,10 +6,10 @@ from typing import Any
 
 import numpy as np
 
+from services.interfaces import motors as mm
+from services.interfaces import toolhead as vm
+from services.interfaces.kinematics import FkReply, FkRequest, PlanMode, PlanReply, PlanRequest
 from services.interfaces.platform import BaseCmd, BaseReply, BaseRequest
-from services.kinematics.messages import FkReply, FkRequest, PlanMode, PlanReply, PlanRequest
-from services.motors import messages as mm
-from services.vision import messages as vm
 
 from .context import RunContext
 from .ops import Query, Step, StepFailed, Until

@@ -11,10 +11,10 @@ from typing import Any
 import zenoh
 
 from services.common.messages import CodecError, ErrorReply, decode, encode
+from services.interfaces.task import TaskEventKind
+from services.interfaces.task import TaskStateName as S
 
 from .machine import MOTION_ALLOWED
-from .messages import TaskEventKind
-from .messages import TaskStateName as S
 from .ops import Query, StepFailed
 
 log = logging.getLogger(__name__)

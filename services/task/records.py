@@ -3,11 +3,12 @@ took from the station's inventory."""
 
 from __future__ import annotations
 
+from services.interfaces.task import Start
+from services.interfaces.task import TaskStateName as S
+
 from .inventory import Inventory
 from .ledger import Ledger
 from .machine import STEPPING
-from .messages import Start
-from .messages import TaskStateName as S
 
 
 class Records:

@@ -18,6 +18,8 @@ from typing import Any
 
 from services.common.bus import Node
 from services.common.clock import SimClock
+from services.interfaces.task import Start, TaskCommand, TaskEventKind, TaskReply
+from services.interfaces.task import TaskStateName as S
 
 from . import commands
 from .config import TaskParams
@@ -28,8 +30,6 @@ from .inputs import Inputs, declare
 from .inventory import Inventory
 from .ledger import Ledger
 from .machine import ACTIVE, SEQUENCE, STEPPING, Procedure, build_machine
-from .messages import Start, TaskCommand, TaskEventKind, TaskReply
-from .messages import TaskStateName as S
 from .ops import Step, StepFailed
 from .outbox import Outbox, Transport, zenoh_transport
 from .procedure import ProcedureConfig

@@ -8,10 +8,10 @@ from typing import TYPE_CHECKING
 import msgspec
 
 from services.common.keys import Keys
+from services.interfaces.task import TaskEvent, TaskEventKind, TaskState
+from services.interfaces.task import TaskStateName as S
 
 from .machine import SEQUENCE
-from .messages import TaskEvent, TaskEventKind, TaskState
-from .messages import TaskStateName as S
 
 if TYPE_CHECKING:
     from .runner import Runner

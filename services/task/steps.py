@@ -7,12 +7,12 @@ from typing import Any
 
 import numpy as np
 
+from services.interfaces import motors as mm
 from services.interfaces.platform import BaseStatus
-from services.motors import messages as mm
+from services.interfaces.task import TaskStateName as S
 
 from . import moves as mv
 from .context import Mouth, RunContext
-from .messages import TaskStateName as S
 from .ops import Step, StepFailed, Until
 from .recovery import aborting, withdrawing
 

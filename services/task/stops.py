@@ -17,11 +17,11 @@ import msgspec
 
 from services.common.keys import Keys
 from services.common.messages import CodecError, ErrorReply, decode, encode
+from services.interfaces import motors as mm
 from services.interfaces.platform import BaseCmd, BaseReply, BaseRequest
 from services.interfaces.safety import EStop
-from services.motors import messages as mm
+from services.interfaces.task import TaskEventKind
 
-from .messages import TaskEventKind
 from .outbox import Note, Transport
 
 log = logging.getLogger(__name__)

@@ -11,11 +11,11 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from services.interfaces import motors as mm
 from services.interfaces.platform import BaseStatus
-from services.motors import messages as mm
+from services.interfaces.task import TaskStateName as S
 
 from .machine import ACTIVE, STEPPING
-from .messages import TaskStateName as S
 from .ops import StepFailed
 from .procedure import ProcedureConfig
 from .world import World

@@ -8,9 +8,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from services.common.clock import SimClock
+from services.interfaces.kinematics import KinematicsState
+from services.interfaces.motors import MotorEvent, MotorState
 from services.interfaces.platform import BaseEvent, BaseState
-from services.kinematics.messages import KinematicsState
-from services.motors.messages import MotorEvent, MotorState
 
 HISTORY = 4096  # inputs of each kind kept, newest last (about 80 s at 50 Hz)
 MAX_EVENTS = 256

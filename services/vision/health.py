@@ -5,8 +5,8 @@ from __future__ import annotations
 import threading
 import time
 
-from .messages import Health as State
-from .messages import ToolStatus
+from services.interfaces.toolhead import Health as State
+from services.interfaces.toolhead import ToolStatus
 
 
 class Health:

@@ -23,15 +23,15 @@ from services.common.messages import CodecError, Sequencer, decode, encode
 from services.common.rate import RateTimer
 from services.common.runtime import ThrottledLog, stop_on_signals
 from services.common.safety import ALIVE, SafetyInputs
-from services.kinematics.messages import KinematicsState
-from services.kinematics.robot import load_model
+from services.interfaces.kinematics import KinematicsState
+from services.interfaces.toolhead import Detection, Detections, FrameHeader
+from services.robot_model.robot import load_model
 
 from .backends import BackendContext, Camera, CameraError, ToolSensor, make_camera, make_sensor
 from .config import VisionConfig, VisionParams
 from .detector import FiducialDetector, to_base
 from .health import Health
 from .link import DeviceLink
-from .messages import Detection, Detections, FrameHeader
 from .suction import SuctionLoop
 
 log = logging.getLogger(__name__)

@@ -24,12 +24,12 @@ from services.common.messages import Sequencer
 from services.common.rate import RateTimer
 from services.common.runtime import ThrottledLog
 from services.common.safety import SafetyInputs
+from services.interfaces.toolhead import ForceReading, SuctionCmd, SuctionCommand, SuctionReply, SuctionState
 
 from .backends import SensorError, ToolReading, ToolSensor
 from .config import VisionParams
 from .health import Health
 from .link import DeviceLink
-from .messages import ForceReading, SuctionCmd, SuctionCommand, SuctionReply, SuctionState
 
 log = logging.getLogger(__name__)
 

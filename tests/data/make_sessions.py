@@ -18,8 +18,8 @@ from pathlib import Path
 
 from services.common.bus import BusConfig, open_session
 from services.common.keys import Keys
+from services.interfaces.task import Abort, TaskStateName
 from services.record.recorder import Recorder
-from services.task.messages import Abort, TaskStateName
 
 from ..conftest import free_port
 from ..stack_util import Watch, config_dir, start_run, up
@@ -53,7 +53,7 @@ def record(name: str, overrides: dict, out: Path) -> None:
                 if name == "seal_retry":
                     watch.wait(lambda: watch.reached(TaskStateName.GO_TO_PATIENT), 120, "the pick")
                     from services.common.bus import request
-                    from services.task.messages import TaskReply
+                    from services.interfaces.task import TaskReply
 
                     request(session, keys.task_cmd, Abort(id="gen-abort", stamp_ns=time.time_ns(), seq=0,
                                                           reason="end of the recorded scenario"), TaskReply)

@@ -11,8 +11,7 @@ import zenoh
 
 from services.common.clock import Clock
 from services.common.keys import Keys
-
-from ..messages import SuctionCmd
+from services.interfaces.toolhead import SuctionCmd
 
 
 class CameraError(RuntimeError):

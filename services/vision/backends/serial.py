@@ -10,9 +10,9 @@ import logging
 
 from services.common import lineproto as pr
 from services.common.seriallink import LINK_ERRORS, PORT_ERRORS, ExchangeFailed, OnSerialLink, SerialLink
+from services.interfaces.toolhead import SuctionCmd
 
 from ..config import SerialSensorConfig
-from ..messages import SuctionCmd
 from .base import Applied, BackendContext, SensorError, ToolReading, ToolSensor, valves
 
 log = logging.getLogger(__name__)

@@ -11,11 +11,11 @@ import zenoh
 
 from services.common.bus import RequestError, request
 from services.common.messages import CodecError, decode
-from services.sim import geometry as g
-from services.sim.messages import PneumaticsReply, PneumaticsRequest, WorldState
+from services.interfaces.sim import PneumaticsReply, PneumaticsRequest, WorldState
+from services.interfaces.toolhead import SuctionCmd
+from services.station import geometry as g
 
 from ..config import Intrinsics, SimCameraConfig, SimSensorConfig
-from ..messages import SuctionCmd
 from ..render import MarkerRenderer, MarkerView
 from .base import Applied, BackendContext, Camera, CameraError, Frame, SensorError, ToolReading, ToolSensor, valves
 

@@ -9,9 +9,9 @@ from typing import Any
 
 import numpy as np
 
-from services.kinematics import ik
-from services.kinematics import model as m
-from services.kinematics.robot import FloatArray, RobotModel
+from services.robot_model import ik
+from services.robot_model import model as m
+from services.robot_model.robot import FloatArray, RobotModel
 
 # Monomials x^i y^j of eq. (47) in the paper's order: 1, x, y, x^2, xy, y^2, x^3, ...
 EQ47_TERMS: tuple[tuple[int, int], ...] = tuple((n - j, j) for n in range(6) for j in range(n + 1))

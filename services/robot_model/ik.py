@@ -10,8 +10,8 @@ import numpy as np
 import numpy.typing as npt
 from scipy.optimize import least_squares
 
-from services.kinematics import model as m
-from services.kinematics.robot import N_SECTIONS, FloatArray, RobotModel
+from services.robot_model import model as m
+from services.robot_model.robot import N_SECTIONS, FloatArray, RobotModel
 
 SERIES_REACH_TOL_MM = 1e-6
 

@@ -12,9 +12,9 @@ from typing import Any
 import msgspec
 import numpy as np
 
-from services.kinematics import ik, paper
-from services.kinematics import model as m
-from services.kinematics.robot import DEFAULT_CONFIG, FloatArray, RobotModel, load_robot
+from services.robot_model import ik, paper
+from services.robot_model import model as m
+from services.robot_model.robot import DEFAULT_CONFIG, FloatArray, RobotModel, load_robot
 
 # Paper sec. 3.3, as printed (mm).
 PAPER_SEC33: dict[str, tuple[float, float]] = {

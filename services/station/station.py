@@ -11,9 +11,8 @@ import msgspec
 import numpy as np
 
 from services.common.config import load_toml
-
-from . import geometry as g
-from .geometry import FloatArray
+from services.station import geometry as g
+from services.station.geometry import FloatArray
 
 Mm = Annotated[float, msgspec.Meta(ge=-5_000.0, le=5_000.0)]
 PosMm = Annotated[float, msgspec.Meta(gt=0.0, le=2_000.0)]

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from services.kinematics.robot import N_CABLES, N_SECTIONS, FloatArray, RobotModel
+from services.robot_model.robot import N_CABLES, N_SECTIONS, FloatArray, RobotModel
 
 # Angles a hair beyond the limit are accepted so that optimiser results sitting on a bound pass.
 LIMIT_TOL_RAD = 1e-9

@@ -120,4 +120,3 @@ class KinematicsState(Message, kw_only=True):
     backbone_mm: Points
     section_end_index: Annotated[list[int], msgspec.Meta(min_length=4, max_length=4)]
     cable_residual_mm: SmallMm
-    swab_held: bool = False

@@ -20,7 +20,7 @@ from services.common.messages import (
     StampNs,
     encode,
 )
-from services.kinematics.messages import Setpoint
+from services.interfaces.kinematics import Setpoint
 
 Steps = Annotated[int, msgspec.Meta(ge=-(2**40), le=2**40)]
 VelocityMmS = Annotated[float, msgspec.Meta(ge=-1_000.0, le=1_000.0)]

@@ -8,9 +8,9 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from services.kinematics import ik
-from services.kinematics import model as m
-from services.kinematics.robot import N_SECTIONS, FloatArray, RobotModel
+from services.robot_model import ik
+from services.robot_model import model as m
+from services.robot_model.robot import N_SECTIONS, FloatArray, RobotModel
 
 MAX_SETPOINTS = 20000
 # A larger step between consecutive IK solutions means the solver changed branch mid-path.

@@ -1,0 +1,1 @@
+"""The station description library: the swab holder, patient bite block and tube rack, and their geometry."""
