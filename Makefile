@@ -28,6 +28,12 @@ test: $(STAMP)
 test-hog: $(STAMP)
 	SWAB_CPU_HOG=1 $(PY) -m pytest -q tests
 
+# The fault-injection matrix (issue 10): `make chaos` runs the quick preset (~10 min); the full matrix
+# (every service and the router, killed or frozen, at every step: ~2 h) is `$(PY) bench/chaos.py`.
+.PHONY: chaos
+chaos: $(STAMP)
+	$(PY) bench/chaos.py --quick
+
 lint: $(STAMP)
 	$(VENV)/bin/ruff check services tests bench
 	$(VENV)/bin/mypy
