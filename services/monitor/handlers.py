@@ -13,6 +13,7 @@ import numpy as np
 import rerun as rr
 
 from services.common.messages import CodecError, decode
+from services.common.runtime import ThrottledLog
 from services.interfaces import kinematics as kin
 from services.interfaces import motors as mot
 from services.interfaces import task as tsk
@@ -52,6 +53,7 @@ class MonitorLogger:
         self.samples: Counter[str] = Counter()  # key suffix -> samples logged
         self.invalid: Counter[str] = Counter()  # key suffix -> samples that did not decode
         self.unhandled: Counter[str] = Counter()
+        self._bad: dict[str, ThrottledLog] = {}
         self._task_state: str | None = None
         self._motor_status: str | None = None
         self._tool_health: str | None = None
@@ -97,8 +99,11 @@ class MonitorLogger:
             handler(self, msg, stamp_ns)
         except (CodecError, ValueError) as exc:
             self.invalid[key_suffix] += 1
-            if self.invalid[key_suffix] in (1, 10, 100, 1000):
-                log.warning("monitor: %s sample not logged (%d so far): %s", key_suffix, self.invalid[key_suffix], exc)
+            bad = self._bad.get(key_suffix)
+            if bad is None:
+                bad = self._bad[key_suffix] = ThrottledLog(log, f"monitor: {key_suffix} sample not logged",
+                                                           level=logging.WARNING)
+            bad(exc)
             return False
         self.samples[key_suffix] += 1
         return True
