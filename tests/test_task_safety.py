@@ -235,3 +235,26 @@ def test_a_failed_withdrawal_is_not_retried_on_its_own(tmp_path: Path):
     st._base = orig  # type: ignore[method-assign]
     assert cmd(r, st, Retreat).accepted
     assert st.run(lambda: r.state == S.FAULT and not r.ctx.may_be_in_mouth(), 60)
+
+
+def test_a_retreat_after_the_devices_came_back_is_not_blocked_by_a_stale_unacknowledged_stop(tmp_path: Path):
+    """bench/chaos: after the router was killed (or the motors frozen) in the mouth, `retreat` failed within
+    1 ms on the stop left unacknowledged from before, so `rearm` was refused for good."""
+    r, st = make(tmp_path)
+    _in_sample(r, st)
+    st.reply_stops = False  # cut off: no device answers the runner's stops
+    st.kill("motors")
+    st.run(lambda: False, 3.0)
+    assert r.state == S.FAULT and r.stops.failed() and r.ctx.may_be_in_mouth(), (r.state, r.last_error)
+    # The devices are back: the operator clears them (the escalated e-stop latched them), then retreats.
+    st.reply_stops = True
+    st.deliver("alive", token(st.node.keys.alive("motors")))
+    st.clear()
+    st.run(lambda: False, 0.1)
+    n_stops = len([q for q in queries(st, "base/cmd") if b'"stop"' in q.payload])
+    assert cmd(r, st, Retreat).accepted
+    assert st.run(lambda: r.state == S.FAULT and transitions(st)[-2:] == ["withdrawing", "fault"], 60)
+    assert "withdrawal failed" not in (r.ledger.runs()[0].failure_reason or ""), r.ledger.runs()[0]
+    assert len([q for q in queries(st, "base/cmd") if b'"stop"' in q.payload]) == n_stops + 1  # fresh state
+    _check_out_and_never_dragged(r, st)
+    assert cmd(r, st, Rearm).accepted

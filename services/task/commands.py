@@ -153,5 +153,15 @@ def _withdraw(rn: Runner, why: str, stamp_ns: int) -> tuple[bool, str]:
         return False, "cannot withdraw: a stop is still waiting for its acknowledgement"
     rn.world.estop = None  # the devices were cleared by the operator: only a new e-stop counts now
     rn.advance_mark(stamp_ns)
+    stale = rn.stops.failed()
+    if stale:
+        # Stops that went unacknowledged while the devices were cut off (router down, a frozen process)
+        # are history: the devices answer again, and the withdrawal plans from what they measure now.
+        rn.note(f"before the withdrawal: earlier unacknowledged stops ({'; '.join(stale)}) are superseded "
+                "by fresh stops")
+    rn.stops.reset()
+    # A fresh acknowledged stop of the arm and the stage: it re-establishes that both answer and are at
+    # rest, and its replies carry the measured state the withdrawal starts from.
+    rn.stops.stop_all("before the withdrawal: re-establish the devices' measured state")
     rn.fire("withdraw", why)
     return True, "withdrawing the swab slowly along the measured insertion axis"
