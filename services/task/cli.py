@@ -10,7 +10,7 @@ from pathlib import Path
 
 import zenoh
 
-from services.common.bus import BusConfig, RequestError, open_session, request
+from services.common.bus import BusConfig, RequestError, open_session, publisher_options, request
 from services.common.keys import Keys
 from services.common.messages import decode, encode
 from services.interfaces.safety import EStop
@@ -32,6 +32,8 @@ from services.interfaces.task import (
 from .ledger import Ledger
 
 TERMINAL = {TaskStateName.DONE, TaskStateName.FAULT, TaskStateName.IDLE}
+ESTOP_REPEAT_S = 1.0
+ESTOP_PERIOD_S = 0.02
 
 
 def _common(ap: argparse.ArgumentParser) -> None:
@@ -39,6 +41,25 @@ def _common(ap: argparse.ArgumentParser) -> None:
                     help="router endpoint (default from configs/zenoh/client.json5)")
     ap.add_argument("--prefix", default="swab")
     ap.add_argument("--timeout", type=float, default=5.0, help="reply timeout, s")
+
+
+def publish_estop(session: zenoh.Session, keys: Keys, reason: str, repeat_s: float = ESTOP_REPEAT_S) -> int:
+    """Publish the e-stop every ESTOP_PERIOD_S for `repeat_s` (at least once); returns how many were sent.
+
+    One sample reaches only who is connected at that instant; the devices latch on the first they get,
+    so the repeats cost nothing and cover a short cut-off."""
+    pub = session.declare_publisher(keys.safety_estop, **publisher_options(keys.safety_estop, keys.prefix))
+    try:
+        n, t0 = 0, time.monotonic()
+        while True:
+            pub.put(encode(EStop(stamp_ns=time.time_ns(), seq=n, source="cli", reason=reason[:1024])))
+            n += 1
+            if time.monotonic() - t0 + ESTOP_PERIOD_S > repeat_s:
+                return n
+            # A CLI, not a control loop: pacing by sleep is enough here.
+            time.sleep(max(0.0, t0 + n * ESTOP_PERIOD_S - time.monotonic()))
+    finally:
+        pub.undeclare()
 
 
 def _rid() -> str:
@@ -107,8 +128,11 @@ def main(argv: list[str]) -> int:
     rf.add_argument("--tubes", nargs="*", help="only these tubes (default: all)")
     ab = sub.add_parser("abort")
     ab.add_argument("--reason", default="operator abort")
-    es = sub.add_parser("estop", help="publish an e-stop (the motors latch it until clear_fault)")
+    es = sub.add_parser("estop", help="publish an e-stop every 20 ms for about 1 s (every actuator latches the "
+                                      "first one it gets, until clear_fault; the repeats reach a device that "
+                                      "was cut off at the first one: a router restarting, a frozen process)")
     es.add_argument("--reason", default="operator e-stop")
+    es.add_argument("--repeat-s", type=float, default=ESTOP_REPEAT_S, help="keep publishing this long, s")
     led = sub.add_parser("ledger", help="list the sample ledger")
     led.add_argument("--db", default="runs/ledger.sqlite")
     led.add_argument("--limit", type=int, default=50)
@@ -138,8 +162,8 @@ def main(argv: list[str]) -> int:
     try:
         now = time.time_ns()
         if args.cmd == "estop":
-            session.put(keys.safety_estop, encode(EStop(stamp_ns=now, seq=0, source="cli", reason=args.reason)))
-            print("e-stop published")
+            n = publish_estop(session, keys, args.reason, args.repeat_s)
+            print(f"e-stop published ({n} times over {args.repeat_s:g} s)")
             return 0
         cmds = {"pause": Pause, "resume": Resume, "confirm": Confirm, "rearm": Rearm, "status": Status,
                 "retreat": Retreat}
