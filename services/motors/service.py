@@ -8,6 +8,7 @@ import sys
 import threading
 import time
 
+from services.common import realtime
 from services.common.bus import Node, RequestFailed
 from services.common.clock import make_clock
 from services.common.inbox import Inbox
@@ -27,8 +28,7 @@ log = logging.getLogger(__name__)
 
 SERVICE = "motors"
 HALTING = (Stop, Hold, Disable)  # cancel every motion command that arrived or was stamped before them
-MAX_CLIENTS = 256
-SWITCH_INTERVAL_S = 0.001  # clients whose last halt stamp is kept (beyond: the arrival rule alone)
+MAX_CLIENTS = 256  # clients whose last halt stamp is kept (beyond: the arrival rule alone)
 
 
 class MotorsService:
@@ -134,9 +134,10 @@ class MotorsService:
 
 
 def main(cfg: MotorsConfig, config_path: str = "configs/motors.toml") -> None:
-    # The control thread must get the GIL promptly while the worker checks a big trajectory in Python:
-    # a 1 ms switch interval (default 5 ms) bounds that wait to about a millisecond per hand-over.
-    sys.setswitchinterval(SWITCH_INTERVAL_S)
+    # The control thread gets the GIL promptly while the worker checks a big trajectory in Python: the 1 ms
+    # switch interval of every real-time service (services/common/realtime.py; run_service_cli applies it).
+    if sys.getswitchinterval() > realtime.SWITCH_INTERVAL_S:
+        sys.setswitchinterval(realtime.SWITCH_INTERVAL_S)
     stop = threading.Event()
     stop_on_signals(stop)
     backend = create_backend(cfg.backend, axes(cfg.motors))

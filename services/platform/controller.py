@@ -158,7 +158,7 @@ class Controller:
         log.info("%s %s from %s accepted: %.2f s", req.cmd.value, req.id, req.client, duration)
 
     def _halt(self, reason: DoneReason, detail: str) -> None:
-        """Controlled stop (IEC 60204-1 cat. 2, then hold): command it now; the motion ends when the stage is at rest."""
+        """Controlled stop (IEC 60204-1 cat. 2, then hold): command it now; the motion ends at rest."""
         m = self.motion
         if m is not None and (m.reason is None or reason in AT_ONCE):
             m.reason, m.detail = reason, detail

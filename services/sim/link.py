@@ -33,9 +33,14 @@ class StageLink:
         self.fault: str | None = None
         self.requests = 0
 
+    def heard(self, rx: float) -> None:
+        """A request arrived at monotonic time `rx` (called on arrival, before it is handled)."""
+        if self.last_rx is None or rx > self.last_rx:
+            self.last_rx = rx
+
     def handle(self, req: SimStageRequest, stamp_ns: int, seq: int) -> SimStageReply:
         """Apply one request; refusals raise StageError (the caller turns them into error replies)."""
-        self.last_rx = self._now()
+        self.heard(self._now())
         self.requests += 1
         duration = 0.0
         cmd = req.cmd

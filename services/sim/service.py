@@ -60,8 +60,14 @@ class SimService:
     def declare(self) -> None:
         self.node.subscribe(self.keys.motors_state, "motor_state")
         self.node.queryable(self.keys.sim_tool_cmd, "tool")
-        # Not through the inbox: the callback only enqueues, into the link thread's own queue.
-        self._link_qbl = self.node.session.declare_queryable(self.keys.sim_stage_cmd, self._link_q.put)
+        # Not through the inbox: the callback only notes the arrival and enqueues, into the link thread's queue.
+        self._link_qbl = self.node.session.declare_queryable(self.keys.sim_stage_cmd, self._on_link)
+
+    def _on_link(self, q: zenoh.Query) -> None:
+        # A real controller hears its host when the bytes arrive, not when its firmware gets to them: the
+        # link timeout measures the host's silence, not this process's scheduling (docs/timing.md).
+        self.link.heard(time.monotonic())
+        self._link_q.put(q)
 
     def undeclare(self) -> None:
         if self._link_qbl is not None:
