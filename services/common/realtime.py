@@ -22,12 +22,13 @@ from contextlib import contextmanager
 
 log = logging.getLogger(__name__)
 
-# Priorities (1..99, higher first). The router forwards every heartbeat and stop, so it goes first;
-# then the actuator services' control loops; then the commanding task runner (its heartbeat thread) and
-# the simulator, which plays the stage controller and its 0.1 s link timeout in the sim profile.
+# Priorities (1..99, higher first). The router forwards every heartbeat and stop, so it goes first; then
+# the commanding task runner, whose heartbeat every deadman waits on (a light process: ~7 % of a core);
+# then the actuator services' control loops; then the simulator, which plays the stage controller and its
+# link timeout in the sim profile.
 # Services not listed (kinematics, vision, monitor, recorder: CPU-heavy, no deadline of their own) run
 # at normal priority and can never delay the ones listed.
-PRIORITIES: dict[str, int] = {"router": 30, "motors": 20, "platform": 20, "task": 15, "sim": 10}
+PRIORITIES: dict[str, int] = {"router": 30, "task": 25, "motors": 20, "platform": 20, "sim": 10}
 ENV = "SWAB_RT_PRIORITY"  # overrides the table for one process: 0 means normal scheduling
 SWITCH_INTERVAL_S = 0.001
 DISABLE_ENV = "SWAB_NO_REALTIME"  # set to 1 to run everything at normal priority (e.g. on a laptop)
