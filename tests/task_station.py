@@ -46,6 +46,7 @@ class FakeStation:
         self.reply_stops = True
         self.stage_offsets: list[tuple[str, np.ndarray]] = []  # measured at every tick
         self.estops: list[str] = []
+        self.s_estop = False  # the suction's e-stop latch (it keeps holding; on/vent/off refused)
         for s in SERVICES:
             self.deliver("alive", token(node.keys.alive(s)))
         self.drain()
@@ -97,6 +98,7 @@ class FakeStation:
         self._end_motor("estop")
         self.m_status = "estop"
         self._end_base("estop", BaseStatus.ESTOP)
+        self.s_estop = True
 
     def _estops_from_runner(self) -> None:
         n = sum(1 for k, _ in self.node.published if k.endswith("safety/estop"))
@@ -108,6 +110,7 @@ class FakeStation:
         self.m_status = "idle" if self.m_status in ("estop", "fault") else self.m_status
         if self.b_status in (BaseStatus.ESTOP, BaseStatus.FAULT):
             self.b_status = BaseStatus.IDLE
+        self.s_estop = False
 
     def kill(self, service: str) -> None:
         self.deliver("alive", token(self.node.keys.alive(service), False))
@@ -153,6 +156,8 @@ class FakeStation:
                 q.on_end()
                 return
             self._end_motor("stopped")
+        elif isinstance(c, mm.ClearFault):
+            self.m_status = "idle" if self.m_status in ("estop", "fault") else self.m_status
         elif self.m_status in ("estop", "fault"):
             return self._error(q, self.m_status, f"{self.m_status} latched")
         elif isinstance(c, mm.Enable):
@@ -247,6 +252,10 @@ class FakeStation:
         return a + min(1.0, (self.t - t0) / (t1 - t0)) * (b - a)
 
     def _suction(self, q: SentQuery, c: vm.SuctionCommand) -> None:
+        if c.cmd == vm.SuctionCmd.CLEAR_FAULT:
+            self.s_estop = False
+        elif self.s_estop:
+            return self._error(q, "estop", "suction: e-stop latched: holding, on/vent/off refused until clear_fault")
         if c.cmd == vm.SuctionCmd.ON:
             self.pump = True
             if self.station == "swab_holder":
@@ -256,7 +265,7 @@ class FakeStation:
         elif c.cmd == vm.SuctionCmd.VENT:
             self.pump, self.sealed_slot, self.held = False, None, None
         self._reply(q, vm.SuctionReply(**self._hdr(q), cmd=c.cmd, pump_on=self.pump, vent_open=not self.pump,
-                                       estop=False))
+                                       estop=self.s_estop))
 
     # --- the world ----------------------------------------------------------------------------------
     def _handle(self, i: int) -> np.ndarray:
@@ -318,7 +327,7 @@ class FakeStation:
         sealed = self.pump and (self.sealed_slot is not None or self.held is not None)
         self.deliver("suction", sample(k.tool_suction_state, vm.SuctionState(
             stamp_ns=t, seq=0, pressure_kpa=-40.0 if sealed else 0.0, sealed=sealed, pump_on=self.pump,
-            vent_open=not self.pump)))
+            vent_open=not self.pump, estop=self.s_estop)))
         self.deliver("force", sample(k.tool_force, vm.ForceReading(stamp_ns=t, seq=0, force_n=self._force())))
         obj = OBJECTS.get(self.station)
         if obj is not None and self.b_motion is None and (t // self.dt) % 3 == 0:

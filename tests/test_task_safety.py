@@ -258,3 +258,46 @@ def test_a_retreat_after_the_devices_came_back_is_not_blocked_by_a_stale_unackno
     assert len([q for q in queries(st, "base/cmd") if b'"stop"' in q.payload]) == n_stops + 1  # fresh state
     _check_out_and_never_dragged(r, st)
     assert cmd(r, st, Rearm).accepted
+
+
+def _clears(st, since: int) -> list[str]:
+    out = []
+    for q in st.tr.sent[since:]:
+        if b'"clear_fault"' in q.payload:
+            out.append(q.key.split("/", 1)[1])
+        elif q.key.endswith("tool/suction/cmd") and b'"vent"' in q.payload:
+            out.append("vent")
+    return out
+
+
+def test_one_rearm_after_an_estop_clears_every_latch_before_preflight_vents(tmp_path: Path):
+    """bench/chaos: after an e-stop and a re-arm, preflight's vent failed with `estop` on the suction."""
+    r, st = make(tmp_path)
+    start(r, st)
+    assert st.run(lambda: r.state == S.PICK_SWAB, 60)
+    st.estop()  # motors, stage and suction latch; the swab is not in the mouth
+    st.run(lambda: False, 1.0)
+    assert r.state == S.FAULT and st.s_estop and st.m_status == "estop"
+    rep = cmd(r, st, Rearm)  # the operator released the e-stop: one action
+    assert rep.accepted and "latches" in rep.reason, rep.reason
+    n = len(st.tr.sent)
+    start(r, st, "S2")
+    assert st.run(lambda: r.state in END, 200) and r.state == S.DONE, r.last_error
+    # clear_fault on the motors, the stage and the suction, before preflight's vent
+    assert _clears(st, n)[:4] == ["motors/cmd", "base/cmd", "tool/suction/cmd", "vent"], _clears(st, n)
+    assert any(x.startswith("clearing the device latches: operator re-armed after estop") and "suction estop" in x
+               for x in notes(st)), notes(st)
+    assert not cmd(r, st, Start, sample_id="S3", patient_id="P1").reason.startswith("latched")
+
+
+def test_latches_without_a_rearm_fail_preflight_with_one_reason_and_rearm_clears_them(tmp_path: Path):
+    r, st = make(tmp_path)
+    st.estop()  # in idle: nothing to fault, but every device latched
+    n = len(st.tr.sent)
+    start(r, st)
+    assert st.run(lambda: r.state in END, 60) and r.state == S.FAULT
+    assert r.last_error is not None and "latched: motors estop, stage estop, suction estop" in r.last_error
+    assert "swab rearm" in r.last_error and "clear_fault" not in "".join(_clears(st, n))
+    assert cmd(r, st, Rearm).accepted
+    start(r, st, "S2")
+    assert st.run(lambda: r.state in END, 200) and r.state == S.DONE, r.last_error

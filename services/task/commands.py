@@ -105,8 +105,10 @@ def apply(rn: Runner, cmd: TaskCommand) -> tuple[bool, str]:
         if rn.ctx.may_be_in_mouth():
             return False, f"{IN_MOUTH}: withdraw it first (`swab retreat`)"
         rn.world.estop = None
+        cause = rn.cause.kind if rn.cause is not None else "fault"
+        rn.rearmed = f"operator re-armed after {cause}: {rn.last_error or ''}"[:512]
         rn.fire("rearm", "operator re-armed")
-        return True, ""
+        return True, "the next start clears the device latches (motors, stage, suction) before preflight"
     if isinstance(cmd, Refill):
         if st not in (S.IDLE, S.DONE, S.FAULT):
             return False, f"a run is active (state {st.value}): refill between runs"

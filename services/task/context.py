@@ -87,6 +87,8 @@ class RunContext:
     rim: tuple[np.ndarray, np.ndarray] = (np.zeros(3), np.array([0.0, 0.0, 1.0]))
     rim_offset: np.ndarray = field(default_factory=lambda: np.zeros(3))
     gate: Gate = field(default_factory=Gate)
+    rearmed: str | None = None  # the operator re-armed before this run (why): preflight clears the latches
+    latches_handled: bool = False  # preflight has seen the devices unlatched (until then it judges them)
 
     # --- facilities ---------------------------------------------------------------------------------
     @property

@@ -8,8 +8,12 @@ was last commanded: an interrupted motion never reached its target.
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
+
+from services.interfaces import motors as mm
+from services.interfaces.platform import BaseStatus
 
 from . import moves as mv
 from .context import MOUTH_MARGIN_MM, RunContext
@@ -62,3 +66,40 @@ def aborting(r: RunContext, home: Callable[[RunContext], Step]) -> Step:
     yield from home(r)
     # Vented at home, not in front of the patient: the swab drops where nobody is.
     yield from mv.suction(r, "vent")
+
+
+MOTOR_LATCHED = (mm.MotorStatus.ESTOP, mm.MotorStatus.FAULT)
+STAGE_LATCHED = (BaseStatus.ESTOP, BaseStatus.FAULT)
+
+
+def latched(ms: Any, st: Any, su: Any) -> list[str]:
+    """The devices whose e-stop or fault latch is set, as `name status` (motors, stage, suction)."""
+    out = []
+    if ms is not None and ms.status in MOTOR_LATCHED:
+        out.append(f"motors {ms.status.value}" + (f" ({ms.fault})" if ms.fault else ""))
+    if st is not None and st.status in STAGE_LATCHED:
+        out.append(f"stage {st.status.value}" + (f" ({st.fault})" if st.fault else ""))
+    if su is not None and su.estop:
+        out.append("suction estop")
+    return out
+
+
+def clear_latches(r: RunContext, why: str, stage: bool) -> Step:  # -> (motor state, stage state | None)
+    """After the operator's re-arm: clear_fault on the motors, the stage and the suction (each is idempotent:
+    an unlatched device answers with its state), then the first states after it, unlatched.
+
+    A device that refuses (its e-stop input is still open, a fault persists) fails the step with its reason."""
+    r.note(f"clearing the device latches: {why}")
+    yield mv.motors_cmd(r, mm.ClearFault)
+    if stage:
+        yield from mv.base(r, "clear_fault", motion=False)
+    yield from mv.suction(r, "clear_fault")
+    t = r.params.timeouts.services_s
+    ms = yield from mv.wait_input(r, "motors_hist", "the motors unlatched", t, lambda s: s.status not in MOTOR_LATCHED,
+                                  after=True)
+    st = None
+    if stage:
+        st = yield from mv.wait_input(r, "base_hist", "the stage unlatched", t,
+                                      lambda s: s.status not in STAGE_LATCHED, after=True)
+    yield from mv.wait_input(r, "suction_hist", "the suction unlatched", t, lambda s: not s.estop, after=True)
+    return ms, st

@@ -73,7 +73,8 @@ class Runner:
                              lambda st, what: self.motion_log.append((st, what)))
         self.stops = Stopper(self.keys, tr, node._enqueue, self.status.note, node.publish, node.seq, self.next_id,
                              self.world.now_ns, self.cfg.stop_ack_s, self._on_escalate, monotonic)
-        self.supervisor = Supervisor(self.world, params, connected or (lambda: True), monotonic)
+        self.supervisor = Supervisor(self.world, params, connected or (lambda: True), monotonic,
+                                     lambda: self.ctx.latches_handled)
         self.inventory = Inventory(ledger, len(params.pick.slots_mm), list(params.into_tube.tubes))
         self.records = Records(ledger, self.inventory, recording_path)
         self.services = Services(
@@ -93,6 +94,7 @@ class Runner:
         self._auto_withdrawals = 0
         self._next_state_s = 0.0
         self.heartbeat: HeartbeatThread | None = None
+        self.rearmed: str | None = None  # why the operator re-armed: the next preflight clears the latches
 
     @property
     def state(self) -> S:
@@ -182,7 +184,8 @@ class Runner:
         run_id = f"{cmd.sample_id}-{self.world.now_ns()}-{self._runs}"
         self.records.begin(run_id, cmd, slot, self.world.now_ns())
         self.ctx = RunContext(self.services, run_id=run_id, sample_id=cmd.sample_id, patient_id=cmd.patient_id,
-                              slot=slot, tube=tube, mark=cmd.stamp_ns)
+                              slot=slot, tube=tube, mark=cmd.stamp_ns, rearmed=self.rearmed)
+        self.rearmed = None
         self.last_error, self.cause = None, None
         self.run_start_ns = self.world.now_ns()
         self.world.paused = False

@@ -14,7 +14,7 @@ from services.interfaces.task import TaskStateName as S
 from . import moves as mv
 from .context import Mouth, RunContext
 from .ops import Step, StepFailed, Until
-from .recovery import aborting, withdrawing
+from .recovery import aborting, clear_latches, latched, withdrawing
 
 
 def preflight(r: RunContext) -> Step:
@@ -23,15 +23,22 @@ def preflight(r: RunContext) -> Step:
     need = list(p.required_services)
     yield Until(lambda w: all(s in w.alive for s in need) or None, p.timeouts.services_s,
                 f"required services alive ({', '.join(need)})")
-    ms = yield from mv.wait_input(r, "motors_hist", "a motor state", p.timeouts.services_s)
-    if r.world.estop is not None or ms.status in (mm.MotorStatus.ESTOP, mm.MotorStatus.FAULT):
-        raise StepFailed("not_ready", f"motors are {ms.status.value} ({ms.fault or r.world.estop}): "
-                         "clear the fault and re-arm first")
-    if "platform" in need:
-        st = yield from mv.wait_input(r, "base_hist", "a stage state", p.timeouts.services_s)
-        if st.status in (BaseStatus.ESTOP, BaseStatus.FAULT):
-            raise StepFailed("not_ready", f"the stage is {st.status.value} ({st.fault or ''}): "
-                             "clear the fault and re-arm first")
+    t = p.timeouts.services_s
+    ms = yield from mv.wait_input(r, "motors_hist", "a motor state", t)
+    stage = "platform" in need
+    st = (yield from mv.wait_input(r, "base_hist", "a stage state", t)) if stage else None
+    su = yield from mv.wait_input(r, "suction_hist", "a suction state", t)
+    held = latched(ms, st, su)
+    if r.rearmed is not None:
+        # The operator's one re-arm after the e-stop source was released clears every device's latch.
+        ms, st = yield from clear_latches(r, f"{r.rearmed}; latched: {', '.join(held) or 'none'}", stage)
+    elif held or r.world.estop is not None:
+        # Code estop: the run goes to fault, where `swab rearm` is the operator's one action.
+        raise StepFailed("estop", f"latched: {', '.join(held) or 'e-stop ' + str(r.world.estop)}: release the "
+                         "e-stop, then `swab rearm` clears the latches")
+    r.latches_handled = True  # from here a latch is a new one: the supervisor faults on it
+    if stage:
+        assert st is not None
         if st.status == BaseStatus.DISABLED:
             yield from mv.base(r, "enable", motion=False)
     if not ms.enabled:

@@ -89,8 +89,11 @@ def withdraw_refusal(cause: Cause | None, w: World, tried: int) -> str | None:
 
 class Supervisor:
     def __init__(self, world: World, params: ProcedureConfig, connected: Callable[[], bool],
-                 monotonic: Callable[[], float] = time.monotonic) -> None:
+                 monotonic: Callable[[], float] = time.monotonic,
+                 latches_handled: Callable[[], bool] = lambda: True) -> None:
         self.world, self.params, self._connected, self._now = world, params, connected, monotonic
+        # Preflight handles the latches a run starts with itself (clears them after a re-arm, else one reason).
+        self._latches_handled = latches_handled
         self.lost: set[str] = set()
         self._deadline: float | None = None
 
@@ -109,6 +112,8 @@ class Supervisor:
         w = self.world
         if w.estop is not None:
             return Cause("estop", f"e-stop: {w.estop}")
+        if state == S.PREFLIGHT and not self._latches_handled():
+            return None
         if w.motors is not None and w.motors.status in (mm.MotorStatus.FAULT, mm.MotorStatus.ESTOP):
             return Cause("device", f"motors {w.motors.status.value}: {w.motors.fault or ''}", (), w.motors.stamp_ns)
         if w.base is not None and w.base.status in (BaseStatus.FAULT, BaseStatus.ESTOP):
