@@ -1,80 +1,39 @@
-"""Synchronised motion profiles (trapezoidal, S-curve), stop ramps and trajectory checks: pure numpy.
+"""Synchronised motor moves in steps on the shared time scaling, stop ramps and trajectory checks: pure numpy.
 
-Every motor of a synchronised move follows the same normalised shape s(tau), tau = t/T in [0, 1]:
-x_i(t) = x0_i + D_i s(t/T). All motors therefore start together, arrive together at T, and move on a
-straight line in cable space. The shape has an acceleration phase of a fraction f of T, a cruise and a
-mirrored deceleration; during acceleration the normalised velocity is V g(u), u = tau/f, with
-  trapezoid  g(u) = u                       (constant acceleration)
-  S-curve    g(u) = u - sin(2 pi u)/(2 pi)  (acceleration 1 - cos(2 pi u): zero at both ends, finite jerk)
-and V = 1/(1 - f) so that s(1) = 1. Peak values: velocity D V/T, acceleration c_a D V/(f T^2) with c_a =
-1 (trapezoid) or 2 (S-curve), jerk (S-curve) 2 pi D V/(f^2 T^3).
+Every motor of a synchronised move follows the same path parameter s(t) (services/robot_model/profile.py):
+x_i(t) = x0_i + D_i s(t), so all motors start together, arrive together at T and move on a straight line in
+cable space.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
 
+from services.robot_model.profile import Scaling, TooShort, fastest, lasting, sync_times
+
 F = npt.NDArray[np.float64]
-TWO_PI = 2.0 * math.pi
-F_MIN = 1e-4  # smallest acceleration fraction considered
+# The fastest move is stretched by this much so that rounding never puts a peak a hair over its limit.
+T_MARGIN = 1e-9
 
 
 class ProfileError(ValueError):
     """A motion that the limits do not allow; the text says which motor and limit."""
 
 
-def _g(u: F, scurve: bool) -> tuple[F, F, F]:
-    """g, its integral G and its derivative g' on u in [0, 1]."""
-    if scurve:
-        g = u - np.sin(TWO_PI * u) / TWO_PI
-        G = 0.5 * u * u + (np.cos(TWO_PI * u) - 1.0) / (TWO_PI * TWO_PI)
-        dg = 1.0 - np.cos(TWO_PI * u)
-    else:
-        g, G, dg = u, 0.5 * u * u, np.ones_like(u)
-    return g, G, dg
-
-
-def shape(tau: npt.ArrayLike, f: float, scurve: bool) -> tuple[F, F, F]:
-    """Normalised position, velocity (d/dtau) and acceleration (d2/dtau2) at tau (clipped to [0, 1])."""
-    t = np.clip(np.asarray(tau, dtype=np.float64), 0.0, 1.0)
-    V = 1.0 / (1.0 - f)
-    acc = t < f
-    dec = t > 1.0 - f
-    u_a = np.where(acc, t / f, 1.0)
-    u_d = np.where(dec, (1.0 - t) / f, 1.0)
-    ga, Ga, dga = _g(u_a, scurve)
-    gd, Gd, dgd = _g(u_d, scurve)
-    s = np.where(acc, V * f * Ga, np.where(dec, 1.0 - V * f * Gd, V * f * 0.5 + V * (t - f)))
-    v = np.where(acc, V * ga, np.where(dec, V * gd, V))
-    a = np.where(acc, V * dga / f, np.where(dec, -V * dgd / f, 0.0))
-    return s, v, a
-
-
-def _needed_T(dist: F, vmax: F, amax: F, jmax: F | None, f: float, scurve: bool) -> float:
-    """Shortest T for which every motor stays within its limits with acceleration fraction f."""
-    V = 1.0 / (1.0 - f)
-    ca = 2.0 if scurve else 1.0
-    t_v = dist * V / vmax
-    t_a = np.sqrt(ca * dist * V / (f * amax))
-    T = np.maximum(t_v, t_a)
-    if scurve and jmax is not None:
-        T = np.maximum(T, np.cbrt(TWO_PI * dist * V / (f * f * jmax)))
-    return float(T.max()) if T.size else 0.0
-
-
 @dataclass(frozen=True)
 class SyncProfile:
-    """A synchronised point-to-point move in steps (floats), duration `T` s, acceleration fraction `f`."""
+    """A synchronised point-to-point move in steps (floats): `delta` scaled by `scaling`."""
 
     start: F
     delta: F
-    T: float
-    f: float
-    scurve: bool
+    scaling: Scaling
+
+    @property
+    def T(self) -> float:
+        return self.scaling.T
 
     @property
     def target(self) -> F:
@@ -82,24 +41,15 @@ class SyncProfile:
 
     def sample(self, t: float | npt.ArrayLike) -> tuple[F, F, F]:
         """Position, velocity, acceleration of every motor at time(s) t; shape (..., n)."""
-        tt = np.asarray(t, dtype=np.float64)
-        if self.T <= 0.0:
-            z = np.zeros(tt.shape + self.start.shape)
-            return self.start + z, z, z
-        s, v, a = shape(tt / self.T, self.f, self.scurve)
+        s, v, a = self.scaling.sample(t)
         s, v, a = s[..., None], v[..., None], a[..., None]
-        return self.start + self.delta * s, self.delta * v / self.T, self.delta * a / self.T**2
+        return self.start + self.delta * s, self.delta * v, self.delta * a
 
     def peaks(self) -> tuple[F, F, F]:
         """Per-motor peak |velocity|, |acceleration|, |jerk| (exact, from the closed form)."""
         d = np.abs(self.delta)
-        if self.T <= 0.0:
-            z = np.zeros_like(d)
-            return z, z, z
-        V = 1.0 / (1.0 - self.f)
-        ca = 2.0 if self.scurve else 1.0
-        jerk = TWO_PI * d * V / (self.f**2 * self.T**3) if self.scurve else np.full_like(d, np.inf)
-        return d * V / self.T, ca * d * V / (self.f * self.T**2), jerk
+        pv, pa, pj = self.scaling.peaks()
+        return d * pv, d * pa, (d * pj if np.isfinite(pj) else np.full_like(d, np.inf))
 
 
 def plan_sync(
@@ -114,40 +64,21 @@ def plan_sync(
     x0 = np.asarray(start, dtype=np.float64)
     D = np.asarray(target, dtype=np.float64) - x0
     vm, am = np.asarray(vmax, dtype=np.float64), np.asarray(amax, dtype=np.float64)
-    jm = None if jmax is None else np.asarray(jmax, dtype=np.float64)
     if not (np.isfinite(D).all() and (vm > 0).all() and (am > 0).all()):
         raise ProfileError("profile inputs must be finite and the limits positive")
     dist = np.abs(D)
     if dist.max(initial=0.0) == 0.0:  # nothing to travel: stand still for the requested time
-        return SyncProfile(x0, D, float(duration or 0.0), 0.5, scurve)
-    # T(f) is the max of a term rising in f (velocity) and terms falling in f (acceleration, jerk), so it
-    # is unimodal on (0, 0.5]: golden-section search.
-    lo, hi = F_MIN, 0.5
-    gr = (math.sqrt(5.0) - 1.0) / 2.0
-    for _ in range(80):
-        a = hi - gr * (hi - lo)
-        b = lo + gr * (hi - lo)
-        if _needed_T(dist, vm, am, jm, a, scurve) < _needed_T(dist, vm, am, jm, b, scurve):
-            hi = b
-        else:
-            lo = a
-    f_best = 0.5 * (lo + hi)
-    t_min = _needed_T(dist, vm, am, jm, f_best, scurve) * (1.0 + 1e-9)
+        return SyncProfile(x0, D, Scaling(float(duration or 0.0), 0.5, scurve))
+    limits = sync_times(dist, vm, am, jmax)
     if duration is None:
-        return SyncProfile(x0, D, t_min, f_best, scurve)
-    if duration < t_min * (1.0 - 1e-9):
+        best = fastest(*limits, scurve)
+        return SyncProfile(x0, D, best.slowed(best.T * (1.0 + T_MARGIN)))
+    try:
+        return SyncProfile(x0, D, lasting(float(duration), *limits, scurve, margin=T_MARGIN))
+    except TooShort as exc:
         k = int(np.argmax(dist / vm))
         who = names[k] if names else f"motor {k}"
-        raise ProfileError(
-            f"duration {duration:.4f} s is too short: the limits need at least {t_min:.4f} s "
-            f"({who} travels {dist[k]:.0f} steps)"
-        )
-    # Longer than necessary: the largest acceleration fraction the velocity limits allow (gentlest ramps).
-    f = min(0.5, float(np.min(1.0 - dist / (vm * duration))))
-    f = max(f, F_MIN)
-    if _needed_T(dist, vm, am, jm, f, scurve) > duration * (1.0 + 1e-9):
-        f = f_best
-    return SyncProfile(x0, D, float(duration), f, scurve)
+        raise ProfileError(f"{exc} ({who} travels {dist[k]:.0f} steps)") from exc
 
 
 @dataclass(frozen=True)

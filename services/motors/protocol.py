@@ -28,7 +28,7 @@ HOMED = 0x08
 FAULT = 0x10
 ESTOP = 0x20
 
-SHAPES = ("L", "T", "S")  # linear (constant speed), trapezoid, S-curve: see services/motors/profile.py
+SHAPES = ("L", "T", "S")  # linear (constant speed), trapezoid, S-curve: see services/robot_model/profile.py
 
 FAULT_TEXT = {
     "DRV": "driver fault (overcurrent or overtemperature) on motor {unit}",

@@ -10,6 +10,7 @@ import numpy.typing as npt
 
 from services.robot_model import ik
 from services.robot_model import model as m
+from services.robot_model.profile import fastest
 from services.robot_model.robot import N_SECTIONS, FloatArray, RobotModel
 
 MAX_SETPOINTS = 20000
@@ -48,7 +49,7 @@ def _positive(name: str, v: float) -> float:
 def trapezoid(
     distance: float, max_speed: float, max_accel: float, rate_hz: float, max_setpoints: int = MAX_SETPOINTS
 ) -> tuple[FloatArray, FloatArray]:
-    """Times (uniform at 1/rate_hz) and path positions 0..distance of a trapezoidal profile.
+    """Times (uniform at 1/rate_hz) and path positions 0..distance of the fastest trapezoidal profile.
 
     Triangular when the move is too short to reach max_speed. The duration is rounded up to a
     whole number of periods by slowing the profile down, which keeps both limits satisfied.
@@ -58,25 +59,14 @@ def trapezoid(
     v, a, hz = _positive("max_speed", max_speed), _positive("max_accel", max_accel), _positive("rate_hz", rate_hz)
     if distance == 0.0:
         return np.zeros(1), np.zeros(1)
-    ta = v / a
-    if a * ta * ta >= distance:
-        ta = math.sqrt(distance / a)
-        v = a * ta
-        tc = 0.0
-    else:
-        tc = (distance - a * ta * ta) / v
-    T = 2 * ta + tc
-    n = max(1, math.ceil(T * hz - 1e-9))
+    scaling = fastest(distance / v, distance / a)  # one axis: A (s) and B (s^2)
+    n = max(1, math.ceil(scaling.T * hz - 1e-9))
     if n + 1 > max_setpoints:
-        raise PlanError(f"plan needs {n + 1} setpoints ({T:.2f} s at {hz:g} Hz), more than the cap of {max_setpoints}")
-    k = (n / hz) / T  # >= 1: time stretch
+        raise PlanError(
+            f"plan needs {n + 1} setpoints ({scaling.T:.2f} s at {hz:g} Hz), more than the cap of {max_setpoints}"
+        )
     t = np.arange(n + 1) / hz
-    tau = np.minimum(t / k, T)
-    s = np.where(
-        tau < ta,
-        0.5 * a * tau**2,
-        np.where(tau <= ta + tc, 0.5 * a * ta**2 + v * (tau - ta), distance - 0.5 * a * (T - tau) ** 2),
-    )
+    s = distance * scaling.slowed(n / hz).sample(t)[0]
     s[-1] = distance
     return t, np.clip(s, 0.0, distance)
 
