@@ -22,6 +22,7 @@ from services.robot_model import (  # noqa: E402
     ik,
     paper,
     plan,
+    series,
 )
 from services.robot_model import model as m  # noqa: E402
 from services.robot_model.robot import DEFAULT_CONFIG, load_model  # noqa: E402
@@ -55,20 +56,20 @@ def main(argv: list[str] | None = None) -> int:
 
     # --- series unit, whole joint range
     A = rng.uniform(-lim2, lim2, (args.n_series, 2))
-    P = ik.series_fk(model, A)
-    t, r = timed(lambda: ik.ik_series(model, P), repeat=3)
+    P = series.series_fk(model, A)
+    t, r = timed(lambda: series.ik_series(model, P), repeat=3)
     row("series IK exact, vectorised", len(P), t,
         f"{np.abs(r.alpha - A).max():.1e} rad, {r.residual_mm.max():.1e} mm",
         alpha_err_rad=float(np.abs(r.alpha - A).max()), pos_err_mm=float(r.residual_mm.max()))  # fmt: skip
 
     def lsq_one(p: np.ndarray) -> np.ndarray:
-        sol = least_squares(lambda a: ik.series_fk(model, a)[0] - p, np.zeros(2), bounds=(-lim2, lim2),
+        sol = least_squares(lambda a: series.series_fk(model, a)[0] - p, np.zeros(2), bounds=(-lim2, lim2),
                             xtol=1e-15, ftol=1e-15, gtol=1e-15)  # fmt: skip
         return np.asarray(sol.x)
 
     k = min(args.n_lsq, len(P))
     t, sols = timed(lambda: np.array([lsq_one(p) for p in P[:k]]))
-    pos = np.linalg.norm(ik.series_fk(model, sols) - P[:k], axis=1)
+    pos = np.linalg.norm(series.series_fk(model, sols) - P[:k], axis=1)
     row("series IK scipy least_squares per point (baseline)", k, t,
         f"{np.abs(sols - A[:k]).max():.1e} rad, {pos.max():.1e} mm",
         alpha_err_rad=float(np.abs(sols - A[:k]).max()), pos_err_mm=float(pos.max()))  # fmt: skip
@@ -76,13 +77,13 @@ def main(argv: list[str] | None = None) -> int:
     # --- paper polynomials (eqs. 46, 47): only valid for 0..85 deg, so measure there
     fits = paper.fit_paper(model)
     Ap = rng.uniform(0, lim2, (args.n_series, 2))
-    Pp = ik.series_fk(model, Ap)
+    Pp = series.series_fk(model, Ap)
     t, fa = timed(lambda: paper.paper_ik(fits, Pp), repeat=3)
-    tip = np.linalg.norm(ik.series_fk(model, np.clip(fa, -lim2, lim2)) - Pp, axis=1)
+    tip = np.linalg.norm(series.series_fk(model, np.clip(fa, -lim2, lim2)) - Pp, axis=1)
     row("series IK paper polynomials eqs.46+47 (baseline, 0..85 only)", len(Pp), t,
         f"{np.abs(fa - Ap).max():.1e} rad, {tip.max():.2f} mm",
         alpha_err_rad=float(np.abs(fa - Ap).max()), pos_err_mm=float(tip.max()))  # fmt: skip
-    t, r = timed(lambda: ik.ik_series(model, Pp), repeat=3)
+    t, r = timed(lambda: series.ik_series(model, Pp), repeat=3)
     row("series IK exact on the same 0..85 targets", len(Pp), t,
         f"{np.abs(r.alpha - Ap).max():.1e} rad, {r.residual_mm.max():.1e} mm",
         alpha_err_rad=float(np.abs(r.alpha - Ap).max()), pos_err_mm=float(r.residual_mm.max()))  # fmt: skip

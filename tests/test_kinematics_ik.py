@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from services.robot_model import ik
+from services.robot_model import ik, series
 from services.robot_model import model as m
 from services.robot_model.robot import DEFAULT_CONFIG, load_model
 
@@ -22,8 +22,8 @@ alphas = st.tuples(angle, angle, angle, angle).map(np.array)
 @settings(max_examples=200, deadline=None)
 @given(angle, angle)
 def test_series_ik_inverts_fk_over_whole_range(a1: float, a2: float) -> None:
-    p = ik.series_fk(MODEL, [a1, a2])
-    r = ik.ik_series(MODEL, p[0])
+    p = series.series_fk(MODEL, [a1, a2])
+    r = series.ik_series(MODEL, p[0])
     assert r.reachable.all()
     assert np.abs(r.alpha[0] - [a1, a2]).max() <= 1e-9
     assert r.residual_mm[0] <= 1e-9
@@ -33,11 +33,11 @@ def test_series_ik_vectorised_and_matches_full_model() -> None:
     rng = np.random.default_rng(3)
     A = rng.uniform(-LIM, LIM, (5000, 2))
     A[:4] = [[LIM, LIM], [-LIM, -LIM], [0, 0], [LIM, -LIM]]
-    P = ik.series_fk(MODEL, A)
+    P = series.series_fk(MODEL, A)
     full = np.column_stack([A, np.zeros((len(A), 2))])
     ends = np.array([m.section_frames(MODEL, a)[1][:3, 3] for a in full[:50]])
     assert np.allclose(P[:50], ends, atol=1e-12)
-    r = ik.ik_series(MODEL, P)
+    r = series.ik_series(MODEL, P)
     assert r.reachable.all()
     assert np.abs(r.alpha - A).max() <= 1e-9
     assert r.residual_mm.max() <= 1e-9
@@ -46,11 +46,11 @@ def test_series_ik_vectorised_and_matches_full_model() -> None:
 def test_series_ik_off_surface_gives_nearest_point() -> None:
     g = np.radians(np.linspace(-85, 85, 241))
     G1, G2 = np.meshgrid(g, g)
-    surface = ik.series_fk(MODEL, np.column_stack([G1.ravel(), G2.ravel()]))
+    surface = series.series_fk(MODEL, np.column_stack([G1.ravel(), G2.ravel()]))
     targets = np.array([[0.0, 0.0, 140.0], [30.0, 10.0, 80.0], [200.0, 0.0, 0.0], [0.0, 90.0, 60.0]])
-    r = ik.ik_series(MODEL, targets)
+    r = series.ik_series(MODEL, targets)
     assert not r.reachable.any()
-    assert np.allclose(ik.series_fk(MODEL, r.alpha), r.nearest)
+    assert np.allclose(series.series_fk(MODEL, r.alpha), r.nearest)
     assert np.allclose(np.linalg.norm(r.nearest - targets, axis=1), r.residual_mm)
     brute = np.min(np.linalg.norm(surface[None] - targets[:, None], axis=2), axis=1)
     assert (r.residual_mm <= brute + 1e-6).all()  # at least as close as a 0.7 deg grid
@@ -59,9 +59,9 @@ def test_series_ik_off_surface_gives_nearest_point() -> None:
 
 def test_series_ik_bad_inputs() -> None:
     with pytest.raises(ValueError, match="shape"):
-        ik.ik_series(MODEL, np.zeros((4, 2)))
+        series.ik_series(MODEL, np.zeros((4, 2)))
     with pytest.raises(ValueError, match="row 1 is not finite"):
-        ik.ik_series(MODEL, [[0, 0, 100], [np.nan, 0, 100]])
+        series.ik_series(MODEL, [[0, 0, 100], [np.nan, 0, 100]])
 
 
 @settings(max_examples=25, deadline=None)

@@ -9,8 +9,8 @@ from typing import Any
 
 import numpy as np
 
-from services.robot_model import ik
 from services.robot_model import model as m
+from services.robot_model import series
 from services.robot_model.robot import FloatArray, RobotModel
 
 # Monomials x^i y^j of eq. (47) in the paper's order: 1, x, y, x^2, xy, y^2, x^3, ...
@@ -80,7 +80,7 @@ def fit_paper(model: RobotModel, samples: int = 400) -> PaperFits:
     p46 = _polyfit(y_exact(model, a), a, 9)
     g = np.linspace(lo, hi, max(20, samples // 8))
     A1, A2 = (v.ravel() for v in np.meshgrid(g, g))
-    P = ik.series_fk(model, np.column_stack([A1, A2]))
+    P = series.series_fk(model, np.column_stack([A1, A2]))
     coef = np.linalg.lstsq(_design47(P[:, 0], P[:, 1]), A1, rcond=None)[0]
     scale = np.array([_SX**i * _SY**j for i, j in EQ47_TERMS])
     return PaperFits(p25, p27, p46, coef / scale, (lo, hi))
@@ -124,12 +124,12 @@ def fit_errors(model: RobotModel, fits: PaperFits, samples: int = 2001) -> dict[
             gg = np.linspace(-lim, lim, 161)
             A = np.column_stack([v.ravel() for v in np.meshgrid(gg, gg)])
             A = A[(A < 0).any(axis=1)]
-        P = ik.series_fk(model, A)
+        P = series.series_fk(model, A)
         fitted = paper_ik(fits, P)
         r["eq47_alpha1_rad"] = _stats(fitted[:, 0] - A[:, 0])
         inside = np.clip(fitted, -model.limit[:2], model.limit[:2])
-        r["eq46_47_tip_mm"] = _stats(np.linalg.norm(ik.series_fk(model, inside) - P, axis=1))
-        exact = ik.ik_series(model, P)
+        r["eq46_47_tip_mm"] = _stats(np.linalg.norm(series.series_fk(model, inside) - P, axis=1))
+        exact = series.ik_series(model, P)
         r["exact_ik_tip_mm"] = _stats(exact.residual_mm)
         r["exact_ik_alpha_rad"] = _stats(exact.alpha - A)
         out[name] = r

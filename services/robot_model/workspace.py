@@ -12,8 +12,8 @@ from typing import Any
 import msgspec
 import numpy as np
 
-from services.robot_model import ik, paper
 from services.robot_model import model as m
+from services.robot_model import paper, series
 from services.robot_model.robot import DEFAULT_CONFIG, FloatArray, RobotModel, load_robot
 
 # Paper sec. 3.3, as printed (mm).
@@ -43,7 +43,7 @@ def series_workspace(model: RobotModel, n: int = 341) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for label, lo in (("pm85", -85.0), ("0_to_85", 0.0)):
         A = series_grid(model, n, lo)
-        P = ik.series_fk(model, A)
+        P = series.series_fk(model, A)
         L = m.cable_lengths_batch(model, np.column_stack([A, np.zeros((len(A), 2))]))
         r = {k: _rng(P[:, i]) for i, k in enumerate("xyz")}
         r.update({model.cable_names[c]: _rng(L[:, c]) for c in range(4)})
@@ -56,7 +56,7 @@ def series_workspace(model: RobotModel, n: int = 341) -> dict[str, Any]:
     A = np.column_stack([np.full_like(g, lim), g, np.zeros_like(g), np.zeros_like(g)])
     L = m.cable_lengths_batch(model, A)
     out["alpha1_at_85"] = {model.cable_names[c]: _rng(L[:, c]) for c in (2, 3)}
-    out["z_at_85_0"] = float(ik.series_fk(model, [lim, 0.0])[0, 2])
+    out["z_at_85_0"] = float(series.series_fk(model, [lim, 0.0])[0, 2])
     return out
 
 
@@ -148,9 +148,9 @@ def plot_fit_errors(model: RobotModel, fits: paper.PaperFits, path: Path) -> Non
     a = np.linspace(-lim, lim, 1001)
     err46 = np.abs(np.polyval(fits.p46, paper.y_exact(model, a)) - a)
     A = series_grid(model, 161)
-    P = ik.series_fk(model, A)
+    P = series.series_fk(model, A)
     fitted = np.clip(paper.paper_ik(fits, P), -model.limit[:2], model.limit[:2])
-    tip = np.linalg.norm(ik.series_fk(model, fitted) - P, axis=1).reshape(161, 161)
+    tip = np.linalg.norm(series.series_fk(model, fitted) - P, axis=1).reshape(161, 161)
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 4.8))
     ax1.semilogy(np.degrees(a), np.maximum(err46, 1e-12))
     ax1.axvspan(0, 85, color="g", alpha=0.1, label="fitted range 0..85 deg")
@@ -187,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         S = series_grid(model, 201)
-        plot_workspace(ik.series_fk(model, S), "Series unit I tip workspace (alpha1, alpha2 in +/-85 deg)",
+        plot_workspace(series.series_fk(model, S), "Series unit I tip workspace (alpha1, alpha2 in +/-85 deg)",
                        out / "workspace_series_unit.png")  # fmt: skip
         A = np.random.default_rng(args.seed).uniform(-1, 1, (20000, 4)) * model.limit
         plot_workspace(m.fk_positions(model, A), "Full robot tip workspace (4 sections, +/-85 deg)",
