@@ -12,7 +12,20 @@ from hypothesis import HealthCheck, settings
 from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, rule
 
-from services.interfaces.task import Abort, Confirm, Pause, Rearm, Refill, Resume, Retreat, Start, Status, TaskReply
+from services.interfaces.platform import BaseStatus
+from services.interfaces.task import (
+    Abort,
+    ClearSwab,
+    Confirm,
+    Pause,
+    Rearm,
+    Refill,
+    Resume,
+    Retreat,
+    Start,
+    Status,
+    TaskReply,
+)
 from services.interfaces.task import TaskStateName as S
 from services.task import diagram
 from services.task.config import load_procedure
@@ -110,6 +123,39 @@ class RunnerAPI(RuleBasedStateMachine):
             assert rep.accepted == withdraw, (before, in_mouth, ready, rep.reason)
         if withdraw:
             assert self.r.state in (S.WITHDRAWING, S.FAULT)
+
+    @rule()
+    def clear_swab(self) -> None:
+        before, held = self.r.state, self.r.ctx.interrupted
+        rep = self._send(ClearSwab, confirmation="checked: the swab is out")
+        assert rep.accepted == (before == S.FAULT and held is not None), (before, held, rep.reason)
+        if rep.accepted:
+            assert not self._in_mouth() and self.r.state == S.FAULT
+
+    @rule()
+    def restart(self) -> None:
+        """kill -9 of the runner: a new one on the same ledger and station (the devices stop where they are)."""
+        import time
+
+        from services.task.ledger import Ledger
+
+        old_r, old_st = self.r, self.st
+        in_mouth = self._in_mouth()
+        old_r.ledger.interrupt_running(time.time_ns(), "restart rule")
+        path = old_r.ledger.path
+        old_r.ledger.close()
+        self.r, self.st = make(path.parent, params=GATED, ledger=Ledger(path))
+        for name in ("m_status", "homed", "b_status", "station", "pump", "held", "sealed_slot", "full_slots", "t",
+                     "s_estop"):
+            setattr(self.st, name, getattr(old_st, name))
+        self.st.offset, self.st.alpha = old_st._offset_now(), old_st._alpha_now()
+        self.st.b_status = BaseStatus.IDLE if old_st.b_status == BaseStatus.MOVING else old_st.b_status
+        self.st.m_status = "idle" if old_st.m_status in ("moving", "homing") else old_st.m_status
+        self.fault_moves = None
+        if in_mouth:  # what the old runner knew, the new one knows: held in fault, no new run
+            assert self._in_mouth(), old_r.state
+            assert self.r.state == S.FAULT
+            assert not self._send(Start, sample_id="S9", patient_id="P9").accepted
 
     @rule()
     def refill(self) -> None:

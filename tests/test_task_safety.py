@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from services.interfaces.kinematics import PlanRequest
+from services.interfaces.platform import BaseStatus
 from services.interfaces.task import Abort, Confirm, Rearm, Refill, Retreat, Start
 from services.interfaces.task import TaskStateName as S
 from services.task.ledger import Ledger
@@ -301,3 +302,80 @@ def test_latches_without_a_rearm_fail_preflight_with_one_reason_and_rearm_clears
     assert cmd(r, st, Rearm).accepted
     start(r, st, "S2")
     assert st.run(lambda: r.state in END, 200) and r.state == S.DONE, r.last_error
+
+
+# --- R: a restarted runner after an interrupted run ---------------------------------------------------
+def _kill_9_and_restart(r, st, tmp_path: Path):
+    """The runner dies mid-run (no shutdown); a new one starts on the same ledger and the same station."""
+    import time
+
+    r.ledger.interrupt_running(time.time_ns(), "found interrupted at start-up")
+    r.ledger.close()
+    r2, st2 = make(tmp_path, ledger=Ledger(tmp_path / "ledger.sqlite"))
+    for name in ("m_status", "homed", "alpha", "b_status", "station", "offset", "pump", "held", "sealed_slot",
+                 "full_slots", "t"):
+        setattr(st2, name, getattr(st, name))
+    # A motion in flight stopped where it was (the devices' deadman): at rest, holding.
+    st2.offset, st2.alpha = st._offset_now(), st._alpha_now()
+    st2.b_status = BaseStatus.IDLE if st.b_status == BaseStatus.MOVING else st.b_status
+    st2.m_status = "idle" if st.m_status in ("moving", "homing") else st.m_status
+    st2.run(lambda: False, 0.2)
+    return r2, st2
+
+
+def test_a_restart_after_a_kill_in_the_mouth_holds_and_retreats_along_the_recorded_axis(tmp_path: Path):
+    r, st = make(tmp_path)
+    _in_sample(r, st)
+    run_id = r.ctx.run_id
+    r2, st2 = _kill_9_and_restart(r, st, tmp_path)
+    assert r2.state == S.FAULT and r2.snapshot().swab_in_mouth and not transitions(st2).count("withdrawing")
+    rep = cmd(r2, st2, Start, sample_id="S2", patient_id="P1")
+    assert not rep.accepted and run_id in rep.reason and "interrupted during sample" in rep.reason, rep.reason
+    assert not cmd(r2, st2, Rearm).accepted
+    assert cmd(r2, st2, Retreat).accepted
+    assert st2.run(lambda: r2.state == S.FAULT and transitions(st2)[-2:] == ["withdrawing", "fault"], 60)
+    _check_out_and_never_dragged(r2, st2)
+    row = r2.ledger.get(run_id)
+    assert row is not None and row.outcome == "interrupted" and row.swab_out_ns is not None, row
+    assert "withdrawn after the restart" in (row.failure_reason or ""), row
+    assert cmd(r2, st2, Rearm).accepted
+    start(r2, st2, "S2")
+    r2.ledger.close()
+
+
+def test_a_restart_with_no_recorded_axis_refuses_retreat_and_takes_the_operators_confirmation(tmp_path: Path):
+    from services.interfaces.task import ClearSwab
+
+    r, st = make(tmp_path)
+    start(r, st)
+    assert st.run(lambda: r.state == S.GO_TO_PATIENT, 120)
+    assert r.ctx.mouth is None
+    run_id = r.ctx.run_id
+    r2, st2 = _kill_9_and_restart(r, st, tmp_path)
+    assert r2.state == S.FAULT and r2.snapshot().swab_in_mouth
+    assert not cmd(r2, st2, Start, sample_id="S2", patient_id="P1").accepted
+    rep = cmd(r2, st2, Retreat)
+    assert not rep.accepted and "cannot be reconstructed" in rep.reason, rep.reason
+    rep = cmd(r2, st2, ClearSwab, confirmation="checked by Dr A: swab out, patient fine")
+    assert rep.accepted, rep.reason
+    assert not r2.snapshot().swab_in_mouth
+    row = r2.ledger.get(run_id)
+    assert row is not None and row.swab_out_ns is not None and "checked by Dr A" in (row.failure_reason or "")
+    assert not cmd(r2, st2, ClearSwab, confirmation="again").accepted  # only in that situation
+    assert cmd(r2, st2, Rearm).accepted
+    start(r2, st2, "S2")
+    r2.ledger.close()
+    # A third runner: the confirmed row no longer holds anything.
+    r3, _ = make(tmp_path, ledger=Ledger(tmp_path / "ledger.sqlite"))
+    assert r3.state == S.IDLE
+    r3.ledger.close()
+
+
+def test_clear_swab_counts_only_after_a_restart(tmp_path: Path):
+    from services.interfaces.task import ClearSwab
+
+    r, st = make(tmp_path)
+    _in_sample(r, st)
+    st.estop()
+    assert r.state == S.FAULT and r.ctx.may_be_in_mouth()
+    assert not cmd(r, st, ClearSwab, confirmation="it is out").accepted

@@ -84,7 +84,14 @@ class Refill(_Cmd, tag="refill", kw_only=True):
     tubes: Annotated[list[Name], msgspec.Meta(max_length=64)] | None = None
 
 
-TaskCommand = Start | Pause | Resume | Abort | Confirm | Status | Rearm | Retreat | Refill
+class ClearSwab(_Cmd, tag="clear_swab", kw_only=True):
+    """The operator confirms the swab is out of the patient's mouth, after a restart of the runner left an
+    interrupted run whose swab may be inside. Accepted only then; recorded in the ledger with the text."""
+
+    confirmation: Annotated[str, msgspec.Meta(min_length=3, max_length=256)]
+
+
+TaskCommand = Start | Pause | Resume | Abort | Confirm | Status | Rearm | Retreat | Refill | ClearSwab
 
 
 class TaskState(Message, kw_only=True):

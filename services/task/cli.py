@@ -1,4 +1,5 @@
-"""`swab run|pause|resume|abort|confirm|retreat|rearm|refill|status|estop|ledger`: operate the task runner."""
+"""`swab run|pause|resume|abort|confirm|retreat|rearm|swab-out|refill|status|estop|ledger`: operate the task
+runner."""
 
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ from services.common.messages import decode, encode
 from services.interfaces.safety import EStop
 from services.interfaces.task import (
     Abort,
+    ClearSwab,
     Confirm,
     Pause,
     Rearm,
@@ -126,6 +128,9 @@ def main(argv: list[str]) -> int:
     rf = sub.add_parser("refill", help="the holder and the rack were reloaded: slots full, tubes free again")
     rf.add_argument("--slots", type=int, nargs="*", help="only these holder slots (default: all)")
     rf.add_argument("--tubes", nargs="*", help="only these tubes (default: all)")
+    so = sub.add_parser("swab-out", help="after a restart of the runner held an interrupted run: the operator "
+                                         "confirms the swab is out of the patient's mouth (recorded in the ledger)")
+    so.add_argument("--confirm", required=True, metavar="TEXT", help="who checked, and what (3-256 characters)")
     ab = sub.add_parser("abort")
     ab.add_argument("--reason", default="operator abort")
     es = sub.add_parser("estop", help="publish an e-stop every 20 ms for about 1 s (every actuator latches the "
@@ -172,6 +177,8 @@ def main(argv: list[str]) -> int:
                                 patient_id=args.patient)
         elif args.cmd == "abort":
             cmd = Abort(id=_rid(), stamp_ns=now, seq=0, reason=args.reason)
+        elif args.cmd == "swab-out":
+            cmd = ClearSwab(id=_rid(), stamp_ns=now, seq=0, confirmation=args.confirm)
         elif args.cmd == "refill":
             cmd = Refill(id=_rid(), stamp_ns=now, seq=0, slots=args.slots, tubes=args.tubes)
         else:

@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING
 from services.common.messages import encode
 from services.interfaces.task import (
     Abort,
+    ClearSwab,
     Confirm,
     Pause,
     Rearm,
@@ -98,12 +99,22 @@ def apply(rn: Runner, cmd: TaskCommand) -> tuple[bool, str]:
             return False, f"retreat only from fault (state {st.value})"
         if not rn.ctx.may_be_in_mouth():
             return False, "the swab is not in the mouth: nothing to withdraw"
+        if rn.ctx.interrupted is not None and rn.ctx.mouth is None:
+            return False, (f"cannot withdraw: {rn.ctx.interrupted} before the mouth's axis was recorded, so the "
+                           "insertion cannot be reconstructed from the measured stage offset; withdraw the swab by "
+                           "hand, then confirm with `swab swab-out`")
         return _withdraw(rn, "operator retreat", cmd.stamp_ns)
+    if isinstance(cmd, ClearSwab):
+        return _clear_swab(rn, cmd)
     if isinstance(cmd, Rearm):
         if st != S.FAULT:
             return False, f"not in fault (state {st.value})"
         if rn.ctx.may_be_in_mouth():
             return False, f"{IN_MOUTH}: withdraw it first (`swab retreat`)"
+        if rn.ctx.interrupted is not None:  # the restart's held run, measured out of the mouth now
+            rn.records.swab_out(rn.ctx.run_id, "measured out of the mouth at re-arm", rn.world.now_ns())
+            rn.ctx.interrupted = None
+        rn.records.mark_out(rn.ctx.run_id, rn.world.now_ns())  # re-armed with the swab measured out
         rn.world.estop = None
         cause = rn.cause.kind if rn.cause is not None else "fault"
         rn.rearmed = f"operator re-armed after {cause}: {rn.last_error or ''}"[:512]
@@ -121,8 +132,23 @@ def apply(rn: Runner, cmd: TaskCommand) -> tuple[bool, str]:
     return False, "unknown command"
 
 
+def _clear_swab(rn: Runner, cmd: ClearSwab) -> tuple[bool, str]:
+    ctx = rn.ctx
+    if rn.state != S.FAULT or ctx.interrupted is None:
+        return False, "no interrupted run holds the swab: `swab retreat` withdraws a swab in the mouth"
+    text = f"the operator confirmed the swab is out of the mouth: {cmd.confirmation!r}"
+    rn.records.swab_out(ctx.run_id, text, rn.world.now_ns())
+    rn.note(f"{ctx.interrupted}: {text}")
+    ctx.interrupted, ctx.mouth, ctx.entered = None, None, False
+    rn.status.dirty = True
+    return True, "recorded in the ledger; `swab rearm` next"
+
+
 def _start(rn: Runner, cmd: Start) -> tuple[bool, str]:
     st = rn.state
+    if rn.ctx.interrupted is not None:
+        return False, (f"{rn.ctx.interrupted} and the swab may still be in the patient's mouth: `swab retreat` "
+                       "withdraws it, or `swab swab-out --confirm TEXT` after checking it is out")
     if st not in (S.IDLE, S.DONE):
         return False, f"a run is active or not re-armed (state {st.value})"
     if cmd.procedure not in rn.procedures:

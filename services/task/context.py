@@ -62,6 +62,7 @@ class Services:
     stop_stamps: Callable[[], list[int]]
     consume_slot: Callable[[int, str], None]
     consume_tube: Callable[[str], None]
+    record_mouth: Callable[[Mouth], None] = lambda _m: None
 
 
 @dataclass
@@ -88,6 +89,8 @@ class RunContext:
     rim_offset: np.ndarray = field(default_factory=lambda: np.zeros(3))
     gate: Gate = field(default_factory=Gate)
     rearmed: str | None = None  # the operator re-armed before this run (why): preflight clears the latches
+    # Set on a restart after an interrupted run whose swab may be in the mouth (interrupted.describe).
+    interrupted: str | None = None
     latches_handled: bool = False  # preflight has seen the devices unlatched (until then it judges them)
 
     # --- facilities ---------------------------------------------------------------------------------
@@ -140,7 +143,7 @@ class RunContext:
         """True unless measured out: once the insertion began, only a measurement in front of the entry
         plane (or at another station) says the swab is out."""
         if self.mouth is None:
-            return False
+            return self.interrupted is not None  # where the swab is was never measured: it may be inside
         m = self.stage_measured()
         if m is None:
             return self.entered

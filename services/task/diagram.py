@@ -21,7 +21,17 @@ engine); `tests/test_task_machine.py` fails when this file is out of date.
 - `withdraw` (from fault, with the swab in the mouth): the only motion allowed there, a slow withdrawal
   along the measured insertion to the approach point. Automatic after over-force, a lost vision or
   kinematics service, a failed step or a bug, when the arm and the stage are healthy; otherwise the
-  operator's `retreat` (or `abort`) once the devices are cleared. `withdrawn` returns to fault.
+  operator's `retreat` (or `abort`) once the devices are cleared. `withdrawn` returns to fault. A retreat
+  first sends fresh acknowledged stops: stops left unacknowledged while the devices were cut off do not
+  block it.
+- `fault` from `idle` at start-up: the ledger's newest run was interrupted (or faulted) at a step that could
+  leave the swab in the mouth (go_to_patient, sample, retract, withdrawing, aborting) and was never marked
+  out. `start` is refused naming that run; `retreat` withdraws along the recorded mouth axis from the
+  measured stage offset (refused when none was recorded), or the operator's `clear_swab` (`swab swab-out
+  --confirm TEXT`) records that the swab is out; then `rearm`.
+- `rearm` after an e-stop or a device latch: the next preflight sends `clear_fault` to the motors, the stage
+  and the suction before it vents (the reason is in the events); latches found without a re-arm fail
+  preflight into fault with one reason naming the latched devices.
 
 ```mermaid
 """

@@ -23,12 +23,16 @@ CREATE TABLE IF NOT EXISTS runs (
     failure_reason TEXT,
     recording_path TEXT,
     updated_ns INTEGER NOT NULL,
-    slot INTEGER
+    slot INTEGER,
+    mouth TEXT,
+    swab_out_ns INTEGER
 );
 """
+# Columns added after the first ledgers were written: (name, type), added when missing.
+ADDED = (("slot", "INTEGER"), ("mouth", "TEXT"), ("swab_out_ns", "INTEGER"))
 
 COLUMNS = ("run_id", "sample_id", "patient_id", "tube_id", "procedure", "start_ns", "end_ns", "step",
-           "outcome", "failure_reason", "recording_path", "updated_ns", "slot")
+           "outcome", "failure_reason", "recording_path", "updated_ns", "slot", "mouth", "swab_out_ns")
 
 
 @dataclass(frozen=True)
@@ -46,6 +50,8 @@ class Run:
     recording_path: str | None
     updated_ns: int
     slot: int | None = None
+    mouth: str | None = None  # JSON: the mouth as located in go_to_patient (station, axis, approach)
+    swab_out_ns: int | None = None  # when the swab was known out again after an interruption
 
 
 class Ledger:
@@ -61,8 +67,9 @@ class Ledger:
             self._db.execute("PRAGMA synchronous=FULL")
             self._db.executescript(SCHEMA)
             cols = {r[1] for r in self._db.execute("PRAGMA table_info(runs)")}
-            if "slot" not in cols:  # a ledger written before the inventory existed
-                self._db.execute("ALTER TABLE runs ADD COLUMN slot INTEGER")
+            for name, typ in ADDED:
+                if name not in cols:  # a ledger written before the column existed
+                    self._db.execute(f"ALTER TABLE runs ADD COLUMN {name} {typ}")
         except sqlite3.DatabaseError as exc:
             raise ValueError(f"ledger {self.path} is not a usable SQLite database: {exc}") from exc
 
@@ -100,6 +107,25 @@ class Ledger:
                 "UPDATE runs SET outcome = ?, failure_reason = ?, end_ns = ?, updated_ns = ? WHERE run_id = ?",
                 (outcome, failure_reason, now_ns, now_ns, run_id),
             )
+
+    def set_mouth(self, run_id: str, mouth_json: str, now_ns: int) -> None:
+        with self._lock:
+            self._db.execute("UPDATE runs SET mouth = ?, updated_ns = ? WHERE run_id = ?", (mouth_json, now_ns, run_id))
+
+    def swab_out(self, run_id: str, text: str, now_ns: int) -> None:
+        """The swab of an interrupted run is out again (withdrawn, or the operator confirmed it): recorded."""
+        self.annotate(run_id, text, now_ns)
+        self.mark_out(run_id, now_ns)
+
+    def mark_out(self, run_id: str, now_ns: int) -> None:
+        """The swab of this run is measured out of the mouth (withdrawn, or out at re-arm)."""
+        with self._lock:
+            self._db.execute("UPDATE runs SET swab_out_ns = ?, updated_ns = ? WHERE run_id = ?",
+                             (now_ns, now_ns, run_id))
+
+    def newest(self) -> Run | None:
+        rows = self.runs(1)
+        return rows[0] if rows else None
 
     def annotate(self, run_id: str, text: str, now_ns: int) -> None:
         """Append to a row's failure reason (what happened after the fault: stops, withdrawal)."""

@@ -26,8 +26,10 @@ class Records:
             self.ledger.step(run_id, st.value, now_ns)
         elif st == S.DONE:
             self.ledger.finish(run_id, "success", now_ns)
-        elif st == S.FAULT and prev == S.WITHDRAWING:
-            self.ledger.annotate(run_id, reason, now_ns)  # the run stays a fault; how the withdrawal went
+        elif st == S.FAULT and prev in (S.WITHDRAWING, S.IDLE, S.DONE):
+            # After a withdrawal, or a fault outside a run (a restart's interrupted run): the row keeps its
+            # outcome, the reason is added.
+            self.ledger.annotate(run_id, reason, now_ns)
         elif st == S.FAULT:
             self.ledger.finish(run_id, "fault", now_ns, error)
         elif st == S.IDLE and prev == S.ABORTING:
@@ -50,3 +52,15 @@ class Records:
         """A clean stop mid-run leaves its row `interrupted`, never `running`."""
         if run_id is not None and step in STEPPING:
             self.ledger.finish(run_id, "interrupted", now_ns, f"{why} during {step.value}")
+
+    def mouth(self, run_id: str | None, mouth_json: str, now_ns: int) -> None:
+        if run_id is not None:
+            self.ledger.set_mouth(run_id, mouth_json, now_ns)
+
+    def swab_out(self, run_id: str | None, text: str, now_ns: int) -> None:
+        if run_id is not None:
+            self.ledger.swab_out(run_id, text, now_ns)
+
+    def mark_out(self, run_id: str | None, now_ns: int) -> None:
+        if run_id is not None:
+            self.ledger.mark_out(run_id, now_ns)

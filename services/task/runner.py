@@ -21,7 +21,7 @@ from services.common.clock import SimClock
 from services.interfaces.task import Start, TaskCommand, TaskEventKind, TaskReply
 from services.interfaces.task import TaskStateName as S
 
-from . import commands
+from . import commands, interrupted
 from .config import TaskParams
 from .context import RunContext, Services
 from .engine import StepEngine
@@ -80,7 +80,8 @@ class Runner:
         self.services = Services(
             params=params, keys=self.keys, world=self.world, window=self.window, next_id=self.next_id,
             note=self.note, stops_settled=self.stops.settled, stops_failed=self.stops.failed,
-            stop_stamps=self.stops.ack_stamps, consume_slot=self._consume_slot, consume_tube=self._consume_tube)
+            stop_stamps=self.stops.ack_stamps, consume_slot=self._consume_slot, consume_tube=self._consume_tube,
+            record_mouth=lambda m: self.records.mouth(self.ctx.run_id, interrupted.mouth_json(m), self.world.now_ns()))
         self.ctx = RunContext(self.services)
         self.engine = StepEngine(self.world, lambda: self.ctx.mark, self.outbox.send, self._step_done,
                                  self._step_failed, self._step_bug)
@@ -95,6 +96,7 @@ class Runner:
         self._next_state_s = 0.0
         self.heartbeat: HeartbeatThread | None = None
         self.rearmed: str | None = None  # why the operator re-armed: the next preflight clears the latches
+        interrupted.hold(self)
 
     @property
     def state(self) -> S:
@@ -182,6 +184,9 @@ class Runner:
         """A fresh context for an accepted start, and its ledger row."""
         self._runs += 1
         run_id = f"{cmd.sample_id}-{self.world.now_ns()}-{self._runs}"
+        while self.ledger.get(run_id) is not None:  # a restarted runner counts from 1 again
+            self._runs += 1
+            run_id = f"{cmd.sample_id}-{self.world.now_ns()}-{self._runs}"
         self.records.begin(run_id, cmd, slot, self.world.now_ns())
         self.ctx = RunContext(self.services, run_id=run_id, sample_id=cmd.sample_id, patient_id=cmd.patient_id,
                               slot=slot, tube=tube, mark=cmd.stamp_ns, rearmed=self.rearmed)
@@ -241,6 +246,11 @@ class Runner:
         if st == S.ABORTING:
             self.fire("aborted", "abort complete: out of the mouth, homed, vented")
         elif st == S.WITHDRAWING:
+            if self.ctx.interrupted is not None:
+                self.records.swab_out(self.ctx.run_id, "withdrawn after the restart by `swab retreat`",
+                                      self.world.now_ns())
+                self.ctx.interrupted = None
+            self.records.mark_out(self.ctx.run_id, self.world.now_ns())
             self.fire("withdrawn", "withdrawn: the swab is out of the mouth (re-arm required)")
         elif st in ACTIVE:
             nxt = SEQUENCE[SEQUENCE.index(st) + 1]

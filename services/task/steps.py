@@ -116,6 +116,7 @@ def go_to_patient(r: RunContext) -> Step:
     yield from _place(r, entry - axis * sp.approach_mm, swab_held=True)
     # From here the swab's place relative to the mouth is the measured stage offset along this axis.
     r.mouth = Mouth(station=sp.station, axis=axis, approach_offset=r.base_offset.copy(), approach_mm=sp.approach_mm)
+    r.svc.record_mouth(r.mouth)  # in the ledger: a restarted runner can still withdraw along it
     if sp.confirm:
         r.gate.open()
         r.set_phase("waiting for operator confirmation")

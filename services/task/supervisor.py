@@ -40,7 +40,7 @@ class Cause:
     @property
     def auto_withdraw(self) -> bool:
         """May the runner withdraw the swab from the mouth on its own after this (devices permitting)?"""
-        if self.kind in ("estop", "device", "bus", "stop_unacked", "withdraw_failed"):
+        if self.kind in ("estop", "device", "bus", "stop_unacked", "withdraw_failed", "interrupted"):
             return False
         if self.kind == "lost":
             return not set(self.lost) & set(NEEDED_TO_WITHDRAW)
