@@ -12,6 +12,7 @@ Every party is its own process on loopback behind a router process (`python -m s
 Prints a table and writes bench/results/jitter.json. docs/timing.md turns the numbers into margins.
 
   .venv/bin/python bench/jitter.py [--seconds 30] [--queries 1000] [--kills 10] [--hog auto|stress-ng|python]
+                                   [--rt] [--table] [--only-hog]
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ import zenoh
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from services.common import realtime  # noqa: E402
 from services.common.bus import BusConfig, Node, open_session, request  # noqa: E402
 from services.common.keys import Keys  # noqa: E402
 from services.common.launch import RouterProcess  # noqa: E402
@@ -49,9 +51,13 @@ from services.interfaces.safety import Heartbeat  # noqa: E402
 PREFIX = "jitter"
 KEYS = Keys(PREFIX)
 ECHO = f"{PREFIX}/bench/echo"
-STATE = f"{PREFIX}/bench/state"
+STATE = KEYS.motors_state  # a registered key (the bus refuses others), with the delivery of motors/state
 HEARTBEAT_S = 0.02
 RT_PRIORITY = 10  # SCHED_FIFO priority of every party in the `hog+rt` condition (--rt)
+# --table: each role at the priority of the service it stands for (services/common/realtime.PRIORITIES), set
+# by the role process itself at start-up as the services do; the bench process sends the stops (the task).
+TABLE_ROLE = {"heartbeat": "task", "actuator": "motors", "replier": "motors", "victim": "motors"}
+TABLE_ENV = "SWAB_JITTER_TABLE"
 
 
 class Echo(Request, kw_only=True):
@@ -159,10 +165,12 @@ def role_victim(ep: str, name: str) -> None:
 class Child:
     """A role process; `line(prefix)` waits for one of its stdout lines without blocking forever."""
 
-    def __init__(self, *args: str, rt: bool = False) -> None:
-        prio = ["chrt", "-f", str(RT_PRIORITY)] if rt else []
+    def __init__(self, *args: str, rt: bool | str = False) -> None:
+        prio = ["chrt", "-f", str(RT_PRIORITY)] if rt is True else []
+        env = {**os.environ, TABLE_ENV: "1"} if rt == "table" else {k: v for k, v in os.environ.items()
+                                                                     if k != TABLE_ENV}
         self.proc = subprocess.Popen([*prio, sys.executable, str(Path(__file__).resolve()), "--role", *args],
-                                     cwd=ROOT, stdout=subprocess.PIPE, bufsize=0)
+                                     cwd=ROOT, stdout=subprocess.PIPE, bufsize=0, env=env)
         self._buf = b""
         self.label = " ".join(args[:1])
 
@@ -219,7 +227,7 @@ class Hog:
                 p.wait()
 
 
-def measure(ep: str, seconds: float, queries: int, kills: int, rt: bool = False) -> dict[str, object]:
+def measure(ep: str, seconds: float, queries: int, kills: int, rt: bool | str = False) -> dict[str, object]:
     out: dict[str, object] = {"loadavg_before": os.getloadavg()}
     for hz in (100.0, 50.0):
         hb = Child("heartbeat", ep, rt=rt)  # beating before the receiver's window opens
@@ -261,7 +269,7 @@ def measure(ep: str, seconds: float, queries: int, kills: int, rt: bool = False)
     return out
 
 
-def token_loss(session: zenoh.Session, ep: str, kills: int, rt: bool) -> dict[str, object]:
+def token_loss(session: zenoh.Session, ep: str, kills: int, rt: bool | str) -> dict[str, object]:
     events: dict[str, dict[str, float]] = {}
     cv = threading.Condition()
 
@@ -313,6 +321,18 @@ def measure_rt(router: RouterProcess, ep: str, args: argparse.Namespace) -> dict
         subprocess.run(["chrt", "-a", "-o", "-p", "0", str(router.proc.pid)], check=True)
 
 
+def measure_table(router: RouterProcess, ep: str, args: argparse.Namespace) -> dict[str, object]:
+    """`measure` with the project's own real-time table: router, actuators, task at their SCHED_RR priorities."""
+    subprocess.run(["chrt", "-a", "-r", "-p", str(realtime.PRIORITIES["router"]), str(router.proc.pid)], check=True)
+    realtime.apply("task")  # every thread of this process, Zenoh's runtime included: it sends the stops
+    try:
+        return measure(ep, args.seconds, args.queries, args.kills, rt="table")
+    finally:
+        for tid in os.listdir("/proc/self/task"):
+            os.sched_setscheduler(int(tid), os.SCHED_OTHER, os.sched_param(0))
+        subprocess.run(["chrt", "-a", "-o", "-p", "0", str(router.proc.pid)], check=True)
+
+
 ROWS = [
     ("heartbeat_gap_100hz", "heartbeat inter-arrival, 20 ms beats (100 Hz receiver)"),
     ("heartbeat_gap_50hz", "heartbeat inter-arrival, 20 ms beats (50 Hz receiver)"),
@@ -329,15 +349,15 @@ NOTES = ("overruns", "failed", "missed", "lost")
 
 
 def table(results: dict[str, dict[str, dict[str, float]]]) -> str:
-    lines = [f"{'measurement (ms)':<56} {'load':<7} {'n':>6} {'p50':>8} {'p99':>8} {'p99.9':>8} {'max':>8}  notes"]
+    lines = [f"{'measurement (ms)':<56} {'load':<9} {'n':>6} {'p50':>8} {'p99':>8} {'p99.9':>8} {'max':>8}  notes"]
     for key, label in ROWS:
         for cond, res in results.items():
             r = res.get(key, {})
             if not r or not r.get("n"):
-                lines.append(f"{label:<56} {cond:<7} {'-':>6}")
+                lines.append(f"{label:<56} {cond:<9} {'-':>6}")
                 continue
             notes = ", ".join(f"{k} {int(v)}" for k, v in r.items() if k in NOTES and v)
-            lines.append(f"{label:<56} {cond:<7} {r['n']:>6} {r['p50']:>8.2f} {r['p99']:>8.2f} {r['p99.9']:>8.2f} "
+            lines.append(f"{label:<56} {cond:<9} {r['n']:>6} {r['p50']:>8.2f} {r['p99']:>8.2f} {r['p99.9']:>8.2f} "
                          f"{r['max']:>8.2f}  {notes}")
     return "\n".join(lines)
 
@@ -351,10 +371,16 @@ def main() -> int:
     ap.add_argument("--hog", choices=["auto", "stress-ng", "python"], default="auto")
     ap.add_argument("--rt", action="store_true",
                     help="also measure under the hog with every party (router included) at SCHED_FIFO (needs root)")
+    ap.add_argument("--table", action="store_true",
+                    help="also measure under the hog with the project's real-time table in force "
+                         "(services/common/realtime.py: SCHED_RR router 30, actuators 20, task 15; needs root)")
+    ap.add_argument("--only-hog", action="store_true", help="skip the idle condition (a quicker run)")
     ap.add_argument("--out", default=str(ROOT / "bench/results/jitter.json"))
     args = ap.parse_args()
     if args.role:
         role, *rest = args.role
+        if os.environ.get(TABLE_ENV) == "1":
+            realtime.apply(TABLE_ROLE[role])  # before its Zenoh session, as a service does
         {"actuator": lambda: role_actuator(rest[0], float(rest[1]), float(rest[2])),
          "heartbeat": lambda: role_heartbeat(rest[0]), "replier": lambda: role_replier(rest[0], float(rest[1])),
          "victim": lambda: role_victim(rest[0], rest[1])}[role]()
@@ -369,8 +395,12 @@ def main() -> int:
     hog_what = ""
     try:
         router.wait_ready()
-        print(f"idle: {os.cpu_count()} cores, load {os.getloadavg()[0]:.2f} ...", flush=True)
-        results["idle"] = measure(ep, args.seconds, args.queries, args.kills)
+        # The router sets its own real-time priority (realtime.apply("router")): plain scheduling for the
+        # conditions without real-time, so they stay comparable with the runs before the table existed.
+        subprocess.run(["chrt", "-a", "-o", "-p", "0", str(router.proc.pid)], check=True)
+        if not args.only_hog:
+            print(f"idle: {os.cpu_count()} cores, load {os.getloadavg()[0]:.2f} ...", flush=True)
+            results["idle"] = measure(ep, args.seconds, args.queries, args.kills)
         hog = Hog(args.hog)
         hog_what = hog.what
         try:
@@ -379,6 +409,9 @@ def main() -> int:
             if args.rt:
                 print(f"hog+rt (SCHED_FIFO {RT_PRIORITY}) ...", flush=True)
                 results["hog+rt"] = measure_rt(router, ep, args)
+            if args.table:
+                print("hog+table (SCHED_RR, services/common/realtime.PRIORITIES) ...", flush=True)
+                results["hog+table"] = measure_table(router, ep, args)
         finally:
             hog.stop()
     finally:

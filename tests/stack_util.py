@@ -33,17 +33,21 @@ FAST: dict[str, dict[str, Any]] = {
         "sample": {"strokes": 1, "dwell_s": 1.0},
         "break_off": {"step_deg": 5.0},
     },
-    # Safety timing for a shared, overloaded test machine (load average 10-16 on 2 cores: heartbeat gaps of
-    # 110 ms at the receiver with the stack idle, single dispatches descheduled for 0.27 s, the platform's
-    # 50 ms link exchanges to the simulated stage timing out). At production timing the deadmen, the stage
-    # link and the stop acknowledgements trip on load alone. These tests are about the procedure; each
-    # service's own tests check its timing (motors, platform and vision deadman at 0.1 s, the task runner's
-    # stop acknowledgement and heartbeat in tests/test_task_runner.py and tests/test_task_service.py).
-    "motors.toml": {"motors": {"deadman_s": 1.0}},
-    "platform.toml": {"platform": {"deadman_s": 1.0}, "backend": {"reply_timeout_s": 0.5, "max_failures": 5}},
-    "vision.toml": {"vision": {"camera_rate_hz": 15.0, "deadman_s": 1.0}},
-    "sim.toml": {"sim": {"stage": {"transfer_speed_mm_s": 400.0, "link_timeout_s": 2.0}}},
-    "task.toml": {"task": {"stop_ack_s": 1.0}},
+    # Safety timing is production's (configs/) except the two margins a stall of the whole machine still
+    # breaks. With the real-time table (services/common/realtime.py) the paths hold in isolation under the hog
+    # (bench/jitter.py --table: heartbeat gaps max 41 ms, a 100 Hz loop's stop ack max 11 ms, 50 Hz lateness
+    # max 21 ms), and the stop acks (0.25 s; seen 6-20 ms) and the tool head's deadman hold here. But with the
+    # CPU hog on this 2-core VM shared with other sessions' suites (load 5-7), every path stalled at once for
+    # 0.1-0.22 s, mostly every other minute at hh:mm:03 (a probe at SCHED_RR 40 was not run for 90 ms then:
+    # the whole VM stalls, above any priority): the platform saw "no heartbeat for 0.221 s" (deadman 0.1 s)
+    # and the simulated stage "no request from the host for 0.105-0.160 s" (link timeout 0.1 s). So: deadmen
+    # of the moving actuators 0.5 s, the stage link 0.5 s with 0.25 s exchanges (2x the worst stall). Each
+    # service's own tests check these at production timing (tests/test_motors*.py, tests/test_platform.py).
+    "motors.toml": {"motors": {"deadman_s": 0.5}},
+    "platform.toml": {"platform": {"deadman_s": 0.5}, "backend": {"reply_timeout_s": 0.25}},
+    # The tool head runs at normal priority; its frames are not under test here.
+    "vision.toml": {"vision": {"camera_rate_hz": 15.0}},
+    "sim.toml": {"sim": {"stage": {"transfer_speed_mm_s": 400.0, "link_timeout_s": 0.5}}},
 }
 
 
