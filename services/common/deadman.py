@@ -20,7 +20,8 @@ class Deadman:
     with a skewed wall clock cannot fool it.
     """
 
-    def __init__(self, timeout_s: float, monotonic: Callable[[], float] = time.monotonic) -> None:
+    def __init__(self, timeout_s: float, monotonic: Callable[[], float] = time.monotonic,
+                 cycle_s: float | None = None) -> None:
         if not timeout_s > 0.0:
             raise ValueError(f"deadman timeout must be > 0 s, got {timeout_s}")
         self.timeout_s = timeout_s
@@ -28,6 +29,16 @@ class Deadman:
         self._lock = threading.Lock()
         self._alive: set[str] = set()
         self._beat: dict[str, float] = {}
+        # Silence is counted only while this listener runs. `check()` is called once per control cycle;
+        # a gap between two checks longer than two cycles means this process was not running (the whole
+        # machine stalled: measured 0.1-0.22 s on the test VM, above any real-time priority), and then
+        # it could not have heard a heartbeat either. Such a gap counts as two cycles, not its length, so
+        # a stall of the listener alone never reads as a silent commander, while a listener that is merely
+        # slow still trips (each slow cycle counts two cycles of silence). None: wall time, no correction.
+        self.cap_s = None if cycle_s is None else 2.0 * cycle_s
+        self._last_check: float | None = None
+        self._silent: dict[str, float] = {}  # client -> silence counted while listening
+        self.stalls = 0  # checks that found this listener had stalled
 
     def token(self, client: str, present: bool) -> None:
         with self._lock:
@@ -52,12 +63,27 @@ class Deadman:
 
     def check(self, client: str) -> str | None:
         """None while `client` may keep commanding; otherwise why motion must stop."""
+        now = self._now()
         with self._lock:
             if client not in self._alive:
                 return f"client {client!r}: liveliness token disappeared"
             last = self._beat.get(client)
-            age = None if last is None else self._now() - last
+            age = None if last is None else now - last
+            prev, self._last_check = self._last_check, now
+            if age is not None and self.cap_s is not None:
+                age = self._listening_silence(client, age, now, prev)
         if age is None or age > self.timeout_s:
             shown = "ever" if age is None else f"{age:.3f} s"
             return f"client {client!r}: no heartbeat for {shown} (deadman {self.timeout_s} s)"
         return None
+
+    def _listening_silence(self, client: str, age: float, now: float, prev: float | None) -> float:
+        assert self.cap_s is not None
+        gap = self.cap_s if prev is None else now - prev
+        if gap > self.cap_s:
+            self.stalls += 1
+        silent = self._silent.get(client, 0.0)
+        # Silence restarts at the last heartbeat if it came since the previous check.
+        silent = age if prev is None or age < gap else silent + min(gap, self.cap_s)
+        self._silent[client] = silent = min(silent, age)
+        return silent

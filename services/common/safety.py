@@ -39,9 +39,11 @@ class SafetyInputs:
     thread passes them to `on_token`.
     """
 
-    def __init__(self, node: Node, deadman_s: float, logger: logging.Logger = log) -> None:
+    def __init__(self, node: Node, deadman_s: float, logger: logging.Logger = log,
+                 cycle_s: float | None = None) -> None:
         self.node = node
-        self.deadman = Deadman(deadman_s)
+        # `cycle_s`: the control cycle that checks the deadman (its stall correction; None for none).
+        self.deadman = Deadman(deadman_s, cycle_s=cycle_s)
         self._alive_prefix = node.keys.alive("")
         self._lock = threading.Lock()
         self._estop: tuple[int, bytes] | None = None

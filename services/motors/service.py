@@ -37,7 +37,7 @@ class MotorsService:
         self.node = node
         self.keys: Keys = node.keys
         self.backend = backend
-        self.safety = SafetyInputs(node, cfg.motors.deadman_s, log)
+        self.safety = SafetyInputs(node, cfg.motors.deadman_s, log, cycle_s=1.0 / cfg.motors.rate_hz)
         self.deadman = self.safety.deadman
         self.ctl = Controller(cfg.motors, axes(cfg.motors), backend, node.clock)
         # The client check runs on the worker: its network query may take up to half a second.

@@ -36,7 +36,7 @@ class PlatformService:
         self.node = node
         self.keys: Keys = node.keys
         self.backend = backend
-        self.safety = SafetyInputs(node, cfg.platform.deadman_s, log)
+        self.safety = SafetyInputs(node, cfg.platform.deadman_s, log, cycle_s=1.0 / cfg.platform.rate_hz)
         self.deadman = self.safety.deadman
         self.ctl = Controller(cfg.platform, backend, node.clock, backend_type(cfg.backend))
         self.handoff: queue.SimpleQueue[tuple[zenoh.Query, BaseRequest]] = queue.SimpleQueue()

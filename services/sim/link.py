@@ -23,9 +23,12 @@ class StageLink:
     """
 
     def __init__(self, stage: BaseStage, timeout_s: float, boot_ns: int,
-                 monotonic: Callable[[], float] = time.monotonic) -> None:
+                 monotonic: Callable[[], float] = time.monotonic, cycle_s: float | None = None) -> None:
         self.stage = stage
         self.timeout_s = timeout_s
+        self.cap_s = None if cycle_s is None else 2.0 * cycle_s  # see check()
+        self._last_check: float | None = None
+        self._silent = 0.0
         self.boot_ns = boot_ns
         self._now = monotonic
         self.last_rx: float | None = None
@@ -84,7 +87,15 @@ class StageLink:
         """The controller side of the deadman; returns an event text when it stopped the stage."""
         if not self.stage.moving:
             return None
-        silent = None if self.last_rx is None else self._now() - self.last_rx
+        now = self._now()
+        prev, self._last_check = self._last_check, now
+        silent = None if self.last_rx is None else now - self.last_rx
+        if silent is not None and self.cap_s is not None:
+            # As services/common/deadman.Deadman: silence counts only while this controller runs, so a
+            # stall of the whole machine (this process included) is not read as a silent host.
+            gap = self.cap_s if prev is None else now - prev
+            self._silent = silent if silent < gap else self._silent + min(gap, self.cap_s)
+            silent = min(self._silent, silent)
         if silent is not None and silent <= self.timeout_s:
             return None
         self.stage.stop()

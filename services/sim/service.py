@@ -52,7 +52,8 @@ class SimService:
         self.world = world
         self.keys = Keys(cfg.bus.prefix)
         self.lock = threading.Lock()
-        self.link = StageLink(world.stage, cfg.sim.stage.link_timeout_s, node.clock.now_ns())
+        self.link = StageLink(world.stage, cfg.sim.stage.link_timeout_s, node.clock.now_ns(),
+                              cycle_s=1.0 / cfg.sim.rate_hz)
         self._link_q: queue.SimpleQueue[zenoh.Query] = queue.SimpleQueue()
         self._link_qbl: Any = None
         self._bad_state = ThrottledLog(log, "motor state rejected, robot shape unchanged")
