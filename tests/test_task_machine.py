@@ -223,8 +223,9 @@ class RunnerAPI(RuleBasedStateMachine):
 
     @invariant()
     def in_mouth_only_withdrawal_moves_the_stage_away(self) -> None:
-        # With the swab in the mouth the stage never goes to another station.
-        if self._in_mouth():
+        # With the swab in the mouth the stage never goes to another station. (A restart's run held without a
+        # recorded mouth is "maybe in the mouth" wherever the stage is: nothing moves then, fault_never_moves.)
+        if self._in_mouth() and not (self.r.ctx.interrupted is not None and self.r.ctx.mouth is None):
             assert self.st.station == "patient"
 
 

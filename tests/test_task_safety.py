@@ -294,6 +294,7 @@ def test_one_rearm_after_an_estop_clears_every_latch_before_preflight_vents(tmp_
 def test_latches_without_a_rearm_fail_preflight_with_one_reason_and_rearm_clears_them(tmp_path: Path):
     r, st = make(tmp_path)
     st.estop()  # in idle: nothing to fault, but every device latched
+    st.run(lambda: False, 0.1)  # their states say so
     n = len(st.tr.sent)
     start(r, st)
     assert st.run(lambda: r.state in END, 60) and r.state == S.FAULT

@@ -27,8 +27,8 @@ def preflight(r: RunContext) -> Step:
     ms = yield from mv.wait_input(r, "motors_hist", "a motor state", t)
     stage = "platform" in need
     st = (yield from mv.wait_input(r, "base_hist", "a stage state", t)) if stage else None
-    su = yield from mv.wait_input(r, "suction_hist", "a suction state", t)
-    held = latched(ms, st, su)
+    # The newest suction state, without waiting: a latch it misses fails the vent below with `estop`.
+    held = latched(ms, st, r.world.suction)
     if r.rearmed is not None:
         # The operator's one re-arm after the e-stop source was released clears every device's latch.
         ms, st = yield from clear_latches(r, f"{r.rearmed}; latched: {', '.join(held) or 'none'}", stage)
