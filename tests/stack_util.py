@@ -36,7 +36,7 @@ FAST: dict[str, dict[str, Any]] = {
     # Safety timing is production's (configs/) except the two margins a stall of the whole machine still
     # breaks. With the real-time table (services/common/realtime.py) the paths hold in isolation under the hog
     # (bench/jitter.py --table: heartbeat gaps max 41 ms, a 100 Hz loop's stop ack max 11 ms, 50 Hz lateness
-    # max 21 ms), and the stop acks (0.25 s; seen 6-20 ms) and the tool head's deadman hold here. But with the
+    # max 21 ms), and the stop acks (0.25 s; seen 6-28 ms) and the tool head's deadman hold here. But with the
     # CPU hog on this 2-core VM shared with other sessions' suites (load 5-7), every path stalled at once for
     # 0.1-0.22 s, mostly every other minute at hh:mm:03 (a probe at SCHED_RR 40 was not run for 90 ms then:
     # the whole VM stalls, above any priority): the platform saw "no heartbeat for 0.221 s" (deadman 0.1 s)
