@@ -57,7 +57,8 @@ def main(argv: list[str] | None = None) -> int:
         cfg_mod = importlib.import_module(f"services.{cmd}.config")
         svc_mod = importlib.import_module(f"services.{cmd}.service")
         return run_service_cli(cmd, SERVICE_CONFIGS[cmd], cfg_mod.load_config, svc_mod.main, rest)
-    if cmd in ("run", "pause", "resume", "abort", "confirm", "retreat", "rearm", "swab-out", "refill", "status", "estop", "ledger"):
+    if cmd in ("run", "pause", "resume", "abort", "confirm", "retreat", "rearm", "swab-out", "refill", "status",
+               "estop", "ledger"):
         from services.task.cli import main as task_main
 
         return task_main(args)
