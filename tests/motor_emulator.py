@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from services.motors import protocol as pr
-from services.motors.profile import shape
+from services.robot_model.profile import shape
 
 
 @dataclass
