@@ -38,6 +38,7 @@ from services.interfaces.safety import EStop, Heartbeat
 from services.robot_model import model as kin
 from services.robot_model.robot import load_model
 
+from .clients import Heartbeats
 from .conftest import ROOT
 
 pytestmark = pytest.mark.integration
@@ -277,41 +278,13 @@ def plan_points(goal_alpha: list[float], speed_rad_s: float, rate_hz: float = 50
             for t, cab, al in zip(p.t_s, p.cable_mm, p.alpha, strict=True)]
 
 
-class Beats:
-    """A client's token and a heartbeat thread (every 20 ms) that the test can silence."""
-
-    def __init__(self, session: zenoh.Session, keys: Keys, name: str) -> None:
-        self.token = session.liveliness().declare_token(keys.alive(name))
-        self.pub = session.declare_publisher(keys.safety_heartbeat)
-        self.name, self.quiet, self.done = name, threading.Event(), threading.Event()
-        self.thread = threading.Thread(target=self._run, daemon=True)
-        self.thread.start()
-
-    def _run(self) -> None:
-        n = 0
-        while not self.quiet.is_set():
-            self.pub.put(encode(Heartbeat(stamp_ns=time.time_ns(), seq=n, client=self.name)))
-            n += 1
-            self.quiet.wait(0.02)
-        self.done.set()
-
-    def silence(self) -> None:
-        self.quiet.set()
-        self.thread.join()
-
-    def close(self) -> None:
-        self.silence()
-        self.pub.undeclare()
-        self.token.undeclare()
-
-
 def test_deadman_stops_a_trajectory_within_deadman_s_plus_one_cycle(start_service, session, keys):
     """Heartbeats stop mid-trajectory: on the motors' own stamps, last beat heard -> ramp started within
     deadman_s + one cycle, and -> done (every motor at rest) within 150 ms."""
     start_service("motors")
     w = Watch(session, keys)
     cmd = Cmd(session, keys, "runner")
-    beats = Beats(session, keys, "runner")
+    beats = Heartbeats(session, keys, "runner")
     try:
         cmd(Enable)
         cmd(Home)

@@ -16,7 +16,6 @@ from services.common.bus import RequestError, request
 from services.common.messages import ErrorReply, decode, encode
 from services.interfaces.motors import MotorReading, MotorState, MotorStatus
 from services.interfaces.platform import BaseCmd, BaseReply, BaseRequest
-from services.interfaces.safety import Heartbeat
 from services.interfaces.sim import SwabStatus, WorldState
 from services.interfaces.toolhead import (
     Detections,
@@ -33,6 +32,7 @@ from services.robot_model import model as m
 from services.robot_model.robot import load_model
 from services.station import geometry as g
 
+from .clients import Heartbeats
 from .conftest import ROOT
 
 pytestmark = pytest.mark.integration
@@ -102,30 +102,6 @@ def _base(session: zenoh.Session, keys: Any, rid: str, **kw: Any) -> BaseReply:
                    BaseReply, timeout_s=10.0)
 
 
-class Commander:
-    """The commanding client's liveliness token and 20 ms heartbeat, which the stage's deadman follows."""
-
-    def __init__(self, session: zenoh.Session, keys: Any, name: str = "test") -> None:
-        self.token = session.liveliness().declare_token(keys.alive(name))
-        self.pub = session.declare_publisher(keys.safety_heartbeat)
-        self.name = name
-        self.stop = threading.Event()
-        self.thread = threading.Thread(target=self._run, daemon=True)
-        self.thread.start()
-
-    def _run(self) -> None:
-        seq = 0
-        while not self.stop.wait(0.02):
-            self.pub.put(encode(Heartbeat(stamp_ns=time.time_ns(), seq=seq, client=self.name)))
-            seq += 1
-
-    def close(self) -> None:
-        self.stop.set()
-        self.thread.join()
-        self.pub.undeclare()
-        self.token.undeclare()
-
-
 def _suction(session: zenoh.Session, keys: Any, rid: str, cmd: SuctionCmd) -> SuctionReply:
     return request(session, keys.tool_suction_cmd, SuctionCommand(id=rid, stamp_ns=time.time_ns(), seq=0, cmd=cmd,
                                                                    client="test"),
@@ -150,7 +126,7 @@ def test_sim_and_tool_head_over_zenoh(start_service, session, keys, tmp_path):
     force = Latest(session, keys.tool_force, ForceReading)
     status = Latest(session, keys.tool_status, ToolStatus)
     motors = MotorFeed(session, keys.motors_state)
-    commander = Commander(session, keys)
+    commander = Heartbeats(session, keys, "test")
     try:
         motors.alpha = DOWN.copy()
         sim = start_service("sim", cfg)

@@ -19,9 +19,10 @@ import zenoh
 from services.common.bus import RequestError, request
 from services.common.keys import Keys
 from services.common.messages import ErrorReply, decode, encode
-from services.interfaces.safety import EStop, Heartbeat
+from services.interfaces.safety import EStop
 from services.interfaces.toolhead import SuctionCmd, SuctionCommand, SuctionReply, SuctionState, ToolStatus
 
+from .clients import Heartbeats
 from .conftest import ROOT
 from .toolhead_emulator import ToolheadEmulator
 
@@ -63,29 +64,6 @@ class Latest(Generic[T]):
 
     def close(self) -> None:
         self.sub.undeclare()
-
-
-class Beats:
-    """The commanding client's heartbeat, every 20 ms like the task runner's, until stopped."""
-
-    def __init__(self, session: zenoh.Session, keys: Keys, client: str = CLIENT) -> None:
-        self.pub = session.declare_publisher(keys.safety_heartbeat)
-        self.client = client
-        self.stop = threading.Event()
-        self.thread = threading.Thread(target=self._run, daemon=True)
-        self.thread.start()
-
-    def _run(self) -> None:
-        seq = 0
-        while not self.stop.wait(0.02):
-            self.pub.put(encode(Heartbeat(stamp_ns=time.time_ns(), seq=seq, client=self.client)))
-            seq += 1
-
-    def close(self) -> None:
-        if not self.stop.is_set():
-            self.stop.set()
-            self.thread.join()
-            self.pub.undeclare()
 
 
 def suction(session: zenoh.Session, keys: Keys, rid: str, cmd: SuctionCmd, client: str = CLIENT) -> SuctionReply:
@@ -132,7 +110,7 @@ def head(tmp_path: Path, session: zenoh.Session, keys: Keys) -> Iterator[dict[st
 def test_estop_while_holding_keeps_the_seal_and_latches(head, start_service, session, keys):
     board, state, status = head["board"], head["state"], head["status"]
     token = session.liveliness().declare_token(keys.alive(CLIENT))
-    beats = Beats(session, keys)
+    beats = Heartbeats(session, keys, CLIENT, token=False)
     try:
         start_service("vision", head["cfg"])
         state.wait(lambda s: not s.pump_on and not s.vent_open, 10.0, "the board's first state")
@@ -269,7 +247,7 @@ def test_bad_and_unpermitted_commands_change_nothing(head, start_service, sessio
 def test_silent_client_is_reported_and_the_cup_keeps_holding(head, start_service, session, keys):
     board, state, status = head["board"], head["state"], head["status"]
     token = session.liveliness().declare_token(keys.alive(CLIENT))
-    beats = Beats(session, keys)
+    beats = Heartbeats(session, keys, CLIENT, token=False)
     try:
         start_service("vision", head["cfg"])
         state.wait(lambda s: True, 10.0, "the board's first state")
@@ -289,7 +267,7 @@ def test_silent_client_is_reported_and_the_cup_keeps_holding(head, start_service
         assert refused(session, keys, "v-1", SuctionCmd.VENT).code == "no_client"
         # The client comes back: the report clears by itself.
         token = session.liveliness().declare_token(keys.alive(CLIENT))
-        beats = Beats(session, keys)
+        beats = Heartbeats(session, keys, CLIENT, token=False)
         status.wait(lambda s: s.deadman is None, 5.0, "the client back")
     finally:
         beats.close()
