@@ -40,6 +40,7 @@ tools:
   demo         the simulated stack runs the whole procedure, recorded to runs/<id>/ (what `make demo` runs)
   kinematics-demo   the kinematics service alone, queried over Zenoh, with workspace plots
   workspace    sample the workspace and write PNG plots
+  certs        the deployment's TLS certificates: `swab certs init|check|issue|show`
 
 `swab <command> --help` for a command's options.
 """
@@ -82,6 +83,10 @@ def main(argv: list[str] | None = None) -> int:
         from services.kinematics.demo import main as kdemo_main
 
         return kdemo_main(rest)
+    if cmd == "certs":
+        from services.common.pki_cli import main as certs_main
+
+        return certs_main(rest)
     if cmd == "workspace":
         from services.robot_model.workspace import main as ws_main
 
