@@ -19,6 +19,10 @@ from services.common.keys import Keys
 from services.common.launch import ServiceProcess, open_router
 
 ROOT = Path(__file__).resolve().parents[1]
+# The suite's services and sessions run in plain TCP: SWAB_INSECURE=1 is the explicit development switch
+# (docs/security.md), inherited by every service process a test starts. tests/test_security_*.py unset it
+# (monkeypatch) and run the secure stack: certificates, mutual TLS and the generated access control.
+os.environ.setdefault("SWAB_INSECURE", "1")
 # The test process's Zenoh runtime (its in-process routers and client sessions) at real-time priority,
 # as the robot's router is (docs/timing.md); its Python threads, the tests themselves, stay normal. The
 # runtime starts with the first session of the process and is shared by every later one.

@@ -53,6 +53,10 @@ def service_argparser(name: str, default_config: str) -> argparse.ArgumentParser
     ap.add_argument("--prefix", default=None, help="key-expression prefix (overrides [bus].prefix)")
     ap.add_argument("--set", action="append", default=[], metavar="TABLE.KEY=VALUE", dest="overrides",
                     help="override one config value, e.g. --set task.ledger=runs/x/ledger.sqlite (VALUE is TOML)")
+    ap.add_argument("--pki", default=None, metavar="DIR",
+                    help="the deployment's certificates (overrides [bus].pki; default .swab/pki)")
+    ap.add_argument("--insecure", action="store_true",
+                    help="plain TCP without authentication or access control (development only; logged loudly)")
     ap.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     return ap
 
@@ -107,6 +111,10 @@ def run_service_cli(
         cfg.bus.connect = args.connect
     if args.prefix:
         cfg.bus.prefix = args.prefix
+    if args.pki:
+        cfg.bus.pki = args.pki
+    if args.insecure:
+        cfg.bus.insecure = True
     try:
         main(cfg, args.config)
     except (ConfigError, ValueError, RuntimeError) as exc:

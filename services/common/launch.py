@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import signal
@@ -14,6 +15,7 @@ from pathlib import Path
 
 import zenoh
 
+from . import acl, tls
 from .bus import zenoh_config
 
 log = logging.getLogger(__name__)
@@ -118,10 +120,25 @@ class ServiceProcess:
             self._log.close()
 
 
-def open_router(endpoint: str | list[str], config: str | Path = ROOT / "configs/zenoh/router.json5") -> zenoh.Session:
-    """The embedded router: a Python session in router mode routes between clients, no zenohd needed."""
+def open_router(endpoint: str | list[str], config: str | Path = ROOT / "configs/zenoh/router.json5", *,
+                pki: str | Path = ".swab/pki", insecure: bool = False, prefix: str = "swab",
+                profile: str = "sim") -> zenoh.Session:
+    """The embedded router: a Python session in router mode routes between clients, no zenohd needed.
+
+    Secure (the default): it listens on TLS with the `router` certificate, requires every client's certificate
+    (mutual TLS) and enforces the access control generated from the topic registry for `prefix` and
+    `profile` (services/common/acl.py), deny by default. `insecure`: plain TCP, no access control.
+    """
     listen = [endpoint] if isinstance(endpoint, str) else list(endpoint)
-    return zenoh.open(zenoh_config(config, listen=listen))
+    cfg = zenoh_config(config, listen=listen, role="router", pki=pki, insecure=insecure)
+    if not tls.insecure_requested(insecure):
+        cfg.insert_json5("access_control", json.dumps(acl.access_control(prefix, profile)))
+    return zenoh.open(cfg)
+
+
+def security_args(pki: str | Path, insecure: bool) -> list[str]:
+    """The command-line flags that hand a process the same security settings (`--pki DIR` / `--insecure`)."""
+    return ["--insecure"] if tls.insecure_requested(insecure) else ["--pki", str(pki)]
 
 
 class RouterProcess:
@@ -132,7 +149,7 @@ class RouterProcess:
     READY = "router listening on"
 
     def __init__(self, endpoint: str, log_dir: str | Path | None = None,
-                 config: str | Path = ROOT / "configs/zenoh/router.json5") -> None:
+                 config: str | Path = ROOT / "configs/zenoh/router.json5", extra: list[str] | None = None) -> None:
         self.name = "router"
         self.endpoint = endpoint
         d = Path(log_dir) if log_dir else Path(tempfile.mkdtemp(prefix="swab-"))
@@ -141,7 +158,8 @@ class RouterProcess:
         self._ready = threading.Event()
         env = {**os.environ, "SWAB_PARENT_PID": str(os.getpid())}
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "services.stack.router", "--listen", endpoint, "--config", str(config)],
+            [sys.executable, "-m", "services.stack.router", "--listen", endpoint, "--config", str(config),
+             *(extra or [])],
             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
         # The log is copied from the pipe by a thread that also spots the readiness line.
         self._copier = threading.Thread(target=self._copy, name="router-log", daemon=True)

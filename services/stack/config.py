@@ -26,7 +26,7 @@ class StackService(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
 
 class StackParams(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     router: RouterMode = "embedded"
-    router_endpoint: str = "tcp/127.0.0.1:7447"
+    router_endpoint: str = "tls/127.0.0.1:7447"
     router_config: str = "configs/zenoh/router.json5"
     start_timeout_s: PositiveS = 30.0
     # The SIGTERM grace of each service, from its own SIGTERM (services/common/launch.py STOP_GRACE_S).

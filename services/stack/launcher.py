@@ -10,10 +10,10 @@ from pathlib import Path
 
 import zenoh
 
-from services.common import realtime
+from services.common import realtime, tls
 from services.common.bus import BusConfig, BusError, open_session
 from services.common.keys import Keys
-from services.common.launch import ServiceProcess, open_router
+from services.common.launch import ServiceProcess, open_router, security_args
 from services.common.messages import CodecError, decode
 from services.interfaces.task import TaskState
 
@@ -43,7 +43,8 @@ class Stack:
         self.config_dir = Path(config_dir)
         self.backend = backend
         self.log_dir = Path(log_dir)
-        self.endpoint = endpoint or cfg.stack.router_endpoint
+        self.insecure = tls.insecure_requested(cfg.bus.insecure)
+        self.endpoint = tls.endpoint_for(endpoint or cfg.stack.router_endpoint, self.insecure)
         self.router_mode: RouterMode = router or cfg.stack.router
         self.keys = Keys(cfg.bus.prefix)
         self.names = [s.name for s in cfg.stack.services if backend in s.backends]
@@ -82,12 +83,16 @@ class Stack:
                 # The process's first Zenoh session: its runtime threads (all our traffic) at the router's
                 # real-time priority, this process's Python threads at normal priority.
                 with realtime.elevated("router"):
-                    self.router = open_router(self.endpoint, self.cfg.stack.router_config)
+                    self.router = open_router(self.endpoint, self.cfg.stack.router_config, pki=self.cfg.bus.pki,
+                                              insecure=self.insecure, prefix=self.cfg.bus.prefix,
+                                              profile=self.backend)
             except Exception as exc:
                 raise StackError(f"cannot start the embedded router on {self.endpoint}: {exc}") from exc
         try:
+            # The stack watches the tokens and the runner's state as the operator's console does.
             self.session = open_session(BusConfig(prefix=self.cfg.bus.prefix, zenoh=self.cfg.bus.zenoh,
-                                                  connect=[self.endpoint]))
+                                                  connect=[self.endpoint], pki=self.cfg.bus.pki,
+                                                  insecure=self.insecure), "operator")
         except BusError as exc:
             raise StackError(f"cannot reach the {self.router_mode} router at {self.endpoint}: {exc}") from exc
         self._token_sub = self.session.liveliness().declare_subscriber(
@@ -106,7 +111,8 @@ class Stack:
         if old is not None:
             old.wait_stopped()  # already dead: reaps it and closes its log handle
         sp = ServiceProcess(name, cfg_path, self.endpoint,
-                            extra=["--prefix", self.cfg.bus.prefix, *self.extra_args.get(name, [])],
+                            extra=["--prefix", self.cfg.bus.prefix, *security_args(self.cfg.bus.pki, self.insecure),
+                                   *self.extra_args.get(name, [])],
                             log_dir=self.log_dir, append=header is not None, header=header)
         self.procs[name] = sp
         threading.Thread(target=self._reap, args=(sp,), name=f"reap-{name}", daemon=True).start()

@@ -9,7 +9,10 @@ import threading
 import time
 from pathlib import Path
 
+from services.common import pki, tls
+from services.common.bus import BusConfig
 from services.common.config import ConfigError, setup_logging
+from services.common.pki import PkiError
 from services.common.runtime import stop_on_signals
 
 from .config import load_stack
@@ -26,6 +29,16 @@ def status_line(stack: Stack) -> str:
     return f"[{time.strftime('%H:%M:%S')}] {marks}{task}"
 
 
+def prepare_security(bus: BusConfig) -> None:
+    """Secure by default: make the local PKI on first use (a hospital's certificates are used as they are)."""
+    if tls.insecure_requested(bus.insecure):
+        log.warning("%s", tls.INSECURE_WARNING)
+        return
+    d = tls.pki_path(bus.pki)
+    if pki.ensure(d):
+        log.info("made a local certificate authority and one certificate per role in %s (`swab certs show`)", d)
+
+
 def cli(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="swab up", description="Start the router and every service.")
     ap.add_argument("--backend", choices=["sim", "real"], default="sim", help="simulated or real hardware")
@@ -33,6 +46,10 @@ def cli(argv: list[str] | None = None) -> int:
     ap.add_argument("--endpoint", default=None, help="router endpoint (default from stack.toml)")
     ap.add_argument("--router", choices=["embedded", "external"], default=None,
                     help="run the router here (embedded) or join one on --endpoint (external); default stack.toml")
+    ap.add_argument("--pki", default=None, metavar="DIR",
+                    help="the deployment's certificates (default [bus].pki, .swab/pki; made on first use)")
+    ap.add_argument("--insecure", action="store_true",
+                    help="plain TCP, no authentication, no access control (development only; logged loudly)")
     ap.add_argument("--log-dir", default=None, help="service logs (default runs/up-<time>)")
     ap.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     args = ap.parse_args(argv)
@@ -40,6 +57,15 @@ def cli(argv: list[str] | None = None) -> int:
     try:
         cfg = load_stack(args.config)
     except ConfigError as exc:
+        sys.stderr.write(f"swab up: {exc}\n")
+        return 2
+    if args.pki:
+        cfg.bus.pki = args.pki
+    if args.insecure:
+        cfg.bus.insecure = True
+    try:
+        prepare_security(cfg.bus)
+    except (PkiError, OSError) as exc:
         sys.stderr.write(f"swab up: {exc}\n")
         return 2
     log_dir = Path(args.log_dir or f"runs/up-{time.strftime('%Y%m%d-%H%M%S')}")

@@ -1,0 +1,137 @@
+"""The router's access control, deny by default, derived from the topic registry: who may do what on each key.
+
+Each topic's publisher (or queryable) and consumers in services/interfaces/topics.py are roles, which are
+certificate common names (services/common/pki.py ROLES). From them, per role:
+- a sample's publisher may `put` it (ingress); each consumer may declare a subscriber (ingress) and is sent
+  its samples (egress `put`);
+- a query's server may declare the queryable (ingress), is sent the queries (egress) and may reply
+  (ingress); each consumer may query (ingress) and is sent the replies (egress);
+- every role declares its own liveliness token `alive/<role>` and nobody else's; the consumers of `alive/*`
+  may subscribe to and query the tokens;
+- every identity may publish the e-stop; the recorder subscribes to everything and sees every query (it never
+  replies); the router (a router-to-router link, across hosts) is trusted with everything;
+- the simulator's keys exist only in the `sim` profile: under `real`, nothing may touch `sim/**`.
+`python -m services.common.acl --profile sim` prints the JSON5 `access_control` table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections import defaultdict
+from typing import Any
+
+from services.interfaces import topics
+from services.interfaces.topics import Kind
+
+from .pki import ROLES
+
+# Registry names that are not certificates: what they act as on the bus (or nothing: offline or via a role).
+ALIASES = {"demo": "operator", "stack": "operator"}
+OFF_BUS = frozenset({"tests", "bench", "lockstep replay"})
+EVERYONE = "anyone"
+SELF = "every service"
+PROFILES = ("sim", "real")
+# Every message type Zenoh's ACL filters (1.x names).
+MESSAGES = ("put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
+            "liveliness_token", "liveliness_query", "declare_liveliness_subscriber")
+
+Grants = dict[str, dict[tuple[str, str], set[str]]]  # role -> (message, flow) -> key expressions
+
+
+def roles_of(name: str) -> tuple[str, ...]:
+    """The roles a registry name stands for: `a,b` lists, `anyone`, aliases; () for off-bus consumers."""
+    if name in (EVERYONE, SELF):
+        return ROLES
+    if name in OFF_BUS:
+        return ()
+    out = []
+    for part in (p.strip() for p in name.split(",")):
+        role = ALIASES.get(part, part)
+        if role not in ROLES:
+            raise ValueError(f"topic registry names {part!r}, which is not a role ({', '.join(ROLES)}) "
+                             f"nor an alias ({', '.join(ALIASES)}) nor off the bus ({', '.join(sorted(OFF_BUS))})")
+        out.append(role)
+    return tuple(out)
+
+
+def grants(prefix: str, profile: str) -> Grants:
+    """What each role may do, from the registry, for one deployment profile."""
+    if profile not in PROFILES:
+        raise ValueError(f"profile {profile!r}: expected one of {', '.join(PROFILES)}")
+    g: Grants = defaultdict(lambda: defaultdict(set))
+    everything = f"{prefix}/**"
+    for t in topics.TOPICS:
+        if profile != "sim" and t.suffix.startswith("sim/"):
+            continue
+        key = t.key(prefix)
+        servers = roles_of(t.publisher)
+        consumers = {r for c in t.consumers for r in roles_of(c)}
+        if t.kind is Kind.SAMPLE:
+            for r in servers:
+                g[r]["put", "ingress"].add(key)
+            for r in consumers | {"recorder"}:
+                g[r]["declare_subscriber", "ingress"].add(key)
+                g[r]["put", "egress"].add(key)
+        elif t.kind is Kind.QUERY:
+            for r in servers:
+                g[r]["declare_queryable", "ingress"].add(key)
+                g[r]["query", "egress"].add(key)
+                g[r]["reply", "ingress"].add(key)
+            for r in consumers:
+                g[r]["query", "ingress"].add(key)
+                g[r]["reply", "egress"].add(key)
+            # The recorder's wiretap: a queryable on everything that never replies (records the requests).
+            g["recorder"]["query", "egress"].add(key)
+        else:  # liveliness tokens: each role its own; the consumers watch all of them
+            for r in ROLES:
+                g[r]["liveliness_token", "ingress"].add(key.replace("*", r))
+            for r in consumers:
+                for m in ("declare_liveliness_subscriber", "liveliness_query"):
+                    g[r][m, "ingress"].add(key)
+                g[r]["liveliness_token", "egress"].add(key)
+                g[r]["reply", "egress"].add(key)
+    g["recorder"]["declare_subscriber", "ingress"].add(everything)
+    g["recorder"]["declare_queryable", "ingress"].add(everything)
+    if profile != "sim":
+        g.pop("sim", None)
+    return g
+
+
+def access_control(prefix: str = "swab", profile: str = "sim") -> dict[str, Any]:
+    """The `access_control` table of the router's Zenoh config."""
+    rules: list[dict[str, Any]] = []
+    subjects: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
+    g = grants(prefix, profile)
+    for role in ROLES:
+        ids = []
+        if role == "router":
+            rules.append({"id": "router-all", "messages": list(MESSAGES), "flows": ["ingress", "egress"],
+                          "permission": "allow", "key_exprs": ["**"]})
+            ids.append("router-all")
+        for (message, flow), keys in sorted(g.get(role, {}).items() if role != "router" else ()):
+            rid = f"{role}-{message}-{flow}"
+            rules.append({"id": rid, "messages": [message], "flows": [flow], "permission": "allow",
+                          "key_exprs": sorted(keys)})
+            ids.append(rid)
+        if not ids:
+            continue
+        subjects.append({"id": role, "cert_common_names": [role]})
+        policies.append({"id": f"{role}-policy", "rules": ids, "subjects": [role]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m services.common.acl", description="Print the router's ACL.")
+    ap.add_argument("--prefix", default="swab")
+    ap.add_argument("--profile", default="sim", choices=PROFILES)
+    args = ap.parse_args(argv)
+    sys.stdout.write(json.dumps(access_control(args.prefix, args.profile), indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,156 @@
+"""Zenoh's own log on a router: access-control denials and refused TLS handshakes, counted and logged by name.
+
+A denied put or query is dropped silently: the sender is not told (by design), so the router must say it.
+Zenoh writes its decisions only as trace lines of its Rust logger to file descriptor 2, with no Python hook.
+`RouterAudit.start()` therefore points fd 2 at a pipe read by one thread: it keeps the ACL's denial lines
+(and the identity behind each session id), drops the ACL's "authorized" chatter, logs every refused TLS
+handshake, and passes every other line on to the real stderr unchanged (Python's own log lines included).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import logging
+import os
+import re
+import sys
+import threading
+import time
+from collections import Counter
+from typing import IO
+
+log = logging.getLogger("swab.router.audit")
+
+ACL_TARGET = "zenoh::net::routing::interceptor::access_control"
+RUST_LOG = f"warn,{ACL_TARGET}=trace"
+_ANSI = re.compile(rb"\x1b\[[0-9;]*m")
+_WHO = re.compile(rb"([0-9a-f]{16,32}) on [^ ]*CertCommonName\(([^)]*)\)")
+# A decision (a key's permissions are first computed for every action at once, then every message logs the
+# cached verdict of its own action: only those lines are attempts).
+_DENIED = re.compile(rb"Using cached result: ([0-9a-f]{16,32}) is unauthorized to (.+?) \((ingress|egress)\) on (\S+)")
+_NO_SUBJECT = re.compile(rb"([0-9a-f]{16,32}) did not match any configured ACL subject")
+_TLS = re.compile(rb"zenoh_link_tls\S*: (.*?)(?: Hint:.*)?$")
+
+
+class RouterAudit:
+    """Counts of denied actions per (identity, action, flow, key) and refused handshakes; see the module doc."""
+
+    def __init__(self, summary_every_s: float = 10.0) -> None:
+        self.denied: Counter[tuple[str, str, str, str]] = Counter()
+        self.refused: Counter[str] = Counter()
+        self.unknown_subjects = 0
+        self.summary_every_s = summary_every_s
+        self._who: dict[bytes, str] = {}
+        self._lock = threading.Lock()
+        self._thread: threading.Thread | None = None
+        self._out: IO[bytes] | None = None
+        self._saved_fd: int | None = None
+        self._read_fd: int | None = None
+        self._text: IO[str] | None = None
+
+    def start(self) -> RouterAudit:
+        """Before the router's session opens (Zenoh's logger is initialised here, once per process)."""
+        import zenoh
+
+        os.environ["RUST_LOG"] = RUST_LOG
+        sys.stderr.flush()
+        self._saved_fd = os.dup(2)
+        self._out = os.fdopen(os.dup(self._saved_fd), "wb", buffering=0)
+        # Python's own log keeps the real stderr: only Zenoh's Rust logger writes into the pipe.
+        self._text = io.TextIOWrapper(os.fdopen(os.dup(self._saved_fd), "wb"), line_buffering=True)
+        for h in logging.getLogger().handlers:
+            if isinstance(h, logging.StreamHandler) and h.stream in (sys.stderr, sys.__stderr__):
+                h.setStream(self._text)
+        sys.stderr = self._text
+        r, w = os.pipe()
+        os.dup2(w, 2)
+        os.close(w)
+        self._read_fd = r
+        self._thread = threading.Thread(target=self._run, name="router-audit", daemon=True)
+        self._thread.start()
+        zenoh.try_init_log_from_env()
+        return self
+
+    def stop(self) -> None:
+        """Give fd 2 back (the reader sees EOF once no one else holds the pipe) and log the totals."""
+        if self._saved_fd is None:
+            return
+        sys.stderr.flush()
+        os.dup2(self._saved_fd, 2)
+        os.close(self._saved_fd)
+        self._saved_fd = None
+        if self._thread is not None:
+            self._thread.join(2.0)
+        self.log_summary(final=True)
+
+    def total_denied(self) -> int:
+        with self._lock:
+            return sum(self.denied.values())
+
+    def log_summary(self, final: bool = False) -> None:
+        with self._lock:
+            if not self.denied and not self.refused and not final:
+                return
+            n, m = sum(self.denied.values()), sum(self.refused.values())
+            top = ", ".join(f"{who} {act} ({flow}) on {key} x{c}" for (who, act, flow, key), c
+                            in self.denied.most_common(5))
+        log.warning("access control: %d denied%s; %d TLS handshakes refused%s", n, f" ({top})" if top else "",
+                    m, " (totals at exit)" if final else "")
+
+    # --- the reader thread ------------------------------------------------------------------------------
+    def _run(self) -> None:
+        assert self._read_fd is not None
+        buf = b""
+        last = time.monotonic()
+        with os.fdopen(self._read_fd, "rb", buffering=0) as pipe:
+            while True:
+                chunk = pipe.read(65536)
+                if not chunk:
+                    break
+                buf += chunk
+                *lines, buf = buf.split(b"\n")
+                for line in lines:
+                    self._line(line)
+                if time.monotonic() - last > self.summary_every_s:
+                    last = time.monotonic()
+                    self.log_summary()
+        if buf:
+            self._line(buf)
+
+    def _line(self, raw: bytes) -> None:
+        if ACL_TARGET.encode() not in raw:
+            tls = _TLS.search(_ANSI.sub(b"", raw))
+            if tls:
+                why = tls.group(1).decode(errors="replace")
+                with self._lock:
+                    self.refused[why] += 1
+                log.warning("TLS handshake refused: %s", why)
+                return
+            self._forward(raw + b"\n")
+            return
+        line = _ANSI.sub(b"", raw)
+        who = _WHO.search(line)
+        if who:
+            self._who[who.group(1)] = who.group(2).decode(errors="replace")
+        d = _DENIED.search(line)
+        if d:
+            zid, action, flow, key = (g.decode(errors="replace") for g in d.groups())
+            name = self._who.get(d.group(1), f"session {zid[:8]}")
+            k = (name, action.lower(), flow, key)
+            with self._lock:
+                self.denied[k] += 1
+                first = self.denied[k] == 1
+            if first:
+                log.warning("access denied: %s may not %s (%s) on %s", name, action.lower(), flow, key)
+            return
+        ns = _NO_SUBJECT.search(line)
+        if ns:
+            self.unknown_subjects += 1
+            log.warning("access control: session %s has no role (its certificate's name is not a role): "
+                        "everything it sends is dropped", ns.group(1).decode()[:8])
+
+    def _forward(self, data: bytes) -> None:
+        if self._out is not None:
+            with contextlib.suppress(OSError):
+                self._out.write(data)
