@@ -60,12 +60,14 @@ def _merge(base: dict[str, Any], over: dict[str, Any]) -> None:
 
 
 def config_dir(tmp: Path, *overrides: dict[str, dict[str, Any]], services: list[str] | None = None) -> Path:
-    """configs/ copied to `tmp`, with each override (file -> nested table) merged in, ledger in `tmp`."""
+    """configs/ copied to `tmp`, with each override (file -> nested table) merged in, ledger and pseudonym key
+    in `tmp`."""
     d = tmp / "configs"
     shutil.copytree(ROOT / "configs", d)
     # Files that name other files get absolute paths into the copy, so the copy's edits are the ones read.
     ov: dict[str, dict[str, Any]] = {
-        "task.toml": {"task": {"ledger": str(tmp / "ledger.sqlite"), "procedure": str(d / "procedure.toml")}},
+        "task.toml": {"task": {"ledger": str(tmp / "ledger.sqlite"), "procedure": str(d / "procedure.toml"),
+                               "pseudonym_key": str(tmp / "secrets/pseudonym.key")}},
         "sim.toml": {"sim": {"station": str(d / "station.toml"), "robot": str(d / "robot.toml")}},
     }
     for o in (FAST, *overrides):

@@ -327,11 +327,14 @@ def _kill_9_and_restart(r, st, tmp_path: Path):
 def test_a_restart_after_a_kill_in_the_mouth_holds_and_retreats_along_the_recorded_axis(tmp_path: Path):
     r, st = make(tmp_path)
     _in_sample(r, st)
-    run_id = r.ctx.run_id
+    run_id, ref = r.ctx.run_id, r.ctx.patient_ref
     r2, st2 = _kill_9_and_restart(r, st, tmp_path)
     assert r2.state == S.FAULT and r2.snapshot().swab_in_mouth and not transitions(st2).count("withdrawing")
+    # The held run is named by its patient's ref from the ledger (the id stays there).
+    assert ref and r2.snapshot().patient_ref == ref and f"patient {ref})" in (r2.last_error or "")
     rep = cmd(r2, st2, Start, sample_id="S2", patient_id="P1")
     assert not rep.accepted and run_id in rep.reason and "interrupted during sample" in rep.reason, rep.reason
+    assert "P1" not in rep.reason
     assert not cmd(r2, st2, Rearm).accepted
     assert cmd(r2, st2, Retreat).accepted
     assert st2.run(lambda: r2.state == S.FAULT and transitions(st2)[-2:] == ["withdrawing", "fault"], 60)

@@ -10,6 +10,10 @@ import msgspec
 from services.common.messages import Fraction, Message, Name, Reply, Request, Seconds, ShortText
 
 SampleId = Annotated[str, msgspec.Meta(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.:\-]+$")]
+# The patient's pseudonym (services/common/pseudonym.py): all the bus and the recordings ever carry of a patient.
+PatientRef = Annotated[str, msgspec.Meta(min_length=18, max_length=18, pattern=r"^p-[0-9a-f]{16}$")]
+# What a recording keeps of a start's patient id (see redact_command); a valid SampleId, so a replay starts.
+REDACTED = "redacted"
 
 
 class TaskStateName(StrEnum):
@@ -35,6 +39,9 @@ class _Cmd(Request, tag_field="cmd", kw_only=True):
 
 
 class Start(_Cmd, tag="start", kw_only=True):
+    """Start a run. `patient_id` goes into the ledger only; the runner replies with its pseudonym
+    (`state.patient_ref`), which is what task/state and the logs carry (docs/privacy.md)."""
+
     procedure: Name = "nucleic-acid"
     sample_id: SampleId
     patient_id: SampleId
@@ -103,7 +110,7 @@ class TaskState(Message, kw_only=True):
     progress: Fraction
     run_id: str | None = None
     sample_id: str | None = None
-    patient_id: str | None = None
+    patient_ref: PatientRef | None = None  # the run's patient, pseudonymous (never the id)
     elapsed_s: Seconds = 0.0
     paused: bool = False
     waiting_confirm: bool = False
@@ -139,3 +146,22 @@ class TaskEvent(Message, kw_only=True):
     key: ShortText = ""
     request: Annotated[str, msgspec.Meta(max_length=1_000_000)] = ""
     reply: Annotated[str, msgspec.Meta(max_length=1_000_000)] = ""
+
+
+def redact_command(payload: bytes) -> bytes:
+    """A `task/cmd` payload as recordings and events may keep it: any `patient_id` replaced by REDACTED.
+
+    Works on the JSON object, not the typed command, so a malformed start (an unknown field) is redacted
+    too; a payload that is not a JSON object is not a command and is kept as it is."""
+    # Every other command, cheaply (the recorder calls this on every query); an escaped key ("patient\u005fid")
+    # decodes to the same field, so any escape takes the full path.
+    if b"patient_id" not in payload and b"\\u" not in payload:
+        return payload
+    try:
+        obj = msgspec.json.decode(payload)
+    except msgspec.DecodeError:
+        return payload
+    if not isinstance(obj, dict) or "patient_id" not in obj:
+        return payload
+    obj["patient_id"] = REDACTED
+    return msgspec.json.encode(obj)

@@ -18,6 +18,7 @@ import zenoh
 from services.common.bus import undeclare_all
 from services.common.keys import Keys
 from services.interfaces.record import RecordStatus
+from services.interfaces.task import redact_command
 
 from .schemas import LIVELINESS, QUERY, SAMPLE, LivelinessEvent
 from .sink import CHANNEL_META, RECORDER_END_META, RECORDER_META, McapSink
@@ -175,6 +176,8 @@ class Recorder:
                 if isinstance(item, zenoh.Query):
                     self._status_query(item)
                 elif item[0]:
+                    if item[0] == QUERY:  # a start's patient id never reaches the file (docs/privacy.md)
+                        item = (item[0], item[1], redact_command(item[2]), item[3], item[4])
                     sink.write(*item)
                     self.stats.received += 1
                     self.stats.written += 1

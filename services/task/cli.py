@@ -1,5 +1,6 @@
 """`swab run|pause|resume|abort|confirm|retreat|rearm|swab-out|refill|status|estop|ledger`: operate the task
-runner."""
+runner. `swab ledger` reads the local ledger (the one place with patient ids); `swab ledger forget` deletes a
+run's personal data (services/task/forget.py)."""
 
 from __future__ import annotations
 
@@ -31,6 +32,7 @@ from services.interfaces.task import (
     TaskStateName,
 )
 
+from . import forget
 from .ledger import Ledger
 
 TERMINAL = {TaskStateName.DONE, TaskStateName.FAULT, TaskStateName.IDLE}
@@ -111,6 +113,47 @@ def follow(session: zenoh.Session, keys: Keys, run_id: str | None, timeout_s: fl
         sub.undeclare()
 
 
+def _ledger(args: argparse.Namespace) -> int:
+    if not Path(args.db).exists():
+        sys.stderr.write(f"swab ledger: no ledger at {args.db}\n")
+        return 1
+    lg = Ledger(args.db)
+    try:
+        if args.ledger_cmd == "forget":
+            return _forget(lg, args.run_ids, args.yes)
+        print(f"{'run':<34} {'sample':<12} {'patient':<12} {'ref':<18} {'slot':<4} {'tube':<6} {'step':<14} "
+              f"{'outcome':<11} reason")
+        for r in lg.runs(args.limit):
+            slot = "-" if r.slot is None else str(r.slot)
+            patient = "(forgotten)" if r.forgotten_ns is not None else r.patient_id
+            print(f"{r.run_id:<34} {r.sample_id:<12} {patient:<12} {r.patient_ref or '-':<18} {slot:<4} "
+                  f"{r.tube_id or '-':<6} {r.step:<14} {r.outcome:<11} {r.failure_reason or ''}")
+    finally:
+        lg.close()
+    return 0
+
+
+def _forget(lg: Ledger, run_ids: list[str], yes: bool) -> int:
+    try:
+        plan = forget.plan(lg, run_ids)
+    except forget.ForgetError as exc:
+        sys.stderr.write(f"swab ledger forget: {exc}; nothing was deleted\n")
+        return 1
+    if not yes:
+        print("would:\n  " + "\n  ".join(plan.lines()) + "\npass --yes to do it (it cannot be undone)")
+        return 2
+    try:
+        clean = forget.apply(lg, plan, time.time_ns())
+    except OSError as exc:
+        sys.stderr.write(f"swab ledger forget: {exc}; the ledger rows are unchanged, run it again\n")
+        return 1
+    print("done:\n  " + "\n  ".join(plan.lines()))
+    if not clean:
+        print(f"note: {lg.path}-wal may still hold the old values (a reader was busy): run this again when the "
+              "task runner is idle or stopped")
+    return 0
+
+
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="swab", description="Operate the task runner.")
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -138,29 +181,23 @@ def main(argv: list[str]) -> int:
                                       "was cut off at the first one: a router restarting, a frozen process)")
     es.add_argument("--reason", default="operator e-stop")
     es.add_argument("--repeat-s", type=float, default=ESTOP_REPEAT_S, help="keep publishing this long, s")
-    led = sub.add_parser("ledger", help="list the sample ledger")
+    led = sub.add_parser("ledger", help="list the sample ledger (with the patient ids: it is the only place "
+                                        "that has them); `swab ledger forget` deletes a run's personal data")
     led.add_argument("--db", default="runs/ledger.sqlite")
     led.add_argument("--limit", type=int, default=50)
+    fg = led.add_subparsers(dest="ledger_cmd").add_parser(
+        "forget", help="delete runs' recordings (their run directory) and clear their patient in the ledger; "
+                       "the rows stay as the samples' record")
+    fg.add_argument("run_ids", nargs="+", metavar="RUN_ID")
+    fg.add_argument("--yes", action="store_true", help="do it (without: only say what would be deleted)")
+    fg.add_argument("--db", default=argparse.SUPPRESS, help="the ledger (default runs/ledger.sqlite)")
     for p in sub.choices.values():
         if p is not led:
             _common(p)
     args = ap.parse_args(argv)
 
     if args.cmd == "ledger":
-        if not Path(args.db).exists():
-            sys.stderr.write(f"swab ledger: no ledger at {args.db}\n")
-            return 1
-        lg = Ledger(args.db)
-        try:
-            print(f"{'run':<34} {'sample':<12} {'patient':<10} {'slot':<4} {'tube':<6} {'step':<14} {'outcome':<11} "
-                  "reason")
-            for r in lg.runs(args.limit):
-                slot = "-" if r.slot is None else str(r.slot)
-                print(f"{r.run_id:<34} {r.sample_id:<12} {r.patient_id:<10} {slot:<4} {r.tube_id or '-':<6} "
-                      f"{r.step:<14} {r.outcome:<11} {r.failure_reason or ''}")
-        finally:
-            lg.close()
-        return 0
+        return _ledger(args)
 
     keys = Keys(args.prefix)
     session = open_session(BusConfig(prefix=args.prefix, connect=args.connect))
@@ -199,6 +236,7 @@ def main(argv: list[str]) -> int:
                 print(f"swab in the mouth: {'maybe' if st.swab_in_mouth else 'no'}; slots full {st.slots_full}; "
                       f"tubes free {st.tubes_free}")
             return 0
+        print(f"run {st.run_id}: sample {args.sample}, patient {st.patient_ref} (the ledger links the two)")
         final = follow(session, keys, st.run_id, args.max_time)
         if final is None:
             sys.stderr.write("swab run: no end of the run within --max-time\n")

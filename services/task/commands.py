@@ -20,6 +20,7 @@ from services.interfaces.task import (
     TaskCommand,
     TaskEventKind,
     TaskReply,
+    redact_command,
 )
 from services.interfaces.task import TaskStateName as S
 
@@ -42,8 +43,10 @@ def handle(rn: Runner, cmd: TaskCommand) -> TaskReply:
         log.exception("command %s failed", type(cmd).__name__)
         rn.fail(Cause("bug", f"internal error in the task runner on {type(cmd).__name__.lower()}: {exc!r}"))
         ok, reason = False, f"internal error: {exc!r}"
+    # The command as recordings keep it (a start's patient id redacted, as the recorder does with the query):
+    # a replay of the recording echoes the same bytes.
     rn.status.note(TaskEventKind.COMMAND, trigger=f"task/{type(cmd).__name__.lower()}",
-                   reason="accepted" if ok else "rejected: " + reason, request=encode(cmd).decode())
+                   reason="accepted" if ok else "rejected: " + reason, request=redact_command(encode(cmd)).decode())
     return TaskReply(id=cmd.id, stamp_ns=rn.world.now_ns(), seq=rn.node.seq(rn.keys.task_cmd),
                      accepted=ok, reason=reason[:1024], state=rn.snapshot())
 
@@ -168,8 +171,9 @@ def _start(rn: Runner, cmd: Start) -> tuple[bool, str]:
         rn.begin_run(cmd, slot, tube)
     except Exception as exc:  # sqlite3.IntegrityError and friends: no run without a ledger row
         return False, f"ledger: {exc}"
-    rn.fire("start", f"start {cmd.procedure} sample {cmd.sample_id} patient {cmd.patient_id} "
-                     f"(slot {slot}, tube {tube})")
+    # No patient in the reason: task/state carries the ref, and a replay (whose start has the redacted id and
+    # whose key is another) gives the same reason.
+    rn.fire("start", f"start {cmd.procedure} sample {cmd.sample_id} (slot {slot}, tube {tube})")
     return True, ""
 
 

@@ -17,6 +17,9 @@ WindowS = Annotated[float, msgspec.Meta(gt=0.0, le=3600.0)]
 class TaskParams(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     procedure: str = "configs/procedure.toml"
     ledger: str = "runs/ledger.sqlite"
+    # The patient pseudonym key (32 random bytes, made on first use, 0600); relative to the project root.
+    # Only the task runner reads it: the ledger keeps the patient id, everything else the ref (docs/privacy.md).
+    pseudonym_key: str = ".swab/secrets/pseudonym.key"
     # Where the session recording of a run goes, written into the ledger row (the recorder writes it).
     recording: str | None = None
     # Heartbeat period on safety/heartbeat; every actuator's deadman expects one well within its deadman_s.

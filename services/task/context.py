@@ -72,7 +72,7 @@ class RunContext:
     svc: Services
     run_id: str | None = None
     sample_id: str | None = None
-    patient_id: str | None = None
+    patient_ref: str | None = None  # the patient's pseudonym; the id itself is only in the ledger row
     slot: int | None = None  # the holder slot this run takes
     tube: str | None = None  # the tube this run fills
     phase: str = ""

@@ -61,7 +61,8 @@ def held_run(ledger: Ledger) -> Run | None:
 
 
 def describe(row: Run) -> str:
-    return f"run {row.run_id} (sample {row.sample_id}, patient {row.patient_id}) was interrupted during {row.step}"
+    patient = f", patient {row.patient_ref}" if row.patient_ref else ""
+    return f"run {row.run_id} (sample {row.sample_id}{patient}) was interrupted during {row.step}"
 
 
 def hold(rn: Runner) -> None:
@@ -71,7 +72,7 @@ def hold(rn: Runner) -> None:
         return
     what = describe(row)
     mouth = mouth_from_json(row.mouth)
-    rn.ctx = RunContext(rn.services, run_id=row.run_id, sample_id=row.sample_id, patient_id=row.patient_id,
+    rn.ctx = RunContext(rn.services, run_id=row.run_id, sample_id=row.sample_id, patient_ref=row.patient_ref,
                         mouth=mouth, entered=mouth is not None, interrupted=what)
     why = f"{what}: the swab may be in the patient's mouth"
     rn.cause, rn.last_error = Cause("interrupted", why), why

@@ -1,10 +1,13 @@
-"""The sample ledger: one SQLite (WAL) row per run, updated at every step so a crash leaves the truth."""
+"""The sample ledger: one SQLite (WAL) row per run, updated at every step so a crash leaves the truth.
+
+It is the only place that keeps a patient's id (next to its pseudonym `patient_ref`); `forget` clears both
+and keeps the rest of the row, the sample's record (docs/privacy.md)."""
 
 from __future__ import annotations
 
 import sqlite3
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,14 +28,18 @@ CREATE TABLE IF NOT EXISTS runs (
     updated_ns INTEGER NOT NULL,
     slot INTEGER,
     mouth TEXT,
-    swab_out_ns INTEGER
+    swab_out_ns INTEGER,
+    patient_ref TEXT,
+    forgotten_ns INTEGER
 );
 """
 # Columns added after the first ledgers were written: (name, type), added when missing.
-ADDED = (("slot", "INTEGER"), ("mouth", "TEXT"), ("swab_out_ns", "INTEGER"))
+ADDED = (("slot", "INTEGER"), ("mouth", "TEXT"), ("swab_out_ns", "INTEGER"), ("patient_ref", "TEXT"),
+         ("forgotten_ns", "INTEGER"))
 
 COLUMNS = ("run_id", "sample_id", "patient_id", "tube_id", "procedure", "start_ns", "end_ns", "step",
-           "outcome", "failure_reason", "recording_path", "updated_ns", "slot", "mouth", "swab_out_ns")
+           "outcome", "failure_reason", "recording_path", "updated_ns", "slot", "mouth", "swab_out_ns", "patient_ref",
+           "forgotten_ns")
 
 
 @dataclass(frozen=True)
@@ -52,6 +59,8 @@ class Run:
     slot: int | None = None
     mouth: str | None = None  # JSON: the mouth as located in go_to_patient (station, axis, approach)
     swab_out_ns: int | None = None  # when the swab was known out again after an interruption
+    patient_ref: str | None = None  # the patient's pseudonym (None: forgotten, or a row older than refs)
+    forgotten_ns: int | None = None  # when `swab ledger forget` cleared the patient and deleted the recording
 
 
 class Ledger:
@@ -65,6 +74,8 @@ class Ledger:
             self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
             self._db.execute("PRAGMA journal_mode=WAL")
             self._db.execute("PRAGMA synchronous=FULL")
+            # Cleared values (`forget`) are overwritten with zeros in the file, not left in free space.
+            self._db.execute("PRAGMA secure_delete=ON")
             self._db.executescript(SCHEMA)
             cols = {r[1] for r in self._db.execute("PRAGMA table_info(runs)")}
             for name, typ in ADDED:
@@ -86,13 +97,41 @@ class Ledger:
             self._db.execute("COMMIT")
 
     def start(self, run_id: str, sample_id: str, patient_id: str, procedure: str, now_ns: int,
-              recording_path: str | None = None, tube_id: str | None = None, slot: int | None = None) -> None:
+              recording_path: str | None = None, tube_id: str | None = None, slot: int | None = None,
+              patient_ref: str | None = None) -> None:
         with self._lock:
             self._db.execute(
                 "INSERT INTO runs (run_id, sample_id, patient_id, procedure, start_ns, step, recording_path,"
-                " updated_ns, tube_id, slot) VALUES (?, ?, ?, ?, ?, 'preflight', ?, ?, ?, ?)",
-                (run_id, sample_id, patient_id, procedure, now_ns, recording_path, now_ns, tube_id, slot),
+                " updated_ns, tube_id, slot, patient_ref) VALUES (?, ?, ?, ?, ?, 'preflight', ?, ?, ?, ?, ?)",
+                (run_id, sample_id, patient_id, procedure, now_ns, recording_path, now_ns, tube_id, slot,
+                 patient_ref),
             )
+
+    def fill_refs(self, ref: Callable[[str], str]) -> int:
+        """Give rows written before pseudonyms existed their patient's ref; returns how many."""
+        with self._lock:
+            rows = self._db.execute("SELECT run_id, patient_id FROM runs WHERE patient_ref IS NULL"
+                                    " AND patient_id != '' AND forgotten_ns IS NULL").fetchall()
+            for run_id, pid in rows:
+                self._db.execute("UPDATE runs SET patient_ref = ? WHERE run_id = ?", (ref(pid), run_id))
+        return len(rows)
+
+    def forget(self, run_id: str, now_ns: int) -> bool:
+        """Clear the row's patient (id and ref) and mark it forgotten; the sample's record stays. Returns
+        whether the old values are gone from the files too (the WAL holds old pages until it is truncated,
+        which waits for no reader to be in a transaction)."""
+        with self._lock:
+            self._db.execute("UPDATE runs SET patient_id = '', patient_ref = NULL, forgotten_ns = ?, updated_ns = ?"
+                             " WHERE run_id = ?", (now_ns, now_ns, run_id))
+            busy, _, _ = self._db.execute("PRAGMA wal_checkpoint(TRUNCATE)").fetchone()
+        return not busy
+
+    def sharing(self, recording_path: str) -> list[str]:
+        """The runs (not forgotten) whose ledger rows name this recording."""
+        with self._lock:
+            return [r[0] for r in self._db.execute(
+                "SELECT run_id FROM runs WHERE recording_path = ? AND forgotten_ns IS NULL ORDER BY start_ns",
+                (recording_path,))]
 
     def step(self, run_id: str, step: str, now_ns: int, tube_id: str | None = None) -> None:
         with self._lock:

@@ -15,9 +15,10 @@ class Records:
     def __init__(self, ledger: Ledger, inventory: Inventory, recording_path: str | None) -> None:
         self.ledger, self.inventory, self.recording_path = ledger, inventory, recording_path
 
-    def begin(self, run_id: str, cmd: Start, slot: int, now_ns: int) -> None:
+    def begin(self, run_id: str, cmd: Start, patient_ref: str, slot: int, now_ns: int) -> None:
+        # The one place the patient's id is written: the ledger row, next to its ref.
         self.ledger.start(run_id, cmd.sample_id, cmd.patient_id, cmd.procedure, now_ns, self.recording_path,
-                          slot=slot)
+                          slot=slot, patient_ref=patient_ref)
 
     def transition(self, run_id: str | None, st: S, prev: S, reason: str, error: str | None, now_ns: int) -> None:
         if run_id is None:

@@ -9,6 +9,7 @@ The parts, each with one job: `inputs` (decoding, stamp window), `supervisor` (w
 from __future__ import annotations
 
 import logging
+import os
 import queue
 import threading
 import time
@@ -18,6 +19,7 @@ from typing import Any
 
 from services.common.bus import Node
 from services.common.clock import SimClock
+from services.common.pseudonym import Pseudonymizer
 from services.interfaces.task import Start, TaskCommand, TaskEventKind, TaskReply
 from services.interfaces.task import TaskStateName as S
 
@@ -54,8 +56,12 @@ class Runner:
     def __init__(self, node: Node, ledger: Ledger, params: ProcedureConfig, steps: StepFactory,
                  cfg: TaskParams | None = None, recording_path: str | None = None,
                  transport: Transport | None = None, connected: Callable[[], bool] | None = None,
-                 monotonic: Callable[[], float] = time.monotonic, wall_ns: Callable[[], int] = time.time_ns) -> None:
+                 monotonic: Callable[[], float] = time.monotonic, wall_ns: Callable[[], int] = time.time_ns,
+                 pseudonym: Pseudonymizer | None = None) -> None:
         self.node, self.keys, self.ledger, self.params, self.steps = node, node.keys, ledger, params, steps
+        # The service passes the deployment's key (services/task/service.py); without one (in-process tests),
+        # a throwaway key: refs are consistent within this runner only.
+        self.pseudonym = pseudonym or Pseudonymizer(os.urandom(32))
         self.cfg = cfg or TaskParams()
         self.procedures = [params.name]
         self._mono = monotonic
@@ -187,8 +193,10 @@ class Runner:
         while self.ledger.get(run_id) is not None:  # a restarted runner counts from 1 again
             self._runs += 1
             run_id = f"{cmd.sample_id}-{self.world.now_ns()}-{self._runs}"
-        self.records.begin(run_id, cmd, slot, self.world.now_ns())
-        self.ctx = RunContext(self.services, run_id=run_id, sample_id=cmd.sample_id, patient_id=cmd.patient_id,
+        ref = self.pseudonym.ref(cmd.patient_id)
+        self.records.begin(run_id, cmd, ref, slot, self.world.now_ns())
+        log.info("run %s: sample %s, patient %s", run_id, cmd.sample_id, ref)
+        self.ctx = RunContext(self.services, run_id=run_id, sample_id=cmd.sample_id, patient_ref=ref,
                               slot=slot, tube=tube, mark=cmd.stamp_ns, rearmed=self.rearmed)
         self.rearmed = None
         self.last_error, self.cause = None, None

@@ -10,6 +10,7 @@ import time
 from services.common.bus import Node
 from services.common.clock import SimClock
 from services.common.config import resolve
+from services.common.pseudonym import key_path, load_or_create
 from services.common.runtime import stop_on_signals
 
 from .config import TaskConfig, load_procedure
@@ -24,7 +25,10 @@ SERVICE = "task"
 
 def main(cfg: TaskConfig, config_path: str = "configs/task.toml") -> None:
     params = load_procedure(str(resolve(config_path, cfg.task.procedure)))
+    pseudonym = load_or_create(key_path(cfg.task.pseudonym_key))  # before the ledger: no key, no runs
     ledger = Ledger(cfg.task.ledger)
+    if n := ledger.fill_refs(pseudonym.ref):
+        log.info("gave %d ledger rows from before pseudonyms their patient ref", n)
     # Rows a crashed runner left `running` are not running: say so before taking new runs.
     now = time.time_ns()
     found = datetime.datetime.fromtimestamp(now / 1e9, datetime.UTC).isoformat(timespec="seconds")
@@ -36,7 +40,7 @@ def main(cfg: TaskConfig, config_path: str = "configs/task.toml") -> None:
     node = Node(SERVICE, cfg.bus, SimClock())
     try:
         runner = Runner(node, ledger, params, make_step, cfg=cfg.task, recording_path=cfg.task.recording,
-                        connected=lambda: bool(list(node.session.info.routers_zid())))
+                        connected=lambda: bool(list(node.session.info.routers_zid())), pseudonym=pseudonym)
         runner.declare()
         node.announce()
         log.info("task runner up (procedure %s, ledger %s)", params.name, cfg.task.ledger)

@@ -47,7 +47,7 @@ def status_snapshot(rn: Runner) -> TaskState:
     return TaskState(
         stamp_ns=rn.world.now_ns(), seq=rn.node.seq(rn.keys.task_state), state=st, step=i, n_steps=n,
         progress=i / n if st != S.DONE else 1.0, run_id=ctx.run_id, sample_id=ctx.sample_id,
-        patient_id=ctx.patient_id, elapsed_s=min(max(elapsed, 0.0), 86_400.0), paused=rn.world.paused,
+        patient_ref=ctx.patient_ref, elapsed_s=min(max(elapsed, 0.0), 86_400.0), paused=rn.world.paused,
         waiting_confirm=ctx.gate.waiting, phase=ctx.phase[:1024],
         last_error=rn.last_error[:1024] if rn.last_error else None, swab_in_mouth=ctx.may_be_in_mouth(),
         slots_full=stock.slots_full, tubes_free=stock.tubes_free,
