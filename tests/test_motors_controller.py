@@ -12,7 +12,6 @@ from services.common.clock import SimClock
 from services.common.deadman import Deadman
 from services.interfaces.kinematics import Setpoint
 from services.interfaces.motors import (
-    ClearFault,
     DoneReason,
     Enable,
     EventKind,
@@ -152,7 +151,7 @@ def test_injected_faults_end_in_fault_with_nothing_moving(kind):
     assert len({tuple(m.position_steps for m in s.motors) for s in r.states[-10:]}) == 1
     with pytest.raises(RequestFailed):
         r.cmd(Move(id="again", target_mm=HOME, **B))
-    r.cmd(ClearFault(id="c", **B))
+    r.ctl.clear_latch("by t")  # the operator's clear (safety/clear)
     r.run(5)
     assert r.states[-1].status is MotorStatus.IDLE and r.states[-1].fault is None
     assert all(m.velocity_mm_s == 0.0 for m in r.states[-1].motors)  # clearing never moves anything
@@ -182,7 +181,7 @@ def test_stop_decelerates_within_limits_and_estop_stops_at_once():
     r.run(5)
     assert r.states[-1].status is MotorStatus.ESTOP and r.positions() == [m.position_steps for m in st.motors]
     # Hold: cleared, moving again, then frozen in the next cycle (not latched).
-    r.cmd(ClearFault(id="c", **B))
+    r.ctl.clear_latch()
     r.cmd(Move(id="m3", target_mm=_target([0.0, 0.0, 0.0, 1.2]), **B))
     r.run(10)
     r.cmd(Hold(id="h", **B))

@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 from services.common.bus import RequestFailed
 from services.common.clock import WallClock
 from services.common.rate import RateTimer
-from services.interfaces.motors import ClearFault, DoneReason, Enable, EventKind, Home, MotorStatus, Move
+from services.interfaces.motors import DoneReason, Enable, EventKind, Home, MotorStatus, Move
 from services.motors import protocol as pr
 from services.motors.backends.serial import SerialBackend
 from services.motors.config import SerialBackendConfig, axes, load_config
@@ -26,6 +26,7 @@ from services.robot_model import model as kin
 from services.robot_model.robot import load_model
 
 from .conftest import ROOT
+from .latch_client import one_clear
 from .motor_emulator import MotorEmulator
 
 CFG = load_config(str(ROOT / "configs/motors.toml"))
@@ -147,7 +148,7 @@ def test_serial_backend_moves_the_emulated_controller(emulator):
     assert not emulator.moving() and emulator.estop
     loop.until(lambda s: True, 5)
     assert loop.states[-1].status is MotorStatus.ESTOP and not emulator.moving()
-    loop.cmd(ClearFault(id="c", **B))
+    loop.ctl.clear_latch()
     assert not emulator.estop and loop.until(lambda s: True).status is MotorStatus.IDLE
     be.disconnect()
 
@@ -171,9 +172,9 @@ def test_a_controller_that_stops_answering_or_answers_garbage_ends_in_fault_not_
     assert not emulator.moving()
     # Clearing needs a controller that answers again; it then stays put.
     with pytest.raises(RequestFailed, match=r"persists|fault"):
-        loop.cmd(ClearFault(id="c", **B))
+        loop.ctl.clear_latch()
     emulator.mode = "normal"
-    loop.cmd(ClearFault(id="c2", **B))
+    loop.ctl.clear_latch()
     assert loop.until(lambda s: True).status is MotorStatus.IDLE and not emulator.moving()
     be.disconnect()
 
@@ -188,8 +189,8 @@ def test_unplugged_controller_faults_reconnects_and_never_moves_on_its_own(emula
     emulator.replug()
     loop.until(lambda s: be.stats["reconnects"] >= 1, 100)
     loop.until(lambda s: True, 10)
-    assert loop.states[-1].status is MotorStatus.FAULT  # latched until clear_fault
-    loop.cmd(ClearFault(id="c", **B))
+    assert loop.states[-1].status is MotorStatus.FAULT  # latched until the operator's clear
+    loop.ctl.clear_latch()
     st = loop.until(lambda s: True)
     assert st.status in (MotorStatus.IDLE, MotorStatus.DISABLED)
     assert [m.position_steps for m in st.motors] == here and not emulator.moving()
@@ -248,7 +249,7 @@ def test_the_service_runs_the_serial_backend_over_zenoh(start_service, session, 
 def test_a_frozen_service_is_stopped_by_the_controllers_link_deadman(start_service, session, keys, emulator,
                                                                      tmp_path):
     """SIGSTOP the motors service mid-move: the controller stops its motors within its link timeout on its
-    own and latches WDT; the service, resumed, reports the fault and holds until clear_fault."""
+    own and latches WDT; the service, resumed, reports the fault and holds until the operator's clear."""
     from .test_motors_service import Cmd, Watch, client
 
     wdt_s = 0.5  # above the host stalls this loaded test machine shows (docs/motor-protocol.md, Timing)
@@ -286,8 +287,9 @@ def test_a_frozen_service_is_stopped_by_the_controllers_link_deadman(start_servi
             assert not emulator.moving()
             cmd.reject(Move, "fault", target_mm=_goal())
             k = len(w.states)
-            cleared = cmd(ClearFault)
-            assert cleared.status is MotorStatus.IDLE and not cleared.moving  # held where it stopped
+            cleared = one_clear(session, keys, "clr-wdt", "motors")
+            assert cleared.ok and cleared.cleared and "WDT" in (cleared.latched_reason or "")
+            assert cleared.status == "idle" and not cleared.moving  # held where it stopped
             w.state(lambda s: True, after=k + 20)
             assert not emulator.moving() and emulator.state()[0] == here
             # And it moves again when told to.
@@ -300,7 +302,8 @@ def test_a_frozen_service_is_stopped_by_the_controllers_link_deadman(start_servi
 @pytest.mark.integration
 def test_a_restarted_service_starts_disabled_and_holds(start_service, session, keys, emulator, tmp_path):
     """The service dies mid-move (SIGKILL): the controller's deadman stops the motors; a new service
-    instance reports the latched fault, and after clear_fault it is disabled (not moving) until `enable`."""
+    instance reports the latched fault, and after the operator's clear it is disabled (not moving) until
+    `enable`."""
     from .test_motors_service import Cmd, Watch, client
 
     cfg = serial_config(tmp_path, emulator, 0.05, 500)
@@ -323,8 +326,8 @@ def test_a_restarted_service_starts_disabled_and_holds(start_service, session, k
             first = w.state(lambda s: True, after=k)
             assert first.status is MotorStatus.FAULT and first.fault and "WDT" in first.fault, first
             cmd.reject(Move, "fault", target_mm=_goal())
-            cleared = cmd(ClearFault)
-            assert cleared.status is MotorStatus.DISABLED and not cleared.moving
+            cleared = one_clear(session, keys, "clr-restart", "motors")
+            assert cleared.ok and cleared.cleared and cleared.status == "disabled" and not cleared.moving
             cmd.reject(Move, "disabled", target_mm=_goal())
             k = len(w.states)
             w.state(lambda s: True, after=k + 20)

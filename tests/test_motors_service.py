@@ -20,7 +20,6 @@ from services.common.keys import Keys
 from services.common.messages import ErrorReply, decode, encode
 from services.interfaces.kinematics import Setpoint
 from services.interfaces.motors import (
-    ClearFault,
     DoneReason,
     Enable,
     EventKind,
@@ -40,6 +39,7 @@ from services.robot_model.robot import load_model
 
 from .clients import Heartbeats
 from .conftest import ROOT
+from .latch_client import assert_bad_clears_refused, old_clear_fault, one_clear
 
 pytestmark = pytest.mark.integration
 
@@ -224,15 +224,50 @@ def test_commands_rejections_motion_and_estop(start_service, session, keys, tmp_
             assert [m.position_steps for m in end.motors] == rep.target_steps
 
             check_estop(session, keys, w, cmd, PERIOD_S)
-            cmd.reject(Move, "estop", target_mm=HOME)
+            e = cmd.reject(Move, "estop", target_mm=HOME)
+            assert "test: t" in e.message and "safety/clear" in e.message
             cmd.reject(Enable, "estop")
-            k1 = len(w.states)
-            cmd(ClearFault)
-            w.state(lambda s: s.status is MotorStatus.IDLE, after=k1)
-            w.state(lambda s: True, after=len(w.states) + 3)
-            still_since(w, k1)
+            check_only_the_clear_key_clears(session, keys, w, cmd)
     finally:
         w.close()
+
+
+def check_only_the_clear_key_clears(session: zenoh.Session, keys: Keys, w: Watch, cmd: Cmd) -> None:
+    """Latched by an e-stop: clear_fault on the command key and bad clears change nothing; the operator's
+    clear on safety/clear is answered after the cycle that applied it, with its measurement; nothing moves."""
+    k1 = len(w.states)
+    # An old client's clear_fault on motors/cmd: refused by the decoder, naming the field and the value.
+    reps = list(session.get(keys.motors_cmd, payload=old_clear_fault("old-1", cmd.name), timeout=5.0))
+    assert len(reps) == 1 and reps[0].err is not None
+    err = decode(reps[0].err.payload.to_bytes(), ErrorReply)
+    assert err.id == "old-1" and err.error.code == "invalid_message", err
+    assert "clear_fault" in err.error.message and "$.cmd" in err.error.message, err
+    assert_bad_clears_refused(session, keys)
+    w.state(lambda s: True, after=len(w.states) + 3)
+    with w.cv:
+        assert all(s.status is MotorStatus.ESTOP for s in w.states[k1:])  # still latched
+    cmd.reject(Move, "estop", target_mm=HOME)
+
+    rep = one_clear(session, keys, "clr-1", "motors", reason="drill over")
+    assert rep.ok and rep.cleared and rep.status == "idle" and rep.latched_reason == "e-stop: test: t"
+    assert not rep.moving and rep.enabled and rep.position_mm is not None and len(rep.position_mm) == 8
+    # The reply's measurement is that of a published state: the first unlatched one.
+    st = w.state(lambda s: s.seq == rep.state_seq, after=k1)
+    assert st.status is MotorStatus.IDLE and st.stamp_ns == rep.measured_ns
+    assert rep.position_mm == st.cable_mm() and rep.velocity_mm_s == [0.0] * 8
+    with w.cv:
+        before = [s for s in w.states[k1:] if s.seq < st.seq]
+    assert before and all(s.status is MotorStatus.ESTOP for s in before)
+    ev = w.event(lambda e: e.kind is EventKind.CLEARED)
+    assert ev.detail == "by operator: drill over"
+    w.state(lambda s: True, after=len(w.states) + 3)
+    still_since(w, k1)  # a clear never moves anything
+    again = one_clear(session, keys, "clr-2", "motors")
+    assert again.ok and not again.cleared and again.latched_reason is None and again.message == "nothing was latched"
+    # Commands work again.
+    rep2 = cmd(Move, target_mm=target([0.1, 0.0, 0.0, 0.0]), duration_s=0.3)
+    done = w.event(lambda e: e.kind is EventKind.DONE and e.cmd_id == rep2.id)
+    assert done.reason is DoneReason.COMPLETED
 
 
 VICTIM = textwrap.dedent("""
@@ -327,8 +362,10 @@ def test_deadman_stops_motion_when_the_client_dies_or_goes_quiet(start_service, 
                                 cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         try:
             assert proc.stdout is not None
-            line = proc.stdout.readline()
-            assert line.startswith("MOVING"), line + proc.stdout.read()
+            seen, line = "", proc.stdout.readline()
+            while line and not line.startswith("MOVING"):  # its log lines first (e.g. the bus's insecure warning)
+                seen, line = seen + line, proc.stdout.readline()
+            assert line.startswith("MOVING"), seen + line + proc.stdout.read()
             move_id = line.split()[1]
             w.state(lambda s: s.status is MotorStatus.MOVING and s.active_client == "victim"
                     and abs(s.motors[6].cable_mm - HOME[6]) > 1.0)

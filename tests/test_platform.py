@@ -32,6 +32,7 @@ from services.interfaces.safety import EStop, Heartbeat
 from services.interfaces.sim import WorldState
 
 from .conftest import ROOT, free_port
+from .latch_client import assert_bad_clears_refused, old_clear_fault, one_clear
 
 pytestmark = pytest.mark.integration
 
@@ -262,7 +263,7 @@ def test_bad_requests_are_rejected_by_name_and_nothing_moves(start_service, sess
         assert states[-1].offset_mm == [0.0, 0.0, 0.0]
 
 
-# --- safety: e-stop, deadman, clear_fault, no resume ----------------------------------------------------
+# --- safety: e-stop, deadman, the operator's clear, no resume -------------------------------------------
 def test_estop_latches_within_one_cycle_and_holds_after_clear(start_service, session, keys):
     with stage(start_service, session, keys) as r:
         c, w = r.c, r.w
@@ -285,9 +286,25 @@ def test_estop_latches_within_one_cycle_and_holds_after_clear(start_service, ses
         c.reject(BaseCmd.MOVE, "estop", delta_mm=[0.0, 0.0, 1.0])
         c.reject(BaseCmd.ENABLE, "estop")
         assert c(BaseCmd.STOP).status is BaseStatus.ESTOP  # a stop is always acknowledged
-        rep = c(BaseCmd.CLEAR_FAULT)
-        assert rep.result == "cleared" and rep.status is BaseStatus.IDLE and rep.fault is None
-        w.wait(BaseEvent, lambda e: e.kind is BaseEventKind.CLEARED)
+        # An old client's clear_fault on base/cmd, and bad clears: refused, naming the field; still latched.
+        k = w.n(BaseState)
+        e = raw_error(session, keys.base_cmd, old_clear_fault("old-1"))
+        assert e.id == "old-1" and e.error.code == "invalid_message", e
+        assert "clear_fault" in e.error.message and "$.cmd" in e.error.message, e
+        assert_bad_clears_refused(session, keys)
+        w.wait(BaseState, lambda s: True, after=w.n(BaseState) + 3)
+        assert all(s.status is BaseStatus.ESTOP for s in w.since(BaseState, k))
+        e2 = c.reject(BaseCmd.MOVE, "estop", delta_mm=[0.0, 0.0, 1.0])
+        assert "test: red button" in e2.message and "safety/clear" in e2.message
+        # The operator's clear: answered after the cycle that applied it, with that cycle's measurement.
+        rep = one_clear(session, keys, "clr-1", "platform", reason="button released")
+        assert rep.ok and rep.cleared and rep.status == "idle" and rep.latched_reason == "e-stop: test: red button"
+        assert not rep.moving and rep.enabled and rep.station == "home" and rep.velocity_mm_s == [0.0] * 3
+        st = w.wait(BaseState, lambda s: s.seq == rep.state_seq, after=k)
+        assert st.status is BaseStatus.IDLE and st.offset_mm == rep.position_mm and st.stamp_ns == rep.measured_ns
+        assert all(s.status is BaseStatus.ESTOP for s in w.since(BaseState, k) if s.seq < st.seq)
+        ev = w.wait(BaseEvent, lambda e: e.kind is BaseEventKind.CLEARED)
+        assert ev.detail == "by operator: button released"
         still(w, w.n(BaseState))  # holds: the interrupted move never resumes
         assert c(BaseCmd.MOVE, delta_mm=[0.0, 0.0, -5.0], speed_mm_s=100.0, wait=True).result == "arrived"
 
@@ -336,12 +353,13 @@ def test_sim_stage_stops_by_itself_when_the_platform_freezes_and_holds_after(sta
             assert dt <= LINK_TIMEOUT_S + 0.1
         finally:
             os.kill(pid, signal.SIGCONT)
-        # Back: the platform finds the controller's latched fault and holds until clear_fault.
+        # Back: the platform finds the controller's latched fault and holds until the operator's clear.
         st = w.wait(BaseState, lambda s: s.status is BaseStatus.FAULT, after=w.n(BaseState))
         assert "link timeout" in (st.fault or "") and not st.moving
         c.reject(BaseCmd.MOVE, "fault", delta_mm=[0.0, 0.0, 1.0])
-        rep = c(BaseCmd.CLEAR_FAULT)
-        assert rep.status is BaseStatus.IDLE and not rep.moving
+        rep = one_clear(session, keys, "clr-1", "platform")
+        assert rep.ok and rep.cleared and rep.status == "idle" and not rep.moving
+        assert "link timeout" in (rep.latched_reason or "")
         still(w, w.n(BaseState))
 
 
@@ -363,8 +381,8 @@ def test_platform_killed_mid_move_sim_stage_stops_and_a_new_platform_holds(start
         st = w.wait(BaseState, lambda s: s.status is BaseStatus.FAULT, after=k)
         assert "link timeout" in (st.fault or "") and not st.moving
         c.reject(BaseCmd.ENABLE, "fault")
-        rep = c(BaseCmd.CLEAR_FAULT)
-        assert rep.status is BaseStatus.DISABLED  # it was never enabled: clearing does not enable
+        rep = one_clear(session, keys, "clr-1", "platform")
+        assert rep.ok and rep.status == "disabled" and rep.enabled is False  # clearing does not enable
         still(w, w.n(BaseState))
         c(BaseCmd.ENABLE)
         assert c(BaseCmd.MOVE, delta_mm=[0.0, 0.0, -5.0], speed_mm_s=100.0, wait=True).result == "arrived"
@@ -436,7 +454,7 @@ def test_simulator_restart_is_a_fault_and_nothing_resumes(start_service, session
         start_service("sim")  # a fresh world: the stage is back at home, at rest
         st = w.wait(BaseState, lambda s: s.connected, after=k)
         assert st.status is BaseStatus.FAULT and not st.moving  # reconnected, still holding
-        rep = c(BaseCmd.CLEAR_FAULT)
-        assert rep.status is BaseStatus.IDLE and rep.fault is None
+        rep = one_clear(session, keys, "clr-1", "platform")
+        assert rep.ok and rep.cleared and rep.status == "idle"
         still(w, w.n(BaseState))
         assert c(BaseCmd.MOVE, delta_mm=[0.0, 0.0, 5.0], speed_mm_s=100.0, wait=True).result == "arrived"

@@ -119,11 +119,13 @@ def test_disable_ends_the_motion_and_clear_needs_the_cause_gone():
     assert g.c.status is BaseStatus.FAULT and [e.kind for e in g.c.events][-1] is BaseEventKind.FAULT
     g.b.clear_keeps = g.b.r.fault
     with pytest.raises(RequestFailed) as ei:
-        g.req(BaseCmd.CLEAR_FAULT)
-    assert ei.value.code == "fault" and "persists" in str(ei.value)
+        g.c.clear_latch("by operator")  # the operator's clear (safety/clear)
+    assert ei.value.code == "fault" and "persists" in str(ei.value) and g.c.status is BaseStatus.FAULT
     g.b.clear_keeps = None
-    g.req(BaseCmd.CLEAR_FAULT)
-    assert g.cycle()["r5"].status is BaseStatus.DISABLED  # type: ignore[attr-defined]
+    g.c.clear_latch("by operator")
+    g.cycle()
+    assert g.c.status is BaseStatus.DISABLED and g.c.events[-1].kind is BaseEventKind.CLEARED
+    assert g.c.events[-1].detail == "by operator"
 
 
 def test_refusals_start_nothing():

@@ -70,7 +70,7 @@ def test_suction_cycle_and_force(board: ToolheadEmulator):
         a = s.send(SuctionCmd.OFF)
         assert (a.pump_on, a.vent_open) == (False, False)
         with pytest.raises(ValueError, match="not a valve command"):
-            s.send(SuctionCmd.CLEAR_FAULT)  # the service handles it; it never reaches the board
+            s.send("clear_fault")  # type: ignore[arg-type]  # only valve commands ever reach the board
     finally:
         s.disconnect()
 

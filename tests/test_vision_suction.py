@@ -24,6 +24,7 @@ from services.interfaces.toolhead import SuctionCmd, SuctionCommand, SuctionRepl
 
 from .clients import Heartbeats
 from .conftest import ROOT
+from .latch_client import assert_bad_clears_refused, old_clear_fault, one_clear
 from .toolhead_emulator import ToolheadEmulator
 
 pytestmark = pytest.mark.integration
@@ -127,22 +128,38 @@ def test_estop_while_holding_keeps_the_seal_and_latches(head, start_service, ses
         assert "e-stop latched (test: drill)" in (s.fault or "")
         for cmd in (SuctionCmd.VENT, SuctionCmd.OFF, SuctionCmd.ON):
             e = refused(session, keys, f"r-{cmd.value}", cmd)
-            assert e.code == "estop" and "clear_fault" in e.message
+            assert e.code == "estop" and "operator's clear" in e.message
         # Still holding a second later: every state sealed, the pump on, nothing sent to the board.
         n = state.count
         state.wait(lambda s: True, 5.0, "more states", after=n + 40)
         assert all(x.sealed and x.pump_on and x.estop for x in state.since(n))
         assert len(board.valve_commands()) == sent and board.pump and not board.vent
 
-        rep = suction(session, keys, "clr-1", SuctionCmd.CLEAR_FAULT)
-        assert not rep.estop and rep.pump_on and not rep.vent_open and rep.sealed
-        assert len(board.valve_commands()) == sent, "clear_fault must not touch the valves"
+        # An old client's clear_fault on the command key, and bad clears: refused, naming the field; still latched.
+        e2 = raw_error(session, keys.tool_suction_cmd, old_clear_fault("old-1"))
+        assert e2.id == "old-1" and e2.error.code == "invalid_message", e2
+        assert "clear_fault" in e2.error.message and "$.cmd" in e2.error.message, e2
+        assert_bad_clears_refused(session, keys)
+        n = state.count
+        state.wait(lambda s: True, 5.0, "more states", after=n + 3)
+        assert all(x.estop for x in state.since(n))
+        assert refused(session, keys, "v-1", SuctionCmd.VENT).code == "estop"
+
+        # The operator's clear: the board's measured state, the valves untouched.
+        rep = one_clear(session, keys, "clr-1", "vision", reason="drill over")
+        assert rep.ok and rep.cleared and rep.status == "ok" and not rep.moving
+        assert rep.latched_reason is not None and "e-stop latched (test: drill)" in rep.latched_reason
+        assert rep.pump_on and rep.vent_open is False and rep.sealed and rep.measured_ns is not None
+        assert rep.pressure_kpa is not None and rep.pressure_kpa < -10.0
+        assert len(board.valve_commands()) == sent, "a clear must not touch the valves"
         state.wait(lambda s: not s.estop and s.sealed, 2.0, "the latch released, still sealed")
+        again = one_clear(session, keys, "clr-1b", "vision")
+        assert again.ok and not again.cleared and again.latched_reason is None
         # Any sample on the key is an e-stop, even one that does not decode.
         session.put(keys.safety_estop, b"\xff not an EStop")
         state.wait(lambda s: s.estop, 2.0, "latched again by an undecodable e-stop")
         assert refused(session, keys, "v-2", SuctionCmd.VENT).code == "estop"
-        suction(session, keys, "clr-2", SuctionCmd.CLEAR_FAULT)
+        assert one_clear(session, keys, "clr-2", "vision").cleared
         rep = suction(session, keys, "v-3", SuctionCmd.VENT)
         assert rep.vent_open and not rep.pump_on and not rep.estop
         state.wait(lambda s: not s.sealed and s.pressure_kpa > -3.0, 5.0, "vented")
@@ -168,9 +185,9 @@ def test_restart_unplug_and_power_cycle_send_nothing(head, start_service, sessio
         assert sp.stop() == 0
         n = state.count
         start_service("vision", head["cfg"])
-        # A clear_fault the moment the token appears is answered with the board's state, never refused.
-        rep = suction(session, keys, "clr-0", SuctionCmd.CLEAR_FAULT)
-        assert rep.pump_on and not rep.vent_open and not rep.estop and rep.measured_stamp_ns is not None
+        # A clear the moment the token appears is answered with the board's state, never refused.
+        rep = one_clear(session, keys, "clr-0", "vision")
+        assert rep.ok and not rep.cleared and rep.pump_on and rep.vent_open is False and rep.measured_ns is not None
         st = state.wait(lambda s: True, 10.0, "a state from the restarted service", after=n)
         assert st.pump_on and st.sealed and board.valve_commands(mark) == []
         assert "HELLO" in board.commands[mark:]

@@ -72,6 +72,11 @@ class Keys:
     def safety_estop(self) -> str:
         return self._k("safety/estop")
 
+    @property
+    def safety_clear(self) -> str:
+        """The operator's clear of every actuator's latch (a query each actuator answers)."""
+        return self._k("safety/clear")
+
     # tool head
     @property
     def tool_detections(self) -> str:

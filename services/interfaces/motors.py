@@ -163,11 +163,9 @@ class Stop(MotorCommandBase, tag="stop"):
     """
 
 
-class ClearFault(MotorCommandBase, tag="clear_fault"):
-    """Clear a latched fault or e-stop; the motors stay where they are."""
-
-
-MotorCommand = Enable | Disable | Home | Move | Trajectory | Hold | Stop | ClearFault
+# A latched fault or e-stop is not cleared here: only the operator may, on `<prefix>/safety/clear`
+# (services/interfaces/safety.ClearLatch), a key of its own so access control can tell the two apart.
+MotorCommand = Enable | Disable | Home | Move | Trajectory | Hold | Stop
 
 
 class MotorReply(Reply, kw_only=True):

@@ -8,8 +8,9 @@ axes (docs/station.md, docs/platform.md).
 Life cycle: the stage starts `disabled` and never moves on its own. `enable` makes it `idle`; `goto` and
 `move` (from a live `client`, whose heartbeat the stage's deadman follows) make it `moving`; the motion
 ends `completed`, or by `stop`, e-stop (latched: `estop`), deadman (the client went silent), a fault
-(latched: `fault`) or `disable`. `clear_fault` leaves `estop`/`fault` for `idle` (or `disabled`); the stage
-then holds where it is and never resumes the interrupted motion.
+(latched: `fault`) or `disable`. The operator's clear (`<prefix>/safety/clear`, services/interfaces/safety.py,
+not a command of this API) leaves `estop`/`fault` for `idle` (or `disabled`); the stage then holds where it
+is and never resumes the interrupted motion.
 """
 
 from __future__ import annotations
@@ -29,7 +30,6 @@ class BaseCmd(StrEnum):
     MOVE = "move"  # relative move along the robot base axes (fine positioning, insertions)
     STOP = "stop"  # controlled stop, then hold; replied once applied, with the measured state
     STATUS = "status"
-    CLEAR_FAULT = "clear_fault"  # estop/fault -> idle (or disabled); nothing resumes
 
 
 class BaseStatus(StrEnum):
@@ -77,8 +77,8 @@ class BaseRequest(Request, kw_only=True):
 
 
 # accepted: a motion started (no wait); arrived: a waited motion completed; stopped: the stop command's
-# reply, or a waited motion that ended otherwise (see `reason`); status/enabled/disabled/cleared: those.
-BaseResult = Literal["accepted", "arrived", "stopped", "status", "enabled", "disabled", "cleared"]
+# reply, or a waited motion that ended otherwise (see `reason`); status/enabled/disabled: those.
+BaseResult = Literal["accepted", "arrived", "stopped", "status", "enabled", "disabled"]
 
 
 class BaseReply(Reply, kw_only=True):

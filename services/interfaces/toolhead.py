@@ -67,15 +67,15 @@ class SuctionCmd(StrEnum):
     ON = "on"  # vent closed, pump on
     VENT = "vent"  # pump off, vent open: the cup returns to ambient and lets go
     OFF = "off"  # pump off, vent closed: a sealed cup holds until it leaks
-    CLEAR_FAULT = "clear_fault"  # releases the e-stop latch; pump and vent are left as they are
 
 
 class SuctionCommand(Request, kw_only=True):
     """Query body on `<prefix>/tool/suction/cmd`.
 
     `on` and `vent` change what the cup holds, so they need the commanding client's live liveliness token
-    `<prefix>/alive/<client>` (else `no_client`); `off` and `clear_fault` do not. While an e-stop is
-    latched, `on`, `vent` and `off` are refused with `estop` until `clear_fault`.
+    `<prefix>/alive/<client>` (else `no_client`); `off` does not. While an e-stop is latched, `on`, `vent`
+    and `off` are refused with `estop` until the operator's clear on `<prefix>/safety/clear` (not a command
+    of this API: services/interfaces/safety.ClearLatch).
     """
 
     cmd: SuctionCmd
@@ -88,7 +88,7 @@ class SuctionReply(Reply, kw_only=True):
     cmd: SuctionCmd
     pump_on: bool
     vent_open: bool
-    estop: bool  # the e-stop latch after the command (false after a clear_fault)
+    estop: bool  # the e-stop latch after the command
     # The newest pressure measurement (None before the first one); the serial board samples it in the
     # same exchange that set the valves, the simulator up to one sensor cycle earlier.
     pressure_kpa: PressureKpa | None = None
@@ -103,7 +103,7 @@ class SuctionState(Message, kw_only=True):
     sealed: bool  # pressure at or below the configured seal threshold
     pump_on: bool
     vent_open: bool
-    estop: bool = False  # an e-stop is latched: the cup keeps holding, commands refused until clear_fault
+    estop: bool = False  # an e-stop is latched: the cup keeps holding, commands refused until safety/clear
 
 
 class ForceReading(Message, kw_only=True):

@@ -89,6 +89,9 @@ TOPICS: tuple[Topic, ...] = (
           doc="any sample latches every actuator, even one that does not decode"),
     Topic("safety/heartbeat", safety.Heartbeat, S, "task", ("motors", "platform", "vision"), delivery=UD,
           rate_hz=50.0, doc="the commanding client is alive; every actuator's deadman"),
+    Topic("safety/clear", safety.ClearLatch, Q, "motors,platform,vision", ("operator",),
+          reply=safety.ClearLatchReply,
+          doc="the operator's clear of every latched e-stop/fault; each actuator replies with its measured state"),
     # kinematics
     Topic("kinematics/fk", kin.FkRequest, Q, "kinematics", ("task", "demo"), reply=kin.FkReply),
     Topic("kinematics/ik", kin.IkRequest, Q, "kinematics", ("demo",), reply=kin.IkReply),
@@ -103,7 +106,7 @@ TOPICS: tuple[Topic, ...] = (
     Topic("motors/events", mot.MotorEvent, S, "motors", ("task", "monitor")),
     # base stage
     Topic("base/cmd", plat.BaseRequest, Q, "platform", ("task",), reply=plat.BaseReply,
-          doc="enable/disable/goto/move/stop/status/clear_fault; stops answered at rest"),
+          doc="enable/disable/goto/move/stop/status; stops answered at rest"),
     Topic("base/state", plat.BaseState, S, "platform", ("task", "monitor"), delivery=D, rate_hz=50.0),
     Topic("base/events", plat.BaseEvent, S, "platform", ("task",)),
     # tool head

@@ -11,7 +11,6 @@ from services.common.clock import Clock
 from services.common.deadman import Deadman
 from services.common.messages import CodecError, encode
 from services.interfaces.motors import (
-    ClearFault,
     Disable,
     DoneReason,
     Enable,
@@ -35,6 +34,7 @@ from .planning import Motion, Planner, Prepared, Replan
 
 log = logging.getLogger(__name__)
 MOTION_CMDS = (Move, Trajectory)
+UNTIL_CLEARED = "held until the operator's clear (safety/clear: `swab rearm`)"
 
 
 class Controller:
@@ -52,9 +52,10 @@ class Controller:
         # Every start is disabled, whatever the drives report: motion needs an `enable` of this instance
         # (after a restart the controller may still be energised and holding: it stays so, refusing motion).
         self.status = MotorStatus.DISABLED
-        self.armed = False  # `enable` received and no `disable` since: what clear_fault returns to
+        self.armed = False  # `enable` received and no `disable` since: what a clear returns to
         self.fault: str | None = None
         self.estop_ns: int | None = None
+        self.estop_source = ""  # who sent the latched e-stop (for the clear's reply)
         self.motion: Motion | None = None
         self.reading: BackendState = backend.read_state()
         self.hold: tuple[int, ...] = tuple(self.reading.position_steps)  # read by `prepare` on any thread
@@ -97,9 +98,9 @@ class Controller:
 
     def _require(self, *, enabled: bool = True, idle: bool = True) -> None:
         if self.status is MotorStatus.ESTOP:
-            raise RequestFailed("estop", "e-stop latched: send clear_fault first")
+            raise RequestFailed("estop", f"e-stop latched ({self.estop_source or '?'}): {UNTIL_CLEARED}")
         if self.status is MotorStatus.FAULT:
-            raise RequestFailed("fault", f"fault latched ({self.fault}): send clear_fault first")
+            raise RequestFailed("fault", f"fault latched ({self.fault}): {UNTIL_CLEARED}")
         if enabled and self.status is MotorStatus.DISABLED:
             raise RequestFailed("disabled", "motors are disabled: send enable first")
         if idle and self.status is MotorStatus.MOVING and self.motion is not None:
@@ -169,8 +170,6 @@ class Controller:
             self._hold("hold command")
         elif isinstance(cmd, Stop):
             return self._stop(cmd)
-        elif isinstance(cmd, ClearFault):
-            self._clear()
         return self._reply(cmd)
 
     def _hold(self, why: str, reason: DoneReason = DoneReason.HELD) -> None:
@@ -204,7 +203,9 @@ class Controller:
         self.motion = self.planner.decel(m, self.setpoint, self.prev_setpoint, self.period, reason, detail)
         log.warning("%s %s: decelerating to rest in %.3f s (%s)", m.kind, m.cmd_id, self.motion.duration, detail)
 
-    def _clear(self) -> None:
+    def clear_latch(self, detail: str = "") -> None:
+        """The operator's clear (safety/clear, clearing.py): a latched fault or e-stop -> held or disabled;
+        raises RequestFailed when the drives still report a fault (the latch stays)."""
         if self.status not in (MotorStatus.FAULT, MotorStatus.ESTOP):
             return
         self.backend.clear_fault()
@@ -215,8 +216,10 @@ class Controller:
         self.status = MotorStatus.IDLE if self.reading.enabled and self.armed else MotorStatus.DISABLED
         self.fault = None
         self.estop_ns = None
+        self.estop_source = ""
         self._resync_hold(self.reading.position_steps)
-        self._event(EventKind.CLEARED)
+        self._event(EventKind.CLEARED, detail=detail)
+        log.info("motors latch cleared (%s): %s, holding", detail or "?", self.status.value)
 
     # --- safety -----------------------------------------------------------------------------------
     def estop(self, rx_ns: int, source: str = "") -> None:
@@ -225,6 +228,7 @@ class Controller:
         self.backend.estop()
         self.status = MotorStatus.ESTOP
         self.estop_ns = rx_ns
+        self.estop_source = source[:500]
         self.halts += 1
         self._end_motion(DoneReason.ESTOP, f"e-stop {source}".strip())
         self.reading = self.backend.read_state()

@@ -18,6 +18,7 @@ from services.common.safety import ALIVE, SafetyInputs
 from services.interfaces.motors import Disable, Hold, Home, MotorReply, Stop
 
 from .backends import MotorBackend, backend_type, create_backend
+from .clearing import Applied, Clears
 from .config import MotorsConfig, axes
 from .controller import MOTION_CMDS, Controller
 from .intake import Intake, Job, settle
@@ -42,6 +43,7 @@ class MotorsService:
         self.ctl = Controller(cfg.motors, axes(cfg.motors), backend, node.clock)
         # The client check runs on the worker: its network query may take up to half a second.
         self.intake = Intake(node, self.ctl, self.deadman.beat, self.safety.client_alive)
+        self.clears = Clears(node, self.ctl, self.intake.replier)  # the operator's clear (safety/clear)
         # Control thread: a motion command is cancelled if it arrived before this number, or if its client
         # has since had a halt applied that it stamped later (sent after it, though it may arrive first:
         # e.g. a stop sent at a higher Zenoh priority overtakes a big trajectory in transit).
@@ -50,13 +52,15 @@ class MotorsService:
         self.cycle_stats: list[float] = []  # cycle start times (monotonic), kept only when benchmarking
 
     def declare(self) -> None:
-        # E-stop and heartbeats raw (services/common/safety.py), then the commands.
+        # E-stop and heartbeats raw (services/common/safety.py), then the commands and the operator's clear.
         self.safety.declare()
         self.node.queryable(self.keys.motors_cmd, "cmd")
+        self.node.queryable(self.keys.safety_clear, "clear")
 
     # --- command thread ---------------------------------------------------------------------------
     def run_commands(self, stop: threading.Event) -> None:
-        inbox = Inbox(self.node, {"cmd": self.intake.submit, ALIVE: self.safety.on_token}, log)
+        inbox = Inbox(self.node, {"cmd": self.intake.submit, "clear": self.clears.submit,
+                                  ALIVE: self.safety.on_token}, log)
         while not stop.is_set():
             inbox.pump(0.05, limit=1)
             self.intake.expire()
@@ -75,7 +79,10 @@ class MotorsService:
         ctl = self.ctl
         halts = ctl.halts
         applied: list[tuple[Job, MotorReply]] = []
+        clears: list[Applied] = []
         try:
+            # Clears before the e-stop: one received in this very cycle is newer than any clear's decision.
+            clears = self.clears.apply()
             estop = self.safety.take_estop()
             if estop is not None:
                 ctl.estop(*estop)
@@ -93,6 +100,7 @@ class MotorsService:
         for job, rep in applied:
             rep.received_ns = job.received_ns
             settle(job.future, measured(rep, state))
+        self.clears.answer(clears, state)
         events, ctl.events = ctl.events, []
         for ev in events:
             ev.seq = self.node.seq(self.keys.motors_events)
@@ -156,6 +164,7 @@ def main(cfg: MotorsConfig, config_path: str = "configs/motors.toml") -> None:
     finally:
         stop.set()
         if svc is not None:
+            svc.clears.close()
             svc.intake.close()
         if node is not None:
             node.close()

@@ -30,6 +30,7 @@ log = logging.getLogger(__name__)
 LATCHED = (BaseStatus.FAULT, BaseStatus.ESTOP)
 # Reasons that end a motion at once; the others (stop, deadman, disable) end it when the stage is at rest.
 AT_ONCE = (DoneReason.ESTOP, DoneReason.FAULT)
+UNTIL_CLEARED = "held until the operator's clear (safety/clear: `swab rearm`)"
 
 
 @dataclass
@@ -105,17 +106,14 @@ class Controller:
             if self.status is BaseStatus.IDLE:
                 self.status = BaseStatus.DISABLED
             self.parked.append(Parked(token, req, "disabled", at_rest=True))
-        elif cmd is BaseCmd.CLEAR_FAULT:
-            self._clear()
-            self.parked.append(Parked(token, req, "cleared"))
         else:
             self.parked.append(Parked(token, req, "status"))
 
     def _require_unlatched(self) -> None:
         if self.status is BaseStatus.ESTOP:
-            raise RequestFailed("estop", f"e-stop latched ({self.fault}): send clear_fault first")
+            raise RequestFailed("estop", f"e-stop latched ({self.fault}): {UNTIL_CLEARED}")
         if self.status is BaseStatus.FAULT:
-            raise RequestFailed("fault", f"fault latched ({self.fault}): send clear_fault first")
+            raise RequestFailed("fault", f"fault latched ({self.fault}): {UNTIL_CLEARED}")
 
     def _start(self, req: BaseRequest, token: Any) -> None:
         self._require_unlatched()
@@ -168,7 +166,9 @@ class Controller:
         except Refused as exc:
             log.error("stop refused by the stage controller: %s", exc)
 
-    def _clear(self) -> None:
+    def clear_latch(self, detail: str = "") -> None:
+        """The operator's clear (safety/clear, clearing.py): estop/fault -> idle (or disabled), holding where it
+        is; raises RequestFailed when the fault persists or the stage still moves (the latch stays)."""
         if self.status not in LATCHED:
             return
         self.backend.clear_fault()
@@ -181,8 +181,8 @@ class Controller:
         self.status = BaseStatus.IDLE if self.enabled else BaseStatus.DISABLED
         self.fault = None
         self.estop_ns = None
-        self._event(BaseEventKind.CLEARED)
-        log.info("stage fault cleared: %s, holding", self.status.value)
+        self._event(BaseEventKind.CLEARED, detail=detail)
+        log.info("stage latch cleared (%s): %s, holding", detail or "?", self.status.value)
 
     # --- safety ---------------------------------------------------------------------------------
     def estop(self, rx_ns: int, source: str) -> None:

@@ -19,6 +19,7 @@ from services.common.safety import ALIVE, SafetyInputs
 from services.interfaces.platform import BaseCmd, BaseReply, BaseRequest
 
 from .backends import BackendContext, StageBackend, Stop, backend_type, create_backend
+from .clearing import Applied, Clears
 from .config import PlatformConfig
 from .controller import Controller
 
@@ -40,16 +41,19 @@ class PlatformService:
         self.deadman = self.safety.deadman
         self.ctl = Controller(cfg.platform, backend, node.clock, backend_type(cfg.backend))
         self.handoff: queue.SimpleQueue[tuple[zenoh.Query, BaseRequest]] = queue.SimpleQueue()
+        self.clears = Clears(node, self.ctl)  # the operator's clear (safety/clear)
         self._rejected = ThrottledLog(log, "base request rejected")
 
     def declare(self) -> None:
-        # E-stop and heartbeats raw (services/common/safety.py), then the commands.
+        # E-stop and heartbeats raw (services/common/safety.py), then the commands and the operator's clear.
         self.safety.declare()
         self.node.queryable(self.keys.base_cmd, "cmd")
+        self.node.queryable(self.keys.safety_clear, "clear")
 
     # --- command thread -------------------------------------------------------------------------
     def run_commands(self, stop: threading.Event) -> None:
-        inbox = Inbox(self.node, {"cmd": self._on_query, ALIVE: self.safety.on_token}, log)
+        inbox = Inbox(self.node, {"cmd": self._on_query, "clear": self.clears.submit, ALIVE: self.safety.on_token},
+                      log)
         while not stop.is_set():
             inbox.pump(0.1)
 
@@ -89,7 +93,10 @@ class PlatformService:
 
     def _cycle(self, overruns: int) -> None:
         ctl = self.ctl
+        clears: list[Applied] = []
         try:
+            # Clears before the e-stop: one received in this very cycle is newer than any clear's decision.
+            clears = self.clears.apply()
             estop = self.safety.take_estop()
             if estop is not None:
                 ctl.estop(*estop)
@@ -111,8 +118,8 @@ class PlatformService:
             log.exception("control cycle failed")
             ctl.set_fault(f"control cycle failed: {type(exc).__name__}: {exc}")
         stamp = self.node.clock.now_ns()
-        self.node.publish(self.keys.base_state, ctl.state(stamp, self.node.seq(self.keys.base_state),
-                                                          self.cfg.platform.rate_hz, overruns))
+        state = ctl.state(stamp, self.node.seq(self.keys.base_state), self.cfg.platform.rate_hz, overruns)
+        self.node.publish(self.keys.base_state, state)
         events, ctl.events = ctl.events, []
         for ev in events:
             ev.seq = self.node.seq(self.keys.base_events)
@@ -120,6 +127,7 @@ class PlatformService:
         out, ctl.out = ctl.out, []
         for token, rep in out:
             self._send(token, rep)
+        self.clears.answer(clears, state)
 
     def _send(self, query: zenoh.Query, rep: BaseReply) -> None:
         rep.seq = self.node.seq(self.keys.base_cmd)
@@ -141,6 +149,7 @@ class PlatformService:
             pending += [q for q, _ in self.ctl.motion.waiters]
         for q in pending:
             self.reply_error(q, None, "shutdown", "the platform service is stopping")
+        self.clears.close()
 
     def _drain(self) -> list[tuple[zenoh.Query, BaseRequest]]:
         items = []

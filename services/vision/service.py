@@ -157,8 +157,8 @@ class VisionService:
         self._window_ns = int(self.p.stamp_window_s * 1e9) if isinstance(node.clock, WallClock) else None
         self._bad_kin = ThrottledLog(log, "kinematics state rejected")
         self._late_kin = ThrottledLog(log, "kinematics state outside the stamp window rejected")
-        self.inbox = Inbox(node, {"kin": self._on_kinematics, ALIVE: self.safety.on_token, "suction": self._on_suction},
-                           log)
+        self.inbox = Inbox(node, {"kin": self._on_kinematics, ALIVE: self.safety.on_token, "suction": self._on_suction,
+                                  "clear": self._on_clear}, log)
 
     def declare(self) -> None:
         k = self.node.keys
@@ -166,6 +166,7 @@ class VisionService:
         self.safety.declare()
         self.node.subscribe(k.kinematics_state, "kin")
         self.node.queryable(k.tool_suction_cmd, "suction")
+        self.node.queryable(k.safety_clear, "clear")  # the operator's clear of the suction's e-stop latch
 
     def run(self, stop: threading.Event) -> None:
         threads = [threading.Thread(target=self.camera_loop.run, args=(stop,), name="camera", daemon=True),
@@ -199,6 +200,12 @@ class VisionService:
         except queue.Full:
             self.node.reply_error(query, None, "busy", "too many suction commands queued")
             query.drop()
+
+    def _on_clear(self, query: zenoh.Query) -> None:
+        try:
+            self.suction.clears.put_nowait(query)
+        except queue.Full:
+            self.suction.clear_intake.refuse(query, None, "busy", "too many clears queued; nothing was cleared")
 
     def _on_kinematics(self, sample: zenoh.Sample) -> None:
         try:

@@ -2,8 +2,9 @@
 
 Stop category (IEC 60204-1): the suction is a holding function, not a motion, and it is never stopped by
 the safety chain. An e-stop latches it with the pump and the vent exactly as they are (letting a swab go
-in the throat is worse than holding it) and `on`, `vent` and `off` are refused with `estop` until a
-`clear_fault`. A silent commanding client (deadman) is reported in tool/status and changes nothing.
+in the throat is worse than holding it) and `on`, `vent` and `off` are refused with `estop` until the
+operator's clear on `<prefix>/safety/clear` (which changes nothing else). A silent commanding client
+(deadman) is reported in tool/status and changes nothing.
 Nothing is ever sent to the device on the service's own initiative: not at start, not after a restart,
 a reconnect, a fault or an e-stop. docs/toolhead.md has the whole behaviour.
 """
@@ -20,10 +21,12 @@ import numpy as np
 import zenoh
 
 from services.common.bus import Node, RequestFailed
+from services.common.latch import ClearIntake, outcome
 from services.common.messages import Sequencer
 from services.common.rate import RateTimer
 from services.common.runtime import ThrottledLog
 from services.common.safety import SafetyInputs
+from services.interfaces.safety import ClearLatch, ClearLatchReply
 from services.interfaces.toolhead import ForceReading, SuctionCmd, SuctionCommand, SuctionReply, SuctionState
 
 from .backends import SensorError, ToolReading, ToolSensor
@@ -46,6 +49,8 @@ class SuctionLoop:
         self.deadman = safety.deadman
         self.keys = node.keys
         self.commands: queue.Queue[zenoh.Query] = queue.Queue(maxsize=64)
+        self.clears: queue.Queue[zenoh.Query] = queue.Queue(maxsize=8)  # the operator's (safety/clear)
+        self.clear_intake = ClearIntake(node, log)
         self.link = DeviceLink("sensor", "reading", sensor.connect, sensor.disconnect, (SensorError,),
                                health.set_sensor, p.reading_timeout_s)
         self.latch: str | None = None  # the e-stop fault while latched
@@ -60,8 +65,10 @@ class SuctionLoop:
         try:
             while timer.wait():
                 now = time.monotonic()
-                self._take_estop()
                 self.link.ready(now)
+                # Clears before the e-stop: one received in this very cycle is newer than any clear's decision.
+                self._serve_clears()
+                self._take_estop()
                 self._serve_queued()
                 r = self.link.poll(now, self.sensor.read)
                 if r is not None and not (math.isfinite(r.pressure_kpa) and math.isfinite(r.force_n)):
@@ -77,6 +84,9 @@ class SuctionLoop:
                 q = self.commands.get_nowait()
                 self.node.reply_error(q, None, "shutdown", "tool head stopping")
                 q.drop()
+            while not self.clears.empty():
+                self.clear_intake.refuse(self.clears.get_nowait(), None, "shutdown",
+                                         "tool head stopping; nothing was cleared")
             self.link.close()  # closes the device only: the pump and the vent stay as they are
 
     # --- safety -----------------------------------------------------------------------------------
@@ -89,7 +99,7 @@ class SuctionLoop:
             held = "unknown" if self.last is None else f"pump {'on' if self.last.pump_on else 'off'}, " \
                                                        f"vent {'open' if self.last.vent_open else 'closed'}"
             log.warning("e-stop (%s): suction latched and holding (%s, unchanged)", source, held)
-        self.latch = f"suction: e-stop latched ({source}): holding, on/vent/off refused until clear_fault"
+        self.latch = f"suction: e-stop latched ({source}): holding, on/vent/off refused until the operator's clear"
 
     def _report(self) -> None:
         silent = self.deadman.check(self.client) if self.client is not None else None
@@ -118,8 +128,6 @@ class SuctionLoop:
 
     def _command(self, req: SuctionCommand) -> SuctionReply:
         self._take_estop()  # an e-stop that arrived while this command waited refuses it
-        if req.cmd is SuctionCmd.CLEAR_FAULT:
-            return self._clear_fault(req)
         if self.latch is not None:
             raise RequestFailed("estop", self.latch)
         if req.cmd in NEEDS_CLIENT and not self.safety.client_alive(req.client, CLIENT_QUERY_S):
@@ -141,21 +149,48 @@ class SuctionLoop:
                  applied.vent_open)
         return self._reply(req, applied.pump_on, applied.vent_open, applied.reading)
 
-    def _clear_fault(self, req: SuctionCommand) -> SuctionReply:
-        r = self.last if self.last is not None else self._first_reading()
-        if not self.link.connected or r is None:
-            raise RequestFailed("sensor_fault", "cannot confirm the tool head's state (no reading from the board: "
-                                f"{self.health.sensor_fault()}); the e-stop latch stays")
-        if self.latch is not None:
-            log.info("suction e-stop latch cleared by %s (pump %s, vent %s unchanged)", req.client, r.pump_on,
-                     r.vent_open)
-        self.latch = None
+    def _serve_clears(self) -> None:
+        """The operator's clears: the latch goes only with the board answering, so the reply can confirm the
+        state; the pump and the vent are never touched. An e-stop of the same cycle latches again at once."""
+        done: list[tuple[zenoh.Query, ClearLatch, str | None, str, ToolReading | None]] = []
+        while True:
+            try:
+                q = self.clears.get_nowait()
+            except queue.Empty:
+                break
+            req = self.clear_intake.take(q)
+            if req is None:
+                continue
+            before, error = self.latch, ""
+            r = self.last if self.last is not None else self._first_reading()
+            if not self.link.connected or r is None:
+                error = (f"sensor_fault: cannot confirm the tool head's state (no reading from the board: "
+                         f"{self.health.sensor_fault()})" + ("; the e-stop latch stays" if before else ""))
+            elif before is not None:
+                log.info("suction e-stop latch cleared by %s (pump %s, vent %s unchanged)", req.client, r.pump_on,
+                         r.vent_open)
+                self.latch = None
+            done.append((q, req, before, error, r))
+        if not done:
+            return
+        self._take_estop()
         self._report()
-        return self._reply(req, r.pump_on, r.vent_open, r)
+        for q, req, before, error, r in done:
+            self.clear_intake.send(q, self._clear_reply(req, before, error, r))
+
+    def _clear_reply(self, req: ClearLatch, before: str | None, error: str, r: ToolReading | None) -> ClearLatchReply:
+        kpa = None if r is None else float(np.clip(r.pressure_kpa, -200, 1000))
+        status = "estop" if self.latch is not None else "sensor_fault" if error else "ok"
+        return ClearLatchReply(
+            id=req.id, stamp_ns=self.node.clock.now_ns(), seq=0, device="vision", status=status, latched_reason=before,
+            measured_ns=None if r is None else r.stamp_ns, moving=False, pump_on=None if r is None else r.pump_on,
+            vent_open=None if r is None else r.vent_open, pressure_kpa=kpa,
+            sealed=None if kpa is None else kpa <= self.p.seal_threshold_kpa, **outcome(req, before, self.latch, error),
+        )
 
     def _first_reading(self) -> ToolReading | None:
         """Just after a (re)start nothing has been read yet: read now, for up to `reading_timeout_s`, so a
-        clear_fault sent the moment the token appears is answered with the measured state, not refused."""
+        clear sent the moment the token appears is answered with the measured state, not refused."""
         deadline = time.monotonic() + self.p.reading_timeout_s
         while self.last is None and time.monotonic() < deadline:
             now = time.monotonic()

@@ -96,7 +96,7 @@ VALVES = {SuctionCmd.ON: (True, False), SuctionCmd.VENT: (False, True), SuctionC
 
 
 def valves(cmd: SuctionCmd) -> tuple[bool, bool]:
-    """(pump_on, vent_open) for a valve command (on, vent, off); `clear_fault` never reaches a device."""
+    """(pump_on, vent_open) for a valve command (on, vent, off); nothing else ever reaches a device."""
     if cmd not in VALVES:
-        raise ValueError(f"{cmd.value} is not a valve command")
+        raise ValueError(f"{cmd} is not a valve command")
     return VALVES[cmd]

@@ -1,0 +1,79 @@
+"""The actuators' side of the operator's clear (`<prefix>/safety/clear`): decode or refuse, outcome, reply."""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+import msgspec
+import zenoh
+
+from services.common.bus import Node
+from services.common.messages import CodecError, ErrorBody, ErrorReply, decode, encode, peek_id
+from services.common.runtime import ThrottledLog
+from services.interfaces.safety import MAX_CLEAR_BYTES, ClearLatch, ClearLatchReply
+
+log = logging.getLogger(__name__)
+
+
+class ClearIntake:
+    """Decodes `ClearLatch` queries on the service's command thread; a bad one is refused at once and clears
+    nothing. Replies go out through `send`/`refuse`, each exactly once, and drop the query (its final)."""
+
+    def __init__(self, node: Node, logger: logging.Logger = log) -> None:
+        self.node = node
+        self.log = logger
+        self._refused = ThrottledLog(logger, "clear request refused", level=logging.WARNING)
+
+    def take(self, query: zenoh.Query) -> ClearLatch | None:
+        """The decoded request, or None once an error reply naming the problem was sent."""
+        payload = query.payload
+        size = len(payload) if payload is not None else 0
+        if size > MAX_CLEAR_BYTES:
+            self.refuse(query, None, "too_large", f"clear request of {size} bytes exceeds {MAX_CLEAR_BYTES} bytes; "
+                        "it was not decoded and nothing was cleared")
+            return None
+        data = payload.to_bytes() if payload is not None else b""
+        try:
+            req = decode(data, ClearLatch)
+        except CodecError as exc:
+            self.refuse(query, peek_id(data), exc.code, f"{exc}; nothing was cleared")
+            return None
+        self.log.info("clear %s from %s: %s", req.id, req.client, req.reason or "(no reason given)")
+        return req
+
+    def refuse(self, query: zenoh.Query, rid: str | None, code: str, message: str) -> None:
+        self._refused(f"{rid}: {code}: {message[:300]}")
+        err = ErrorReply(id=rid, error=ErrorBody(code=code, message=message[:1024]), stamp_ns=self.node.clock.now_ns(),
+                         seq=self.node.seq(f"{self.node.keys.safety_clear}#err"))
+        try:
+            query.reply_err(msgspec.json.encode(err))
+        finally:
+            query.drop()
+
+    def send(self, query: zenoh.Query, rep: ClearLatchReply) -> None:
+        rep.seq = self.node.seq(self.node.keys.safety_clear)
+        try:
+            query.reply(query.key_expr, encode(rep))
+        except CodecError as exc:  # a bug in building the reply: the client still gets an answer
+            self.log.error("clear reply %s is invalid: %s", rep.id, exc)
+            self.refuse(query, rep.id, "internal", str(exc))
+            return
+        except Exception as exc:
+            self.log.error("clear reply %s failed: %s", rep.id, exc)
+        query.drop()
+
+
+def outcome(req: ClearLatch, before: str | None, after: str | None, error: str) -> dict[str, Any]:
+    """`ok`, `cleared` and `message` of a reply, from the latch before and after the clear and the refusal.
+
+    `after` is the latch the measured state shows (None: not latched): a clear refused by the device (a
+    fault persists), or an e-stop taken in the same cycle as the clear, leaves the device latched."""
+    if after is not None:
+        why = error or f"latched again in the cycle of the clear ({after})"
+        return {"ok": False, "cleared": False, "message": why[:1024]}
+    if error:  # not latched, but the state could not be confirmed
+        return {"ok": False, "cleared": False, "message": error[:1024]}
+    if before is None:
+        return {"ok": True, "cleared": False, "message": "nothing was latched"}
+    return {"ok": True, "cleared": True, "message": f"cleared by {req.client}; holding, nothing moved"}
