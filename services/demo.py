@@ -12,13 +12,16 @@ import uuid
 from dataclasses import asdict
 from pathlib import Path
 
-from services.common.bus import BusConfig, RequestError, open_session, request
+from services.common import tls
+from services.common.bus import BusConfig, BusError, RequestError, open_session, request
 from services.common.config import ConfigError, setup_logging
 from services.common.keys import Keys
+from services.common.pki import PkiError
 from services.interfaces.task import Start, TaskReply, TaskStateName
 from services.record.recorder import Recorder
 from services.stack.config import load_stack
 from services.stack.launcher import Stack, StackError
+from services.stack.up import prepare_security
 from services.task.cli import follow
 from services.task.ledger import Ledger
 
@@ -38,6 +41,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sample", default=None, help="sample id (default demo-<time>)")
     ap.add_argument("--patient", default="demo-patient")
     ap.add_argument("--max-time", type=float, default=600.0, help="give up after this many seconds")
+    ap.add_argument("--insecure", action="store_true",
+                    help="plain TCP without authentication or access control (development only)")
     ap.add_argument("--serve", action="store_true", help="also serve the live Rerun stream on 127.0.0.1:9876")
     args = ap.parse_args(argv)
     setup_logging("WARNING")
@@ -47,7 +52,6 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True)
     ledger_path = Path(args.out) / "ledger.sqlite"
     rrd, mcap = out / "monitor.rrd", out / "session.mcap"
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
     extra = {
         "monitor": ["--save", str(rrd), "--recording-id", run_id, *(["--serve"] if args.serve else [])],
         "task": ["--set", f"task.ledger={ledger_path}", "--set", f"task.recording={mcap}"],
@@ -57,6 +61,14 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"demo: {exc}", file=sys.stderr)
         return 2
+    if args.insecure:
+        cfg.bus.insecure = True
+    try:
+        prepare_security(cfg.bus)  # secure by default: the local PKI is made on first use
+    except (PkiError, OSError) as exc:
+        print(f"demo: {exc}", file=sys.stderr)
+        return 2
+    endpoint = tls.endpoint_for(f"tls/127.0.0.1:{_free_port()}", cfg.bus.insecure)
     keys = Keys(cfg.bus.prefix)
     stack = Stack(cfg, args.config, "sim", out / "logs", endpoint, extra)
     t0 = time.monotonic()
@@ -65,21 +77,31 @@ def main(argv: list[str] | None = None) -> int:
         print(f"run {run_id}: starting {', '.join(stack.names)} on an embedded router at {endpoint} ...")
         stack.start()
         print(f"stack up in {time.monotonic() - t0:.1f} s; recording to {mcap}")
-        session = open_session(BusConfig(prefix=cfg.bus.prefix, connect=[endpoint]))
+        bus = BusConfig(prefix=cfg.bus.prefix, connect=[endpoint], pki=cfg.bus.pki, insecure=cfg.bus.insecure)
+        # Two identities, as on a real cell: the operator's console starts and follows the run, the recorder
+        # (its own certificate: it may read everything and command nothing) writes the session.
+        session = open_session(bus, "operator")
         try:
-            with Recorder(session, mcap, prefix=cfg.bus.prefix):
+            rec_session = open_session(bus, "recorder")
+        except BusError:
+            session.close()
+            raise
+        try:
+            with Recorder(rec_session, mcap, prefix=cfg.bus.prefix):
                 sample = args.sample or f"demo-{run_id}"
                 rep = request(session, keys.task_cmd, Start(id=f"demo-{run_id}", stamp_ns=time.time_ns(), seq=0,
                                                             sample_id=sample, patient_id=args.patient), TaskReply)
                 if not rep.accepted:
                     print(f"demo: start rejected: {rep.reason}", file=sys.stderr)
                     return 1
+                print(f"run {rep.state.run_id}: sample {sample}, patient {rep.state.patient_ref}")
                 t_run = time.monotonic()
                 final = follow(session, keys, rep.state.run_id, args.max_time)
                 wall = time.monotonic() - t_run
         finally:
+            rec_session.close()
             session.close()
-    except (StackError, RequestError) as exc:
+    except (StackError, RequestError, BusError) as exc:
         print(f"demo: {exc}", file=sys.stderr)
         return 1
     finally:
@@ -93,13 +115,17 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         ledger.close()
     if row is not None:
-        (out / "ledger.json").write_text(json.dumps(asdict(row), indent=2) + "\n")
+        # The run's directory holds no patient id (docs/privacy.md): the row as the recordings know it, with
+        # the patient's ref; the id stays in the ledger.
+        extract = {k: v for k, v in asdict(row).items() if k != "patient_id"}
+        (out / "ledger.json").write_text(json.dumps(extract, indent=2) + "\n")
     ok = final.state == TaskStateName.DONE
     print(f"\nrun {final.run_id}: {'SUCCESS' if ok else 'FAILED'} in {wall:.1f} s"
           f"{'' if ok else ' - ' + (final.last_error or final.state.value)}")
     print(f"  Rerun recording   {rrd}    (view: rerun {rrd})")
     print(f"  session (MCAP)    {mcap}   (replay: swab replay {mcap})")
     print(f"  ledger row        {out / 'ledger.json'}  (all runs: swab ledger --db {ledger_path})")
+    print(f"  delete this run   swab ledger --db {ledger_path} forget {final.run_id} --yes   (docs/privacy.md)")
     print(f"  service logs      {out / 'logs'}/")
     return 0 if ok else 1
 

@@ -2,10 +2,11 @@
 
 Each topic's publisher (or queryable) and consumers in services/interfaces/topics.py are roles, which are
 certificate common names (services/common/pki.py ROLES). From them, per role:
-- a sample's publisher may `put` it (ingress); each consumer may declare a subscriber (ingress) and is sent
-  its samples (egress `put`);
+- a sample's publisher may `put` it (ingress) and hears of its subscribers (egress `declare_subscriber`:
+  a declared publisher sends nothing until it knows of one); each consumer may declare a subscriber
+  (ingress) and is sent its samples (egress `put`);
 - a query's server may declare the queryable (ingress), is sent the queries (egress) and may reply
-  (ingress); each consumer may query (ingress) and is sent the replies (egress);
+  (ingress); each consumer hears of the queryable (egress), may query (ingress) and is sent the replies;
 - every role declares its own liveliness token `alive/<role>` and nobody else's; the consumers of `alive/*`
   may subscribe to and query the tokens;
 - every identity may publish the e-stop; the recorder subscribes to everything and sees every query (it never
@@ -71,6 +72,8 @@ def grants(prefix: str, profile: str) -> Grants:
         if t.kind is Kind.SAMPLE:
             for r in servers:
                 g[r]["put", "ingress"].add(key)
+                # A declared publisher sends only once it has heard of a subscriber (write-side filtering).
+                g[r]["declare_subscriber", "egress"].add(key)
             for r in consumers | {"recorder"}:
                 g[r]["declare_subscriber", "ingress"].add(key)
                 g[r]["put", "egress"].add(key)
@@ -82,6 +85,7 @@ def grants(prefix: str, profile: str) -> Grants:
             for r in consumers:
                 g[r]["query", "ingress"].add(key)
                 g[r]["reply", "egress"].add(key)
+                g[r]["declare_queryable", "egress"].add(key)
             # The recorder's wiretap: a queryable on everything that never replies (records the requests).
             g["recorder"]["query", "egress"].add(key)
         else:  # liveliness tokens: each role its own; the consumers watch all of them

@@ -1,10 +1,11 @@
 """Zenoh's own log on a router: access-control denials and refused TLS handshakes, counted and logged by name.
 
 A denied put or query is dropped silently: the sender is not told (by design), so the router must say it.
-Zenoh writes its decisions only as trace lines of its Rust logger to file descriptor 2, with no Python hook.
-`RouterAudit.start()` therefore points fd 2 at a pipe read by one thread: it keeps the ACL's denial lines
-(and the identity behind each session id), drops the ACL's "authorized" chatter, logs every refused TLS
-handshake, and passes every other line on to the real stderr unchanged (Python's own log lines included).
+Zenoh writes its decisions only as trace lines of its Rust logger to standard output (file descriptor 1),
+with no Python hook. `RouterAudit.start()` therefore points fd 1 at a pipe read by one thread: it keeps the
+ACL's denial lines (and the identity behind each session id), drops the ACL's "authorized" chatter, logs
+every refused TLS handshake, and passes every other line on to the real stdout unchanged. Python's own
+`sys.stdout` is moved to the real stdout first, so only Zenoh writes into the pipe.
 """
 
 from __future__ import annotations
@@ -22,8 +23,11 @@ from typing import IO
 
 log = logging.getLogger("swab.router.audit")
 
+FD = 1  # tracing-subscriber's default writer
 ACL_TARGET = "zenoh::net::routing::interceptor::access_control"
-RUST_LOG = f"warn,{ACL_TARGET}=trace"
+# The broker logs "Unknown interest" at ERROR each time a client that declared interests disconnects (every
+# shutdown of the stack, zenoh 1.10): noise that would read as a fault on the operator's console.
+RUST_LOG = f"warn,{ACL_TARGET}=trace,zenoh::net::routing::hat::broker::interests=off"
 _ANSI = re.compile(rb"\x1b\[[0-9;]*m")
 _WHO = re.compile(rb"([0-9a-f]{16,32}) on [^ ]*CertCommonName\(([^)]*)\)")
 # A decision (a key's permissions are first computed for every action at once, then every message logs the
@@ -48,23 +52,25 @@ class RouterAudit:
         self._saved_fd: int | None = None
         self._read_fd: int | None = None
         self._text: IO[str] | None = None
+        self._old_stdout: IO[str] | None = None
 
     def start(self) -> RouterAudit:
         """Before the router's session opens (Zenoh's logger is initialised here, once per process)."""
         import zenoh
 
         os.environ["RUST_LOG"] = RUST_LOG
-        sys.stderr.flush()
-        self._saved_fd = os.dup(2)
+        sys.stdout.flush()
+        self._saved_fd = os.dup(FD)
         self._out = os.fdopen(os.dup(self._saved_fd), "wb", buffering=0)
-        # Python's own log keeps the real stderr: only Zenoh's Rust logger writes into the pipe.
+        # Python's prints and log handlers keep the real stdout: only Zenoh's Rust logger writes into the pipe.
         self._text = io.TextIOWrapper(os.fdopen(os.dup(self._saved_fd), "wb"), line_buffering=True)
         for h in logging.getLogger().handlers:
-            if isinstance(h, logging.StreamHandler) and h.stream in (sys.stderr, sys.__stderr__):
+            if isinstance(h, logging.StreamHandler) and h.stream in (sys.stdout, sys.__stdout__):
                 h.setStream(self._text)
-        sys.stderr = self._text
+        self._old_stdout = sys.stdout
+        sys.stdout = self._text
         r, w = os.pipe()
-        os.dup2(w, 2)
+        os.dup2(w, FD)
         os.close(w)
         self._read_fd = r
         self._thread = threading.Thread(target=self._run, name="router-audit", daemon=True)
@@ -73,11 +79,11 @@ class RouterAudit:
         return self
 
     def stop(self) -> None:
-        """Give fd 2 back (the reader sees EOF once no one else holds the pipe) and log the totals."""
+        """Give fd 1 back (the reader sees EOF once no one else holds the pipe) and log the totals."""
         if self._saved_fd is None:
             return
-        sys.stderr.flush()
-        os.dup2(self._saved_fd, 2)
+        sys.stdout.flush()
+        os.dup2(self._saved_fd, FD)
         os.close(self._saved_fd)
         self._saved_fd = None
         if self._thread is not None:

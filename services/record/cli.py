@@ -11,6 +11,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from services.common import tls
 from services.common.bus import BusError, zenoh_config
 from services.common.config import setup_logging
 from services.common.runtime import stop_on_signals
@@ -27,6 +28,10 @@ def _bus_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                     help="zenoh endpoint to connect to (overrides the zenoh file)")
     ap.add_argument("--zenoh", default=DEFAULT_ZENOH, help=f"zenoh session config (default {DEFAULT_ZENOH})")
+    ap.add_argument("--pki", default=".swab/pki", metavar="DIR",
+                    help="the deployment's certificates (default .swab/pki); the recorder's identity is `recorder`")
+    ap.add_argument("--insecure", action="store_true",
+                    help="plain TCP without authentication or access control (development only)")
     ap.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
 
 
@@ -58,7 +63,8 @@ def record_main(argv: list[str]) -> int:
     from .recorder import Recorder
 
     try:
-        session = zenoh.open(zenoh_config(args.zenoh, args.connect or None))
+        session = zenoh.open(zenoh_config(args.zenoh, args.connect or None, role="recorder", pki=args.pki,
+                                          insecure=args.insecure))
     except (BusError, ValueError) as exc:
         sys.stderr.write(f"swab record: {exc}\n")
         return 2
@@ -169,8 +175,14 @@ def replay_main(argv: list[str]) -> int:
 
     from .replay import Replayer
 
+    if not tls.insecure_requested(args.insecure):
+        # Replaying republishes every recorded key as its publisher: the access control rightly forbids
+        # that to any one identity, and a live robot must never receive recorded commands.
+        sys.stderr.write("swab replay: replaying onto a bus impersonates every publisher; only onto a "
+                         "development bus in plain TCP (--insecure), never onto the robot's\n")
+        return 2
     try:
-        session = zenoh.open(zenoh_config(args.zenoh, args.connect or None))
+        session = zenoh.open(zenoh_config(args.zenoh, args.connect or None, insecure=True))
     except Exception as exc:  # BusError, or zenoh.ZError when it cannot connect
         sys.stderr.write(f"swab replay: cannot open zenoh session: {exc}\n")
         return 2

@@ -15,6 +15,7 @@ from services.common.bus import BusConfig, BusError, open_session
 from services.common.keys import Keys
 from services.common.launch import ServiceProcess, open_router, security_args
 from services.common.messages import CodecError, decode
+from services.common.zenoh_log import RouterAudit
 from services.interfaces.task import TaskState
 
 from .config import Backend, RouterMode, StackConfig, service_config_path
@@ -60,6 +61,7 @@ class Stack:
         self._token_sub: object | None = None
         self._task_sub: object | None = None
         self.task_state: TaskState | None = None
+        self.audit: RouterAudit | None = None
 
     def _on_token(self, sample: zenoh.Sample) -> None:
         name = str(sample.key_expr).rsplit("/", 1)[-1]
@@ -79,6 +81,9 @@ class Stack:
     def start(self) -> None:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         if self.router_mode == "embedded":
+            if not self.insecure and self.audit is None:
+                # Denials are silent to the sender: the router's audit logs them (services/common/zenoh_log.py).
+                self.audit = RouterAudit().start()
             try:
                 # The process's first Zenoh session: its runtime threads (all our traffic) at the router's
                 # real-time priority, this process's Python threads at normal priority.
@@ -183,6 +188,9 @@ class Stack:
         if self.router is not None:
             self.router.close()
             self.router = None
+        if self.audit is not None:
+            self.audit.stop()
+            self.audit = None
         return codes
 
     def __enter__(self) -> Stack:

@@ -45,6 +45,10 @@ def _common(ap: argparse.ArgumentParser) -> None:
                     help="router endpoint (default from configs/zenoh/client.json5)")
     ap.add_argument("--prefix", default="swab")
     ap.add_argument("--timeout", type=float, default=5.0, help="reply timeout, s")
+    ap.add_argument("--pki", default=".swab/pki", metavar="DIR",
+                    help="the deployment's certificates (default .swab/pki); the console's identity is `operator`")
+    ap.add_argument("--insecure", action="store_true",
+                    help="plain TCP without authentication or access control (development only)")
 
 
 def publish_estop(session: zenoh.Session, keys: Keys, reason: str, repeat_s: float = ESTOP_REPEAT_S) -> int:
@@ -200,7 +204,8 @@ def main(argv: list[str]) -> int:
         return _ledger(args)
 
     keys = Keys(args.prefix)
-    session = open_session(BusConfig(prefix=args.prefix, connect=args.connect))
+    session = open_session(BusConfig(prefix=args.prefix, connect=args.connect, pki=args.pki,
+                                     insecure=args.insecure), "operator")
     try:
         now = time.time_ns()
         if args.cmd == "estop":
