@@ -156,8 +156,6 @@ class FakeStation:
                 q.on_end()
                 return
             self._end_motor("stopped")
-        elif isinstance(c, mm.ClearFault):
-            self.m_status = "idle" if self.m_status in ("estop", "fault") else self.m_status
         elif self.m_status in ("estop", "fault"):
             return self._error(q, self.m_status, f"{self.m_status} latched")
         elif isinstance(c, mm.Enable):
@@ -252,9 +250,7 @@ class FakeStation:
         return a + min(1.0, (self.t - t0) / (t1 - t0)) * (b - a)
 
     def _suction(self, q: SentQuery, c: vm.SuctionCommand) -> None:
-        if c.cmd == vm.SuctionCmd.CLEAR_FAULT:
-            self.s_estop = False
-        elif self.s_estop:
+        if self.s_estop:
             return self._error(q, "estop", "suction: e-stop latched: holding, on/vent/off refused until clear_fault")
         if c.cmd == vm.SuctionCmd.ON:
             self.pump = True
