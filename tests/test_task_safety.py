@@ -271,27 +271,28 @@ def _clears(st, since: int) -> list[str]:
     return out
 
 
-def test_one_rearm_after_an_estop_clears_every_latch_before_preflight_vents(tmp_path: Path):
-    """bench/chaos: after an e-stop and a re-arm, preflight's vent failed with `estop` on the suction."""
+def test_the_operators_clear_and_one_rearm_after_an_estop_let_preflight_vent(tmp_path: Path):
+    """bench/chaos: after an e-stop and a re-arm, preflight's vent failed with `estop` on the suction. Only the
+    operator clears the latches (`swab rearm`: safety/clear, then the rearm); the runner sends no clear."""
     r, st = make(tmp_path)
     start(r, st)
     assert st.run(lambda: r.state == S.PICK_SWAB, 60)
     st.estop()  # motors, stage and suction latch; the swab is not in the mouth
     st.run(lambda: False, 1.0)
     assert r.state == S.FAULT and st.s_estop and st.m_status == "estop"
-    rep = cmd(r, st, Rearm)  # the operator released the e-stop: one action
+    st.clear()  # the operator released the e-stop and cleared every device (safety/clear)
+    rep = cmd(r, st, Rearm)
     assert rep.accepted and "latches" in rep.reason, rep.reason
     n = len(st.tr.sent)
     start(r, st, "S2")
     assert st.run(lambda: r.state in END, 200) and r.state == S.DONE, r.last_error
-    # clear_fault on the motors, the stage and the suction, before preflight's vent
-    assert _clears(st, n)[:4] == ["motors/cmd", "base/cmd", "tool/suction/cmd", "vent"], _clears(st, n)
-    assert any(x.startswith("clearing the device latches: operator re-armed after estop") and "suction estop" in x
-               for x in notes(st)), notes(st)
+    assert _clears(st, n)[:1] == ["vent"], _clears(st, n)  # no clear from the runner; preflight's vent first
+    assert any(x.startswith("checking the device latches: operator re-armed after estop") for x in notes(st)), \
+        notes(st)
     assert not cmd(r, st, Start, sample_id="S3", patient_id="P1").reason.startswith("latched")
 
 
-def test_latches_without_a_rearm_fail_preflight_with_one_reason_and_rearm_clears_them(tmp_path: Path):
+def test_latches_fail_preflight_with_one_reason_until_the_operator_clears_them(tmp_path: Path):
     r, st = make(tmp_path)
     st.estop()  # in idle: nothing to fault, but every device latched
     st.run(lambda: False, 0.1)  # their states say so
@@ -300,8 +301,15 @@ def test_latches_without_a_rearm_fail_preflight_with_one_reason_and_rearm_clears
     assert st.run(lambda: r.state in END, 60) and r.state == S.FAULT
     assert r.last_error is not None and "latched: motors estop, stage estop, suction estop" in r.last_error
     assert "swab rearm" in r.last_error and "clear_fault" not in "".join(_clears(st, n))
+    # A re-arm without the operator's clear: the runner clears nothing, preflight fails on the latch.
     assert cmd(r, st, Rearm).accepted
     start(r, st, "S2")
+    assert st.run(lambda: r.state in END, 200) and r.state == S.FAULT
+    assert "the motors unlatched" in (r.last_error or "") and "swab rearm" in (r.last_error or ""), r.last_error
+    assert _clears(st, n) == [], _clears(st, n)
+    st.clear()  # the operator's clear (safety/clear), then the re-arm
+    assert cmd(r, st, Rearm).accepted
+    start(r, st, "S3")
     assert st.run(lambda: r.state in END, 200) and r.state == S.DONE, r.last_error
 
 

@@ -33,6 +33,7 @@ from services.interfaces.task import (
 )
 
 from . import forget
+from .clear import clear_latches
 from .ledger import Ledger
 
 TERMINAL = {TaskStateName.DONE, TaskStateName.FAULT, TaskStateName.IDLE}
@@ -45,10 +46,6 @@ def _common(ap: argparse.ArgumentParser) -> None:
                     help="router endpoint (default from configs/zenoh/client.json5)")
     ap.add_argument("--prefix", default="swab")
     ap.add_argument("--timeout", type=float, default=5.0, help="reply timeout, s")
-    ap.add_argument("--pki", default=".swab/pki", metavar="DIR",
-                    help="the deployment's certificates (default .swab/pki); the console's identity is `operator`")
-    ap.add_argument("--insecure", action="store_true",
-                    help="plain TCP without authentication or access control (development only)")
 
 
 def publish_estop(session: zenoh.Session, keys: Keys, reason: str, repeat_s: float = ESTOP_REPEAT_S) -> int:
@@ -169,9 +166,11 @@ def main(argv: list[str]) -> int:
     for name, text in (("pause", "finish the current motion segment, then hold"), ("resume", "go on after a pause"),
                        ("confirm", "pass the operator's gate in front of the mouth (only while it waits)"),
                        ("retreat", "after a fault with the swab in the mouth (devices cleared): withdraw it slowly"),
-                       ("rearm", "leave fault for idle (only with the swab out of the mouth)"),
                        ("status", "the runner's state, the swab and the inventory")):
         sub.add_parser(name, help=text)
+    ra = sub.add_parser("rearm", help="after the e-stop source was released: clear every device's latch "
+                                      "(safety/clear), then leave fault for idle (only with the swab out)")
+    ra.add_argument("--reason", default="operator re-arm", help="why, for the devices' events (<= 256 chars)")
     rf = sub.add_parser("refill", help="the holder and the rack were reloaded: slots full, tubes free again")
     rf.add_argument("--slots", type=int, nargs="*", help="only these holder slots (default: all)")
     rf.add_argument("--tubes", nargs="*", help="only these tubes (default: all)")
@@ -181,7 +180,7 @@ def main(argv: list[str]) -> int:
     ab = sub.add_parser("abort")
     ab.add_argument("--reason", default="operator abort")
     es = sub.add_parser("estop", help="publish an e-stop every 20 ms for about 1 s (every actuator latches the "
-                                      "first one it gets, until clear_fault; the repeats reach a device that "
+                                      "first one it gets, until `swab rearm`; the repeats reach a device that "
                                       "was cut off at the first one: a router restarting, a frozen process)")
     es.add_argument("--reason", default="operator e-stop")
     es.add_argument("--repeat-s", type=float, default=ESTOP_REPEAT_S, help="keep publishing this long, s")
@@ -204,14 +203,19 @@ def main(argv: list[str]) -> int:
         return _ledger(args)
 
     keys = Keys(args.prefix)
-    session = open_session(BusConfig(prefix=args.prefix, connect=args.connect, pki=args.pki,
-                                     insecure=args.insecure), "operator")
+    session = open_session(BusConfig(prefix=args.prefix, connect=args.connect))
     try:
         now = time.time_ns()
         if args.cmd == "estop":
             n = publish_estop(session, keys, args.reason, args.repeat_s)
             print(f"e-stop published ({n} times over {args.repeat_s:g} s)")
             return 0
+        if args.cmd == "rearm":
+            cleared, lines = clear_latches(session, keys, args.reason, args.timeout)
+            print("clear (safety/clear):\n" + "\n".join(lines))
+            if not cleared:
+                sys.stderr.write("swab rearm: a device did not clear its latch: not re-armed\n")
+                return 1
         cmds = {"pause": Pause, "resume": Resume, "confirm": Confirm, "rearm": Rearm, "status": Status,
                 "retreat": Retreat}
         if args.cmd == "run":

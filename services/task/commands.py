@@ -122,7 +122,7 @@ def apply(rn: Runner, cmd: TaskCommand) -> tuple[bool, str]:
         cause = rn.cause.kind if rn.cause is not None else "fault"
         rn.rearmed = f"operator re-armed after {cause}: {rn.last_error or ''}"[:512]
         rn.fire("rearm", "operator re-armed")
-        return True, "the next start clears the device latches (motors, stage, suction) before preflight"
+        return True, "the next start checks that the device latches (motors, stage, suction) are cleared"
     if isinstance(cmd, Refill):
         if st not in (S.IDLE, S.DONE, S.FAULT):
             return False, f"a run is active (state {st.value}): refill between runs"

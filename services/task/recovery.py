@@ -84,22 +84,19 @@ def latched(ms: Any, st: Any, su: Any) -> list[str]:
     return out
 
 
-def clear_latches(r: RunContext, why: str, stage: bool) -> Step:  # -> (motor state, stage state | None)
-    """After the operator's re-arm: clear_fault on the motors, the stage and the suction (each is idempotent:
-    an unlatched device answers with its state), then the first states after it, unlatched.
+def await_unlatched(r: RunContext, why: str, stage: bool) -> Step:  # -> (motor state, stage state | None)
+    """After the operator's re-arm: the runner clears nothing (only the operator may, on safety/clear: `swab
+    rearm` does it before the runner's rearm); it waits for each device's first unlatched state.
 
-    A device that refuses (its e-stop input is still open, a fault persists) fails the step with its reason."""
-    r.note(f"clearing the device latches: {why}")
-    yield mv.motors_cmd(r, mm.ClearFault)
-    if stage:
-        yield from mv.base(r, "clear_fault", motion=False)
-    yield from mv.suction(r, "clear_fault")
+    A device still latched (the operator's clear was refused or never sent) fails the step naming it."""
+    r.note(f"checking the device latches: {why}")
     t = r.params.timeouts.services_s
-    ms = yield from mv.wait_input(r, "motors_hist", "the motors unlatched", t, lambda s: s.status not in MOTOR_LATCHED,
-                                  after=True)
+    hint = " (the operator's clear: `swab rearm`)"
+    ms = yield from mv.wait_input(r, "motors_hist", "the motors unlatched" + hint, t,
+                                  lambda s: s.status not in MOTOR_LATCHED)
     st = None
     if stage:
-        st = yield from mv.wait_input(r, "base_hist", "the stage unlatched", t,
-                                      lambda s: s.status not in STAGE_LATCHED, after=True)
-    yield from mv.wait_input(r, "suction_hist", "the suction unlatched", t, lambda s: not s.estop, after=True)
+        st = yield from mv.wait_input(r, "base_hist", "the stage unlatched" + hint, t,
+                                      lambda s: s.status not in STAGE_LATCHED)
+    yield from mv.wait_input(r, "suction_hist", "the suction unlatched" + hint, t, lambda s: not s.estop)
     return ms, st

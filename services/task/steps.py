@@ -14,7 +14,7 @@ from services.interfaces.task import TaskStateName as S
 from . import moves as mv
 from .context import Mouth, RunContext
 from .ops import Step, StepFailed, Until
-from .recovery import aborting, clear_latches, latched, withdrawing
+from .recovery import aborting, await_unlatched, latched, withdrawing
 
 
 def preflight(r: RunContext) -> Step:
@@ -30,12 +30,13 @@ def preflight(r: RunContext) -> Step:
     # The newest suction state, without waiting: a latch it misses fails the vent below with `estop`.
     held = latched(ms, st, r.world.suction)
     if r.rearmed is not None:
-        # The operator's one re-arm after the e-stop source was released clears every device's latch.
-        ms, st = yield from clear_latches(r, f"{r.rearmed}; latched: {', '.join(held) or 'none'}", stage)
+        # The operator cleared every device (`swab rearm`: safety/clear, then this rearm): their newest
+        # states may predate the clear, so wait for unlatched ones; the runner never clears a latch itself.
+        ms, st = yield from await_unlatched(r, f"{r.rearmed}; latched: {', '.join(held) or 'none'}", stage)
     elif held or r.world.estop is not None:
         # Code estop: the run goes to fault, where `swab rearm` is the operator's one action.
         raise StepFailed("estop", f"latched: {', '.join(held) or 'e-stop ' + str(r.world.estop)}: release the "
-                         "e-stop, then `swab rearm` clears the latches")
+                         "e-stop, then `swab rearm` (the operator's clear of every latch, then the re-arm)")
     r.latches_handled = True  # from here a latch is a new one: the supervisor faults on it
     if stage:
         assert st is not None
