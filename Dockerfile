@@ -1,7 +1,9 @@
 # One image for every cruciswab service; docker-compose.yml runs one container per service from it.
 #   docker build -t cruciswab .
-#   docker run --rm -e SERVICE=kinematics -e ZENOH_CONNECT=tcp/<router-host>:7447 cruciswab
-# The default command runs `python -m services.$SERVICE --config configs/$SERVICE.toml --connect $ZENOH_CONNECT`;
+#   docker run --rm -e SERVICE=kinematics -e ZENOH_CONNECT=tls/<router-host>:7447 \
+#     -v $PWD/.swab/pki/ca.pem:/app/pki/ca.pem:ro -v ... (the service's <role>.pem and .key) cruciswab
+# The default command runs `python -m services.$SERVICE --config configs/$SERVICE.toml --connect $ZENOH_CONNECT
+# --pki /app/pki` (mutual TLS with the service's own certificate, docs/security.md);
 # docker-compose.yml spells each container's command out instead.
 FROM python:3.11-slim
 
@@ -25,6 +27,6 @@ RUN useradd --create-home --uid 1000 swab && mkdir -p /app/runs && chown swab:sw
 USER swab
 
 ENV SERVICE=kinematics \
-    ZENOH_CONNECT=tcp/zenoh:7447
+    ZENOH_CONNECT=tls/zenoh:7447
 # exec: the service is PID 1's child of `init` (compose `init: true`) and gets SIGTERM directly.
-CMD ["sh", "-c", "exec python -m \"services.${SERVICE}\" --config \"configs/${SERVICE}.toml\" --connect \"${ZENOH_CONNECT}\""]
+CMD ["sh", "-c", "exec python -m \"services.${SERVICE}\" --config \"configs/${SERVICE}.toml\" --connect \"${ZENOH_CONNECT}\" --pki /app/pki"]

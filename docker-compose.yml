@@ -1,14 +1,24 @@
 # cruciswab across containers (and machines): one Zenoh router plus one container per service, all built
-# from ./Dockerfile, configs mounted read-only. Simulated world: `docker compose --profile sim up`.
+# from ./Dockerfile, configs mounted read-only. Secure by default (docs/security.md): every link is mutual TLS
+# and the router enforces the access control generated from the topic registry, deny by default.
 #
-#   docker compose --profile sim up --build     # the whole simulated stack on this host
-#   docker compose up kinematics motors         # only some services (the router comes with them)
+#   swab certs init .swab/pki --host zenoh          # once: the CA and one certificate per role (SAN "zenoh")
+#   mkdir -p runs                                    # the ledger and the recordings, owned by you
+#   SWAB_PROFILE=sim docker compose --profile sim up --build    # the whole simulated stack on this host
+#   docker compose up kinematics motors              # only some services (the router comes with them)
 #
-# Every service connects as a client to the router service `zenoh` (tcp/zenoh:7447). Across machines, run
-# this file on each host with the services that belong there (e.g. motors and vision on the robot's
-# computer, task and monitor on the operator's) and list the other hosts' routers under connect/endpoints
-# in configs/zenoh/compose-router.json5: the routers connect to each other, the services only to their own.
-# A service that stops is not restarted: a dead service cannot be trusted to come back in a safe state.
+# The router is the project's own (`python -m services.stack.router`, the same as `swab up`'s): it generates
+# the access control for SWAB_PROFILE (`real` by default: nothing may use sim/**) and logs every denied
+# attempt. Every service connects to it as a client at tls/zenoh:7447 with its own certificate, mounted
+# read-only: a container holds only its own key. The containers run as SWAB_UID:SWAB_GID (default 1000) so
+# they can read the 0600 keys `swab certs init` wrote as that user.
+#
+# Across machines: run this file on each host with the services that belong there; the routers connect to
+# each other over TLS (each presents the `router` certificate, whose SANs must name every router host:
+# `swab certs init --host zenoh --host robot-host.local`), e.g. add `--connect tls/robot-host.local:7447` to
+# the router's command. SWAB_ROUTER_BIND=0.0.0.0 publishes the TLS port beyond this host's loopback; no plain
+# TCP port exists. A service that stops is not restarted: a dead service cannot be trusted to come back in a
+# safe state.
 name: cruciswab
 
 x-service: &service
@@ -18,37 +28,53 @@ x-service: &service
   image: cruciswab:latest
   init: true
   restart: "no"
-  stop_grace_period: 15s
+  stop_grace_period: 25s
+  user: "${SWAB_UID:-1000}:${SWAB_GID:-1000}"
   depends_on:
     - zenoh
-  volumes:
-    - ./configs:/app/configs:ro
 
 services:
   zenoh:
-    image: eclipse/zenoh:1.10.2
-    init: true
+    <<: *service
     restart: unless-stopped
-    command: ["-c", "/etc/zenoh/compose-router.json5"]
+    depends_on: []
+    environment:
+      SERVICE: router
+    command: ["python", "-m", "services.stack.router", "--config", "configs/zenoh/compose-router.json5",
+              "--listen", "tls/0.0.0.0:7447", "--pki", "/app/pki", "--prefix", "swab",
+              "--profile", "${SWAB_PROFILE:-real}"]
     volumes:
-      - ./configs/zenoh/compose-router.json5:/etc/zenoh/compose-router.json5:ro
+      - ./configs:/app/configs:ro
+      - ./.swab/pki/ca.pem:/app/pki/ca.pem:ro
+      - ./.swab/pki/router.pem:/app/pki/router.pem:ro
+      - ./.swab/pki/router.key:/app/pki/router.key:ro
     ports:
-      # Other hosts' routers connect here (see the header). Use "127.0.0.1:7447:7447" on a single host.
-      - "7447:7447"
+      # Only the TLS port; on this host's loopback unless SWAB_ROUTER_BIND says otherwise (other hosts' routers).
+      - "${SWAB_ROUTER_BIND:-127.0.0.1}:7447:7447"
 
   kinematics:
     <<: *service
     environment:
       SERVICE: kinematics
     command: ["python", "-m", "services.kinematics", "--config", "configs/kinematics.toml",
-              "--connect", "tcp/zenoh:7447"]
+              "--connect", "tls/zenoh:7447", "--pki", "/app/pki"]
+    volumes:
+      - ./configs:/app/configs:ro
+      - ./.swab/pki/ca.pem:/app/pki/ca.pem:ro
+      - ./.swab/pki/kinematics.pem:/app/pki/kinematics.pem:ro
+      - ./.swab/pki/kinematics.key:/app/pki/kinematics.key:ro
 
   motors:
     <<: *service
     environment:
       SERVICE: motors
     command: ["python", "-m", "services.motors", "--config", "configs/motors.toml",
-              "--connect", "tcp/zenoh:7447"]
+              "--connect", "tls/zenoh:7447", "--pki", "/app/pki"]
+    volumes:
+      - ./configs:/app/configs:ro
+      - ./.swab/pki/ca.pem:/app/pki/ca.pem:ro
+      - ./.swab/pki/motors.pem:/app/pki/motors.pem:ro
+      - ./.swab/pki/motors.key:/app/pki/motors.key:ro
     # Real drives: a config with the serial backend (configs/real/motors.toml) and the port, e.g.
     # devices: ["/dev/ttyUSB0:/dev/ttyUSB0"]
 
@@ -57,7 +83,12 @@ services:
     environment:
       SERVICE: platform
     command: ["python", "-m", "services.platform", "--config", "configs/platform.toml",
-              "--connect", "tcp/zenoh:7447"]
+              "--connect", "tls/zenoh:7447", "--pki", "/app/pki"]
+    volumes:
+      - ./configs:/app/configs:ro
+      - ./.swab/pki/ca.pem:/app/pki/ca.pem:ro
+      - ./.swab/pki/platform.pem:/app/pki/platform.pem:ro
+      - ./.swab/pki/platform.key:/app/pki/platform.key:ro
     # Real stage: configs/real/platform.toml (serial backend) and its port, e.g.
     # devices: ["/dev/ttyUSB2:/dev/ttyUSB2"]
 
@@ -66,15 +97,28 @@ services:
     environment:
       SERVICE: vision
     command: ["python", "-m", "services.vision", "--config", "configs/vision.toml",
-              "--connect", "tcp/zenoh:7447"]
+              "--connect", "tls/zenoh:7447", "--pki", "/app/pki"]
+    volumes:
+      - ./configs:/app/configs:ro
+      - ./.swab/pki/ca.pem:/app/pki/ca.pem:ro
+      - ./.swab/pki/vision.pem:/app/pki/vision.pem:ro
+      - ./.swab/pki/vision.key:/app/pki/vision.key:ro
     # Real tool head: devices: ["/dev/video0:/dev/video0", "/dev/ttyUSB1:/dev/ttyUSB1"]
 
   task:
     <<: *service
     environment:
       SERVICE: task
+    # The ledger (runs/ledger.sqlite) and the patient-pseudonym key (.swab/secrets): only this container.
     command: ["python", "-m", "services.task", "--config", "configs/task.toml",
-              "--connect", "tcp/zenoh:7447"]
+              "--connect", "tls/zenoh:7447", "--pki", "/app/pki"]
+    volumes:
+      - ./configs:/app/configs:ro
+      - ./.swab/pki/ca.pem:/app/pki/ca.pem:ro
+      - ./.swab/pki/task.pem:/app/pki/task.pem:ro
+      - ./.swab/pki/task.key:/app/pki/task.key:ro
+      - ./runs:/app/runs
+      - ./.swab/secrets:/app/.swab/secrets
 
   monitor:
     <<: *service
@@ -84,12 +128,14 @@ services:
     # interfaces, and the ports below publish them on the host's loopback only. Watch from this host:
     #   rerun rerun+http://127.0.0.1:9876/proxy    or    http://127.0.0.1:9090/?url=rerun+http://127.0.0.1:9876/proxy
     command: ["python", "-m", "services.monitor", "--config", "configs/monitor.toml",
-              "--connect", "tcp/zenoh:7447", "--save", "runs/monitor/compose.rrd",
-              "--serve", "--bind", "0.0.0.0", "--grpc-port", "9876", "--web-port", "9090"]
-    # Create ./runs first (mkdir -p runs) so it belongs to you; files are written as this user.
-    user: "${SWAB_UID:-1000}:${SWAB_GID:-1000}"
+              "--connect", "tls/zenoh:7447", "--pki", "/app/pki",
+              "--save", "runs/monitor/compose.rrd", "--serve", "--bind", "0.0.0.0", "--grpc-port", "9876",
+              "--web-port", "9090"]
     volumes:
       - ./configs:/app/configs:ro
+      - ./.swab/pki/ca.pem:/app/pki/ca.pem:ro
+      - ./.swab/pki/monitor.pem:/app/pki/monitor.pem:ro
+      - ./.swab/pki/monitor.key:/app/pki/monitor.key:ro
       - ./runs:/app/runs
     ports:
       - "127.0.0.1:9876:9876"
@@ -101,4 +147,9 @@ services:
     environment:
       SERVICE: sim
     command: ["python", "-m", "services.sim", "--config", "configs/sim.toml",
-              "--connect", "tcp/zenoh:7447"]
+              "--connect", "tls/zenoh:7447", "--pki", "/app/pki"]
+    volumes:
+      - ./configs:/app/configs:ro
+      - ./.swab/pki/ca.pem:/app/pki/ca.pem:ro
+      - ./.swab/pki/sim.pem:/app/pki/sim.pem:ro
+      - ./.swab/pki/sim.key:/app/pki/sim.key:ro

@@ -41,18 +41,25 @@ def arg(command: list[str], flag: str) -> str | None:
     return command[command.index(flag) + 1] if flag in command else None
 
 
-def router_config(compose: dict) -> tuple[Path, str]:
-    """(host path, container path) of the router config mounted into the zenoh service."""
+def router_config(compose: dict) -> Path:
+    """The router session config the zenoh service starts with (under the read-only ./configs mount)."""
     svc = compose["services"][ROUTER_SERVICE]
     cmd = svc["command"]
-    in_container = arg(cmd, "-c") or arg(cmd, "--config")
-    assert in_container, f"the router must be started with its config: {cmd}"
-    for vol in svc["volumes"]:
+    in_container = arg(cmd, "--config")
+    assert in_container and in_container.startswith("configs/"), f"the router must be started with its config: {cmd}"
+    assert "./configs:/app/configs:ro" in svc["volumes"]
+    return ROOT / in_container
+
+
+def pki_mounts(svc: dict) -> dict[str, str]:
+    """Container path -> host path of the certificate files mounted into a service."""
+    out = {}
+    for vol in svc.get("volumes", []):
         host, target, *mode = vol.split(":")
-        if target == in_container:
-            assert mode == ["ro"], f"router config must be mounted read-only: {vol}"
-            return ROOT / host, target
-    raise AssertionError(f"{in_container} is not mounted into the router: {svc['volumes']}")
+        if target.startswith("/app/pki/"):
+            assert mode == ["ro"], f"certificates must be mounted read-only: {vol}"
+            out[target] = host
+    return out
 
 
 def test_every_stack_service_has_a_container(compose):
@@ -99,30 +106,57 @@ def test_configs_are_mounted_read_only_and_exist(compose):
             assert (ROOT / config).is_file(), f"{name}: {config} does not exist"
 
 
-def test_services_connect_to_the_compose_router(compose):
-    host_path, _ = router_config(compose)
-    cfg = zenoh_config(host_path)  # the project's own checks: lease <= 1000 ms, no multicast scouting
+def test_services_connect_to_the_compose_router_over_mutual_tls(compose):
+    cfg = zenoh_config(router_config(compose), role="router", insecure=True)  # lease, scouting checks only
     assert json.loads(cfg.get_json("mode")) == "router"
-    listen = json.loads(cfg.get_json("listen/endpoints"))
-    ports = {int(re.fullmatch(r"tcp/[^:]+:(\d+)", ep).group(1)) for ep in listen}  # type: ignore[union-attr]
-    assert all(ep.startswith("tcp/0.0.0.0:") for ep in listen), f"the router must listen on all interfaces: {listen}"
-    published = {int(p.split(":")[-1]) for p in compose["services"][ROUTER_SERVICE].get("ports", [])}
-    assert ports <= published, f"router ports {ports} not published ({published})"
+    cmd = compose["services"][ROUTER_SERVICE]["command"]
+    listen = arg(cmd, "--listen")
+    m = re.fullmatch(r"tls/0\.0\.0\.0:(\d+)", listen or "")
+    assert m, f"the router listens on TLS only, on every interface of its container: {listen}"
+    port = int(m.group(1))
+    published = compose["services"][ROUTER_SERVICE].get("ports", [])
+    assert published == [f"${{SWAB_ROUTER_BIND:-127.0.0.1}}:{port}:{port}"], (
+        f"only the TLS port, on the host's loopback unless SWAB_ROUTER_BIND says otherwise: {published}")
     for name, svc in app_services(compose).items():
         ep = arg(svc["command"], "--connect")
-        m = re.fullmatch(r"tcp/([^:]+):(\d+)", ep or "")
-        assert m, f"{name}: --connect {ep}"
-        assert m.group(1) == ROUTER_SERVICE, f"{name} connects to {m.group(1)}, not the router service"
-        assert int(m.group(2)) in ports, f"{name} connects to port {m.group(2)}, the router listens on {ports}"
+        m2 = re.fullmatch(r"tls/([^:]+):(\d+)", ep or "")
+        assert m2, f"{name}: --connect {ep} must be tls/"
+        assert m2.group(1) == ROUTER_SERVICE, f"{name} connects to {m2.group(1)}, not the router service"
+        assert int(m2.group(2)) == port, f"{name} connects to port {m2.group(2)}, the router listens on {port}"
+        assert "--insecure" not in svc["command"], name
 
 
-def test_router_is_the_official_image_with_safe_settings(compose):
-    image = compose["services"][ROUTER_SERVICE]["image"]
-    assert image.split(":")[0] == "eclipse/zenoh", image
-    host_path, _ = router_config(compose)
-    cfg = zenoh_config(host_path)
+def test_router_is_the_projects_with_the_generated_access_control(compose):
+    svc = compose["services"][ROUTER_SERVICE]
+    cmd = svc["command"]
+    assert cmd[:3] == ["python", "-m", "services.stack.router"], cmd
+    assert arg(cmd, "--pki") == "/app/pki" and "--insecure" not in cmd
+    assert arg(cmd, "--profile") == "${SWAB_PROFILE:-real}", "the real profile (no sim/**) unless asked"
+    assert arg(cmd, "--prefix") == "swab"
+    cfg = zenoh_config(router_config(compose), role="router", insecure=True)
     assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False
     assert json.loads(cfg.get_json("transport/link/tx/lease")) <= 1000
+
+
+def test_every_container_holds_only_its_own_key(compose):
+    for name, svc in compose["services"].items():
+        role = "router" if name == ROUTER_SERVICE else name
+        mounts = pki_mounts(svc)
+        assert mounts == {
+            "/app/pki/ca.pem": "./.swab/pki/ca.pem",
+            f"/app/pki/{role}.pem": f"./.swab/pki/{role}.pem",
+            f"/app/pki/{role}.key": f"./.swab/pki/{role}.key",
+        }, f"{name}: {mounts}"
+        if name != ROUTER_SERVICE:
+            assert arg(svc["command"], "--pki") == "/app/pki", name
+        # The keys are 0600, written by the user who ran `swab certs init`: the container runs as that user.
+        assert svc["user"] == "${SWAB_UID:-1000}:${SWAB_GID:-1000}", name
+
+
+def test_only_the_task_runner_holds_the_ledger_and_the_pseudonym_key(compose):
+    for name, svc in compose["services"].items():
+        secrets = [v for v in svc.get("volumes", []) if ".swab/secrets" in v]
+        assert bool(secrets) == (name == "task"), f"{name}: {secrets}"
 
 
 def test_monitor_serves_on_host_loopback_only(compose):
