@@ -128,11 +128,38 @@ def access_control(prefix: str = "swab", profile: str = "sim") -> dict[str, Any]
             "policies": policies}
 
 
+def markdown_table(prefix: str = "swab", profile: str = "sim") -> str:
+    """docs/security.md's table of what each role may do (a test checks the doc holds exactly this)."""
+    g = grants(prefix, profile)
+    cut = len(prefix) + 1
+
+    def keys(role: str, message: str, flow: str) -> str:
+        ks = sorted(k[cut:] for k in g.get(role, {}).get((message, flow), ()))
+        return ", ".join(f"`{k}`" for k in ks) or "—"
+
+    rows = ["| role | publishes | serves (queryable) | queries | subscribes to |", "|---|---|---|---|---|"]
+    for role in ROLES:
+        if role == "router":
+            rows.append("| router | everything (a router-to-router link: the other router enforces its own "
+                        "clients' rules) | | | |")
+            continue
+        if role not in g:
+            rows.append(f"| {role} | nothing in the `{profile}` profile | | | |")
+            continue
+        rows.append(f"| {role} | {keys(role, 'put', 'ingress')} | {keys(role, 'declare_queryable', 'ingress')} | "
+                    f"{keys(role, 'query', 'ingress')} | {keys(role, 'declare_subscriber', 'ingress')} |")
+    return "\n".join(rows) + "\n"
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m services.common.acl", description="Print the router's ACL.")
     ap.add_argument("--prefix", default="swab")
     ap.add_argument("--profile", default="sim", choices=PROFILES)
+    ap.add_argument("--markdown", action="store_true", help="the role table of docs/security.md instead")
     args = ap.parse_args(argv)
+    if args.markdown:
+        sys.stdout.write(markdown_table(args.prefix, args.profile))
+        return 0
     sys.stdout.write(json.dumps(access_control(args.prefix, args.profile), indent=2) + "\n")
     return 0
 
