@@ -32,18 +32,20 @@ test-hog: $(STAMP)
 # (every service and the router, killed or frozen, at every step: ~2 h) is `$(PY) bench/chaos.py`.
 .PHONY: chaos
 chaos: $(STAMP)
-	$(PY) bench/chaos.py --quick
+	SWAB_INSECURE=1 $(PY) bench/chaos.py --quick
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check services tests bench
 	$(VENV)/bin/mypy
 
+# The bus benchmarks and the chaos matrix measure timing and safety in plain TCP (SWAB_INSECURE=1, their own
+# loopback routers); bench/tls.py measures what mutual TLS and the access control add.
 bench: $(STAMP)
 	$(PY) bench/kinematics.py
-	$(PY) bench/motors.py
-	$(PY) bench/vision.py
-	$(PY) bench/recorder.py
-	$(PY) bench/jitter.py
+	SWAB_INSECURE=1 $(PY) bench/motors.py
+	SWAB_INSECURE=1 $(PY) bench/vision.py
+	SWAB_INSECURE=1 $(PY) bench/recorder.py
+	SWAB_INSECURE=1 $(PY) bench/jitter.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

@@ -49,7 +49,7 @@ def service_argparser(name: str, default_config: str) -> argparse.ArgumentParser
     ap = argparse.ArgumentParser(prog=f"swab {name}", description=f"Run the {name} service.")
     ap.add_argument("--config", default=default_config, help=f"service config (default {default_config})")
     ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                    help="zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (overrides the zenoh file)")
+                    help="zenoh endpoint to connect to, e.g. tls/127.0.0.1:7447 (overrides the zenoh file)")
     ap.add_argument("--prefix", default=None, help="key-expression prefix (overrides [bus].prefix)")
     ap.add_argument("--set", action="append", default=[], metavar="TABLE.KEY=VALUE", dest="overrides",
                     help="override one config value, e.g. --set task.ledger=runs/x/ledger.sqlite (VALUE is TOML)")

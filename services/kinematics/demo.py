@@ -14,10 +14,11 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from services.common import pki, tls
 from services.common.bus import BusConfig, RequestError, open_session, request, wait_alive
 from services.common.config import setup_logging
 from services.common.keys import Keys
-from services.common.launch import ROOT, ServiceProcess, open_router
+from services.common.launch import ROOT, ServiceProcess, open_router, security_args
 from services.interfaces.kinematics import (
     FkReply,
     FkRequest,
@@ -78,18 +79,23 @@ def run_queries(session: zenoh.Session, keys: Keys) -> None:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="swab kinematics-demo", description=__doc__)
     ap.add_argument("--out", default="runs/kinematics-demo", help="where plots and logs go")
+    ap.add_argument("--insecure", action="store_true", help="plain TCP, no certificates (development only)")
     args = ap.parse_args(argv)
     setup_logging("WARNING")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    insecure = tls.insecure_requested(args.insecure)
+    if not insecure:
+        pki.ensure(pki.DEFAULT_DIR)  # secure by default: the local PKI is made on first use
+    endpoint = tls.endpoint_for(f"tls/127.0.0.1:{_free_port()}", insecure)
     keys = Keys("swab")
-    router = open_router(endpoint)
+    router = open_router(endpoint, pki=pki.DEFAULT_DIR, insecure=insecure)
     svc: ServiceProcess | None = None
     session: zenoh.Session | None = None
     try:
-        svc = ServiceProcess("kinematics", ROOT / "configs/kinematics.toml", endpoint, log_dir=out)
-        session = open_session(BusConfig(connect=[endpoint]))
+        svc = ServiceProcess("kinematics", ROOT / "configs/kinematics.toml", endpoint, log_dir=out,
+                             extra=security_args(pki.DEFAULT_DIR, insecure))
+        session = open_session(BusConfig(connect=[endpoint], pki=str(pki.DEFAULT_DIR), insecure=insecure), "operator")
         missing = wait_alive(session, [keys.alive("kinematics")], 30.0)
         if missing:
             print(f"demo: kinematics service did not come up:\n{svc.output()}", file=sys.stderr)

@@ -1,4 +1,4 @@
-"""`python -m services.stack.router --listen tcp/127.0.0.1:PORT`: a Zenoh router as its own process."""
+"""`python -m services.stack.router --listen tls/127.0.0.1:PORT`: a Zenoh router (mTLS, ACL) as its own process."""
 
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ log = logging.getLogger("swab.router")
 def cli(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m services.stack.router", description=__doc__)
     ap.add_argument("--listen", action="append", required=True, metavar="ENDPOINT",
-                    help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
+                    help="endpoint to listen on, e.g. tls/127.0.0.1:7447 (repeatable)")
     ap.add_argument("--config", default=str(ROOT / "configs/zenoh/router.json5"),
                     help="router session config (JSON5; default configs/zenoh/router.json5)")
     ap.add_argument("--pki", default=".swab/pki", metavar="DIR",
