@@ -112,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
             svc.stop()
         router.close()
     print("\nworkspace analysis (writes PNG plots):")
-    rc = subprocess.call([sys.executable, "-m", "services.kinematics.workspace", "--out", str(out)], cwd=ROOT)
+    rc = subprocess.call([sys.executable, "-m", "services.robot_model.workspace", "--out", str(out)], cwd=ROOT)
     print(f"\nresults in {out}/")
     return rc
 
