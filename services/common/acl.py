@@ -99,7 +99,9 @@ def grants(prefix: str, profile: str) -> Grants:
     g["recorder"]["declare_subscriber", "ingress"].add(everything)
     g["recorder"]["declare_queryable", "ingress"].add(everything)
     if profile != "sim":
-        g.pop("sim", None)
+        # No simulator on a real cell: its identity keeps only what every identity has, the e-stop.
+        estop = f"{prefix}/safety/estop"
+        g["sim"] = defaultdict(set, {("put", "ingress"): {estop}, ("declare_subscriber", "egress"): {estop}})
     return g
 
 
@@ -142,9 +144,6 @@ def markdown_table(prefix: str = "swab", profile: str = "sim") -> str:
         if role == "router":
             rows.append("| router | everything (a router-to-router link: the other router enforces its own "
                         "clients' rules) | | | |")
-            continue
-        if role not in g:
-            rows.append(f"| {role} | nothing in the `{profile}` profile | | | |")
             continue
         rows.append(f"| {role} | {keys(role, 'put', 'ingress')} | {keys(role, 'declare_queryable', 'ingress')} | "
                     f"{keys(role, 'query', 'ingress')} | {keys(role, 'declare_subscriber', 'ingress')} |")
