@@ -10,7 +10,7 @@ certificate common names (services/common/pki.py ROLES). From them, per role:
 - every role declares its own liveliness token `alive/<role>` and nobody else's; the consumers of `alive/*`
   may subscribe to and query the tokens;
 - every identity may publish the e-stop; the recorder subscribes to everything and sees every query (it never
-  replies); the router (a router-to-router link, across hosts) is trusted with everything;
+  replies); the operator's console may subscribe to every sample (`swab echo`, `swab hz`), read-only; the router (a router-to-router link, across hosts) is trusted with everything;
 - the simulator's keys exist only in the `sim` profile: under `real`, nothing may touch `sim/**`.
 `python -m services.common.acl --profile sim` prints the JSON5 `access_control` table.
 """
@@ -31,6 +31,7 @@ from .pki import ROLES
 # Registry names that are not certificates: what they act as on the bus (or nothing: offline or via a role).
 ALIASES = {"demo": "operator", "stack": "operator"}
 OFF_BUS = frozenset({"tests", "bench", "lockstep replay"})
+OBSERVERS = ("recorder", "operator")  # may subscribe to every sample (read-only)
 EVERYONE = "anyone"
 SELF = "every service"
 PROFILES = ("sim", "real")
@@ -74,7 +75,8 @@ def grants(prefix: str, profile: str) -> Grants:
                 g[r]["put", "ingress"].add(key)
                 # A declared publisher sends only once it has heard of a subscriber (write-side filtering).
                 g[r]["declare_subscriber", "egress"].add(key)
-            for r in consumers | {"recorder"}:
+            # The recorder records everything; the operator's console may watch everything (swab echo, hz).
+            for r in consumers | set(OBSERVERS):
                 g[r]["declare_subscriber", "ingress"].add(key)
                 g[r]["put", "egress"].add(key)
         elif t.kind is Kind.QUERY:
