@@ -46,6 +46,7 @@ bench: $(STAMP)
 	SWAB_INSECURE=1 $(PY) bench/vision.py
 	SWAB_INSECURE=1 $(PY) bench/recorder.py
 	SWAB_INSECURE=1 $(PY) bench/jitter.py
+	$(PY) bench/tls.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache
