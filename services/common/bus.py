@@ -18,6 +18,7 @@ from services.interfaces import topics
 
 from . import tls
 from .clock import Clock, WallClock
+from .encoding import exact_only, json_encoding, send_error, send_reply, topic_encoding
 from .keys import Keys
 from .messages import CodecError, ErrorBody, ErrorReply, Reply, Request, Sequencer, decode, encode, peek_id
 
@@ -41,6 +42,7 @@ def publisher_options(key: str, prefix: str) -> dict[str, Any]:
         "congestion_control": zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP}
     if d in (topics.Delivery.URGENT_BLOCK, topics.Delivery.URGENT_DROP):
         opts.update(priority=zenoh.Priority.REAL_TIME, express=True)
+    opts["encoding"] = topic_encoding(topic)
     return opts
 
 
@@ -183,7 +185,7 @@ class Node:
 
     def queryable(self, key: str, tag: str | None = None) -> None:
         t = tag or key
-        self._declared.append(self.session.declare_queryable(key, lambda q: self._enqueue(t, q)))
+        self._declared.append(self.session.declare_queryable(key, exact_only(key, lambda q: self._enqueue(t, q))))
 
     def subscribe(self, key: str, tag: str | None = None) -> None:
         t = tag or key
@@ -221,7 +223,7 @@ class Node:
         self._publisher(key).put(payload, attachment=attachment)
 
     def reply(self, query: zenoh.Query, msg: msgspec.Struct) -> None:
-        query.reply(query.key_expr, encode(msg))
+        send_reply(query, msg)
 
     def reply_error(self, query: zenoh.Query, rid: str | None, code: str, message: str) -> None:
         log.warning("%s: request %s on %s rejected: %s: %s", self.name, rid, query.key_expr, code, message)
@@ -229,7 +231,7 @@ class Node:
             id=rid, error=ErrorBody(code=code, message=message[:1024]),
             stamp_ns=self.clock.now_ns(), seq=self.seq(f"{query.key_expr}#err"),
         )
-        query.reply_err(msgspec.json.encode(err))
+        send_error(query, err)
 
     def serve(self, query: zenoh.Query, req_type: type[T], handler: Callable[[T], msgspec.Struct]) -> None:
         """Decode a request, run `handler`, reply; any failure becomes an error reply naming the problem."""
@@ -314,9 +316,8 @@ def request(
     session: zenoh.Session, key: str, req: Request, reply_type: type[T], timeout_s: float = 2.0
 ) -> T:
     """Query `key` with `req` and return the decoded reply, or raise RequestError (never returns None)."""
-    replies = session.get(
-        key, payload=encode(req), timeout=timeout_s, consolidation=zenoh.ConsolidationMode.NONE
-    )
+    replies = session.get(key, payload=encode(req), encoding=json_encoding(type(req)), timeout=timeout_s,
+                          consolidation=zenoh.ConsolidationMode.NONE)
     for rep in replies:
         if rep.ok is not None:
             data = rep.ok.payload.to_bytes()
@@ -362,5 +363,6 @@ def wait_alive(session: zenoh.Session, keys: list[str], timeout_s: float) -> lis
 
 __all__ = [
     "BusConfig", "BusError", "Inbound", "Node", "Reply", "Request", "RequestError", "RequestFailed",
-    "open_session", "request", "wait_alive", "zenoh_config",
+    "exact_only", "json_encoding", "open_session", "request", "send_error", "send_reply", "topic_encoding",
+    "wait_alive", "zenoh_config",
 ]

@@ -13,9 +13,8 @@ import msgspec
 import rerun as rr
 import zenoh
 
-from services.common.bus import Node
+from services.common.bus import Node, send_reply
 from services.common.config import resolve
-from services.common.messages import encode
 from services.common.runtime import stop_on_signals
 from services.interfaces.monitor import MonitorStats
 
@@ -138,7 +137,7 @@ class MonitorService:
         while self.queries:
             q = self.queries.popleft()
             try:
-                q.reply(q.key_expr, encode(self.stats()))
+                send_reply(q, self.stats())
             finally:
                 q.drop()
 

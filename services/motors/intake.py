@@ -15,6 +15,7 @@ import msgspec
 import zenoh
 
 from services.common.bus import Node, RequestFailed
+from services.common.encoding import json_encoding
 from services.common.messages import CodecError, ErrorBody, ErrorReply, decode, peek_id
 from services.common.runtime import ThrottledLog
 from services.interfaces.motors import (
@@ -237,7 +238,7 @@ class Intake:
         (self.bad if code in BAD_INPUT else self.refused)(f"{job.rid}: {code}: {message[:300]}")
         err = ErrorReply(id=job.rid, error=ErrorBody(code=code, message=message[:1024]),
                          stamp_ns=self.node.clock.now_ns(), seq=self.node.seq(f"{self.node.keys.motors_cmd}#err"))
-        job.query.reply_err(msgspec.json.encode(err))
+        job.query.reply_err(msgspec.json.encode(err), encoding=json_encoding(ErrorReply))
 
     # --- shutdown ---------------------------------------------------------------------------------
     def close(self) -> None:

@@ -11,6 +11,7 @@ import zenoh
 
 from services.common.bus import Node, RequestFailed
 from services.common.clock import make_clock
+from services.common.encoding import json_encoding
 from services.common.inbox import Inbox
 from services.common.keys import Keys
 from services.common.messages import CodecError, ErrorBody, ErrorReply, decode, encode, peek_id
@@ -83,7 +84,7 @@ class PlatformService:
         err = ErrorReply(id=rid, error=ErrorBody(code=code, message=message[:1024]), stamp_ns=self.node.clock.now_ns(),
                          seq=self.node.seq(f"{self.keys.base_cmd}#err"))
         try:
-            query.reply_err(msgspec.json.encode(err))
+            query.reply_err(msgspec.json.encode(err), encoding=json_encoding(ErrorReply))
         finally:
             query.drop()
 
@@ -132,7 +133,7 @@ class PlatformService:
     def _send(self, query: zenoh.Query, rep: BaseReply) -> None:
         rep.seq = self.node.seq(self.keys.base_cmd)
         try:
-            query.reply(query.key_expr, encode(rep))
+            query.reply(query.key_expr, encode(rep), encoding=json_encoding(type(rep)))
         except CodecError as exc:
             log.error("reply %s is invalid: %s", rep.id, exc)
         finally:

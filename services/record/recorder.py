@@ -15,7 +15,7 @@ from typing import Any
 import msgspec
 import zenoh
 
-from services.common.bus import undeclare_all
+from services.common.bus import json_encoding, undeclare_all
 from services.common.keys import Keys
 from services.interfaces.record import RecordStatus
 from services.interfaces.task import redact_command
@@ -221,7 +221,7 @@ class Recorder:
                     body = RecordStatus(path=str(self.path), received=self.stats.received,
                                         written=self.stats.written, dropped=self.stats.dropped,
                                         chunks=self._sink.chunks if self._sink else 0)
-                    q.reply(self.status_key, msgspec.json.encode(body))
+                    q.reply(self.status_key, msgspec.json.encode(body), encoding=json_encoding(RecordStatus))
                 finally:
                     q.drop()
             else:

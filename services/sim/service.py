@@ -17,6 +17,7 @@ import zenoh
 from services.common.bus import Node
 from services.common.clock import make_clock
 from services.common.config import resolve
+from services.common.encoding import exact_only
 from services.common.keys import Keys
 from services.common.messages import CodecError, decode, peek_id
 from services.common.rate import RateTimer
@@ -62,7 +63,8 @@ class SimService:
         self.node.subscribe(self.keys.motors_state, "motor_state")
         self.node.queryable(self.keys.sim_tool_cmd, "tool")
         # Not through the inbox: the callback only notes the arrival and enqueues, into the link thread's queue.
-        self._link_qbl = self.node.session.declare_queryable(self.keys.sim_stage_cmd, self._on_link)
+        self._link_qbl = self.node.session.declare_queryable(self.keys.sim_stage_cmd,
+                                                              exact_only(self.keys.sim_stage_cmd, self._on_link))
 
     def _on_link(self, q: zenoh.Query) -> None:
         # A real controller hears its host when the bytes arrive, not when its firmware gets to them: the

@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 import zenoh
 
-from services.common.bus import Node
+from services.common.bus import Node, publisher_options
 from services.common.clock import WallClock, make_clock
 from services.common.config import resolve
 from services.common.inbox import Inbox
@@ -80,7 +80,9 @@ class CameraLoop:
         self._next_jpeg = 0.0
 
     def run(self, stop: threading.Event) -> None:
-        self._frame_pub = self.node.session.declare_publisher(self.keys.tool_camera_frame)
+        # The registry's delivery and encoding (image/jpeg naming the FrameHeader of the attachment).
+        self._frame_pub = self.node.session.declare_publisher(
+            self.keys.tool_camera_frame, **publisher_options(self.keys.tool_camera_frame, self.keys.prefix))
         link = DeviceLink("camera", "frame", self.camera.connect, self.camera.disconnect, (CameraError,),
                           self.health.set_camera, self.p.frame_timeout_s)
         times: collections.deque[float] = collections.deque(maxlen=30)
