@@ -7,6 +7,7 @@ import time
 import zenoh
 
 from services.common.keys import Keys
+from services.common.latch import RELEASE_S
 from services.common.messages import ErrorReply, decode, encode
 from services.interfaces.safety import MAX_CLEAR_BYTES, ClearLatch, ClearLatchReply
 
@@ -17,6 +18,13 @@ def clear(session: zenoh.Session, keys: Keys, rid: str, client: str = "operator"
     queryable has answered (or at the timeout)."""
     req = ClearLatch(id=rid, stamp_ns=time.time_ns(), seq=0, client=client, reason=reason)
     return raw_clear(session, keys, encode(req), timeout_s)
+
+
+def wait_released(last_estop_rx_ns: int, margin_s: float = 0.05) -> None:
+    """Until the devices take the e-stop for released: RELEASE_S after its last sample arrived (the devices'
+    wall clock, this machine's). A hold-off the contract defines, not a synchronisation: a clear sooner is
+    refused "e-stop still asserted" (tests/test_recovery.py proves that)."""
+    time.sleep(max(0.0, last_estop_rx_ns / 1e9 + RELEASE_S + margin_s - time.time()))
 
 
 def raw_clear(session: zenoh.Session, keys: Keys, payload: bytes,

@@ -39,7 +39,7 @@ from services.robot_model.robot import load_model
 
 from .clients import Heartbeats
 from .conftest import ROOT
-from .latch_client import assert_bad_clears_refused, old_clear_fault, one_clear
+from .latch_client import assert_bad_clears_refused, old_clear_fault, one_clear, wait_released
 
 pytestmark = pytest.mark.integration
 
@@ -225,7 +225,7 @@ def test_commands_rejections_motion_and_estop(start_service, session, keys, tmp_
 
             check_estop(session, keys, w, cmd, PERIOD_S)
             e = cmd.reject(Move, "estop", target_mm=HOME)
-            assert "test: t" in e.message and "safety/clear" in e.message
+            assert 'test: "t"' in e.message and "safety/clear" in e.message
             cmd.reject(Enable, "estop")
             check_only_the_clear_key_clears(session, keys, w, cmd)
     finally:
@@ -248,8 +248,9 @@ def check_only_the_clear_key_clears(session: zenoh.Session, keys: Keys, w: Watch
         assert all(s.status is MotorStatus.ESTOP for s in w.states[k1:])  # still latched
     cmd.reject(Move, "estop", target_mm=HOME)
 
+    wait_released(w.states[k1].stamp_ns)  # one e-stop sample: released once RELEASE_S has passed without another
     rep = one_clear(session, keys, "clr-1", "motors", reason="drill over")
-    assert rep.ok and rep.cleared and rep.status == "idle" and rep.latched_reason == "e-stop: test: t"
+    assert rep.ok and rep.cleared and rep.status == "idle" and rep.latched_reason == 'e-stop by test: "t"', rep
     assert not rep.moving and rep.enabled and rep.position_mm is not None and len(rep.position_mm) == 8
     # The reply's measurement is that of a published state: the first unlatched one.
     st = w.state(lambda s: s.seq == rep.state_seq, after=k1)

@@ -32,7 +32,7 @@ from services.interfaces.safety import EStop, Heartbeat
 from services.interfaces.sim import WorldState
 
 from .conftest import ROOT, free_port
-from .latch_client import assert_bad_clears_refused, old_clear_fault, one_clear
+from .latch_client import assert_bad_clears_refused, old_clear_fault, one_clear, wait_released
 
 pytestmark = pytest.mark.integration
 
@@ -295,10 +295,12 @@ def test_estop_latches_within_one_cycle_and_holds_after_clear(start_service, ses
         w.wait(BaseState, lambda s: True, after=w.n(BaseState) + 3)
         assert all(s.status is BaseStatus.ESTOP for s in w.since(BaseState, k))
         e2 = c.reject(BaseCmd.MOVE, "estop", delta_mm=[0.0, 0.0, 1.0])
-        assert "test: red button" in e2.message and "safety/clear" in e2.message
+        assert 'e-stop by test: "red button"' in e2.message and "safety/clear" in e2.message, e2
         # The operator's clear: answered after the cycle that applied it, with that cycle's measurement.
+        wait_released(hit.stamp_ns)  # one e-stop sample: released once RELEASE_S has passed without another
         rep = one_clear(session, keys, "clr-1", "platform", reason="button released")
-        assert rep.ok and rep.cleared and rep.status == "idle" and rep.latched_reason == "e-stop: test: red button"
+        assert rep.ok and rep.cleared and rep.status == "idle", rep
+        assert rep.latched_reason == 'e-stop by test: "red button"', rep
         assert not rep.moving and rep.enabled and rep.station == "home" and rep.velocity_mm_s == [0.0] * 3
         st = w.wait(BaseState, lambda s: s.seq == rep.state_seq, after=k)
         assert st.status is BaseStatus.IDLE and st.offset_mm == rep.position_mm and st.stamp_ns == rep.measured_ns

@@ -24,7 +24,7 @@ from services.interfaces.toolhead import SuctionCmd, SuctionCommand, SuctionRepl
 
 from .clients import Heartbeats
 from .conftest import ROOT
-from .latch_client import assert_bad_clears_refused, old_clear_fault, one_clear
+from .latch_client import assert_bad_clears_refused, old_clear_fault, one_clear, wait_released
 from .toolhead_emulator import ToolheadEmulator
 
 pytestmark = pytest.mark.integration
@@ -123,9 +123,10 @@ def test_estop_while_holding_keeps_the_seal_and_latches(head, start_service, ses
 
         session.put(keys.safety_estop, encode(EStop(stamp_ns=time.time_ns(), seq=0, source="test", reason="drill")))
         st = state.wait(lambda s: s.estop, 2.0, "the e-stop latch in the suction state")
+        latched_ns = st.stamp_ns  # the e-stop arrived before this state was stamped
         assert st.sealed and st.pump_on and not st.vent_open
         s = status.wait(lambda s: s.estop, 2.0, "the e-stop latch in the tool status")
-        assert "e-stop latched (test: drill)" in (s.fault or "")
+        assert 'e-stop by test: "drill"' in (s.fault or ""), s.fault
         for cmd in (SuctionCmd.VENT, SuctionCmd.OFF, SuctionCmd.ON):
             e = refused(session, keys, f"r-{cmd.value}", cmd)
             assert e.code == "estop" and "operator's clear" in e.message
@@ -146,9 +147,10 @@ def test_estop_while_holding_keeps_the_seal_and_latches(head, start_service, ses
         assert refused(session, keys, "v-1", SuctionCmd.VENT).code == "estop"
 
         # The operator's clear: the board's measured state, the valves untouched.
+        wait_released(latched_ns)  # one e-stop sample: released once RELEASE_S has passed without another
         rep = one_clear(session, keys, "clr-1", "vision", reason="drill over")
         assert rep.ok and rep.cleared and rep.status == "ok" and not rep.moving
-        assert rep.latched_reason is not None and "e-stop latched (test: drill)" in rep.latched_reason
+        assert rep.latched_reason is not None and 'e-stop by test: "drill"' in rep.latched_reason
         assert rep.pump_on and rep.vent_open is False and rep.sealed and rep.measured_ns is not None
         assert rep.pressure_kpa is not None and rep.pressure_kpa < -10.0
         assert len(board.valve_commands()) == sent, "a clear must not touch the valves"
@@ -157,8 +159,9 @@ def test_estop_while_holding_keeps_the_seal_and_latches(head, start_service, ses
         assert again.ok and not again.cleared and again.latched_reason is None
         # Any sample on the key is an e-stop, even one that does not decode.
         session.put(keys.safety_estop, b"\xff not an EStop")
-        state.wait(lambda s: s.estop, 2.0, "latched again by an undecodable e-stop")
+        again_st = state.wait(lambda s: s.estop, 2.0, "latched again by an undecodable e-stop")
         assert refused(session, keys, "v-2", SuctionCmd.VENT).code == "estop"
+        wait_released(again_st.stamp_ns)
         assert one_clear(session, keys, "clr-2", "vision").cleared
         rep = suction(session, keys, "v-3", SuctionCmd.VENT)
         assert rep.vent_open and not rep.pump_on and not rep.estop

@@ -1,7 +1,8 @@
-"""The actuators' side of the operator's clear (`<prefix>/safety/clear`): decode or refuse, outcome, reply."""
+"""The actuators' side of the operator's clear (`<prefix>/safety/clear`): decode or refuse, release, outcome, reply."""
 
 from __future__ import annotations
 
+import json
 import logging
 from typing import Any
 
@@ -9,11 +10,39 @@ import msgspec
 import zenoh
 
 from services.common.bus import Node
+from services.common.encoding import json_encoding
 from services.common.messages import CodecError, ErrorBody, ErrorReply, decode, encode, peek_id
 from services.common.runtime import ThrottledLog
-from services.interfaces.safety import MAX_CLEAR_BYTES, ClearLatch, ClearLatchReply
+from services.interfaces.safety import MAX_CLEAR_BYTES, ClearLatch, ClearLatchReply, EStop
 
 log = logging.getLogger(__name__)
+
+# An asserted e-stop source repeats its sample at this period (`swab estop`: services/task/cli.py; a held
+# button's bridge likewise); one sample alone latches, the repeats say the source is still held.
+ESTOP_PERIOD_S = 0.02
+# A clear is refused while the last e-stop sample arrived less than this ago: the source is still asserted.
+# 25 periods: on the loaded test machine every path stalled for up to 0.22 s at once (tests/stack_util.py),
+# so a held source is never taken for released; an operator who just let go waits half a second at most.
+RELEASE_S = 25 * ESTOP_PERIOD_S
+
+# Who an e-stop's `source` is, for the operator (the role behind the name).
+SOURCES = {"cli": "operator", "operator": "operator", "task": "task runner", "sim": "simulator",
+           "monitor": "monitor"}
+
+
+def estop_words(e: EStop) -> str:
+    """Who sent an e-stop and why, in words: `cli (operator): "patient moved"` (the reason quoted as given)."""
+    role = SOURCES.get(e.source)
+    who = f"{e.source} ({role})" if role is not None and role != e.source else e.source
+    return f"{who}: {json.dumps(e.reason, ensure_ascii=False)}" if e.reason else who
+
+
+def estop_payload_words(payload: bytes) -> str:
+    """`estop_words` of a raw e-stop sample; any sample on the key is an e-stop, even one that does not decode."""
+    try:
+        return estop_words(decode(payload, EStop))
+    except CodecError:
+        return "an undecodable e-stop message"
 
 
 class ClearIntake:
@@ -24,6 +53,23 @@ class ClearIntake:
         self.node = node
         self.log = logger
         self._refused = ThrottledLog(logger, "clear request refused", level=logging.WARNING)
+        # The last e-stop sample's arrival (service clock): its own raw callback, one assignment, so the
+        # release check sees every sample, whoever takes the latch (services/common/safety.py).
+        self._estop_rx_ns: int | None = None
+        node.on_sample(node.keys.safety_estop, self._on_estop)
+
+    def _on_estop(self, _sample: zenoh.Sample) -> None:
+        self._estop_rx_ns = self.node.clock.now_ns()
+
+    def asserted(self) -> str | None:
+        """Why a clear must be refused now because the e-stop source is still held (None: released)."""
+        rx = self._estop_rx_ns
+        if rx is None:
+            return None
+        age_s = max(0.0, (self.node.clock.now_ns() - rx) / 1e9)
+        if age_s >= RELEASE_S:
+            return None
+        return f"e-stop still asserted (last sample {age_s * 1e3:.0f} ms ago): release it first"
 
     def take(self, query: zenoh.Query) -> ClearLatch | None:
         """The decoded request, or None once an error reply naming the problem was sent."""
@@ -47,14 +93,14 @@ class ClearIntake:
         err = ErrorReply(id=rid, error=ErrorBody(code=code, message=message[:1024]), stamp_ns=self.node.clock.now_ns(),
                          seq=self.node.seq(f"{self.node.keys.safety_clear}#err"))
         try:
-            query.reply_err(msgspec.json.encode(err))
+            query.reply_err(msgspec.json.encode(err), encoding=json_encoding(ErrorReply))
         finally:
             query.drop()
 
     def send(self, query: zenoh.Query, rep: ClearLatchReply) -> None:
         rep.seq = self.node.seq(self.node.keys.safety_clear)
         try:
-            query.reply(query.key_expr, encode(rep))
+            query.reply(query.key_expr, encode(rep), encoding=json_encoding(type(rep)))
         except CodecError as exc:  # a bug in building the reply: the client still gets an answer
             self.log.error("clear reply %s is invalid: %s", rep.id, exc)
             self.refuse(query, rep.id, "internal", str(exc))

@@ -9,9 +9,10 @@ import zenoh
 
 from services.common.bus import Node
 from services.common.deadman import Deadman
+from services.common.latch import estop_payload_words
 from services.common.messages import CodecError, decode
 from services.common.runtime import ThrottledLog
-from services.interfaces.safety import EStop, Heartbeat
+from services.interfaces.safety import Heartbeat
 
 log = logging.getLogger(__name__)
 
@@ -21,12 +22,8 @@ ALIVE = "alive"  # the inbox tag of liveliness samples
 
 
 def estop_source(payload: bytes) -> str:
-    """Who sent the e-stop and why; any sample on the key is an e-stop, even one that does not decode."""
-    try:
-        e = decode(payload, EStop)
-    except CodecError:
-        return "undecodable e-stop message"
-    return f"{e.source}: {e.reason}" if e.reason else e.source
+    """Who sent the e-stop and why, in words (`cli (operator): "patient moved"`); any sample is an e-stop."""
+    return estop_payload_words(payload)
 
 
 class SafetyInputs:

@@ -24,7 +24,7 @@ LATCHED = (MotorStatus.ESTOP, MotorStatus.FAULT)
 def latched(ctl: Controller) -> str | None:
     """The controller's latched e-stop or fault as a sentence (None: nothing is latched)."""
     if ctl.status is MotorStatus.ESTOP:
-        return f"e-stop: {ctl.estop_source or 'unknown source'}"
+        return f"e-stop by {ctl.estop_source or 'an unknown source'}"
     if ctl.status is MotorStatus.FAULT:
         return f"fault: {ctl.fault}"
     return None
@@ -64,6 +64,11 @@ class Clears:
             except queue.Empty:
                 return out
             a = Applied(query, req, latched(self.ctl))
+            held = self.intake.asserted()
+            if held is not None:  # the source is still held: clearing now would only latch again, or worse not
+                a.error = held
+                out.append(a)
+                continue
             try:
                 self.ctl.clear_latch(f"by {req.client}: {req.reason}" if req.reason else f"by {req.client}")
             except RequestFailed as exc:

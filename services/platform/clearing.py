@@ -54,6 +54,11 @@ class Clears:
             except queue.Empty:
                 return out
             a = Applied(query, req, latched(self.ctl))
+            held = self.intake.asserted()
+            if held is not None:  # the source is still held: clearing now would only latch again, or worse not
+                a.error = held
+                out.append(a)
+                continue
             try:
                 self.ctl.clear_latch(f"by {req.client}: {req.reason}" if req.reason else f"by {req.client}")
             except RequestFailed as exc:

@@ -190,7 +190,7 @@ class Controller:
             return
         self.backend.estop()
         self.status = BaseStatus.ESTOP
-        self.fault = f"e-stop: {source}"[:1000]
+        self.fault = f"e-stop by {source}"[:1000]
         self.estop_ns = rx_ns
         if self.motion is not None:
             self.motion.reason, self.motion.detail = DoneReason.ESTOP, self.fault

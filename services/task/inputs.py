@@ -8,10 +8,10 @@ from typing import Any
 import zenoh
 
 from services.common.keys import Keys
+from services.common.latch import estop_payload_words
 from services.common.messages import CodecError, decode
 from services.common.runtime import ThrottledLog
 from services.interfaces import topics
-from services.interfaces.safety import EStop
 
 from .window import StampWindow
 from .world import History, World
@@ -72,12 +72,9 @@ class Inputs:
         data = sample.payload.to_bytes()
         w = self.world
         if tag == "estop":
-            # Any sample on the e-stop key counts, even one that does not decode: fail safe.
-            try:
-                e = decode(data, EStop)
-                w.estop = f"{e.source}: {e.reason}" if e.reason else e.source
-            except CodecError:
-                w.estop = data.decode(errors="replace")[:200] or "e-stop"
+            # Any sample on the e-stop key counts, even one that does not decode: fail safe. Who and why in
+            # words (`cli (operator): "patient moved"`), never the payload itself.
+            w.estop = estop_payload_words(data)
             return True
         _, latest, hist = STREAMS[tag]
         try:

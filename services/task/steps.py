@@ -35,7 +35,7 @@ def preflight(r: RunContext) -> Step:
         ms, st = yield from await_unlatched(r, f"{r.rearmed}; latched: {', '.join(held) or 'none'}", stage)
     elif held or r.world.estop is not None:
         # Code estop: the run goes to fault, where `swab rearm` is the operator's one action.
-        raise StepFailed("estop", f"latched: {', '.join(held) or 'e-stop ' + str(r.world.estop)}: release the "
+        raise StepFailed("estop", f"latched: {', '.join(held) or 'e-stop by ' + str(r.world.estop)}: release the "
                          "e-stop, then `swab rearm` (the operator's clear of every latch, then the re-arm)")
     r.latches_handled = True  # from here a latch is a new one: the supervisor faults on it
     if stage:

@@ -111,7 +111,7 @@ class Supervisor:
             return None
         w = self.world
         if w.estop is not None:
-            return Cause("estop", f"e-stop: {w.estop}")
+            return Cause("estop", f"e-stop by {w.estop}")
         if state == S.PREFLIGHT and not self._latches_handled():
             return None
         if w.motors is not None and w.motors.status in (mm.MotorStatus.FAULT, mm.MotorStatus.ESTOP):

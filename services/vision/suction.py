@@ -99,7 +99,7 @@ class SuctionLoop:
             held = "unknown" if self.last is None else f"pump {'on' if self.last.pump_on else 'off'}, " \
                                                        f"vent {'open' if self.last.vent_open else 'closed'}"
             log.warning("e-stop (%s): suction latched and holding (%s, unchanged)", source, held)
-        self.latch = f"suction: e-stop latched ({source}): holding, on/vent/off refused until the operator's clear"
+        self.latch = f"suction: e-stop by {source}; holding, on/vent/off refused until the operator's clear"
 
     def _report(self) -> None:
         silent = self.deadman.check(self.client) if self.client is not None else None
@@ -161,9 +161,11 @@ class SuctionLoop:
             req = self.clear_intake.take(q)
             if req is None:
                 continue
-            before, error = self.latch, ""
+            before, error = self.latch, self.clear_intake.asserted() or ""
             r = self.last if self.last is not None else self._first_reading()
-            if not self.link.connected or r is None:
+            if error:  # the e-stop source is still held: the latch stays, nothing else is looked at
+                log.info("suction clear by %s refused: %s", req.client, error)
+            elif not self.link.connected or r is None:
                 error = (f"sensor_fault: cannot confirm the tool head's state (no reading from the board: "
                          f"{self.health.sensor_fault()})" + ("; the e-stop latch stays" if before else ""))
             elif before is not None:
@@ -180,7 +182,7 @@ class SuctionLoop:
 
     def _clear_reply(self, req: ClearLatch, before: str | None, error: str, r: ToolReading | None) -> ClearLatchReply:
         kpa = None if r is None else float(np.clip(r.pressure_kpa, -200, 1000))
-        status = "estop" if self.latch is not None else "sensor_fault" if error else "ok"
+        status = "estop" if self.latch is not None else "sensor_fault" if error.startswith("sensor_fault") else "ok"
         return ClearLatchReply(
             id=req.id, stamp_ns=self.node.clock.now_ns(), seq=0, device="vision", status=status, latched_reason=before,
             measured_ns=None if r is None else r.stamp_ns, moving=False, pump_on=None if r is None else r.pump_on,
