@@ -11,6 +11,7 @@ every refused TLS handshake, and passes every other line on to the real stdout u
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import io
 import logging
 import os
@@ -24,15 +25,28 @@ from typing import IO
 log = logging.getLogger("swab.router.audit")
 
 FD = 1  # tracing-subscriber's default writer
+F_SETPIPE_SZ = 1031  # fcntl.F_SETPIPE_SZ (Linux), named in the fcntl module only from Python 3.10 on some builds
+PIPE_BYTES = 1 << 20
+BATCH_BYTES = 16384
+BATCH_PAUSE_S = 0.005
 ACL_TARGET = "zenoh::net::routing::interceptor::access_control"
 # The broker logs "Unknown interest" at ERROR each time a client that declared interests disconnects (every
 # shutdown of the stack, zenoh 1.10): noise that would read as a fault on the operator's console.
 RUST_LOG = f"warn,{ACL_TARGET}=trace,zenoh::net::routing::hat::broker::interests=off"
 _ANSI = re.compile(rb"\x1b\[[0-9;]*m")
 _WHO = re.compile(rb"([0-9a-f]{16,32}) on [^ ]*CertCommonName\(([^)]*)\)")
-# A decision (a key's permissions are first computed for every action at once, then every message logs the
-# cached verdict of its own action: only those lines are attempts).
-_DENIED = re.compile(rb"Using cached result: ([0-9a-f]{16,32}) is unauthorized to (.+?) \((ingress|egress)\) on (\S+)")
+# A decision: a message on a declared key expression logs the cached verdict of its action ("Using cached
+# result: ..."); one on a plain key (a session.put or get without a declaration: what a forger sends) is
+# decided there and then ("<zid> on <subject> is unauthorized to ..."). Both are attempts. But declaring a
+# key first computes its cache: one such line for every action, in _CACHE_ORDER, on the declaring thread,
+# after a "caching permissions" line: those are not attempts.
+_DENIED = re.compile(rb"(?:Using cached result: |ThreadId\(\d+\) \S+: )([0-9a-f]{16,32})(?: on \S+)? is unauthorized "
+                     rb"to (.+?) \((ingress|egress)\) on (\S+)")
+_DECISION = re.compile(rb"ThreadId\((\d+)\) \S+: [0-9a-f]{16,32} on \S+ is (?:un)?authorized to (.+?) "
+                       rb"\((?:ingress|egress)\) on (\S+)")
+_CACHING = re.compile(rb"ThreadId\((\d+)\) \S+: ACL \((?:ingress|egress)\): caching permissions for `([^`]*)`")
+_CACHE_ORDER = (b"Query", b"Reply", b"Put", b"Delete", b"Declare/Undeclare Subscriber", b"Declare/Undeclare Queryable",
+                b"Declare/Undeclare Liveliness Token", b"Liveliness Query", b"Declare Liveliness Subscriber")
 _NO_SUBJECT = re.compile(rb"([0-9a-f]{16,32}) did not match any configured ACL subject")
 _TLS = re.compile(rb"zenoh_link_tls\S*: (.*?)(?: Hint:.*)?$")
 
@@ -46,6 +60,7 @@ class RouterAudit:
         self.unknown_subjects = 0
         self.summary_every_s = summary_every_s
         self._who: dict[bytes, str] = {}
+        self._caching: dict[bytes, tuple[bytes, int]] = {}  # thread -> (key, next action) of a cache computation
         self._lock = threading.Lock()
         self._thread: threading.Thread | None = None
         self._out: IO[bytes] | None = None
@@ -70,6 +85,10 @@ class RouterAudit:
         self._old_stdout = sys.stdout
         sys.stdout = self._text
         r, w = os.pipe()
+        with contextlib.suppress(OSError):
+            # Zenoh's routing threads write these lines synchronously: a full pipe would stall the bus (the
+            # e-stop included) while this thread is descheduled. 1 MiB holds ~2 s of the stack's traffic.
+            fcntl.fcntl(w, F_SETPIPE_SZ, PIPE_BYTES)
         os.dup2(w, FD)
         os.close(w)
         self._read_fd = r
@@ -111,9 +130,13 @@ class RouterAudit:
         last = time.monotonic()
         with os.fdopen(self._read_fd, "rb", buffering=0) as pipe:
             while True:
-                chunk = pipe.read(65536)
+                chunk = pipe.read(PIPE_BYTES)
                 if not chunk:
                     break
+                if len(chunk) < BATCH_BYTES:
+                    # A line per routed message: let a few ms of them gather rather than wake per line (the
+                    # pipe holds seconds; denials are logged a few ms later, nothing waits on them).
+                    time.sleep(BATCH_PAUSE_S)
                 buf += chunk
                 *lines, buf = buf.split(b"\n")
                 for line in lines:
@@ -125,6 +148,8 @@ class RouterAudit:
             self._line(buf)
 
     def _line(self, raw: bytes) -> None:
+        if b"is authorized to" in raw and b"Using cached result" in raw:
+            return  # the common case: one allowed message
         if ACL_TARGET.encode() not in raw:
             tls = _TLS.search(_ANSI.sub(b"", raw))
             if tls:
@@ -139,6 +164,8 @@ class RouterAudit:
         who = _WHO.search(line)
         if who:
             self._who[who.group(1)] = who.group(2).decode(errors="replace")
+        if self._cache_line(line):
+            return
         d = _DENIED.search(line)
         if d:
             zid, action, flow, key = (g.decode(errors="replace") for g in d.groups())
@@ -155,6 +182,23 @@ class RouterAudit:
             self.unknown_subjects += 1
             log.warning("access control: session %s has no role (its certificate's name is not a role): "
                         "everything it sends is dropped", ns.group(1).decode()[:8])
+
+    def _cache_line(self, line: bytes) -> bool:
+        """Whether `line` is part of a key's cache computation (every action's verdict, not an attempt)."""
+        c = _CACHING.search(line)
+        if c:
+            self._caching[c.group(1)] = (c.group(2), 0)
+            return True
+        d = _DECISION.search(line)
+        if d is None:
+            return False
+        thread, action, key = d.groups()
+        key_next = self._caching.pop(thread, None)
+        if key_next is None or key_next[0] != key or _CACHE_ORDER[key_next[1]] != action:
+            return False  # a decision of its own: an attempt
+        if key_next[1] + 1 < len(_CACHE_ORDER):
+            self._caching[thread] = (key, key_next[1] + 1)
+        return True
 
     def _forward(self, data: bytes) -> None:
         if self._out is not None:

@@ -83,7 +83,9 @@ class Stack:
         if self.router_mode == "embedded":
             if not self.insecure and self.audit is None:
                 # Denials are silent to the sender: the router's audit logs them (services/common/zenoh_log.py).
-                self.audit = RouterAudit().start()
+                # At the router's priority: Zenoh's routing threads write into its pipe.
+                with realtime.elevated("router"):
+                    self.audit = RouterAudit().start()
             try:
                 # The process's first Zenoh session: its runtime threads (all our traffic) at the router's
                 # real-time priority, this process's Python threads at normal priority.
