@@ -20,6 +20,7 @@ from services.common.keys import Keys
 from services.interfaces.record import RecordStatus
 from services.interfaces.task import redact_command
 
+from .foxglove_derive import FoxgloveDeriver
 from .schemas import LIVELINESS, QUERY, SAMPLE, LivelinessEvent
 from .sink import CHANNEL_META, RECORDER_END_META, RECORDER_META, McapSink
 
@@ -30,6 +31,7 @@ FLUSH_INTERVAL_S = 0.25
 
 
 _live_encoder = msgspec.json.Encoder()
+_Item = tuple[str, str, bytes, str, int, bytes | None]
 
 
 @dataclass
@@ -42,6 +44,7 @@ class RecordStats:
     dropped: int = 0
     chunks: int = 0
     bytes: int = 0
+    derived: int = 0  # messages of the derived Foxglove channels (not in received/written)
     per_topic: dict[str, int] = field(default_factory=dict)
 
 
@@ -53,12 +56,15 @@ class Recorder:
     `chunk_size` bytes or `flush_interval_s`, so a kill -9 loses at most the chunk being filled.
     `start()` declares `<prefix>/alive/recorder` once every subscription is in place.
     Queries are recorded by a queryable that never replies (declared `complete=False`, dropped at once).
+    `foxglove` (default on) adds the derived Foxglove channels (services/record/foxglove_derive.py): True
+    builds them from the project's station and robot descriptions, a FoxgloveDeriver is used as given.
     """
 
     def __init__(
         self, session: zenoh.Session, path: str | Path, prefix: str = "swab", keys: list[str] | None = None,
         chunk_size: int = CHUNK_SIZE, flush_interval_s: float = FLUSH_INTERVAL_S, queries: bool = True,
         liveliness: bool = True, compression: str = "zstd", token: bool = True,
+        foxglove: bool | FoxgloveDeriver = True,
     ) -> None:
         self.session = session
         self.path = Path(path)
@@ -75,7 +81,9 @@ class Recorder:
         self._status: list[tuple[zenoh.Query, int, float]] = []
         self._token_wanted = token
         self.stats = RecordStats(str(self.path))
-        self._q: queue.SimpleQueue[tuple[str, str, bytes, str, int] | zenoh.Query | None] = queue.SimpleQueue()
+        # (kind, key, payload, encoding, receive ns, attachment): the camera's FrameHeader is in the attachment.
+        self._q: queue.SimpleQueue[_Item | zenoh.Query | None] = queue.SimpleQueue()
+        self.foxglove = (FoxgloveDeriver.from_configs(prefix) if foxglove is True else foxglove) or None
         self._declared: list[Any] = []
         self._token: zenoh.LivelinessToken | None = None
         self._thread: threading.Thread | None = None
@@ -87,7 +95,8 @@ class Recorder:
         self._sink = McapSink(self.path, self.keys.prefix, {
             "keys": json.dumps(self.exprs), "host": socket.gethostname(), "chunk_size": str(self.chunk_size),
             "flush_interval_s": str(self.flush_interval_s), "queries": str(self.queries).lower(),
-            "liveliness": str(self.liveliness).lower()}, self.compression)
+            "liveliness": str(self.liveliness).lower(), "foxglove": str(self.foxglove is not None).lower()},
+            self.compression)
         self._thread = threading.Thread(target=self._run, name="recorder-writer", daemon=True)
         self._thread.start()
         try:
@@ -136,7 +145,9 @@ class Recorder:
     # --- Zenoh callbacks: copy and enqueue, nothing else ---------------------------------------------
     def _on_sample(self, s: zenoh.Sample) -> None:
         if s.kind == zenoh.SampleKind.PUT:
-            self._q.put((SAMPLE, str(s.key_expr), s.payload.to_bytes(), str(s.encoding), time.time_ns()))
+            att = s.attachment
+            self._q.put((SAMPLE, str(s.key_expr), s.payload.to_bytes(), str(s.encoding), time.time_ns(),
+                         att.to_bytes() if att is not None else None))
 
     def _on_query(self, q: zenoh.Query) -> None:
         try:
@@ -144,7 +155,7 @@ class Recorder:
                 return
             payload = q.payload.to_bytes() if q.payload is not None else b""
             enc = str(q.encoding) if q.encoding is not None else ""
-            self._q.put((QUERY, str(q.key_expr), payload, enc, time.time_ns()))
+            self._q.put((QUERY, str(q.key_expr), payload, enc, time.time_ns(), None))
         finally:
             q.drop()  # never answer and never hold the query: the querier waits for every queryable
 
@@ -153,7 +164,8 @@ class Recorder:
         if key == self.token_key:
             return
         kind = "put" if s.kind == zenoh.SampleKind.PUT else "delete"
-        self._q.put((LIVELINESS, key, _live_encoder.encode(LivelinessEvent(key=key, kind=kind)), "", time.time_ns()))
+        self._q.put((LIVELINESS, key, _live_encoder.encode(LivelinessEvent(key=key, kind=kind)), "", time.time_ns(),
+                     None))
 
     # --- writer thread ------------------------------------------------------------------------------
     def _run(self) -> None:
@@ -170,15 +182,20 @@ class Recorder:
                 try:
                     item = self._q.get(timeout=timeout)
                 except queue.Empty:
-                    item = ("", "", b"", "", 0)
+                    item = ("", "", b"", "", 0, None)
                 if item is None:
                     break
                 if isinstance(item, zenoh.Query):
                     self._status_query(item)
                 elif item[0]:
-                    if item[0] == QUERY:  # a start's patient id never reaches the file (docs/privacy.md)
-                        item = (item[0], item[1], redact_command(item[2]), item[3], item[4])
-                    sink.write(*item)
+                    kind, key, payload, enc, recv, att = item
+                    if kind == QUERY:  # a start's patient id never reaches the file (docs/privacy.md)
+                        payload = redact_command(payload)
+                    sink.write(kind, key, payload, enc, recv)
+                    if kind == SAMPLE and self.foxglove is not None:
+                        for d in self.foxglove.derive(key, payload, att, recv):
+                            sink.write_derived(d.topic, d.schema_name, d.data, recv, d.publish_ns)
+                            self.stats.derived += 1
                     self.stats.received += 1
                     self.stats.written += 1
                     self.stats.per_topic[item[1]] = self.stats.per_topic.get(item[1], 0) + 1

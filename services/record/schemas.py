@@ -13,6 +13,8 @@ import msgspec
 from services.common.messages import json_schema
 from services.interfaces import topics
 
+from . import foxglove_msgs
+
 log = logging.getLogger(__name__)
 
 # Channel kinds (the `kind` entry of every channel's metadata).
@@ -20,6 +22,8 @@ SAMPLE = "sample"
 LIVELINESS = "liveliness"
 QUERY = "query"
 KINDS = (SAMPLE, LIVELINESS, QUERY)
+# A view computed by the recorder from raw samples (Foxglove's schemas): never replayed onto the bus.
+DERIVED = "derived"
 
 UNKNOWN_SCHEMA = "cruciswab.Unknown"
 LIVELINESS_SCHEMA = "cruciswab.LivelinessEvent"
@@ -91,6 +95,8 @@ def type_for_schema(name: str) -> Any:
     """The msgspec type of a schema name written by the recorder, or None (unknown)."""
     if name == LIVELINESS_SCHEMA:
         return LivelinessEvent
+    if name in foxglove_msgs.TYPES:
+        return foxglove_msgs.TYPES[name]
     return topics.by_type_name(name)
 
 

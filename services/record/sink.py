@@ -11,8 +11,8 @@ from typing import Any, BinaryIO
 import msgspec
 from mcap.writer import CompressionType, Writer
 
-from . import schemas
-from .schemas import LIVELINESS
+from . import foxglove_msgs, schemas
+from .schemas import DERIVED, LIVELINESS
 
 log = logging.getLogger(__name__)
 
@@ -65,15 +65,18 @@ class McapSink:
         spec = schemas.spec_for(topic, self.prefix, kind, payload)
         if spec.note:
             log.info("record: %s: %s", topic, spec.note)
+        meta = {"kind": kind, "zenoh_encoding": zenc, "prefix": self.prefix}
+        if spec.note:
+            meta["note"] = spec.note
+        return self._register(kind, topic, spec, meta)
+
+    def _register(self, kind: str, topic: str, spec: schemas.ChannelSpec, meta: dict[str, str]) -> int:
         schema_id = 0
         if spec.schema_encoding:
             schema_id = self._schemas.get(spec.schema_name, 0)
             if not schema_id:
                 schema_id = self._writer.register_schema(spec.schema_name, spec.schema_encoding, spec.schema_data)
                 self._schemas[spec.schema_name] = schema_id
-        meta = {"kind": kind, "zenoh_encoding": zenc, "prefix": self.prefix}
-        if spec.note:
-            meta["note"] = spec.note
         cid = self._writer.register_channel(topic, spec.message_encoding, schema_id, meta)
         self._writer.add_metadata(CHANNEL_META, {
             "id": str(cid), "topic": topic, "message_encoding": spec.message_encoding,
@@ -91,9 +94,20 @@ class McapSink:
             cid = self._channel(kind, topic, payload, zenc)
         if publish_ns is None:
             publish_ns = recv if kind == LIVELINESS or payload[:1] != b"{" else _source_stamp(payload, recv)
+        return self._add(cid, payload, recv, publish_ns)
+
+    def write_derived(self, topic: str, schema_name: str, payload: bytes, recv_ns: int, publish_ns: int) -> int:
+        """Add one message of a derived channel (kind `derived`, a Foxglove schema): never replayed."""
+        cid = self._channels.get((DERIVED, topic))
+        if cid is None:
+            spec = schemas.ChannelSpec(schema_name, "jsonschema", foxglove_msgs.schema_data(schema_name), "json")
+            cid = self._register(DERIVED, topic, spec, {"kind": DERIVED, "view": "foxglove", "prefix": self.prefix})
+        return self._add(cid, payload, recv_ns, publish_ns)
+
+    def _add(self, cid: int, payload: bytes, recv_ns: int, publish_ns: int) -> int:
         seq = self._seq.get(cid, 0)
         self._seq[cid] = seq + 1
-        self._writer.add_message(cid, log_time=recv, data=payload, publish_time=publish_ns,
+        self._writer.add_message(cid, log_time=recv_ns, data=payload, publish_time=publish_ns,
                                  sequence=seq & 0xFFFFFFFF)
         n = len(payload) + 31
         self.pending += n
