@@ -79,11 +79,34 @@ def test_frame_transform_of_the_docs_example() -> None:
     assert tf.rotation.z == pytest.approx(2 ** -0.5) and tf.rotation.w == pytest.approx(2 ** -0.5)
 
 
+def foxglove_reads(schema: dict[str, Any], path: str = "") -> None:
+    """The rules of Foxglove's JSON Schema reader (foxglove/studio packages/mcap-support parseJsonSchema.ts):
+    objects with properties; fields boolean/string/number/integer/object/array; `contentEncoding` only
+    base64 and not in arrays; array items of one of those types (an untyped item is an error); no $ref."""
+    assert schema.get("type") == "object" and isinstance(schema.get("properties"), dict), path
+    for name, field in schema["properties"].items():
+        where = f"{path}.{name}"
+        t = field.get("type")
+        assert t in ("boolean", "string", "number", "integer", "object", "array"), (where, field)
+        if t == "string":
+            assert field.get("contentEncoding") in (None, "base64"), where
+        elif t == "object":
+            foxglove_reads(field, where)
+        elif t == "array":
+            items = field["items"]
+            assert items.get("type") in ("boolean", "string", "number", "integer", "object"), (where, items)
+            if items["type"] == "string":
+                assert "contentEncoding" not in items, where
+            if items["type"] == "object":
+                foxglove_reads(items, where)
+
+
 @pytest.mark.parametrize("name", sorted(fx.TYPES))
 def test_schemas_are_self_contained_and_named_for_foxglove(name: str) -> None:
     text = fx.schema_data(name).decode()
     doc = json.loads(text)
     assert doc["title"] == name and doc["type"] == "object" and "$ref" not in text and "$defs" not in text
+    foxglove_reads(doc)
     if name == "foxglove.CompressedImage":  # how Foxglove knows to base64-decode the image of a JSON message
         assert doc["properties"]["data"] == {"type": "string", "contentEncoding": "base64"}
 

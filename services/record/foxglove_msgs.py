@@ -72,7 +72,7 @@ class CompressedImage(_Fox):
     format: Annotated[str, msgspec.Meta(pattern="^(jpeg|png|webp|avif)$")]
 
 
-# --- SceneUpdate (the subset written: lines and cubes, with colours) -------------------------------------
+# --- SceneUpdate (the subset written: entities of lines and cubes) ----------------------------------------
 class Color(_Fox):
     r: Unit
     g: Unit
@@ -103,8 +103,8 @@ class LinePrimitive(_Fox):
     scale_invariant: bool  # thickness in pixels when true, in metres when false
     points: Annotated[list[Point3], msgspec.Meta(max_length=10_000)]
     color: Color
-    colors: Annotated[list[Color], msgspec.Meta(max_length=0)] = []
-    indices: Annotated[list[int], msgspec.Meta(max_length=0)] = []
+    colors: Annotated[list[Color], msgspec.Meta(max_length=10_000)] = []  # per point; empty: `color`
+    indices: Annotated[list[U32], msgspec.Meta(max_length=10_000)] = []  # empty: the points in order
 
 
 class CubePrimitive(_Fox):
@@ -113,25 +113,19 @@ class CubePrimitive(_Fox):
     color: Color
 
 
+# The primitive lists never written (arrows, spheres, texts, ...) are left out rather than typed `Any`:
+# Foxglove's JSON Schema reader rejects an array whose items have no type, and fills absent lists itself.
 class SceneEntity(_Fox):
     timestamp: Time
     frame_id: FrameId
     id: Annotated[str, msgspec.Meta(min_length=1, max_length=128)]
     lifetime: Duration  # 0: until replaced or deleted
     frame_locked: bool  # true: moves with its frame when the frame's transform changes
-    metadata: Annotated[list[Any], msgspec.Meta(max_length=0)] = []
-    arrows: Annotated[list[Any], msgspec.Meta(max_length=0)] = []
     cubes: Annotated[list[CubePrimitive], msgspec.Meta(max_length=256)] = []
-    spheres: Annotated[list[Any], msgspec.Meta(max_length=0)] = []
-    cylinders: Annotated[list[Any], msgspec.Meta(max_length=0)] = []
     lines: Annotated[list[LinePrimitive], msgspec.Meta(max_length=64)] = []
-    triangles: Annotated[list[Any], msgspec.Meta(max_length=0)] = []
-    texts: Annotated[list[Any], msgspec.Meta(max_length=0)] = []
-    models: Annotated[list[Any], msgspec.Meta(max_length=0)] = []
 
 
 class SceneUpdate(_Fox):
-    deletions: Annotated[list[Any], msgspec.Meta(max_length=0)] = []
     entities: Annotated[list[SceneEntity], msgspec.Meta(max_length=256)] = []
 
 
