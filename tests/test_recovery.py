@@ -1,0 +1,161 @@
+"""Recovery after an e-stop on the whole simulated stack: refused while held, then `swab rearm`, then a full run."""
+
+from __future__ import annotations
+
+import io
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from services.common.bus import BusConfig, open_session
+from services.common.keys import Keys
+from services.common.messages import decode
+from services.interfaces.motors import MotorState, MotorStatus
+from services.interfaces.platform import BaseState, BaseStatus
+from services.interfaces.task import TaskStateName as S
+from services.interfaces.toolhead import SuctionState
+from services.task import recover
+from services.task.clear import clear_latches
+
+from .conftest import ROOT, free_port
+from .latch_client import clear, wait_released
+from .stack_util import Watch, config_dir, start_run, up
+
+pytestmark = pytest.mark.integration
+
+NOMINAL = ["preflight", "pick_swab", "go_to_patient", "sample", "retract", "into_tube", "break_off", "release",
+           "home", "done"]
+WORDS = 'cli (operator): "patient moved"'
+
+
+def swab(ep: str, *args: str) -> list[str]:
+    """The real `swab` command against this stack (plain TCP: SWAB_INSECURE, set by conftest, is inherited)."""
+    return [sys.executable, "-m", "services.cli", *args, "--connect", ep]
+
+
+class Latches:
+    """Each device's latch from its state samples (motors, stage, suction), with waits on them."""
+
+    def __init__(self, session, keys: Keys) -> None:
+        self.latched: dict[str, bool] = {}
+        self.motors: list[MotorState] = []
+        self._cv = threading.Condition()
+        kinds = (("motors", keys.motors_state, MotorState, lambda m: m.status is MotorStatus.ESTOP),
+                 ("platform", keys.base_state, BaseState, lambda b: b.status is BaseStatus.ESTOP),
+                 ("vision", keys.tool_suction_state, SuctionState, lambda x: x.estop))
+        self._subs = [session.declare_subscriber(k, self._on(d, t, f)) for d, k, t, f in kinds]
+
+    def _on(self, device: str, typ: type, latched):
+        return lambda s: self._add(device, decode(s.payload.to_bytes(), typ), latched)
+
+    def _add(self, device: str, msg: object, latched) -> None:
+        with self._cv:
+            self.latched[device] = latched(msg)
+            if device == "motors":
+                self.motors.append(msg)  # type: ignore[arg-type]
+            self._cv.notify_all()
+
+    def wait_all(self, timeout_s: float) -> None:
+        with self._cv:
+            ok = self._cv.wait_for(lambda: len(self.latched) == 3 and all(self.latched.values()), timeout_s)
+        assert ok, f"not every device latched the e-stop: {self.latched}"
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+
+
+@pytest.fixture
+def stack(tmp_path: Path) -> Iterator[tuple[str, object, Watch]]:
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    st = up(config_dir(tmp_path, services=["sim", "platform", "kinematics", "motors", "vision", "task"]), ep,
+            tmp_path / "logs")
+    session = open_session(BusConfig(connect=[ep]))
+    watch = Watch(session, Keys("swab"))
+    try:
+        yield ep, session, watch
+    finally:
+        watch.close()
+        session.close()
+        codes = st.stop()
+        assert all(c == 0 for c in codes.values()), (codes, {n: p.output()[-2000:] for n, p in st.procs.items()
+                                                           if codes.get(n) != 0})
+
+
+def test_estop_mid_run_refused_while_held_then_swab_rearm_and_a_full_run(stack) -> None:
+    ep, session, watch = stack
+    keys = Keys("swab")
+    start_run(session, keys, "S1")
+
+    def arm_moving() -> bool:
+        return any(e.kind == "command" and e.trigger == "Trajectory" for e in watch.events)
+
+    watch.wait(arm_moving, 60, "the first arm motion of the run")
+    latches = Latches(session, keys)
+    # `swab estop` still repeating (a held source): a sample every 20 ms until it is stopped.
+    held = subprocess.Popen(swab(ep, "estop", "--reason", "patient moved", "--repeat-s", "50"), cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        watch.wait(lambda: watch.reached(S.FAULT), 30, "the run to fault on the e-stop")
+        watch.wait(lambda: watch.states[-1].state == S.FAULT and bool(watch.last_error()), 5, "the fault's state")
+        latches.wait_all(10)
+        err = watch.last_error() or ""
+        # The reason in words, never the payload.
+        assert WORDS in err and "{" not in err and "stamp_ns" not in err, err
+        assert not watch.states[-1].swab_in_mouth  # e-stopped on the way to the swab: re-arm is allowed
+
+        # Held: every device refuses the clear, names why, and nothing moves.
+        k = len(latches.motors)
+        ok, errors = clear(session, keys, "held-1", reason="too early")
+        assert not errors and sorted(ok) == ["motors", "platform", "vision"], (ok, errors)
+        for dev, rep in ok.items():
+            assert not rep.ok and not rep.cleared, (dev, rep)
+            assert "e-stop still asserted (last sample " in rep.message and "ms ago): release it first" in \
+                rep.message, (dev, rep.message)
+            assert rep.latched_reason is not None and WORDS in rep.latched_reason, (dev, rep.latched_reason)
+            assert not rep.moving, (dev, rep)
+        ms = latches.motors[k:]
+        assert ms and all(m.status is MotorStatus.ESTOP and all(x.velocity_mm_s == 0.0 for x in m.motors)
+                          for m in ms), [m.status for m in ms]
+        # The operator's tool sees the source still held and clears nothing (the devices' answers above are
+        # the rule; this only spares a refused clear).
+        out = io.StringIO()
+        code = recover.rearm(session, keys, "too early", True, 5.0, out, lambda _: True)
+        text = out.getvalue()
+        assert code == recover.FAILED and "e-stop still asserted (last sample" in text, text
+        assert "nothing was cleared" in text and "clear (safety/clear)" not in text, text
+        cleared_now, lines = clear_latches(session, keys, "still too early", 5.0)
+        assert not cleared_now and all("STILL LATCHED" in ln for ln in lines), lines
+    finally:
+        held.terminate()  # released: the e-stop source stops repeating
+        out_estop = held.communicate(timeout=30)[0]
+        latches.close()
+    assert held.returncode in (0, -15), out_estop
+    # Released: once the release window has passed without a sample, the real CLI clears and re-arms.
+    wait_released(time.time_ns(), margin_s=0.2)  # the last sample went out before the process ended
+    t0 = time.monotonic()
+    proc = subprocess.run(swab(ep, "rearm", "--reason", "patient settled", "--yes"), cwd=ROOT, capture_output=True,
+                          text=True, timeout=60)
+    took = time.monotonic() - t0
+    text = proc.stdout + proc.stderr
+    print(f"swab rearm took {took:.2f} s:\n{text}")
+    assert proc.returncode == 0, text
+    assert "Traceback" not in text and "stamp_ns" not in text, text
+    assert "runner: fault" in text and WORDS in text, text  # what was latched and why, in words
+    for dev in ("motors", "platform", "vision"):
+        line = next(ln for ln in text.splitlines() if ln.strip().startswith(f"{dev}: cleared"))
+        assert "nothing moved" in line and WORDS in line, line
+    assert "runner: re-armed, state idle" in text, text
+    watch.wait(lambda: watch.states[-1].state == S.IDLE, 10, "the runner idle after the re-arm")
+
+    # The same stack runs a whole procedure again.
+    n = len(watch.transitions())
+    start_run(session, keys, "S2")
+    watch.wait(lambda: len(watch.transitions()) > n and watch.transitions()[-1] in ("done", "fault", "idle"),
+               180, "the second run to end")
+    assert watch.transitions()[n:] == NOMINAL, (watch.transitions()[n:], watch.last_error())
