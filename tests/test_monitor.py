@@ -157,10 +157,10 @@ def test_monitor_records_everything_to_rrd(start_service, session, keys, tmp_pat
     assert RrdReader(out).recordings()[0].recording_id == "test-run"
     assert RrdReader(out).blueprints(), "the blueprint is in the file"
     rows = rrd_rows(out)
-    assert rows["world/robot/backbone"] == N
-    assert rows["world/robot/sections"] == N
+    assert rows["world/robot/sheets"] == N // 4  # 100 Hz states, the body drawn at most 30 Hz
     assert rows["world/robot/tip"] == N + 1 and rows["world/robot/tool"] == N + 1  # + the static axes
-    assert "world/robot/swab" not in rows  # the swab is drawn from the simulator's truth, not guessed
+    # The swab as the kinematics' tool point says: held from N // 2 on (logged once, on the change).
+    assert rows["world/robot/tip/swab"] == 1
     # Eight series per plot entity (named c1..c8 by a static SeriesLines row).
     assert rows["plots/cable_mm"] == N + 1 and rows["plots/following_error_mm"] == N + 1
     chunks = {str(c.entity_path): c for c in RrdReader(out).stream().to_chunks()}
@@ -173,7 +173,8 @@ def test_monitor_records_everything_to_rrd(start_service, session, keys, tmp_pat
     assert rows["task/state"] == len(TASK_STATES) and rows["task/state_index"] == len(TASK_STATES)
     assert rows["task/events"] == len(events)
     assert rows["world/robot/targets"] == 1 and rows["world/robot/targets/direction"] == 1
-    assert rows["camera/image"] == 1
+    assert rows["world/robot/tip/camera/image"] == 1
+    assert rows["world/robot/tip/camera/detections"] == 1
     assert rows["plots/force/tip_n"] == 1 and rows["plots/suction/pressure_kpa"] == 1
     assert rows["world/robot/fiducials"] == 1
     # The station from configs/station.toml, and the robot base placed at its home pose in the world.
@@ -183,8 +184,8 @@ def test_monitor_records_everything_to_rrd(start_service, session, keys, tmp_pat
     assert rows["monitor/log"] == 1
 
     # The source timeline carries the message stamps (the camera frame: its header's).
-    assert {"source", "log_time"} <= set(chunks["/world/robot/backbone"].timeline_names)
-    src = chunks["/camera/image"].to_record_batch().column("source").cast(pa.int64()).to_pylist()
+    assert {"source", "log_time"} <= set(chunks["/world/robot/sheets"].timeline_names)
+    src = chunks["/world/robot/tip/camera/image"].to_record_batch().column("source").cast(pa.int64()).to_pylist()
     assert src == [t0 + 5]
 
 
@@ -236,7 +237,8 @@ def test_log_sample_for_replay_and_bad_input(tmp_path):
     rec.set_sinks(rr.FileSink(str(path)))
     t0 = 1_700_000_000_000_000_000
     for i in range(5):
-        assert log_sample(rec, "kinematics/state", encode(kin_state(i, t0 + i)), t0 + i)
+        stamp = t0 + i * 40_000_000  # 25 Hz: under the body's 30 Hz, every state is drawn
+        assert log_sample(rec, "kinematics/state", encode(kin_state(i, stamp)), stamp)
     assert not log_sample(rec, "no/such/key", b"{}", t0)
     assert not log_sample(rec, "motors/state", b'{"stamp_ns": -1}', t0)
     station = tmp_path / "station.toml"
@@ -248,7 +250,7 @@ def test_log_sample_for_replay_and_bad_input(tmp_path):
     rec.flush()
     rec.disconnect()
     rows = rrd_rows(path)
-    assert rows["world/robot/backbone"] == 5
+    assert rows["world/robot/sheets"] == 5
     assert rows["plots/alpha_deg"] == 5 + 1
     assert rows["plots/cable_mm"] == 1  # only its static series style
     assert rows["world/station/swab_holder"] == 1 and rows["world/station/tubes/t1"] == 1

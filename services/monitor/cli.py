@@ -6,7 +6,7 @@ import argparse
 import sys
 from typing import Any
 
-from services.common.config import run_service_cli
+from services.common.config import run_service_cli, service_argparser
 
 from .config import MonitorConfig, load_config
 from .service import main
@@ -17,6 +17,11 @@ DEFAULT_CONFIG = "configs/monitor.toml"
 def sink_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="swab monitor", add_help=False,
                                  description="Rerun sinks (override [monitor] in the config):")
+    add_sink_args(ap)
+    return ap
+
+
+def add_sink_args(ap: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
     bo = argparse.BooleanOptionalAction
     ap.add_argument("--save", metavar="OUT.rrd", default=None, help="write the recording to this .rrd ('' = none)")
     ap.add_argument("--serve", action=bo, default=None,
@@ -28,7 +33,14 @@ def sink_parser() -> argparse.ArgumentParser:
     ap.add_argument("--web-port", type=int, default=None, help="web viewer port (default 9090)")
     ap.add_argument("--recording-id", default=None, help="Rerun recording id (e.g. the run id)")
     ap.add_argument("--station", default=None, metavar="TOML", help="station file for the static scene")
-    return ap
+
+
+def help_text() -> str:
+    """One help screen: the shared service flags and the Rerun sinks together."""
+    ap = service_argparser("monitor", DEFAULT_CONFIG)
+    ap.description = "Run the monitor: log every sample to Rerun."
+    add_sink_args(ap.add_argument_group("Rerun sinks (override [monitor] in the config)"))
+    return ap.format_help()
 
 
 def apply(cfg: MonitorConfig, args: argparse.Namespace) -> MonitorConfig:
@@ -46,5 +58,6 @@ def cli(argv: list[str] | None = None) -> int:
     sp = sink_parser()
     args, rest = sp.parse_known_args(argv)
     if "-h" in rest or "--help" in rest:
-        sys.stdout.write(sp.format_help() + "\n")
+        sys.stdout.write(help_text())
+        return 0
     return run_service_cli("monitor", DEFAULT_CONFIG, lambda path: apply(load_config(path), args), main, rest)

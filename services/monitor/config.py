@@ -10,6 +10,26 @@ from services.common.bus import BusConfig
 from services.common.config import load_toml
 
 Port = Annotated[int, msgspec.Meta(ge=0, le=65535)]
+BodyMm = Annotated[float, msgspec.Meta(gt=0.0, le=500.0)]
+SheetMm = Annotated[float, msgspec.Meta(gt=0.0, le=10.0)]
+
+
+class BodyParams(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """How the robot is drawn: the parts configs/robot.toml does not describe (kinematics needs none of them)."""
+
+    # Paper sec. 2: 0.3 mm spring-steel sheets, 0.2 mm for the tip section (base -> tip).
+    sheet_thickness_mm: Annotated[list[SheetMm], msgspec.Meta(min_length=4, max_length=4)] = msgspec.field(
+        default_factory=lambda: [0.3, 0.3, 0.3, 0.2])
+    # The paper gives no sheet width: a nominal value until the prototype is measured.
+    sheet_width_mm: BodyMm = 20.0
+    connector_radius_mm: BodyMm = 21.0  # paper sec. 2: "a radius of 21 mm"
+    segments_per_section: Annotated[int, msgspec.Meta(ge=1, le=64)] = 8
+    body_max_hz: Annotated[float, msgspec.Meta(gt=0.0, le=1000.0)] = 30.0  # the tip frames keep the full rate
+    # The cup and the swab, as configs/station.toml [cup] radius_mm and [swab] (lengths come from robot.toml).
+    cup_radius_mm: BodyMm = 5.0
+    swab_shaft_diameter_mm: BodyMm = 2.5
+    swab_head_diameter_mm: BodyMm = 5.0
+    swab_head_length_mm: BodyMm = 20.0
 
 
 class MonitorParams(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
@@ -22,7 +42,9 @@ class MonitorParams(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     serve: bool = False  # host a gRPC server (and the web viewer) for remote viewers
     spawn: bool = False  # start a local native viewer connected to the monitor's gRPC server
     bind: str = "127.0.0.1"  # interface of the gRPC server and the web viewer
-    grpc_port: Port = 9876
+    # Not 9876: that is the viewer's own default port, and a viewer finding it taken hands its URL to
+    # whatever listens there instead of opening (the README's `rerun rerun+http://127.0.0.1:9877/proxy`).
+    grpc_port: Port = 9877
     web_port: Port = 9090
     web_viewer: bool = True  # with `serve`: also host the web viewer over HTTP
     server_memory_limit: str = "512MiB"  # the gRPC server drops the oldest data beyond this
@@ -30,6 +52,8 @@ class MonitorParams(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     # Inputs.
     station: str = "configs/station.toml"  # static scene; a missing file only skips the station
     robot: str = "configs/robot.toml"
+    vision: str = "configs/vision.toml"  # camera intrinsics and marker sizes (camera view); missing: 3D only
+    body: BodyParams = msgspec.field(default_factory=BodyParams)
     # Camera frames wait in their own queue that drops the oldest, so video never delays anything else.
     camera_queue: Annotated[int, msgspec.Meta(ge=1, le=1000)] = 4
     camera_max_hz: Annotated[float, msgspec.Meta(gt=0.0, le=1000.0)] = 15.0
@@ -40,6 +64,12 @@ class MonitorParams(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     drain_timeout_s: Annotated[float, msgspec.Meta(ge=0.0, le=60.0)] = 2.0
     stats_period_s: Annotated[float, msgspec.Meta(gt=0.0, le=3600.0)] = 10.0
     flush_timeout_s: Annotated[float, msgspec.Meta(gt=0.0, le=60.0)] = 3.0
+    # Rerun's chunk batcher: rows are sent in chunks at most this often (the live view lags by up to this).
+    batch_tick_s: Annotated[float, msgspec.Meta(ge=0.001, le=60.0)] = 0.5
+    batch_max_bytes: Annotated[int, msgspec.Meta(ge=1024, le=1 << 30)] = 8 << 20
+    # After closing, rewrite the .rrd with merged chunks (`rerun rrd optimize`): an 80 s run goes from
+    # ~1900 chunks to ~50 and half the size, in about 0.5 s. A failure keeps the file as written.
+    compact_on_close: bool = True
 
 
 class MonitorConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):

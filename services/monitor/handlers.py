@@ -19,12 +19,12 @@ from services.interfaces import motors as mot
 from services.interfaces import task as tsk
 from services.interfaces import topics
 
+from .body import RobotView, load_view, log_body, swab_geometry, swab_held
 from .decode import pose4
 from .tool_handlers import (
     base_state,
     camera_frame,
     detections,
-    new_event_window,
     sim_world,
     suction_state,
     tool_force,
@@ -32,9 +32,6 @@ from .tool_handlers import (
 )
 
 log = logging.getLogger(__name__)
-
-SECTION_NAMES = ("s1", "s2", "s3", "s4")
-
 
 def _transform(flat: list[float]) -> rr.Transform3D:
     T = pose4(flat)
@@ -47,8 +44,9 @@ class MonitorLogger:
     The same object serves the live monitor and the replay converter, so both produce the same layout.
     """
 
-    def __init__(self, rec: rr.RecordingStream) -> None:
+    def __init__(self, rec: rr.RecordingStream, view: RobotView | None = None) -> None:
         self.rec = rec
+        self.view = view if view is not None else _views.get(rec) or load_view()
         self.rows: Counter[str] = Counter()  # entity path -> rows logged
         self.samples: Counter[str] = Counter()  # key suffix -> samples logged
         self.invalid: Counter[str] = Counter()  # key suffix -> samples that did not decode
@@ -58,7 +56,10 @@ class MonitorLogger:
         self._motor_status: str | None = None
         self._tool_health: str | None = None
         self._base_status: str | None = None
-        self._sim_events = new_event_window()
+        self._sim_events: list[str] = []  # the simulator's rolling event list as last logged
+        self._sim_static: dict[str, object] = {}  # sim entities logged only when they change
+        self._swab_held = False
+        self._body_ns: int | None = None  # source stamp of the body last drawn
         self._base_logged = False
 
     # --- helpers used by the handlers ---------------------------------------------------------
@@ -112,13 +113,19 @@ class MonitorLogger:
 # --- handlers: one per key suffix ----------------------------------------------------------------
 def kinematics_state(lg: MonitorLogger, st: kin.KinematicsState, stamp_ns: int) -> None:
     lg.time(st.stamp_ns)
-    pts = np.asarray(st.backbone_mm, dtype=float)
-    lg.log("world/robot/backbone", rr.LineStrips3D([pts], radii=1.5, colors=[[230, 160, 40]]))
-    ends = [i for i in st.section_end_index if 0 <= i < len(pts)]
-    lg.log("world/robot/sections", rr.Points3D(pts[[0, *ends]], radii=3.0, colors=[[60, 120, 230]],
-                                               labels=["base", *SECTION_NAMES[: len(ends)]]))
+    v = lg.view
+    # The body from the bending angles with the kinematics' own arc model (backbone_mm is its centre line),
+    # at most body_max_hz by source stamp: a smooth picture for a fraction of the cost of every state.
+    period_ns = int(1e9 / v.body.body_max_hz)
+    if lg._body_ns is None or not 0 <= st.stamp_ns - lg._body_ns < period_ns:
+        log_body(lg.log, v.model, v.body, st.alpha_rad)
+        lg._body_ns = st.stamp_ns
     lg.log("world/robot/tip", _transform(st.tip_pose))
     lg.log("world/robot/tool", _transform(st.tool_pose))
+    held = swab_held(v.model, pose4(st.tip_pose), pose4(st.tool_pose))
+    if held != lg._swab_held:  # the swab rides on the tip frame: logged only when picked up or let go
+        lg.log("world/robot/tip/swab", swab_geometry(v.model, v.body) if held else rr.Clear(recursive=False))
+        lg._swab_held = held
     lg.log("plots/alpha_deg", rr.Scalars([math.degrees(a) for a in st.alpha_rad]))
 
 
@@ -178,7 +185,8 @@ def _log_target(lg: MonitorLogger, key: str, request: str) -> None:
     target = req.target_mm
     if target is None:
         return
-    lg.log("world/robot/targets", rr.Points3D([target], radii=3.0, colors=[[230, 40, 40]], labels=["target"]))
+    lg.log("world/robot/targets", rr.Points3D([target], radii=3.0, colors=[[230, 40, 40]], labels=["target"],
+                                                     show_labels=False))
     direction = req.direction
     if direction is not None:
         lg.log("world/robot/targets/direction",
@@ -209,6 +217,14 @@ _base_poses: weakref.WeakKeyDictionary[rr.RecordingStream, list[float]] = weakre
 def set_base_pose(rec: rr.RecordingStream, pose: np.ndarray | list[float]) -> None:
     """The robot base's pose in the world (e.g. the station's home), logged with the first sample."""
     _base_poses[rec] = [float(v) for v in np.asarray(pose, dtype=float).reshape(-1)]
+
+
+_views: weakref.WeakKeyDictionary[rr.RecordingStream, RobotView] = weakref.WeakKeyDictionary()
+
+
+def set_view(rec: rr.RecordingStream, view: RobotView) -> None:
+    """The robot model and camera a recording is drawn with (else the package's configs)."""
+    _views[rec] = view
 
 
 _loggers: weakref.WeakKeyDictionary[rr.RecordingStream, MonitorLogger] = weakref.WeakKeyDictionary()

@@ -7,7 +7,9 @@ from pathlib import Path
 import rerun as rr
 import rerun.blueprint as rrb
 
-from .handlers import set_base_pose
+from .body import RobotView, load_view, static_body
+from .camera import CAMERA, static_camera
+from .handlers import set_base_pose, set_view
 from .scene import log_station
 
 AXIS_MM = 20.0
@@ -18,8 +20,10 @@ def blueprint() -> rrb.Blueprint:
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
-                rrb.Spatial3DView(origin="world", name="Robot and station"),
-                rrb.Spatial2DView(origin="camera", name="Tip camera"),
+                # Looking from behind the robot's home, to its left, over the table toward the patient.
+                rrb.Spatial3DView(origin="world", name="Robot and station", eye_controls=rrb.EyeControls3D(
+                    position=[-150.0, -450.0, 1500.0], look_target=[520.0, 300.0, 1000.0], eye_up=[0, 0, 1])),
+                rrb.Spatial2DView(origin=CAMERA, name="Tip camera (detections outlined)"),
                 row_shares=[3, 2],
             ),
             rrb.Vertical(
@@ -41,11 +45,16 @@ def blueprint() -> rrb.Blueprint:
     )
 
 
-def static_scene(rec: rr.RecordingStream, station: str | Path | None) -> None:
-    """What never changes: world axes (z up, mm), frame axes on tip and tool, the robot base, the station."""
+def static_scene(rec: rr.RecordingStream, station: str | Path | None, view: RobotView | None = None) -> None:
+    """What never changes: world axes (z up, mm), the robot base, cup and camera on the tip, the station.
+
+    `view` (the robot model, body and camera) is what the recording's samples are drawn with too.
+    """
+    view = view or load_view()
+    set_view(rec, view)
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-    rec.log("world/robot/base", rr.Boxes3D(centers=[[0, 0, -5]], half_sizes=[[30, 30, 5]], colors=[[90, 90, 90]]),
-            static=True)
+    static_body(rec, view.model, view.body)
+    static_camera(rec, view.model, view.intrinsics)
     for frame in ("world/robot/tip", "world/robot/tool"):
         rec.log(frame, rr.TransformAxes3D(AXIS_MM), static=True)
     cables = [f"c{i}" for i in range(1, 9)]
@@ -53,7 +62,8 @@ def static_scene(rec: rr.RecordingStream, station: str | Path | None) -> None:
               [50, 180, 160], [60, 130, 230], [140, 90, 220], [220, 80, 180]]
     rec.log("plots/cable_mm", rr.SeriesLines(names=cables, colors=colors), static=True)
     rec.log("plots/following_error_mm", rr.SeriesLines(names=cables, colors=colors), static=True)
-    rec.log("plots/alpha_deg", rr.SeriesLines(names=["s1", "s2", "s3", "s4"], colors=colors[::2]), static=True)
+    rec.log("plots/alpha_deg", rr.SeriesLines(names=list(view.model.section_names), colors=colors[::2]),
+            static=True)
     if station:
         base = log_station(rec, station)
         if base is not None:

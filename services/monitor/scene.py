@@ -33,14 +33,32 @@ def quat(R: np.ndarray) -> rr.Quaternion:
 
 def _box(rec: rr.RecordingStream, entity: str, T: np.ndarray, size: list[float], label: str,
          top_origin: bool = True) -> None:
-    """A box placed by pose T; `top_origin`: T sits at the top face centre (holder, rack)."""
+    """A labelled box placed by pose T; `top_origin`: T sits at the top face centre (holder, rack)."""
     c = T @ np.array([0.0, 0.0, -size[2] / 2 if top_origin else 0.0, 1.0])
     rec.log(entity, rr.Boxes3D(centers=[c[:3]], half_sizes=[[s / 2 for s in size]], quaternions=[quat(T[:3, :3])],
-                               labels=[label], colors=GREY), static=True)
+                               labels=[label], colors=GREY, fill_mode="solid"), static=True)
+
+
+def _bite_block(rec: rr.RecordingStream, patient: np.ndarray, lips: float, flange: list[float],
+                opening: list[float]) -> None:
+    """The bite block: a plate `lips` thick along the patient's x (into the mouth) with the mouth opening."""
+    (fy, fz), (oy, oz) = flange, opening
+    # Four bars around the opening, in the patient frame (origin at the front face centre).
+    bars = [((fy + oy) / 4, 0.0, oy / 2, (fy - oy) / 2, oz), (-(fy + oy) / 4, 0.0, oy / 2, (fy - oy) / 2, oz),
+            (0.0, (fz + oz) / 4, 0.0, fy, (fz - oz) / 2), (0.0, -(fz + oz) / 4, 0.0, fy, (fz - oz) / 2)]
+    centers = [(patient @ np.array([lips / 2, y, z, 1.0]))[:3] for y, z, _, _, _ in bars]
+    half = [[lips / 2, wy / 2, wz / 2] for _, _, _, wy, wz in bars]
+    rec.log("world/station/patient", rr.Boxes3D(centers=centers, half_sizes=half, colors=[[120, 170, 220]],
+                                                quaternions=[quat(patient[:3, :3])] * 4, fill_mode="solid",
+                                                labels=["bite block"]), static=True)
 
 
 def _sim_station(rec: rr.RecordingStream, path: Path) -> tuple[int, np.ndarray | None]:
-    """The station through `services.sim.station` (world frame, z up): objects, tubes, swabs, markers."""
+    """The station through `services.station` (world frame, z up): objects, tubes, swab slots, markers.
+
+    Only the holder, the rack and the bite block show their names: everything else is named on hover,
+    so the labels never pile up on each other (the stage poses sit right above those objects).
+    """
     from services.station.station import load_station
 
     st = load_station(path)
@@ -48,25 +66,32 @@ def _sim_station(rec: rr.RecordingStream, path: Path) -> tuple[int, np.ndarray |
     _box(rec, "world/station/holder", st.holder, list(cfg.holder.size_mm), cfg.holder.name)
     _box(rec, "world/station/rack", st.rack, list(cfg.rack.size_mm), cfg.rack.name)
     p = cfg.patient
-    plate = st.patient @ np.array([[1, 0, 0, p.lips_mm / 2], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]], float)
-    _box(rec, "world/station/patient", plate, [p.lips_mm, *p.flange_mm], p.name, top_origin=False)
+    _bite_block(rec, st.patient, p.lips_mm, list(p.flange_mm), list(p.opening_mm))
     target, normal = st.target()
     rec.log("world/station/patient/target", rr.Points3D([target], radii=p.target_radius_mm, colors=[[230, 60, 60]],
-                                                        labels=["target"]), static=True)
+                                                        labels=["target"], show_labels=False), static=True)
     rec.log("world/station/patient/target_normal",
             rr.Arrows3D(origins=[target], vectors=[20.0 * normal], colors=[[230, 60, 60]]), static=True)
+    rk = cfg.rack
     rims = st.tube_rims
-    rec.log("world/station/rack/tubes", rr.Points3D(list(rims.values()), radii=cfg.rack.inner_radius_mm,
-                                                    labels=list(rims), colors=GREY), static=True)
+    # 16 x 100 mm tubes standing in the rack, rims `rim_height_mm` above its top plate.
+    tube_len, tube_r = rk.inner_depth_mm + 3.0, rk.inner_radius_mm + 1.5
+    axis = st.rack[:3, 2]
+    rec.log("world/station/rack/tubes",
+            rr.Cylinders3D(centers=[r - axis * tube_len / 2 for r in rims.values()], lengths=[tube_len],
+                           radii=[tube_r], quaternions=[quat(st.rack[:3, :3])] * len(rims), labels=list(rims),
+                           show_labels=False, colors=[[200, 220, 240]]), static=True)
     slots = [[T[:3, 3], T[:3, 3] + cfg.swab.length_mm * T[:3, 2]] for T in st.slots]
-    rec.log("world/station/holder/slots", rr.LineStrips3D(slots, radii=1.0, colors=[[245, 245, 235]]), static=True)
+    rec.log("world/station/holder/slots", rr.LineStrips3D(slots, radii=cfg.swab.shaft_diameter_mm / 2,
+                                                          colors=[[245, 245, 235]]), static=True)
     for m in st.markers:
         rec.log(f"world/station/markers/{m.id}", rr.Transform3D(translation=m.pose[:3, 3], mat3x3=m.pose[:3, :3]),
                 rr.Boxes3D(half_sizes=[[m.size_mm / 2, m.size_mm / 2, 0.3]], labels=[f"{m.object} #{m.id}"],
-                           colors=[[20, 20, 20]]), static=True)
+                           show_labels=False, colors=[[20, 20, 20]], fill_mode="solid"), static=True)
     bases = {name: st.base_pose(T) for name, T in st.stations.items()}
     rec.log("world/station/stage_poses", rr.Points3D([b[:3, 3] for b in bases.values()], radii=4.0,
-                                                     labels=list(bases), colors=[[90, 90, 200]]), static=True)
+                                                     labels=list(bases), show_labels=False,
+                                                     colors=[[90, 90, 200]]), static=True)
     home = bases.get("home", next(iter(bases.values()), None))
     return 6 + len(st.markers), home
 

@@ -18,6 +18,7 @@ from services.common.config import resolve
 from services.common.runtime import stop_on_signals
 from services.interfaces.monitor import MonitorStats
 
+from .body import load_view
 from .config import MonitorConfig
 from .handlers import HANDLERS, MonitorLogger
 from .layout import blueprint, static_scene
@@ -70,7 +71,7 @@ class MonitorService:
         self.p = cfg.monitor
         self.node = node
         self.sinks = sinks
-        self.logger = MonitorLogger(sinks.rec)
+        self.logger = MonitorLogger(sinks.rec)  # drawn with the view static_scene registered for sinks.rec
         self.camera: collections.deque[tuple[bytes, bytes | None, int]] = collections.deque(maxlen=self.p.camera_queue)
         self.queries: collections.deque[zenoh.Query] = collections.deque(maxlen=100)
         self.dropped_camera = 0
@@ -202,11 +203,13 @@ def main(cfg: MonitorConfig, config_path: str) -> None:
     p = cfg.monitor
     if p.station:
         p.station = str(resolve(config_path, p.station))
+    view = load_view(resolve(config_path, p.robot) if p.robot else None,
+                     resolve(config_path, p.vision) if p.vision else None, p.body)
     stop = threading.Event()
     stop_on_signals(stop)
     sinks = Sinks(p, blueprint())
     try:
-        static_scene(sinks.rec, p.station or None)
+        static_scene(sinks.rec, p.station or None, view)
         node = Node(SERVICE, cfg.bus, inbox_size=p.inbox_size)
         svc = MonitorService(cfg, node, sinks)
         try:

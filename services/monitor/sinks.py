@@ -7,6 +7,7 @@ import os
 import shutil
 import signal
 import subprocess
+import time
 from pathlib import Path
 
 import rerun as rr
@@ -30,6 +31,35 @@ def viewer_executable(configured: str) -> str | None:
     except ImportError:
         pass
     return shutil.which("rerun")
+
+
+def compact(path: Path, exe: str | None, timeout_s: float = 60.0) -> bool:
+    """Rewrite a closed .rrd with its chunks merged (`rerun rrd optimize`, object-store profile), in place.
+
+    The SDK can only batch what it holds at one tick; the file as a whole can be merged to the lower
+    bound `rerun rrd stats` reports. The original stays untouched until the merged file is complete.
+    """
+    if exe is None or not path.is_file():
+        return False
+    tmp = path.with_name(path.name + ".compacting")
+    t0 = time.monotonic()
+    try:
+        done = subprocess.run([exe, "rrd", "optimize", "-o", str(tmp), str(path)], stdin=subprocess.DEVNULL,
+                              capture_output=True, timeout=timeout_s, check=False)
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        log.warning("monitor: %s not compacted (%s): kept as written", path, exc)
+        tmp.unlink(missing_ok=True)
+        return False
+    if done.returncode != 0 or not tmp.is_file():
+        err = done.stderr.decode(errors="replace").strip().splitlines()
+        log.warning("monitor: %s not compacted (%s): kept as written", path, err[-1] if err else done.returncode)
+        tmp.unlink(missing_ok=True)
+        return False
+    before = path.stat().st_size
+    os.replace(tmp, path)
+    log.info("monitor: %s compacted in %.1f s (%d -> %d bytes)", path, time.monotonic() - t0, before,
+             path.stat().st_size)
+    return True
 
 
 class Sinks:
@@ -56,8 +86,11 @@ class Sinks:
             host = "127.0.0.1" if p.bind in ("0.0.0.0", "::") else p.bind
             self.uri = f"rerun+http://{host}:{p.grpc_port}/proxy"
         # With no sink a recording buffers in memory forever: a sink-less monitor logs nothing instead.
+        # Rows go out in one chunk per entity per tick: Rerun's 200 ms default made ~90 chunks per entity
+        # in a 20 s run (`rerun rrd stats`: 57x over the lower bound). The viewer merges live chunks anyway.
+        batcher = rr.ChunkBatcherConfig(flush_tick=p.batch_tick_s, flush_num_bytes=p.batch_max_bytes)
         self.rec = rr.RecordingStream(p.application_id, recording_id=p.recording_id or None,
-                                      default_enabled=bool(sinks))
+                                      default_enabled=bool(sinks), batcher_config=batcher)
         if sinks:
             self.rec.set_sinks(*sinks, default_blueprint=bp)
         else:
@@ -107,6 +140,8 @@ class Sinks:
         except RuntimeError as exc:
             log.warning("monitor: flush incomplete: %s", exc)
         self.rec.disconnect()
+        if self.params.save and self.params.compact_on_close:
+            compact(Path(self.params.save), viewer_executable(self.params.viewer_executable))
         for proc in self.children:
             if proc.poll() is None:
                 proc.send_signal(signal.SIGTERM)

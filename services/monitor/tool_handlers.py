@@ -2,22 +2,22 @@
 
 from __future__ import annotations
 
-from collections import deque
 from typing import TYPE_CHECKING
 
+import numpy as np
 import rerun as rr
 
 from services.interfaces import platform as plat
 from services.interfaces import sim
 from services.interfaces import toolhead as th
 
+from .camera import DETECTIONS, IMAGE, marker_outlines
 from .decode import pose4
 
 if TYPE_CHECKING:
     from .handlers import MonitorLogger
 
-# The simulator republishes its rolling event list with every world state: log each event once.
-SEEN_EVENTS = 256
+MARKER_GREEN = [[40, 200, 90]]
 
 
 def _transform(flat: list[float]) -> rr.Transform3D:
@@ -30,7 +30,7 @@ def camera_frame(lg: MonitorLogger, jpeg: bytes, stamp_ns: int) -> None:
     if jpeg[:3] != b"\xff\xd8\xff":
         raise ValueError("camera frame is not a JPEG")
     lg.time(stamp_ns)
-    lg.log("camera/image", rr.EncodedImage(contents=jpeg, media_type="image/jpeg"))
+    lg.log(IMAGE, rr.EncodedImage(contents=jpeg, media_type="image/jpeg"))
 
 
 def detections(lg: MonitorLogger, msg: th.Detections, stamp_ns: int) -> None:
@@ -41,8 +41,16 @@ def detections(lg: MonitorLogger, msg: th.Detections, stamp_ns: int) -> None:
         pos.append(T[:3, 3])
         axes.append(T[:3, 2] * 15.0)
         labels.append(d.object_id)
-    lg.log("world/robot/fiducials", rr.Points3D(pos, radii=2.5, colors=[[40, 200, 90]], labels=labels))
-    lg.log("world/robot/fiducials/normals", rr.Arrows3D(origins=pos, vectors=axes, colors=[[40, 200, 90]]))
+    # In 3D the objects carry the names; on the image each outline is labelled with what it is.
+    lg.log("world/robot/fiducials", rr.Points3D(pos, radii=2.5, colors=MARKER_GREEN, labels=labels,
+                                                show_labels=False))
+    lg.log("world/robot/fiducials/normals", rr.Arrows3D(origins=pos, vectors=axes, colors=MARKER_GREEN))
+    k = lg.view.intrinsics
+    if k is not None:
+        outlines = marker_outlines(k, [pose4(d.pose_camera) for d in msg.detections],
+                                   [d.marker_id for d in msg.detections])
+        lg.log(DETECTIONS, rr.LineStrips2D(outlines, colors=MARKER_GREEN, radii=2.0,
+                                           labels=[f"{d.object_id} #{d.marker_id}" for d in msg.detections]))
 
 
 def suction_state(lg: MonitorLogger, msg: th.SuctionState, stamp_ns: int) -> None:
@@ -91,17 +99,35 @@ def sim_world(lg: MonitorLogger, msg: sim.WorldState, stamp_ns: int) -> None:
             H = pose4(sw.head.pose_world)
             strips.append([H[:3, 3], H[:3, 3] + sw.head.length_mm * H[:3, 2]])
             labels.append(f"{sw.id} head")
-    if strips:
-        lg.log("world/sim/swabs", rr.LineStrips3D(strips, radii=1.2, labels=labels, colors=[[250, 250, 210]]))
+    # Swabs and markers stand still most of the time: logged only when they move or change (0.1 mm).
+    if strips and _changed(lg, "swabs", (np.round(strips, 1).tobytes(), tuple(labels))):
+        lg.log("world/sim/swabs", rr.LineStrips3D(strips, radii=1.2, labels=labels, colors=[[250, 250, 210]],
+                                                  show_labels=False))
     if msg.markers:
-        lg.log("world/sim/markers", rr.Points3D([pose4(m.pose_world)[:3, 3] for m in msg.markers], radii=2.0,
-                                                labels=[str(m.id) for m in msg.markers], colors=[[20, 20, 20]]))
-    seen = lg._sim_events
-    for text in msg.events:
-        if text not in seen:
-            seen.append(text)
-            lg.log("sim/events", rr.TextLog(text, level="INFO"))
+        pts = [pose4(m.pose_world)[:3, 3] for m in msg.markers]
+        if _changed(lg, "markers", (np.round(pts, 1).tobytes(), tuple(m.id for m in msg.markers))):
+            lg.log("world/sim/markers", rr.Points3D(pts, radii=2.0, labels=[str(m.id) for m in msg.markers],
+                                                    colors=[[20, 20, 20]], show_labels=False))
+    for text in new_events(lg._sim_events, msg.events):
+        lg.log("sim/events", rr.TextLog(text, level="INFO"))
+    lg._sim_events = list(msg.events)
 
 
-def new_event_window() -> deque[str]:
-    return deque(maxlen=SEEN_EVENTS)
+def _changed(lg: MonitorLogger, what: str, value: object) -> bool:
+    if lg._sim_static.get(what) == value:
+        return False
+    lg._sim_static[what] = value
+    return True
+
+
+def new_events(before: list[str], now: list[str]) -> list[str]:
+    """The events of `now` not in `before`: the simulator's list only appends and drops its oldest.
+
+    The new list starts with the longest tail of the old one it still holds; what follows is new. Events
+    carry no sequence number, so this is exact unless a whole list of identical lines turned over between
+    two logged samples.
+    """
+    for k in range(min(len(before), len(now)), 0, -1):
+        if before[len(before) - k:] == now[:k]:
+            return now[k:]
+    return list(now)
