@@ -1,98 +1,109 @@
-"""The `swab` command: run a service, or talk to the running stack."""
+"""The `swab` command: run a service, operate the running stack, inspect the bus, record and replay.
+
+Built on typer: every command's help is generated from its options, a mistyped command gets a suggestion, and
+every error ends in one line with the fix and a documented exit code (services/console/errors.py)."""
 
 from __future__ import annotations
 
 import importlib
+import logging
 import sys
+from pathlib import Path
+from typing import Annotated
 
-# Each service: (config module, default config). `swab <name>` runs it like `python -m services.<name>`.
-SERVICE_CONFIGS = {
-    "kinematics": "configs/kinematics.toml",
-    "motors": "configs/motors.toml",
-    "vision": "configs/vision.toml",
-    "task": "configs/task.toml",
-    "sim": "configs/sim.toml",
-    "platform": "configs/platform.toml",
-}
+import typer
+from typer._click import exceptions as click_exc
 
-USAGE = """usage: swab <command> [args]
+from services.console import ledger, operate, passthrough, safety, status
+from services.console.errors import FAILED, INTERRUPTED, OK, USAGE, CliError, exit_codes_text
 
-services (run one in the foreground):
-  kinematics   FK / IK / plan queryables and the estimated robot state
-  motors       the eight cable steppers: profiles, limits, homing, e-stop, watchdog
-  vision       the tool head: camera + fiducials, suction cup, tip force
-  task         the sampling procedure's state machine and ledger
-  platform     the base stage: goto/move/stop, e-stop, deadman; `sim` or `serial` backend
-  sim          the simulated station and world (simulation only)
-  monitor      logs everything to Rerun
-
-operate the procedure:
-  run PROC --sample ID --patient ID   start it and follow it to the end
-  pause | resume | abort | confirm | retreat | rearm | swab-out | refill | status | estop
-  ledger       list the sample ledger
-
-recordings:
-  record -o FILE.mcap [KEYS...]      record every sample, token and command to MCAP
-  replay FILE.mcap [--speed X | --fast] [--only KEYS] [--exclude KEYS] [--to-rerun OUT.rrd]
-
-tools:
-  up           start the router and every service (`swab up --backend sim|real --config DIR`)
-  demo         the simulated stack runs the whole procedure, recorded to runs/<id>/ (what `make demo` runs)
-  kinematics-demo   the kinematics service alone, queried over Zenoh, with workspace plots
-  workspace    sample the workspace and write PNG plots
-  certs        the deployment's TLS certificates: `swab certs init|check|issue|show`
-
-`swab <command> --help` for a command's options.
-"""
+app = typer.Typer(
+    name="swab", add_completion=False, no_args_is_help=True, suggest_commands=True,
+    context_settings={"help_option_names": ["-h", "--help"]},
+    help="Cruciswab: operate the throat-swab robot's stack, run its services, inspect its bus.",
+    epilog=exit_codes_text() + " `swab COMMAND --help` for a command's options.",
+)
+for sub in (operate.app, status.app, safety.app):
+    for info in sub.registered_commands:
+        info.rich_help_panel = info.rich_help_panel or "Operate the procedure"
+        app.registered_commands.append(info)
+app.add_typer(ledger.app, name="ledger", rich_help_panel="Operate the procedure")
+passthrough.register(app)
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = sys.argv[1:] if argv is None else argv
-    if not args or args[0] in ("-h", "--help"):
-        sys.stdout.write(USAGE)
-        return 0 if args else 2
-    cmd, rest = args[0], args[1:]
-    if cmd in SERVICE_CONFIGS:
-        from services.common.config import run_service_cli
+def _mount_bustools() -> None:
+    """`swab topics|echo|hz|call` from services/bustools (its typer app `cli.app`), once it is there."""
+    try:
+        mod = importlib.import_module("services.bustools.cli")
+    except Exception as exc:  # absent, or broken mid-edit: every other command still works
+        logging.getLogger("swab").debug("no bus tools: %s", exc)
+        return
+    sub = getattr(mod, "app", None)
+    if isinstance(sub, typer.Typer):
+        for info in sub.registered_commands:
+            info.rich_help_panel = info.rich_help_panel or "Inspect the bus"
+            app.registered_commands.append(info)
 
-        cfg_mod = importlib.import_module(f"services.{cmd}.config")
-        svc_mod = importlib.import_module(f"services.{cmd}.service")
-        return run_service_cli(cmd, SERVICE_CONFIGS[cmd], cfg_mod.load_config, svc_mod.main, rest)
-    if cmd in ("run", "pause", "resume", "abort", "confirm", "retreat", "rearm", "swab-out", "refill", "status",
-               "estop", "ledger"):
-        from services.task.cli import main as task_main
 
-        return task_main(args)
-    if cmd == "monitor":
-        from services.monitor.cli import cli as monitor_cli
 
-        return int(monitor_cli(rest) or 0)
-    if cmd in ("record", "replay"):
-        from services.record.cli import main as record_main
 
-        return record_main(args)
-    if cmd == "up":
-        from services.stack.up import cli as up_cli
+@app.command(rich_help_panel="Tools")
+def workspace(
+    config: Annotated[Path | None, typer.Option(metavar="TOML", help="the robot's geometry (default "
+                                                "configs/robot.toml)", show_default=False)] = None,
+    out: Annotated[Path | None, typer.Option(metavar="DIR", help="write PNG plots here (omit: numbers only)",
+                                             show_default=False)] = None,
+    samples: Annotated[int, typer.Option(min=1, max=10_000_000, help="random configurations to sample")] = 200_000,
+    seed: Annotated[int, typer.Option(help="random seed")] = 0,
+) -> int:
+    """Sample the reachable workspace and compare it with the paper's; optionally write PNG plots."""
+    from services.robot_model.workspace import main
 
-        return up_cli(rest)
-    if cmd == "demo":
-        from services.demo import main as demo_main
+    argv = [*(["--config", str(config.absolute())] if config else []), *(["--out", str(out.absolute())] if out else []),
+            "--samples", str(samples), "--seed", str(seed)]
+    return int(main(argv) or 0)
 
-        return demo_main(rest)
-    if cmd == "kinematics-demo":
-        from services.kinematics.demo import main as kdemo_main
 
-        return kdemo_main(rest)
-    if cmd == "certs":
-        from services.common.pki_cli import main as certs_main
+OWN = {c.name for c in app.registered_commands} | {"ledger"}
 
-        return certs_main(rest)
-    if cmd == "workspace":
-        from services.robot_model.workspace import main as ws_main
 
-        return int(ws_main(rest) or 0)
-    sys.stderr.write(f"swab: unknown command {cmd!r}\n\n{USAGE}")
-    return 2
+def _usage_line(exc: click_exc.UsageError) -> str:
+    path = exc.ctx.command_path if exc.ctx is not None else "swab"
+    return f"{path}: {exc.format_message().rstrip('.')} — see '{path} --help'"
+
+
+def run(argv: list[str] | None = None) -> int:
+    """Run `swab` with these arguments; returns the exit code (never raises, never prints a traceback)."""
+    args = sys.argv[1:] if argv is None else list(argv)
+    if not args or args[0] not in OWN:
+        _mount_bustools()  # imported only when asked for (or for the help and a suggestion): it costs ~0.3 s
+    passthrough.one_line_usage_errors()
+    try:
+        rv = typer.main.get_command(app).main(args=args, prog_name="swab", standalone_mode=False)
+    except CliError as exc:
+        sys.stderr.write(exc.message + "\n")
+        return exc.code
+    except click_exc.NoArgsIsHelpError as exc:
+        sys.stdout.write(exc.ctx.get_help() + "\n" if exc.ctx else "")
+        return USAGE
+    except click_exc.UsageError as exc:
+        sys.stderr.write(_usage_line(exc) + "\n")
+        return USAGE
+    except click_exc.ClickException as exc:
+        sys.stderr.write(f"swab: {exc.format_message()}\n")
+        return exc.exit_code
+    except (KeyboardInterrupt, typer.Abort):
+        sys.stderr.write("interrupted\n")
+        return INTERRUPTED
+    except SystemExit as exc:  # argparse's --help (0), a service's own exit
+        return exc.code if isinstance(exc.code, int) else (OK if exc.code is None else FAILED)
+    except BrokenPipeError:
+        return OK  # `swab ledger | head`
+    return int(rv) if isinstance(rv, int) else OK
+
+
+def main() -> int:
+    return run()
 
 
 if __name__ == "__main__":

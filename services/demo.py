@@ -17,12 +17,13 @@ from services.common.bus import BusConfig, BusError, RequestError, open_session,
 from services.common.config import ConfigError, setup_logging
 from services.common.keys import Keys
 from services.common.pki import PkiError
+from services.console.follow import follow, outcome
+from services.console.progress import RunDisplay
 from services.interfaces.task import Start, TaskReply, TaskStateName
 from services.record.recorder import Recorder
 from services.stack.config import load_stack
 from services.stack.launcher import Stack, StackError
 from services.stack.up import prepare_security
-from services.task.cli import follow
 from services.task.ledger import Ledger
 
 log = logging.getLogger("demo")
@@ -39,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--config", default="configs", metavar="DIR", help="configuration set (default configs)")
     ap.add_argument("--out", default="runs", help="parent of the run directory (default runs)")
     ap.add_argument("--sample", default=None, help="sample id (default demo-<time>)")
-    ap.add_argument("--patient", default="demo-patient")
+    ap.add_argument("--patient", default="demo-patient", help="patient id (kept only in the ledger)")
     ap.add_argument("--max-time", type=float, default=600.0, help="give up after this many seconds")
     ap.add_argument("--insecure", action="store_true",
                     help="plain TCP without authentication or access control (development only)")
@@ -47,13 +48,14 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     setup_logging("WARNING")
 
-    run_id = time.strftime("%Y%m%d-%H%M%S") + "-" + uuid.uuid4().hex[:4]
-    out = Path(args.out) / run_id
+    # The run's directory; the run itself is named by the task runner (its id, printed at start and end).
+    dir_id = time.strftime("%Y%m%d-%H%M%S") + "-" + uuid.uuid4().hex[:4]
+    out = Path(args.out) / dir_id
     out.mkdir(parents=True)
     ledger_path = Path(args.out) / "ledger.sqlite"
     rrd, mcap = out / "monitor.rrd", out / "session.mcap"
     extra = {
-        "monitor": ["--save", str(rrd), "--recording-id", run_id, *(["--serve"] if args.serve else [])],
+        "monitor": ["--save", str(rrd), "--recording-id", dir_id, *(["--serve"] if args.serve else [])],
         "task": ["--set", f"task.ledger={ledger_path}", "--set", f"task.recording={mcap}"],
     }
     try:
@@ -74,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.monotonic()
     final = None
     try:
-        print(f"run {run_id}: starting {', '.join(stack.names)} on an embedded router at {endpoint} ...")
+        print(f"demo: starting {', '.join(stack.names)} on an embedded router at {endpoint} (output in {out}/) ...")
         stack.start()
         print(f"stack up in {time.monotonic() - t0:.1f} s; recording to {mcap}")
         bus = BusConfig(prefix=cfg.bus.prefix, connect=[endpoint], pki=cfg.bus.pki, insecure=cfg.bus.insecure)
@@ -88,15 +90,16 @@ def main(argv: list[str] | None = None) -> int:
             raise
         try:
             with Recorder(rec_session, mcap, prefix=cfg.bus.prefix):
-                sample = args.sample or f"demo-{run_id}"
-                rep = request(session, keys.task_cmd, Start(id=f"demo-{run_id}", stamp_ns=time.time_ns(), seq=0,
+                sample = args.sample or f"demo-{dir_id}"
+                rep = request(session, keys.task_cmd, Start(id=f"demo-{dir_id}", stamp_ns=time.time_ns(), seq=0,
                                                             sample_id=sample, patient_id=args.patient), TaskReply)
                 if not rep.accepted:
                     print(f"demo: start rejected: {rep.reason}", file=sys.stderr)
                     return 1
                 print(f"run {rep.state.run_id}: sample {sample}, patient {rep.state.patient_ref}")
                 t_run = time.monotonic()
-                final = follow(session, keys, rep.state.run_id, args.max_time)
+                with RunDisplay() as display:
+                    final = follow(session, keys, rep.state.run_id, args.max_time, display)
                 wall = time.monotonic() - t_run
         finally:
             rec_session.close()
@@ -120,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
         extract = {k: v for k, v in asdict(row).items() if k != "patient_id"}
         (out / "ledger.json").write_text(json.dumps(extract, indent=2) + "\n")
     ok = final.state == TaskStateName.DONE
-    print(f"\nrun {final.run_id}: {'SUCCESS' if ok else 'FAILED'} in {wall:.1f} s"
+    print(f"\nrun {final.run_id}: {outcome(final)} in {wall:.1f} s"
           f"{'' if ok else ' - ' + (final.last_error or final.state.value)}")
     print(f"  Rerun recording   {rrd}    (view: rerun {rrd})")
     print(f"  session (MCAP)    {mcap}   (replay: swab replay {mcap})")

@@ -57,7 +57,8 @@ def service_argparser(name: str, default_config: str) -> argparse.ArgumentParser
                     help="the deployment's certificates (overrides [bus].pki; default .swab/pki)")
     ap.add_argument("--insecure", action="store_true",
                     help="plain TCP without authentication or access control (development only; logged loudly)")
-    ap.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    ap.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"],
+                    help="log verbosity")
     return ap
 
 
