@@ -16,7 +16,7 @@ import zenoh
 
 from services.interfaces import topics
 
-from . import tls
+from . import health, tls
 from .clock import Clock, WallClock
 from .encoding import exact_only, json_encoding, send_error, send_reply, topic_encoding
 from .keys import Keys
@@ -121,11 +121,17 @@ def zenoh_config(path: str | Path, connect: list[str] | None = None, listen: lis
     return cfg
 
 
-def open_session(bus: BusConfig, role: str | None = None) -> zenoh.Session:
-    """A session as `role` (else bus.identity); a secure one that cannot connect says why (the TLS verdict)."""
+def open_session(bus: BusConfig, role: str | None = None, wait: bool = False) -> zenoh.Session:
+    """A session as `role` (else bus.identity); a secure one that cannot connect says why (the TLS verdict).
+
+    `wait`: retry as the zenoh file's connect/timeout_ms says (a service waits for its router); otherwise one
+    attempt, so a command says at once that no stack answers.
+    """
     who = bus.identity or role
     cfg = zenoh_config(bus.zenoh, bus.connect or None, bus.listen or None, role=who, pki=bus.pki,
                        insecure=bus.insecure)
+    if not wait:
+        cfg.insert_json5("connect/timeout_ms", "0")
     try:
         return zenoh.open(cfg)
     except Exception as exc:
@@ -162,7 +168,7 @@ class Node:
         self.name = name
         self.keys = Keys(bus.prefix)
         self.clock = clock or WallClock()
-        self.session = open_session(bus, name)
+        self.session = open_session(bus, name, wait=True)
         self.inbox: queue.Queue[Inbound] = queue.Queue(maxsize=inbox_size)
         self.dropped = 0
         self._declared: list[Any] = []
@@ -175,6 +181,9 @@ class Node:
     def announce(self) -> None:
         """Declare `<prefix>/alive/<name>`: done last, once the service is ready to serve."""
         self._declared.append(self.session.liveliness().declare_token(self.keys.alive(self.name)))
+        # A container's health check reads this (services/common/health.py); None outside containers.
+        if (ready := health.announce(self.name, self.session)) is not None:
+            self._declared.append(ready)
 
     def _enqueue(self, tag: str, item: Any) -> None:
         try:
