@@ -84,7 +84,7 @@ def test_a_typo_suggests_the_command():
 
 def test_usage_errors_are_one_line_in_typer_and_argparse_commands():
     p = swab("run", "--sample", "S1")
-    assert p.returncode == USAGE and error_line(p) == "swab run: Missing argument 'PROCEDURE' — see 'swab run --help'"
+    assert p.returncode == USAGE and error_line(p) == "swab run: Missing argument 'procedure' — see 'swab run --help'"
     p = swab("up", "--bogus")
     assert p.returncode == USAGE and error_line(p) == "swab up: unrecognized arguments: --bogus — see 'swab up --help'"
 
