@@ -1,11 +1,21 @@
-# cruciswab across containers (and machines): one Zenoh router plus one container per service, all built
-# from ./Dockerfile, configs mounted read-only. Secure by default (docs/security.md): every link is mutual TLS
+# cruciswab across containers (and machines): one Zenoh router plus one container per service, built from
+# ./Dockerfile (target `runtime`; the monitor's target `monitor` adds the Rerun SDK), configs mounted read-only. Secure by default (docs/security.md): every link is mutual TLS
 # and the router enforces the access control generated from the topic registry, deny by default.
 #
 #   swab certs init .swab/pki --host zenoh          # once: the CA and one certificate per role (SAN "zenoh")
 #   mkdir -p runs                                    # the ledger and the recordings, owned by you
 #   SWAB_PROFILE=sim docker compose --profile sim up --build    # the whole simulated stack on this host
 #   docker compose up kinematics motors              # only some services (the router comes with them)
+#   SWAB_PROFILE=sim docker compose --profile sim up --build --wait   # returns once every container is healthy
+#
+# Starts in any order: the router is healthy once its TLS port listens; a service once it has announced
+# itself and is still on the bus (`python -m services.common.health`: a readiness file the service refreshes
+# every 2 s while its session reaches the router, services/common/health.py says why not a Zenoh query).
+# Every service waits for a healthy router (depends_on), the task runner also for the devices it drives; and
+# a service started before its router anyway (another host, `--no-deps`) retries for 30 s
+# (configs/zenoh/client.json5), then exits 1 and is started again (`restart: on-failure`). A restart is safe:
+# every actuator starts disabled and never moves on its own, and the runner stays in `fault` until the
+# operator re-arms (docs/safety.md). A service stopped on purpose (exit 0) stays stopped.
 #
 # The router is the project's own (`python -m services.stack.router`, the same as `swab up`'s): it generates
 # the access control for SWAB_PROFILE (`real` by default: nothing may use sim/**) and logs every denied
@@ -17,27 +27,43 @@
 # each other over TLS (each presents the `router` certificate, whose SANs must name every router host:
 # `swab certs init --host zenoh --host robot-host.local`), e.g. add `--connect tls/robot-host.local:7447` to
 # the router's command. SWAB_ROUTER_BIND=0.0.0.0 publishes the TLS port beyond this host's loopback; no plain
-# TCP port exists. A service that stops is not restarted: a dead service cannot be trusted to come back in a
-# safe state.
+# TCP port exists.
 name: cruciswab
 
 x-service: &service
   build:
     context: .
     dockerfile: Dockerfile
-  image: cruciswab:latest
+    target: runtime
+  image: cruciswab:runtime
   init: true
-  restart: "no"
+  restart: on-failure
   stop_grace_period: 25s
   user: "${SWAB_UID:-1000}:${SWAB_GID:-1000}"
+  healthcheck: &health
+    # The readiness file named by SWAB_HEALTH_FILE (the Dockerfile sets it): written after announce(), no older
+    # than 6 s, by the process that still runs. Exit 0 healthy, 1 unhealthy, the reason in `docker inspect`.
+    test: ["CMD", "python", "-m", "services.common.health"]
+    interval: 5s
+    timeout: 3s
+    retries: 3
+    # Imports and a first connection on a slow host; checked every second meanwhile (Docker Engine >= 25).
+    start_period: 60s
+    start_interval: 1s
   depends_on:
-    - zenoh
+    zenoh:
+      condition: service_healthy
 
 services:
   zenoh:
     <<: *service
     restart: unless-stopped
-    depends_on: []
+    depends_on: {}
+    healthcheck:
+      <<: *health
+      # Its TLS port is listening (/proc/net/tcp): not a connect, which the router's audit would log as a
+      # refused TLS handshake every 5 s.
+      test: ["CMD", "python", "-m", "services.common.health", "--listening", "7447"]
     environment:
       SERVICE: router
     command: ["python", "-m", "services.stack.router", "--config", "configs/zenoh/compose-router.json5",
@@ -109,6 +135,19 @@ services:
     <<: *service
     environment:
       SERVICE: task
+    # The runner comes up once the devices it drives are ready: healthy `task` means the stack can run.
+    # Not on the simulator: it exists only in the sim profile.
+    depends_on:
+      zenoh:
+        condition: service_healthy
+      kinematics:
+        condition: service_healthy
+      motors:
+        condition: service_healthy
+      platform:
+        condition: service_healthy
+      vision:
+        condition: service_healthy
     # The ledger (runs/ledger.sqlite) and the patient-pseudonym key (.swab/secrets): only this container.
     command: ["python", "-m", "services.task", "--config", "configs/task.toml",
               "--connect", "tls/zenoh:7447", "--pki", "/app/pki"]
@@ -122,6 +161,12 @@ services:
 
   monitor:
     <<: *service
+    # The only image with the Rerun SDK and its viewer (~0.7 GB of the old 1.4 GB image: Dockerfile).
+    build:
+      context: .
+      dockerfile: Dockerfile
+      target: monitor
+    image: cruciswab:monitor
     environment:
       SERVICE: monitor
     # Records to ./runs/monitor/compose.rrd and serves it; inside the container the servers bind all

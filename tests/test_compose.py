@@ -4,20 +4,28 @@ from __future__ import annotations
 
 import json
 import re
+import subprocess
+import sys
+import threading
+import time
+import tomllib
 from pathlib import Path
 
 import pytest
 import yaml
+import zenoh
 
-from services.common.bus import zenoh_config
-from services.common.keys import SERVICES
+from services.common import health
+from services.common.bus import BusConfig, BusError, open_session, wait_alive, zenoh_config
+from services.common.keys import SERVICES, Keys
+from services.common.launch import ServiceProcess, open_router
 
-from .conftest import ROOT
+from .conftest import ROOT, free_port
 
 COMPOSE = ROOT / "docker-compose.yml"
 ROUTER_SERVICE = "zenoh"
-# Packages under services/ that are not stack services: shared code, `swab up`, CLI helpers.
-NOT_SERVICES = {"common", "stack", "cli"}
+# Packages under services/ that are not stack services: shared code, `swab up`, CLI helpers and the bus tools.
+NOT_SERVICES = {"common", "stack", "cli", "console", "bustools"}
 SIM_ONLY = {"sim"}
 
 
@@ -78,7 +86,7 @@ def test_containers_build_from_the_dockerfile_and_run_their_service(compose):
         assert cmd[:3] == ["python", "-m", f"services.{name}"], f"{name}: {cmd}"
         assert svc["environment"]["SERVICE"] == name
         assert svc.get("init") is True, f"{name}: init reaps children and forwards SIGTERM"
-        assert ROUTER_SERVICE in svc["depends_on"], name
+        assert svc["depends_on"][ROUTER_SERVICE] == {"condition": "service_healthy"}, name
 
 
 def test_sim_only_in_the_sim_profile(compose):
@@ -166,9 +174,225 @@ def test_monitor_serves_on_host_loopback_only(compose):
         assert p.startswith("127.0.0.1:"), f"monitor port {p} must be published on loopback only"
 
 
-def test_dockerfile():
+def dockerfile_stages() -> dict[str, str]:
+    """Stage name -> its instructions (from its FROM line to the next)."""
     text = (ROOT / "Dockerfile").read_text()
-    assert re.search(r"^FROM python:3\.11-slim\b", text, re.M)
-    assert re.search(r"^RUN pip install \.", text, re.M), "installs the project from pyproject.toml"
-    assert "${SERVICE}" in text and re.search(r"^CMD ", text, re.M), "default command picks the service by $SERVICE"
-    assert re.search(r"^USER (?!root)", text, re.M), "runs unprivileged"
+    parts = re.split(r"^(?=FROM )", text, flags=re.M)
+    out = {}
+    for part in parts[1:]:
+        m = re.match(r"FROM (\S+) AS (\S+)", part)
+        assert m, f"every stage is named: {part.splitlines()[0]}"
+        out[m.group(2)] = part
+    return out
+
+
+def test_dockerfile():
+    stages = dockerfile_stages()
+    assert re.match(r"FROM python:3\.11-slim AS base\b", stages["base"])
+    assert {"build", "build-viewer", "runtime", "monitor"} <= set(stages), sorted(stages)
+    # The project's dependencies from pyproject.toml, without the test extras; the viewer only in its stage.
+    assert re.search(r"^RUN pip install \. ", stages["build"], re.M), "installs the project from pyproject.toml"
+    assert re.search(r'^RUN pip install "\.\[viewer\]"', stages["build-viewer"], re.M)
+    text = (ROOT / "Dockerfile").read_text()
+    assert "[test" not in text and text.count("[viewer]") == 1, "no test extras; the viewer in one stage"
+    assert "COPY --from=build /opt/venv /opt/venv" in stages["runtime"]
+    assert "COPY --from=build-viewer /opt/venv /opt/venv" in stages["monitor"]
+    svc = stages["service"]
+    assert "${SERVICE}" in svc and re.search(r"^CMD ", svc, re.M), "default command picks the service by $SERVICE"
+    assert re.search(r"^USER (?!root)", svc, re.M), "runs unprivileged"
+    # The readiness file the health check reads (services/common/health.py), in a directory any user may write.
+    m = re.search(r"SWAB_HEALTH_FILE=(\S+)", svc)
+    assert m and m.group(1).startswith("/tmp/"), "SWAB_HEALTH_FILE names the readiness file"
+    # The code runs from /app (the project root's paths: configs/, .swab/secrets), not from the venv.
+    assert "COPY services ./services" in svc and "pip uninstall --yes cruciswab" in stages["build"]
+
+
+def test_only_the_monitor_has_the_viewer(compose):
+    stages = dockerfile_stages()
+    for name, svc in compose["services"].items():
+        target = svc["build"]["target"]
+        assert target in stages, f"{name}: no stage {target}"
+        assert target == ("monitor" if name == "monitor" else "runtime"), f"{name}: target {target}"
+        assert svc["image"] == f"cruciswab:{target}", name
+    pyproject = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    assert not [d for d in pyproject["dependencies"] if d.startswith("rerun")], "rerun-sdk is the viewer extra"
+    assert [d for d in pyproject["optional-dependencies"]["viewer"] if d.startswith("rerun-sdk")]
+    assert "'.[test,viewer]'" in (ROOT / "Makefile").read_text(), "development installs the viewer"
+
+
+# Only the monitor (and the replay's --to-rerun, imported when used) may import the Rerun SDK.
+BLOCK_RERUN = """
+import importlib, importlib.abc, sys
+class NoRerun(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] in ("rerun", "rerun_bindings", "rerun_cli"):
+            raise ImportError(f"{name} is not in the runtime image")
+sys.meta_path.insert(0, NoRerun())
+for m in sys.argv[1:]:
+    importlib.import_module(m)
+"""
+
+
+def test_no_service_but_the_monitor_imports_rerun(compose):
+    mods = [f"services.{n}.__main__" for n in app_services(compose) if n != "monitor"]
+    mods += ["services.stack.router", "services.common.health", "services.cli"]
+    out = subprocess.run([sys.executable, "-c", BLOCK_RERUN, *mods], cwd=ROOT, capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+
+
+def test_every_container_has_a_meaningful_healthcheck(compose):
+    router_port = arg(compose["services"][ROUTER_SERVICE]["command"], "--listen").rsplit(":", 1)[1]
+    for name, svc in compose["services"].items():
+        hc = svc.get("healthcheck")
+        assert hc and not hc.get("disable"), f"{name}: no health check"
+        test = hc["test"]
+        assert test[:4] == ["CMD", "python", "-m", "services.common.health"], f"{name}: {test}"
+        if name == ROUTER_SERVICE:
+            assert test[4:] == ["--listening", router_port], f"the router: its TLS port listens: {test}"
+        else:
+            assert test[4:] == [], f"{name}: the readiness file its node keeps fresh: {test}"
+            assert "SWAB_HEALTH_FILE" not in svc.get("environment", {}), f"{name}: the Dockerfile names it"
+        secs = {k: duration_s(hc[k]) for k in ("interval", "timeout", "start_period")}
+        assert secs["timeout"] < secs["interval"] and hc["retries"] >= 2, f"{name}: {hc}"
+        assert secs["start_period"] >= 30, f"{name}: a slow first start must not count as a failure"
+    # A healthy file is one a running service refreshed lately: several refreshes fit in its age bound.
+    assert health.MAX_AGE_S >= 2 * health.REFRESH_S
+
+
+def duration_s(text: str) -> float:
+    m = re.fullmatch(r"(\d+(?:\.\d+)?)(ms|s|m)", str(text))
+    assert m, f"duration {text!r}"
+    return float(m.group(1)) * {"ms": 0.001, "s": 1.0, "m": 60.0}[m.group(2)]
+
+
+def test_depends_on_healthy_services(compose):
+    services = compose["services"]
+    for name, svc in services.items():
+        for dep, cond in svc.get("depends_on", {}).items():
+            assert cond == {"condition": "service_healthy"}, f"{name} -> {dep}: {cond}"
+            assert "healthcheck" in services[dep], f"{name} waits for {dep}, which has no health check"
+            assert "profiles" not in services[dep] or services[dep]["profiles"] == svc.get("profiles"), (
+                f"{name} depends on {dep}, which runs only in a profile")
+    # The runner comes up once the devices it drives are ready (and so is `docker compose up --wait`).
+    assert set(services["task"]["depends_on"]) == {ROUTER_SERVICE, "kinematics", "motors", "platform", "vision"}
+    # No cycle: compose would refuse to start.
+    order: list[str] = []
+
+    def visit(n: str, path: tuple[str, ...]) -> None:
+        assert n not in path, f"depends_on cycle: {(*path, n)}"
+        for d in services[n].get("depends_on", {}):
+            visit(d, (*path, n))
+        if n not in order:
+            order.append(n)
+
+    for n in services:
+        visit(n, ())
+    assert order[0] == ROUTER_SERVICE
+
+
+def test_restart_on_failure(compose):
+    for name, svc in app_services(compose).items():
+        # A crashed service comes back (disabled, docs/safety.md); one stopped on purpose (exit 0) stays down.
+        assert svc["restart"] == "on-failure", f"{name}: restart {svc['restart']}"
+    assert compose["services"][ROUTER_SERVICE]["restart"] in ("unless-stopped", "on-failure")
+    header = COMPOSE.read_text()
+    assert "is not restarted" not in header and "restart: on-failure" in header
+
+
+def test_client_config_retries_a_bounded_time():
+    cfg = zenoh_config(ROOT / "configs/zenoh/client.json5", insecure=True)
+    timeout_ms = json.loads(cfg.get_json("connect/timeout_ms"))
+    # Bounded: a service that cannot reach its router says so in its log and exits, compose starts it again.
+    assert 10_000 <= timeout_ms <= 120_000, timeout_ms
+    retry = json.loads(cfg.get_json("connect/retry"))
+    assert 100 <= retry["period_init_ms"] <= 1000 and retry["period_max_ms"] <= 5000, retry
+    assert retry["period_increase_factor"] >= 1
+
+
+def open_in_thread(cfg: zenoh.Config) -> tuple[threading.Thread, dict]:
+    out: dict = {}
+
+    def run() -> None:
+        try:
+            out["session"] = zenoh.open(cfg)
+        except Exception as exc:
+            out["error"] = exc
+
+    t = threading.Thread(target=run, daemon=True)
+    t.start()
+    return t, out
+
+
+@pytest.mark.integration
+def test_a_session_opened_before_the_router_connects_when_it_comes_up():
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    opening, out = open_in_thread(zenoh_config(ROOT / "configs/zenoh/client.json5", connect=[ep]))
+    opening.join(0.5)
+    assert opening.is_alive() and not out, f"the session must be waiting for its router: {out}"
+    router = open_router(ep)
+    token = None
+    try:
+        opening.join(20)
+        assert "session" in out, f"the session did not connect once the router came up: {out}"
+        # A round trip through the router: the router's token is seen by the client that waited.
+        key = Keys("swab").alive("router-under-test")
+        token = router.liveliness().declare_token(key)
+        assert wait_alive(out["session"], [key], 10) == []
+    finally:
+        if token is not None:
+            token.undeclare()
+        if "session" in out:
+            out["session"].close()
+        router.close()
+
+
+@pytest.mark.integration
+def test_a_command_does_not_wait_for_a_router():
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    t0 = time.monotonic()
+    with pytest.raises(BusError, match="Unable to connect"):
+        open_session(BusConfig(connect=[ep]))
+    # One attempt, not client.json5's 30 s wait (generous bound for a loaded machine).
+    assert time.monotonic() - t0 < 10
+
+
+def wait_until(pred, timeout_s: float, what: str):
+    """Poll `pred` (a log file, a readiness file: nothing to wait on) until truthy; AssertionError at the end."""
+    deadline = time.monotonic() + timeout_s
+    pause = threading.Event()
+    while not (v := pred()):
+        assert time.monotonic() < deadline, f"timed out after {timeout_s} s waiting for {what}"
+        pause.wait(0.05)
+    return v
+
+
+@pytest.mark.integration
+def test_a_service_started_before_its_router_comes_up_healthy(tmp_path, monkeypatch):
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    ready = tmp_path / "ready"
+    monkeypatch.setenv(health.ENV, str(ready))
+    sp = ServiceProcess("kinematics", ROOT / "configs/kinematics.toml", ep, log_dir=tmp_path)
+    router = None
+    client = None
+    try:
+        # zenoh_config's last line before zenoh.open: the service is trying to reach a router that is not there.
+        wait_until(lambda: "(session kinematics)" in sp.output() or not sp.alive(), 60, "the session to open")
+        assert sp.alive(), sp.output()
+        assert not health.check_file(ready)[0]
+        router = open_router(ep)
+        client = zenoh.open(zenoh_config(ROOT / "configs/zenoh/client.json5", connect=[ep]))
+        assert wait_alive(client, [Keys("swab").alive("kinematics")], 60) == [], sp.output()
+        wait_until(lambda: health.check_file(ready)[0], 10, "the readiness file")
+        out = subprocess.run([sys.executable, "-m", "services.common.health", "--listening", ep.rsplit(":", 1)[1]],
+                             cwd=ROOT, capture_output=True, text=True, timeout=30)
+        assert out.returncode == 0, out.stdout
+        assert sp.stop() == 0, sp.output()
+        assert not ready.exists(), "a stopped service leaves no readiness file behind"
+    finally:
+        if sp.alive():
+            sp.kill()
+        if client is not None:
+            client.close()
+        if router is not None:
+            router.close()
