@@ -94,7 +94,7 @@ def test_every_command_has_its_own_single_help():
     assert top.returncode == 0
     for word in ("run", "follow", "status", "rearm", "ledger", "up", "record", "workspace", "Exit codes: 0 ok",
                  "3 no stack answers", "130 interrupted"):
-        assert word in top.stdout, word
+        assert word in " ".join(top.stdout.split()), word  # rich wraps the help at the terminal's width
     ws = swab("workspace", "--help")
     assert ws.returncode == 0 and "Usage: swab workspace" in ws.stdout and "--samples" in ws.stdout, ws.stdout
     mon = swab("monitor", "--help")
