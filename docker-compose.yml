@@ -171,10 +171,11 @@ services:
       SERVICE: monitor
     # Records to ./runs/monitor/compose.rrd and serves it; inside the container the servers bind all
     # interfaces, and the ports below publish them on the host's loopback only. Watch from this host:
-    #   rerun rerun+http://127.0.0.1:9876/proxy    or    http://127.0.0.1:9090/?url=rerun+http://127.0.0.1:9876/proxy
+    #   rerun rerun+http://127.0.0.1:9877/proxy    or    http://127.0.0.1:9090/?url=rerun+http://127.0.0.1:9877/proxy
+    # (9877, as configs/monitor.toml: a viewer keeps Rerun's usual 9876 for itself.)
     command: ["python", "-m", "services.monitor", "--config", "configs/monitor.toml",
               "--connect", "tls/zenoh:7447", "--pki", "/app/pki",
-              "--save", "runs/monitor/compose.rrd", "--serve", "--bind", "0.0.0.0", "--grpc-port", "9876",
+              "--save", "runs/monitor/compose.rrd", "--serve", "--bind", "0.0.0.0", "--grpc-port", "9877",
               "--web-port", "9090"]
     volumes:
       - ./configs:/app/configs:ro
@@ -183,7 +184,7 @@ services:
       - ./.swab/pki/monitor.key:/app/pki/monitor.key:ro
       - ./runs:/app/runs
     ports:
-      - "127.0.0.1:9876:9876"
+      - "127.0.0.1:9877:9877"
       - "127.0.0.1:9090:9090"
 
   sim:

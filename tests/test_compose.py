@@ -172,6 +172,11 @@ def test_monitor_serves_on_host_loopback_only(compose):
     assert arg(mon["command"], "--save"), "the compose monitor records to a file"
     for p in mon.get("ports", []):
         assert p.startswith("127.0.0.1:"), f"monitor port {p} must be published on loopback only"
+    # The gRPC port the README's `rerun rerun+http://127.0.0.1:PORT/proxy` names: the monitor config's, which
+    # is not the viewer's own 9876 (a viewer finding 9876 taken hands over its URL and quits).
+    port = tomllib.loads((ROOT / "configs/monitor.toml").read_text())["monitor"]["grpc_port"]
+    assert port != 9876 and arg(mon["command"], "--grpc-port") == str(port)
+    assert f"127.0.0.1:{port}:{port}" in mon["ports"]
 
 
 def dockerfile_stages() -> dict[str, str]:
