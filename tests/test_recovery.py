@@ -14,13 +14,14 @@ import pytest
 
 from services.common.bus import BusConfig, open_session
 from services.common.keys import Keys
-from services.common.messages import decode
+from services.common.messages import decode, encode
 from services.interfaces.motors import MotorState, MotorStatus
 from services.interfaces.platform import BaseState, BaseStatus
+from services.interfaces.safety import EStop
 from services.interfaces.task import TaskStateName as S
 from services.interfaces.toolhead import SuctionState
 from services.task import recover
-from services.task.clear import clear_latches
+from services.task.clear import clear_latches, query_clear
 
 from .conftest import ROOT, free_port
 from .latch_client import clear, wait_released
@@ -70,6 +71,10 @@ class Latches:
             s.undeclare()
 
 
+def never_asked(question: str) -> bool:
+    raise AssertionError(f"asked {question!r} while the e-stop is still asserted")
+
+
 @pytest.fixture
 def stack(tmp_path: Path) -> Iterator[tuple[str, object, Watch]]:
     ep = f"tcp/127.0.0.1:{free_port()}"
@@ -97,10 +102,17 @@ def test_estop_mid_run_refused_while_held_then_swab_rearm_and_a_full_run(stack) 
 
     watch.wait(arm_moving, 60, "the first arm motion of the run")
     latches = Latches(session, keys)
-    # `swab estop` still repeating (a held source): a sample every 20 ms until it is stopped.
+    repeats = threading.Event()
+    estops = session.declare_subscriber(
+        keys.safety_estop, lambda s: decode(s.payload.to_bytes(), EStop).seq >= 2 and repeats.set())
+    # The e-stop at once, on the way to the swab (its first sample, as `swab estop` sends it), then `swab estop`
+    # still repeating: a held source, a sample every 20 ms until it is stopped.
+    session.put(keys.safety_estop, encode(EStop(stamp_ns=time.time_ns(), seq=0, source="cli",
+                                                reason="patient moved")))
     held = subprocess.Popen(swab(ep, "estop", "--reason", "patient moved", "--repeat-s", "50"), cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
+        assert repeats.wait(30), "swab estop did not start repeating"
         watch.wait(lambda: watch.reached(S.FAULT), 30, "the run to fault on the e-stop")
         watch.wait(lambda: watch.states[-1].state == S.FAULT and bool(watch.last_error()), 5, "the fault's state")
         latches.wait_all(10)
@@ -125,7 +137,7 @@ def test_estop_mid_run_refused_while_held_then_swab_rearm_and_a_full_run(stack) 
         # The operator's tool sees the source still held and clears nothing (the devices' answers above are
         # the rule; this only spares a refused clear).
         out = io.StringIO()
-        code = recover.rearm(session, keys, "too early", True, 5.0, out, lambda _: True)
+        code = recover.rearm(session, keys, "too early", False, 5.0, out, never_asked)
         text = out.getvalue()
         assert code == recover.FAILED and "e-stop still asserted (last sample" in text, text
         assert "nothing was cleared" in text and "clear (safety/clear)" not in text, text
@@ -134,10 +146,28 @@ def test_estop_mid_run_refused_while_held_then_swab_rearm_and_a_full_run(stack) 
     finally:
         held.terminate()  # released: the e-stop source stops repeating
         out_estop = held.communicate(timeout=30)[0]
-        latches.close()
+        estops.undeclare()
     assert held.returncode in (0, -15), out_estop
-    # Released: once the release window has passed without a sample, the real CLI clears and re-arms.
+    # Released: once the release window has passed without a sample the devices would take a clear.
     wait_released(time.time_ns(), margin_s=0.2)  # the last sample went out before the process ended
+    try:
+        dry = query_clear(session, keys, "only asking", 5.0, dry_run=True)
+        assert not dry.problems and sorted(dry.replies) == ["motors", "platform", "vision"], dry
+        for dev, rep in dry.replies.items():
+            assert rep.ok and not rep.cleared and "a clear would release it" in rep.message, (dev, rep)
+            assert rep.latched_reason is not None and WORDS in rep.latched_reason, (dev, rep)
+        # Declined at the prompt: nothing is cleared either.
+        out = io.StringIO()
+        asked: list[str] = []
+        code = recover.rearm(session, keys, "declined", False, 5.0, out, lambda q: asked.append(q) or False)
+        assert code == recover.FAILED and asked and "not confirmed" in out.getvalue(), out.getvalue()
+        n = len(latches.motors)
+        latches.wait_all(5)
+        with latches._cv:
+            assert latches._cv.wait_for(lambda: len(latches.motors) > n + 3, 5)
+        assert all(m.status is MotorStatus.ESTOP for m in latches.motors[k:]), "a dry run or a no cleared a latch"
+    finally:
+        latches.close()
     t0 = time.monotonic()
     proc = subprocess.run(swab(ep, "rearm", "--reason", "patient settled", "--yes"), cwd=ROOT, capture_output=True,
                           text=True, timeout=60)
@@ -147,6 +177,9 @@ def test_estop_mid_run_refused_while_held_then_swab_rearm_and_a_full_run(stack) 
     assert proc.returncode == 0, text
     assert "Traceback" not in text and "stamp_ns" not in text, text
     assert "runner: fault" in text and WORDS in text, text  # what was latched and why, in words
+    for dev in ("motors", "platform", "vision"):  # the survey (the clear's dry run), then the clear itself
+        line = next(ln for ln in text.splitlines() if ln.strip().startswith(f"{dev}: latched - "))
+        assert WORDS in line, line
     for dev in ("motors", "platform", "vision"):
         line = next(ln for ln in text.splitlines() if ln.strip().startswith(f"{dev}: cleared"))
         assert "nothing moved" in line and WORDS in line, line

@@ -25,6 +25,11 @@ ESTOP_PERIOD_S = 0.02
 # so a held source is never taken for released; an operator who just let go waits half a second at most.
 RELEASE_S = 25 * ESTOP_PERIOD_S
 
+# The words of a refusal because the source is still held, and of a dry run's "a clear would be refused"
+# (the operator's console finds them in the devices' answers: services/task/recover.py).
+ASSERTED = "e-stop still asserted"
+DRY_REFUSED = "dry run: a clear would be refused: "
+
 # Who an e-stop's `source` is, for the operator (the role behind the name).
 SOURCES = {"cli": "operator", "operator": "operator", "task": "task runner", "sim": "simulator",
            "monitor": "monitor"}
@@ -69,7 +74,7 @@ class ClearIntake:
         age_s = max(0.0, (self.node.clock.now_ns() - rx) / 1e9)
         if age_s >= RELEASE_S:
             return None
-        return f"e-stop still asserted (last sample {age_s * 1e3:.0f} ms ago): release it first"
+        return f"{ASSERTED} (last sample {age_s * 1e3:.0f} ms ago): release it first"
 
     def take(self, query: zenoh.Query) -> ClearLatch | None:
         """The decoded request, or None once an error reply naming the problem was sent."""
@@ -85,7 +90,8 @@ class ClearIntake:
         except CodecError as exc:
             self.refuse(query, peek_id(data), exc.code, f"{exc}; nothing was cleared")
             return None
-        self.log.info("clear %s from %s: %s", req.id, req.client, req.reason or "(no reason given)")
+        self.log.info("clear%s %s from %s: %s", " (dry run)" if req.dry_run else "", req.id, req.client,
+                      req.reason or "(no reason given)")
         return req
 
     def refuse(self, query: zenoh.Query, rid: str | None, code: str, message: str) -> None:
@@ -114,7 +120,13 @@ def outcome(req: ClearLatch, before: str | None, after: str | None, error: str) 
     """`ok`, `cleared` and `message` of a reply, from the latch before and after the clear and the refusal.
 
     `after` is the latch the measured state shows (None: not latched): a clear refused by the device (a
-    fault persists), or an e-stop taken in the same cycle as the clear, leaves the device latched."""
+    fault persists), or an e-stop taken in the same cycle as the clear, leaves the device latched. A dry
+    run clears nothing: `ok` says whether a clear would be taken now (`error`: why not)."""
+    if req.dry_run:
+        if error:
+            return {"ok": False, "cleared": False, "message": f"{DRY_REFUSED}{error}"[:1024]}
+        would = "latched; a clear would release it" if before is not None else "nothing is latched"
+        return {"ok": True, "cleared": False, "message": f"dry run: {would}; nothing was cleared"}
     if after is not None:
         why = error or f"latched again in the cycle of the clear ({after})"
         return {"ok": False, "cleared": False, "message": why[:1024]}

@@ -50,6 +50,9 @@ class ClearLatch(Request, kw_only=True):
 
     client: Name  # who clears (the operator console: "operator"); logged and in the devices' events
     reason: ClearReason = ""
+    # Only ask: each device answers with its latch (`latched_reason`) and whether a clear would be refused
+    # now (`ok` false, `message` why: the e-stop still asserted, a persisting fault); nothing is cleared.
+    dry_run: bool = False
 
 
 class ClearLatchReply(Reply, kw_only=True):

@@ -55,8 +55,8 @@ class Clears:
                 return out
             a = Applied(query, req, latched(self.ctl))
             held = self.intake.asserted()
-            if held is not None:  # the source is still held: clearing now would only latch again, or worse not
-                a.error = held
+            if held is not None or req.dry_run:  # the source is still held (a clear would only latch again)
+                a.error = held or ""
                 out.append(a)
                 continue
             try:

@@ -168,7 +168,7 @@ class SuctionLoop:
             elif not self.link.connected or r is None:
                 error = (f"sensor_fault: cannot confirm the tool head's state (no reading from the board: "
                          f"{self.health.sensor_fault()})" + ("; the e-stop latch stays" if before else ""))
-            elif before is not None:
+            elif before is not None and not req.dry_run:  # a dry run only asks: the latch stays
                 log.info("suction e-stop latch cleared by %s (pump %s, vent %s unchanged)", req.client, r.pump_on,
                          r.vent_open)
                 self.latch = None
