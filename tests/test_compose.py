@@ -15,10 +15,11 @@ import pytest
 import yaml
 import zenoh
 
-from services.common import health
+from services.common import health, pki
 from services.common.bus import BusConfig, BusError, open_session, wait_alive, zenoh_config
 from services.common.keys import SERVICES, Keys
-from services.common.launch import ServiceProcess, open_router
+from services.common.launch import RouterProcess, ServiceProcess, open_router
+from services.common.tls import INSECURE_ENV
 
 from .conftest import ROOT, free_port
 
@@ -381,8 +382,8 @@ def test_a_service_started_before_its_router_comes_up_healthy(tmp_path, monkeypa
     router = None
     client = None
     try:
-        # zenoh_config's last line before zenoh.open: the service is trying to reach a router that is not there.
-        wait_until(lambda: "(session kinematics)" in sp.output() or not sp.alive(), 60, "the session to open")
+        # open_session's line before zenoh.open: the service is trying to reach a router that is not there.
+        wait_until(lambda: "kinematics: connecting to" in sp.output() or not sp.alive(), 60, "the session to open")
         assert sp.alive(), sp.output()
         assert not health.check_file(ready)[0]
         router = open_router(ep)
@@ -401,3 +402,39 @@ def test_a_service_started_before_its_router_comes_up_healthy(tmp_path, monkeypa
             client.close()
         if router is not None:
             router.close()
+
+
+@pytest.mark.integration
+def test_over_mutual_tls_as_compose_runs_it(tmp_path, monkeypatch):
+    """The compose order reversed: a service with its certificate first, then the project's TLS router (the
+    `real` profile); the service connects, its health check passes, and the router's port check too. The
+    router's audit logs no refused handshake: the port check does not connect."""
+    monkeypatch.delenv(INSECURE_ENV, raising=False)
+    pki_dir = tmp_path / "pki"
+    pki.init(pki_dir)
+    ep = f"tls/127.0.0.1:{free_port()}"
+    ready = tmp_path / "ready"
+    monkeypatch.setenv(health.ENV, str(ready))
+    sp = ServiceProcess("kinematics", ROOT / "configs/kinematics.toml", ep, log_dir=tmp_path,
+                        extra=["--pki", str(pki_dir)])
+    router = None
+    try:
+        # open_session's line before zenoh.open: the service is waiting for a router that is not there yet.
+        wait_until(lambda: "kinematics: connecting to" in sp.output() or not sp.alive(), 60, "the session to open")
+        assert sp.alive() and not ready.exists(), sp.output()
+        router = RouterProcess(ep, tmp_path, extra=["--pki", str(pki_dir), "--profile", "real"])
+        router.wait_ready()
+        wait_until(lambda: health.check_file(ready)[0] or not sp.alive(), 60, "the readiness file")
+        assert sp.alive(), sp.output()
+        port = ep.rsplit(":", 1)[1]
+        for _ in range(3):
+            out = subprocess.run([sys.executable, "-m", "services.common.health", "--listening", port], cwd=ROOT,
+                                 capture_output=True, text=True, timeout=30)
+            assert out.returncode == 0, out.stdout
+        assert sp.stop() == 0, sp.output()
+        assert "handshake refused" not in router.output(), router.output()
+    finally:
+        if sp.alive():
+            sp.kill()
+        if router is not None:
+            router.stop()

@@ -132,6 +132,9 @@ def open_session(bus: BusConfig, role: str | None = None, wait: bool = False) ->
                        insecure=bus.insecure)
     if not wait:
         cfg.insert_json5("connect/timeout_ms", "0")
+    else:  # a service started before its router says what it waits for (compose's logs)
+        log.info("%s: connecting to %s (retried as %s says)", who or "insecure session",
+                 ", ".join(bus.connect or _endpoints(cfg, "connect/endpoints")), bus.zenoh)
     try:
         return zenoh.open(cfg)
     except Exception as exc:
