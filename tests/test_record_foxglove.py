@@ -21,8 +21,9 @@ from services.common.keys import Keys
 from services.common.messages import encode
 from services.interfaces.kinematics import KinematicsState
 from services.interfaces.platform import BaseState, BaseStatus
-from services.interfaces.toolhead import FrameHeader
+from services.interfaces.toolhead import Detection, Detections, FrameHeader
 from services.record import foxglove_msgs as fx
+from services.record.foxglove_camera import CameraModel
 from services.record.foxglove_derive import FoxgloveDeriver, frame_transform
 from services.record.reader import read_recording
 from services.record.recorder import Recorder
@@ -41,6 +42,7 @@ with warnings.catch_warnings():  # foxglove.schemas is the deprecated alias; fox
 MODEL = load_model(ROOT / "configs/robot.toml")
 STATION = load_station(ROOT / "configs/station.toml")
 BLOCK = zenoh.CongestionControl.BLOCK
+K = np.array([[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]])  # configs/vision.toml
 
 
 def rot_of(q: dict[str, float]) -> np.ndarray:
@@ -111,28 +113,45 @@ def test_schemas_are_self_contained_and_named_for_foxglove(name: str) -> None:
         assert doc["properties"]["data"] == {"type": "string", "contentEncoding": "base64"}
 
 
+def test_marker_projection_is_opencvs_with_distortion() -> None:
+    cam = CameraModel(640, 480, 610.0, 590.0, 320.5, 241.0, (-0.21, 0.08, 0.001, -0.002, 0.01), {})
+    rng = np.random.default_rng(3)
+    pts = np.column_stack([rng.uniform(-80, 80, 50), rng.uniform(-60, 60, 50), rng.uniform(150, 600, 50)])
+    Kd = np.array([[610.0, 0, 320.5], [0, 590.0, 241.0], [0, 0, 1]])
+    want, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), Kd, np.array(cam.dist))
+    np.testing.assert_allclose(cam.project(pts), want.reshape(-1, 2), atol=1e-9)
+
+
 # --- the Foxglove SDK's own message classes accept every field we write ------------------------------------
 _NESTED = {"timestamp": fm.Timestamp, "lifetime": fm.Duration, "translation": fm.Vector3, "rotation": fm.Quaternion,
            "position": fm.Vector3, "orientation": fm.Quaternion, "size": fm.Vector3, "color": fm.Color,
            "pose": fm.Pose, "points": fm.Point3, "cubes": fm.CubePrimitive, "lines": fm.LinePrimitive,
-           "entities": fm.SceneEntity, "transforms": fm.FrameTransform}
+           "entities": fm.SceneEntity, "transforms": fm.FrameTransform, "outline_color": fm.Color,
+           "fill_color": fm.Color, "text_color": fm.Color, "background_color": fm.Color, "texts": fm.TextAnnotation}
+# The same field name, another type, by parent.
+_BY_PARENT = {(fm.ImageAnnotations, "points"): fm.PointsAnnotation, (fm.PointsAnnotation, "points"): fm.Point2,
+              (fm.TextAnnotation, "position"): fm.Point2}
+_ENUMS = {(fm.LinePrimitive, "type"): fm.LinePrimitiveLineType, (fm.PointsAnnotation, "type"): fm.PointsAnnotationType}
 
 
 def to_sdk(cls: Any, d: dict[str, Any]) -> Any:
     """Build foxglove-sdk's message from our JSON: an unknown field name or a wrong type raises."""
     kw: dict[str, Any] = {}
     for k, v in d.items():
+        sub = _BY_PARENT.get((cls, k)) or _NESTED.get(k)
         if k == "data":
             v = base64.b64decode(v)
-        elif k == "type" and cls is fm.LinePrimitive:
-            v = {t.value: t for t in (fm.LinePrimitiveLineType.LineStrip, fm.LinePrimitiveLineType.LineLoop,
-                                      fm.LinePrimitiveLineType.LineList)}[v]
+        elif (cls, k) in _ENUMS:
+            enum = _ENUMS[cls, k]
+            v = next(getattr(enum, n) for n in dir(enum) if not n.startswith("_") and n not in ("name", "value")
+                     and getattr(enum, n).value == v)
         elif isinstance(v, dict):
-            v = to_sdk(_NESTED[k], v)
+            v = to_sdk(sub, v)
         elif isinstance(v, list):
             if not v:
                 continue
-            v = [to_sdk(_NESTED[k], e) for e in v]
+            if isinstance(v[0], dict):
+                v = [to_sdk(sub, e) for e in v]
         kw[k] = v
     return cls(**kw)
 
@@ -153,6 +172,16 @@ def base_state(i: int, stamp_ns: int) -> BaseState:
                      offset_mm=[10.0 * i, -5.0, 2.5], velocity_mm_s=[0.0, 0.0, 0.0], moving=False)
 
 
+def detections(i: int, frame_stamp_ns: int) -> Detections:
+    # The bite block's marker (id 1, 20 mm) 300 mm ahead, a little off-axis and turned toward the camera.
+    T = transform(rot_rpy(np.radians([180.0 + 5 * i, 10.0, 3.0])), [15.0 * i, -10.0, 300.0])
+    d = Detection(object_id="patient", marker_id=1, pose_base=np.eye(4).reshape(-1).tolist(),
+                  pose_camera=T.reshape(-1).tolist(), reprojection_error_px=0.3,
+                  range_mm=float(np.linalg.norm(T[:3, 3])))
+    return Detections(stamp_ns=frame_stamp_ns, seq=i, frame_stamp_ns=frame_stamp_ns, frame_seq=10 * i,
+                      tip_stamp_ns=frame_stamp_ns, camera="tip", detections=[d])
+
+
 def jpeg(i: int) -> bytes:
     img = np.zeros((120, 160, 3), np.uint8)
     cv2.circle(img, (40 + 20 * i, 60), 15, (0, 200, 255), -1)
@@ -163,13 +192,14 @@ def jpeg(i: int) -> bytes:
 
 def record_session(session: zenoh.Session, keys: Keys, path: Path, n: int = 3, **kw: Any) -> dict[str, list]:
     """Publish n kinematics states, base states and camera frames (with FrameHeader) into a Recorder."""
-    sent: dict[str, list] = {"kin": [], "base": [], "frames": []}
+    sent: dict[str, list] = {"kin": [], "base": [], "frames": [], "dets": []}
     rec = Recorder(session, path, prefix=keys.prefix, queries=False, liveliness=False, token=False, **kw)
     rec.start()
     try:
         kp = session.declare_publisher(keys.kinematics_state, congestion_control=BLOCK)
         bp = session.declare_publisher(keys.base_state, congestion_control=BLOCK)
         cp = session.declare_publisher(keys.tool_camera_frame, congestion_control=BLOCK)
+        dp = session.declare_publisher(keys.tool_detections, congestion_control=BLOCK)
         t0 = time.time_ns()
         for i in range(n):
             k, b = kin_state(i, t0 + i * 10_000_000), base_state(i, t0 + i * 10_000_000 + 1)
@@ -178,19 +208,22 @@ def record_session(session: zenoh.Session, keys: Keys, path: Path, n: int = 3, *
             kp.put(encode(k))
             bp.put(encode(b))
             cp.put(jpeg(i), attachment=encode(h))
+            dets = detections(i, h.stamp_ns)
+            dp.put(encode(dets))
+            sent["dets"].append(dets)
             sent["kin"].append(k)
             sent["base"].append(b)
             sent["frames"].append((jpeg(i), h))
         # The recorder subscribes on this very session: samples arrive in order; its status queryable
         # answers once all are written (the writer thread answers, so "written" means in the file).
-        replies = list(session.get(f"{keys.record_status}?received={3 * n};timeout=10", timeout=12))
+        replies = list(session.get(f"{keys.record_status}?received={4 * n};timeout=10", timeout=12))
         assert replies and replies[0].ok is not None
-        assert json.loads(replies[0].ok.payload.to_bytes())["written"] == 3 * n
-        for p in (kp, bp, cp):
+        assert json.loads(replies[0].ok.payload.to_bytes())["written"] == 4 * n
+        for p in (kp, bp, cp, dp):
             p.undeclare()
     finally:
         st = rec.stop()
-    assert st.written == 3 * n and st.dropped == 0
+    assert st.written == 4 * n and st.dropped == 0
     return sent
 
 
@@ -262,6 +295,24 @@ def test_recording_has_foxglove_camera_and_frames(session: zenoh.Session, keys: 
     for d in (station, robot):
         to_sdk(fm.SceneUpdate, d)
 
+    # The camera's calibration once (configs/vision.toml), and each detection's marker outline on its frame,
+    # where OpenCV projects the marker's corners.
+    (cal,) = [json.loads(mm.data) for mm in by["/camera/calibration"]]
+    assert (cal["frame_id"], cal["width"], cal["height"], cal["distortion_model"]) == ("camera", 640, 480, "plumb_bob")
+    assert cal["K"] == [600.0, 0.0, 319.5, 0.0, 600.0, 239.5, 0.0, 0.0, 1.0]
+    to_sdk(fm.CameraCalibration, cal)
+    anns = [json.loads(mm.data) for mm in by["/camera/annotations"]]
+    assert len(anns) == len(sent["dets"])
+    for a, dets in zip(anns, sent["dets"], strict=True):
+        (outline,) = a["points"]
+        assert outline["type"] == 2 and outline["timestamp"] == msgspec.to_builtins(fx.Time.of_ns(dets.frame_stamp_ns))
+        T = np.reshape(dets.detections[0].pose_camera, (4, 4))
+        corners = np.array([[-10.0, 10, 0], [10, 10, 0], [10, -10, 0], [-10, -10, 0]])
+        want, _ = cv2.projectPoints(corners, cv2.Rodrigues(T[:3, :3])[0], T[:3, 3], K, np.zeros(5))
+        np.testing.assert_allclose([[p["x"], p["y"]] for p in outline["points"]], want.reshape(-1, 2), atol=1e-6)
+        assert a["texts"][0]["text"].startswith("patient #1 ")
+        to_sdk(fm.ImageAnnotations, a)
+
     # The project's reader validates the derived messages against their types too.
     res = read_recording(path)
     assert res.ok and res.invalid == 0, res.errors
@@ -280,9 +331,9 @@ def test_replay_publishes_only_the_raw_keys(session: zenoh.Session, keys: Keys, 
             st = rp.run()
     finally:
         sub.undeclare()
-    raw = {keys.kinematics_state, keys.base_state, keys.tool_camera_frame}
-    assert set(st.per_topic) == raw and st.published == 6
-    seen = [got.get(timeout=5) for _ in range(6)]
+    raw = {keys.kinematics_state, keys.base_state, keys.tool_camera_frame, keys.tool_detections}
+    assert set(st.per_topic) == raw and st.published == 8
+    seen = [got.get(timeout=5) for _ in range(8)]
     assert set(seen) == raw and got.empty()
 
 
@@ -293,7 +344,7 @@ def test_without_configs_the_tree_starts_at_base_and_foxglove_can_be_off(
     record_session(session, keys, bare, n=1, foxglove=FoxgloveDeriver(keys.prefix, None, None, scene=False))
     _, msgs = mcap_messages(bare)
     topics = {ch.topic for _, ch, _ in msgs}
-    assert {"/camera", "/tf"} <= topics and not any(t.startswith("/scene") for t in topics)
+    assert {"/camera", "/tf"} <= topics and not any(t.startswith(("/scene", "/camera/")) for t in topics)
     (tf,) = [json.loads(mm.data)["transforms"] for _, ch, mm in msgs if ch.topic == "/tf"]
     assert {t["child_frame_id"] for t in tf} == {"tip", "tool"}  # no world (no station), no camera mount
     off = tmp_path / "off.mcap"

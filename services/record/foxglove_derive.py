@@ -21,10 +21,11 @@ import numpy as np
 
 from services.interfaces.kinematics import KinematicsState
 from services.interfaces.platform import BaseState
-from services.interfaces.toolhead import FrameHeader
+from services.interfaces.toolhead import Detections, FrameHeader
 from services.station.station import Station
 
 from . import foxglove_msgs as fx
+from .foxglove_camera import CameraModel, load_camera
 from .foxglove_scene import backbone_scene, station_scene
 from .schemas import suffix_of
 
@@ -33,8 +34,11 @@ log = logging.getLogger(__name__)
 ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_STATION = ROOT / "configs/station.toml"
 DEFAULT_ROBOT = ROOT / "configs/robot.toml"
+DEFAULT_VISION = ROOT / "configs/vision.toml"
 
 TOPIC_CAMERA = "/camera"
+TOPIC_CALIBRATION = "/camera/calibration"  # once, with the first image (Foxglove's 3D panel projects it)
+TOPIC_ANNOTATIONS = "/camera/annotations"  # the detected markers, stamped as their frame
 TOPIC_TF = "/tf"
 TOPIC_SCENE_STATION = "/scene/station"  # once: Foxglove's seek backfill gives each topic's last message
 TOPIC_SCENE_ROBOT = "/scene/robot"
@@ -44,6 +48,7 @@ ROBOT_SCENE_HZ = 10.0  # the backbone line is ~100 points: at the kinematics' 10
 _kin = msgspec.json.Decoder(KinematicsState)
 _base = msgspec.json.Decoder(BaseState)
 _header = msgspec.json.Decoder(FrameHeader)
+_dets = msgspec.json.Decoder(Detections)
 _enc = msgspec.json.Encoder()
 
 
@@ -71,27 +76,32 @@ def frame_transform(parent: str, child: str, T_mm: Sequence[float] | np.ndarray,
 class FoxgloveDeriver:
     """Turns raw samples into derived Foxglove messages; `derive()` runs on the recorder's writer thread.
 
-    `station` (world poses of the stations, for world -> base) and `camera_in_tip` (4x4, mm) are optional:
-    without them the `/tf` tree starts at `base`, or has no camera frame.
+    `station` (world poses of the stations, for world -> base), `camera_in_tip` (4x4, mm) and `camera`
+    (intrinsics, marker sizes) are optional: without them the `/tf` tree starts at `base`, has no camera
+    frame, or the images have no calibration and no detection overlay.
     """
 
-    def __init__(self, prefix: str = "swab", station: Station | None = None,
-                 camera_in_tip: np.ndarray | None = None, scene: bool = True) -> None:
+    def __init__(self, prefix: str = "swab", station: Station | None = None, camera_in_tip: np.ndarray | None = None,
+                 scene: bool = True, camera: CameraModel | None = None) -> None:
         self.prefix = prefix
         self.station = station
         self.camera_in_tip = camera_in_tip
+        self.camera = camera
         self.scene = scene
+        self._calibrated = False
         self.derived = 0
         self.skipped = 0  # raw samples that did not decode (the reader flags those as invalid)
         self._scene_sent = False
         self._last_robot_scene_ns = -(10**18)
         self._unknown_stations: set[str] = set()
         self._handlers: dict[str, Callable[[bytes, bytes | None, int], list[Derived]]] = {
-            "tool/camera/frame": self._camera, "kinematics/state": self._kinematics, "base/state": self._base_state}
+            "tool/camera/frame": self._camera, "kinematics/state": self._kinematics, "base/state": self._base_state,
+            "tool/detections": self._detections}
 
     @classmethod
     def from_configs(cls, prefix: str = "swab", station_path: str | Path | None = DEFAULT_STATION,
-                     robot_path: str | Path | None = DEFAULT_ROBOT, scene: bool = True) -> FoxgloveDeriver:
+                     robot_path: str | Path | None = DEFAULT_ROBOT, vision_path: str | Path | None = DEFAULT_VISION,
+                     scene: bool = True) -> FoxgloveDeriver:
         """From the station and robot descriptions; a missing or invalid one leaves its frames out (logged)."""
         station, camera = None, None
         if station_path is not None:
@@ -108,7 +118,7 @@ class FoxgloveDeriver:
                 camera = np.asarray(load_model(robot_path).camera)
             except (OSError, ValueError) as exc:
                 log.warning("foxglove: no camera frame (%s)", exc)
-        return cls(prefix, station, camera, scene)
+        return cls(prefix, station, camera, scene, load_camera(vision_path) if vision_path is not None else None)
 
     def derive(self, topic: str, payload: bytes, attachment: bytes | None, recv_ns: int) -> list[Derived]:
         handler = self._handlers.get(suffix_of(topic, self.prefix))
@@ -143,7 +153,17 @@ class FoxgloveDeriver:
         if attachment:
             stamp = _header.decode(attachment).stamp_ns  # when the image was taken
         img = fx.CompressedImage(timestamp=fx.Time.of_ns(stamp), frame_id=CAMERA, data=payload, format="jpeg")
-        return [self._msg(TOPIC_CAMERA, img, stamp, "tool/camera/frame")]
+        out = [self._msg(TOPIC_CAMERA, img, stamp, "tool/camera/frame")]
+        if self.camera is not None and not self._calibrated:
+            self._calibrated = True
+            out.append(self._msg(TOPIC_CALIBRATION, self.camera.calibration(stamp, CAMERA), stamp, "tool/camera/frame"))
+        return out
+
+    def _detections(self, payload: bytes, attachment: bytes | None, recv_ns: int) -> list[Derived]:
+        if self.camera is None:
+            return []
+        dets = _dets.decode(payload)
+        return [self._msg(TOPIC_ANNOTATIONS, self.camera.annotations(dets), dets.frame_stamp_ns, "tool/detections")]
 
     def _kinematics(self, payload: bytes, attachment: bytes | None, recv_ns: int) -> list[Derived]:
         st = _kin.decode(payload)

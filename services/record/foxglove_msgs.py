@@ -129,8 +129,53 @@ class SceneUpdate(_Fox):
     entities: Annotated[list[SceneEntity], msgspec.Meta(max_length=256)] = []
 
 
+# --- the camera's calibration and the detections drawn on its images ----------------------------------------
+Px = Annotated[float, msgspec.Meta(ge=-100_000.0, le=100_000.0)]
+
+
+class CameraCalibration(_Fox):
+    timestamp: Time
+    frame_id: FrameId
+    width: U32
+    height: U32
+    distortion_model: Annotated[str, msgspec.Meta(pattern="^(plumb_bob|rational_polynomial|kannala_brandt)?$")]
+    D: Annotated[list[float], msgspec.Meta(max_length=16)]
+    K: Annotated[list[float], msgspec.Meta(min_length=9, max_length=9)]  # row-major 3x3, pixels
+    R: Annotated[list[float], msgspec.Meta(min_length=9, max_length=9)]
+    P: Annotated[list[float], msgspec.Meta(min_length=12, max_length=12)]
+
+
+class Point2(_Fox):
+    x: Px
+    y: Px
+
+
+class PointsAnnotation(_Fox):
+    timestamp: Time
+    type: Annotated[int, msgspec.Meta(ge=0, le=4)]  # 1 points, 2 line loop, 3 line strip, 4 line list
+    points: Annotated[list[Point2], msgspec.Meta(max_length=10_000)]
+    outline_color: Color
+    fill_color: Color
+    thickness: Annotated[float, msgspec.Meta(ge=0.0, le=100.0)]  # px
+    outline_colors: Annotated[list[Color], msgspec.Meta(max_length=10_000)] = []
+
+
+class TextAnnotation(_Fox):
+    timestamp: Time
+    position: Point2  # bottom-left of the text, px
+    text: Annotated[str, msgspec.Meta(max_length=256)]
+    font_size: Annotated[float, msgspec.Meta(gt=0.0, le=200.0)]  # px
+    text_color: Color
+    background_color: Color
+
+
+class ImageAnnotations(_Fox):
+    points: Annotated[list[PointsAnnotation], msgspec.Meta(max_length=256)] = []
+    texts: Annotated[list[TextAnnotation], msgspec.Meta(max_length=256)] = []
+
+
 TYPES: dict[str, type[_Fox]] = {f"foxglove.{t.__name__}": t for t in (
-    FrameTransform, FrameTransforms, CompressedImage, SceneUpdate)}
+    FrameTransform, FrameTransforms, CompressedImage, SceneUpdate, CameraCalibration, ImageAnnotations)}
 
 
 def _inline(node: Any, defs: dict[str, Any]) -> Any:
@@ -192,5 +237,7 @@ def quaternion(R: Sequence[Sequence[float]] | np.ndarray) -> tuple[float, float,
     return (x, y, z, w) if w >= 0 else (-x, -y, -z, -w)  # one sign for one rotation: easier to compare
 
 
-__all__ = ["TYPES", "CompressedImage", "FrameTransform", "FrameTransforms", "SceneUpdate", "Time", "quaternion",
+__all__ = ["TYPES", "CameraCalibration", "Color", "CompressedImage", "CubePrimitive", "Duration", "FrameTransform",
+           "FrameTransforms", "ImageAnnotations", "LinePrimitive", "Point2", "Point3", "PointsAnnotation", "Pose",
+           "Quaternion", "SceneEntity", "SceneUpdate", "TextAnnotation", "Time", "Vector3", "quaternion",
            "schema_data"]
