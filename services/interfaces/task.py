@@ -45,6 +45,8 @@ class Start(_Cmd, tag="start", kw_only=True):
     procedure: Name = "nucleic-acid"
     sample_id: SampleId
     patient_id: SampleId
+    # A sample id the ledger already has is refused (a relabelled or repeated tube) unless the operator says so.
+    force: bool = False
 
 
 class Pause(_Cmd, tag="pause", kw_only=True):

@@ -161,6 +161,10 @@ def _start(rn: Runner, cmd: Start) -> tuple[bool, str]:
     why = rn.window.reason(cmd.stamp_ns)
     if why is not None:
         return False, f"command {why}"
+    earlier = None if cmd.force else rn.ledger.by_sample(cmd.sample_id)
+    if earlier is not None:
+        return False, (f"sample {cmd.sample_id} was already used by run {earlier.run_id} ({earlier.outcome}): "
+                       "use a new sample id, or force the reuse (`swab run --force`)")
     took = rn.inventory.take()
     if isinstance(took, str):
         return False, took

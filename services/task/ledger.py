@@ -199,6 +199,13 @@ class Ledger:
             row = self._db.execute(f"SELECT {', '.join(COLUMNS)} FROM runs WHERE run_id = ?", (run_id,)).fetchone()
         return Run(*row) if row else None
 
+    def by_sample(self, sample_id: str) -> Run | None:
+        """The newest run of this sample id, if any (a start with a used id is refused unless forced)."""
+        with self._lock:
+            row = self._db.execute(f"SELECT {', '.join(COLUMNS)} FROM runs WHERE sample_id = ? "
+                                   "ORDER BY start_ns DESC LIMIT 1", (sample_id,)).fetchone()
+        return Run(*row) if row else None
+
     def close(self) -> None:
         with self._lock:
             self._db.close()
