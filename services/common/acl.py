@@ -10,7 +10,9 @@ certificate common names (services/common/pki.py ROLES). From them, per role:
 - every role declares its own liveliness token `alive/<role>` and nobody else's; the consumers of `alive/*`
   may subscribe to and query the tokens;
 - every identity may publish the e-stop; the recorder subscribes to everything and sees every query (it never
-  replies); the operator's console may subscribe to every sample (`swab echo`, `swab hz`), read-only; the router (a router-to-router link, across hosts) is trusted with everything;
+  replies); the operator's console may subscribe to every sample (`swab echo`, `swab hz`), read-only, and
+  query the router's read-only admin space `@/**` (`swab topics`); the router (a router-to-router link, across
+  hosts) is trusted with everything;
 - the simulator's keys exist only in the `sim` profile: under `real`, nothing may touch `sim/**`.
 `python -m services.common.acl --profile sim` prints the JSON5 `access_control` table.
 """
@@ -100,6 +102,16 @@ def grants(prefix: str, profile: str) -> Grants:
                 g[r]["reply", "egress"].add(key)
     g["recorder"]["declare_subscriber", "ingress"].add(everything)
     g["recorder"]["declare_queryable", "ingress"].add(everything)
+    # The recorder's `<prefix>/**` subscriber and queryable must reach every publisher and querier: a
+    # publisher whose only subscriber is the recorder would otherwise never send (write-side filtering).
+    for rules in list(g.values()):
+        if rules.get(("put", "ingress")):
+            rules["declare_subscriber", "egress"].add(everything)
+        if rules.get(("query", "ingress")):
+            rules["declare_queryable", "egress"].add(everything)
+    # The router's admin space, read-only (configs/zenoh/router.json5): `swab topics` lists its sessions.
+    g["operator"]["query", "ingress"].add("@/**")
+    g["operator"]["reply", "egress"].add("@/**")
     if profile != "sim":
         # No simulator on a real cell: its identity keeps only what every identity has, the e-stop.
         estop = f"{prefix}/safety/estop"
@@ -138,7 +150,7 @@ def markdown_table(prefix: str = "swab", profile: str = "sim") -> str:
     cut = len(prefix) + 1
 
     def keys(role: str, message: str, flow: str) -> str:
-        ks = sorted(k[cut:] for k in g.get(role, {}).get((message, flow), ()))
+        ks = sorted(k[cut:] if k.startswith(prefix + "/") else k for k in g.get(role, {}).get((message, flow), ()))
         return ", ".join(f"`{k}`" for k in ks) or "—"
 
     rows = ["| role | publishes | serves (queryable) | queries | subscribes to |", "|---|---|---|---|---|"]

@@ -32,7 +32,9 @@ BATCH_PAUSE_S = 0.005
 ACL_TARGET = "zenoh::net::routing::interceptor::access_control"
 # The broker logs "Unknown interest" at ERROR each time a client that declared interests disconnects (every
 # shutdown of the stack, zenoh 1.10): noise that would read as a fault on the operator's console.
-RUST_LOG = f"warn,{ACL_TARGET}=trace,zenoh::net::routing::hat::broker::interests=off"
+# Query timeouts are warnings of the dispatcher; the querier handles its own timeout and says so.
+RUST_LOG = (f"warn,{ACL_TARGET}=trace,zenoh::net::routing::hat::broker::interests=off,"
+            "zenoh::net::routing::dispatcher::queries=error")
 _ANSI = re.compile(rb"\x1b\[[0-9;]*m")
 _WHO = re.compile(rb"([0-9a-f]{16,32}) on [^ ]*CertCommonName\(([^)]*)\)")
 # A decision: a message on a declared key expression logs the cached verdict of its action ("Using cached
