@@ -47,7 +47,7 @@ RUN useradd --create-home --uid 1000 swab && mkdir -p /app/runs && chown swab:sw
 ENV SERVICE=kinematics \
     ZENOH_CONNECT=tls/zenoh:7447 \
     SWAB_HEALTH_FILE=/tmp/swab-ready
-HEALTHCHECK --interval=5s --timeout=3s --retries=3 --start-period=60s CMD ["python", "-m", "services.common.health"]
+HEALTHCHECK --interval=3s --timeout=2s --retries=3 --start-period=60s CMD ["python", "-m", "services.common.health"]
 USER swab
 # exec: the service is PID 1's child of `init` (compose `init: true`) and gets SIGTERM directly.
 CMD ["sh", "-c", "exec python -m \"services.${SERVICE}\" --config \"configs/${SERVICE}.toml\" --connect \"${ZENOH_CONNECT}\" --pki /app/pki"]

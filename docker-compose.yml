@@ -44,12 +44,13 @@ x-service: &service
     # The readiness file named by SWAB_HEALTH_FILE (the Dockerfile sets it): written after announce(), no older
     # than 6 s, by the process that still runs. Exit 0 healthy, 1 unhealthy, the reason in `docker inspect`.
     test: ["CMD", "python", "-m", "services.common.health"]
-    interval: 5s
-    timeout: 3s
+    # Every 3 s (a fresh interpreter, standard library only: ~50 ms); no `start_interval`, which compose
+    # before 2.20 refuses, so a dependent starts at most ~3 s after its dependency is ready.
+    interval: 3s
+    timeout: 2s
     retries: 3
-    # Imports and a first connection on a slow host; checked every second meanwhile (Docker Engine >= 25).
+    # Imports and a first connection on a slow host: failures meanwhile do not count.
     start_period: 60s
-    start_interval: 1s
   depends_on:
     zenoh:
       condition: service_healthy
@@ -62,7 +63,7 @@ services:
     healthcheck:
       <<: *health
       # Its TLS port is listening (/proc/net/tcp): not a connect, which the router's audit would log as a
-      # refused TLS handshake every 5 s.
+      # refused TLS handshake every 3 s.
       test: ["CMD", "python", "-m", "services.common.health", "--listening", "7447"]
     environment:
       SERVICE: router

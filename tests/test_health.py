@@ -146,7 +146,7 @@ def test_the_command_docker_runs(tmp_path):
 
 
 def test_the_check_imports_no_zenoh():
-    # Run every 5 s in every container: a fresh interpreter must stay cheap (the standard library only).
+    # Run every 3 s in every container: a fresh interpreter must stay cheap (the standard library only).
     code = ("import sys, services.common.health; bad = [m for m in ('zenoh', 'numpy', 'msgspec') if m in sys.modules];"
             " sys.exit(bool(bad) and f'imports {bad}')")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=30)
