@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import base64
+import collections
 import json
 import queue
 import time
@@ -24,6 +25,7 @@ from services.interfaces.platform import BaseState, BaseStatus
 from services.interfaces.toolhead import Detection, Detections, FrameHeader
 from services.record import foxglove_msgs as fx
 from services.record.foxglove_camera import CameraModel
+from services.record.foxglove_convert import main as add_foxglove_main
 from services.record.foxglove_derive import FoxgloveDeriver, frame_transform
 from services.record.reader import read_recording
 from services.record.recorder import Recorder
@@ -351,3 +353,21 @@ def test_without_configs_the_tree_starts_at_base_and_foxglove_can_be_off(
     record_session(session, keys, off, n=1, foxglove=False)
     _, msgs = mcap_messages(off)
     assert not any(ch.topic.startswith("/") for _, ch, _ in msgs)
+
+
+def test_an_old_recording_gets_the_foxglove_channels(tmp_path: Path) -> None:
+    src, dst = ROOT / "tests/data/nominal.mcap", tmp_path / "nominal-foxglove.mcap"
+    assert add_foxglove_main([str(src), str(dst)]) == 0
+    old, new = read_recording(src), read_recording(dst)
+    assert new.ok and new.invalid == 0, new.errors
+
+    def raw(res: Any) -> list[tuple]:
+        return [(mm.kind, mm.topic, mm.data, mm.log_time, mm.publish_time, mm.zenoh_encoding)
+                for mm in res.messages if mm.kind != "derived"]
+
+    assert raw(new) == raw(old)  # every raw message as recorded, in the same order
+    assert [mm.topic for mm in Replayer(new, None).messages] == [mm.topic for mm in Replayer(old, None).messages]
+    n = collections.Counter(mm.topic for mm in new.messages)
+    assert n["/tf"] == n["swab/base/state"] and n["/camera/annotations"] == n["swab/tool/detections"] > 0
+    assert n["/scene/station"] == 1
+    assert add_foxglove_main([str(dst), str(dst)]) == 2  # never over its own input
