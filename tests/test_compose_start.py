@@ -7,8 +7,10 @@ import subprocess
 import sys
 import threading
 import time
+import tomllib
 
 import pytest
+import tomli_w
 import zenoh
 
 from services.common import health, pki
@@ -140,3 +142,26 @@ def test_over_mutual_tls_as_compose_runs_it(tmp_path, monkeypatch):
             sp.kill()
         if router is not None:
             router.stop()
+
+
+def test_a_service_whose_router_never_comes_exits_1_to_be_restarted(tmp_path):
+    """After client.json5's bound (here shortened to 1 s) the service gives up with one line and exit code 1:
+    compose's `restart: on-failure` starts it again, `swab up` restarts it with back-off."""
+    text = (ROOT / "configs/zenoh/client.json5").read_text()
+    assert "timeout_ms: 30000," in text
+    client = tmp_path / "client.json5"
+    client.write_text(text.replace("timeout_ms: 30000,", "timeout_ms: 1000,"))
+    cfg = tomllib.loads((ROOT / "configs/kinematics.toml").read_text())
+    cfg["bus"]["zenoh"] = str(client)
+    cfg["kinematics"]["robot"] = str(ROOT / cfg["kinematics"]["robot"])
+    (tmp_path / "kinematics.toml").write_text(tomli_w.dumps(cfg))
+    sp = ServiceProcess("kinematics", tmp_path / "kinematics.toml", f"tcp/127.0.0.1:{free_port()}",
+                        log_dir=tmp_path)
+    try:
+        assert sp.proc.wait(60) == 1, sp.output()
+    finally:
+        if sp.alive():
+            sp.kill()
+    log = sp.output()
+    assert "kinematics: connecting to" in log and "Unable to connect" in log and "Timeout" in log, log
+    assert "Traceback" not in log, log
