@@ -11,7 +11,7 @@ from rerun.chunk import RrdReader
 
 from services.common.messages import encode
 from services.interfaces.sim import BaseTruth, MarkerPose, RobotTruth, SwabStatus, SwabTruth, ToolTruth, WorldState
-from services.interfaces.toolhead import Detection, Detections
+from services.interfaces.toolhead import Detection, Detections, SuctionState
 from services.monitor.body import body, load_view, swab_held
 from services.monitor.camera import CAMERA, DETECTIONS, IMAGE
 from services.monitor.config import MonitorParams
@@ -198,3 +198,19 @@ def test_recording_has_body_camera_detections_and_few_chunks(tmp_path):
     n_chunks = sum(len(v) for v in chunks(out).values())
     assert n_chunks <= len(r) + 10, (n_chunks, len(r))
     assert total_rows > 10 * n_chunks
+
+
+def test_the_swab_is_drawn_while_the_cup_holds_one(tmp_path):
+    path = tmp_path / "swab.rrd"
+    rec = rr.RecordingStream("cruciswab-test", recording_id="swab")
+    rec.set_sinks(rr.FileSink(str(path)))
+    lg = MonitorLogger(rec, VIEW)
+    for i, sealed in enumerate([False, True, True, False, False]):
+        lg.log_sample("tool/suction/state", encode(SuctionState(stamp_ns=1 + i, seq=i, pressure_kpa=-40.0 * sealed,
+                                                                sealed=sealed, pump_on=sealed, vent_open=False)), 1)
+    rec.flush()
+    rec.disconnect()
+    c = chunks(path)["world/robot/tip/swab"]
+    assert sum(x.num_rows for x in c) == 2  # drawn when sealed, cleared when let go
+    lengths = column(path, "world/robot/tip/swab", "Cylinders3D:lengths")
+    assert [v for v in lengths if v] and abs(sum(lengths[0]) - VIEW.model.swab_mm) < 1e-6

@@ -59,6 +59,8 @@ class MonitorLogger:
         self._sim_events: list[str] = []  # the simulator's rolling event list as last logged
         self._sim_static: dict[str, object] = {}  # sim entities logged only when they change
         self._swab_held = False
+        self._sealed = False  # the suction cup's last state
+        self._tool_has_swab = False  # the kinematics' tool point includes a swab
         self._body_ns: int | None = None  # source stamp of the body last drawn
         self._base_logged = False
 
@@ -76,6 +78,15 @@ class MonitorLogger:
     def log(self, path: str, *archetypes: Any) -> None:
         self.rec.log(path, *archetypes)
         self.rows[path] += 1
+
+    def update_swab(self) -> None:
+        """Draw the swab on the cup while one is held: the cup sealed (on a swab's handle) or the tool point
+        on a swab's head; it rides on the tip frame, so it is logged only when picked up or let go."""
+        held = self._sealed or self._tool_has_swab
+        if held != self._swab_held:
+            self.log("world/robot/tip/swab",
+                     swab_geometry(self.view.model, self.view.body) if held else rr.Clear(recursive=False))
+            self._swab_held = held
 
     def scalar(self, path: str, value: Any) -> None:
         if isinstance(value, bool):
@@ -122,10 +133,8 @@ def kinematics_state(lg: MonitorLogger, st: kin.KinematicsState, stamp_ns: int) 
         lg._body_ns = st.stamp_ns
     lg.log("world/robot/tip", _transform(st.tip_pose))
     lg.log("world/robot/tool", _transform(st.tool_pose))
-    held = swab_held(v.model, pose4(st.tip_pose), pose4(st.tool_pose))
-    if held != lg._swab_held:  # the swab rides on the tip frame: logged only when picked up or let go
-        lg.log("world/robot/tip/swab", swab_geometry(v.model, v.body) if held else rr.Clear(recursive=False))
-        lg._swab_held = held
+    lg._tool_has_swab = swab_held(v.model, pose4(st.tip_pose), pose4(st.tool_pose))
+    lg.update_swab()
     lg.log("plots/alpha_deg", rr.Scalars([math.degrees(a) for a in st.alpha_rad]))
 
 

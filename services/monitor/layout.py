@@ -15,15 +15,19 @@ from .scene import log_station
 AXIS_MM = 20.0
 
 
-def blueprint() -> rrb.Blueprint:
-    """3D scene and tip camera on the left; cables, following error, tool head and the task on the right."""
+def blueprint(*extra: rrb.BlueprintPart) -> rrb.Blueprint:
+    """3D scene and tip camera on the left; cables, following error, tool head and the task on the right.
+
+    `extra`: more parts (e.g. an rrb.TimePanel) for a particular use such as a screenshot.
+    """
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
-                # Looking from behind the robot's home, to its left, over the table toward the patient.
+                # From above the robot's right, over the robot toward the patient, the holder and the rack.
                 rrb.Spatial3DView(origin="world", name="Robot and station", eye_controls=rrb.EyeControls3D(
-                    position=[-150.0, -450.0, 1500.0], look_target=[520.0, 300.0, 1000.0], eye_up=[0, 0, 1])),
-                rrb.Spatial2DView(origin=CAMERA, name="Tip camera (detections outlined)"),
+                    position=[220.0, -330.0, 1420.0], look_target=[600.0, 250.0, 1000.0], eye_up=[0, 0, 1])),
+                rrb.Spatial2DView(origin=CAMERA, name="Tip camera (detections outlined)",
+                                  visual_bounds=rrb.VisualBounds2D(x_range=[0, 640], y_range=[0, 480])),
                 row_shares=[3, 2],
             ),
             rrb.Vertical(
@@ -41,6 +45,7 @@ def blueprint() -> rrb.Blueprint:
             ),
             column_shares=[3, 2],
         ),
+        *extra,
         collapse_panels=True,
     )
 

@@ -57,6 +57,8 @@ def suction_state(lg: MonitorLogger, msg: th.SuctionState, stamp_ns: int) -> Non
     lg.time(msg.stamp_ns)
     lg.scalar("plots/suction/pressure_kpa", msg.pressure_kpa)
     lg.scalar("plots/suction/sealed", msg.sealed)
+    lg._sealed = msg.sealed
+    lg.update_swab()
 
 
 def tool_force(lg: MonitorLogger, msg: th.ForceReading, stamp_ns: int) -> None:
