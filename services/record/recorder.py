@@ -57,7 +57,7 @@ class Recorder:
     `start()` declares `<prefix>/alive/recorder` once every subscription is in place.
     Queries are recorded by a queryable that never replies (declared `complete=False`, dropped at once).
     `foxglove` (default on) adds the derived Foxglove channels (services/record/foxglove_derive.py): True
-    builds them from the project's station and robot descriptions, a FoxgloveDeriver is used as given.
+    builds them from the project's station, robot and tool-head configs; a FoxgloveDeriver is used as given.
     """
 
     def __init__(
