@@ -192,3 +192,18 @@ def test_estop_mid_run_refused_while_held_then_swab_rearm_and_a_full_run(stack) 
     watch.wait(lambda: len(watch.transitions()) > n and watch.transitions()[-1] in ("done", "fault", "idle"),
                180, "the second run to end")
     assert watch.transitions()[n:] == NOMINAL, (watch.transitions()[n:], watch.last_error())
+
+
+def test_estop_reasons_are_words_not_payloads() -> None:
+    from services.common.latch import estop_payload_words
+
+    def words(**kw: str) -> str:
+        return estop_payload_words(encode(EStop(stamp_ns=1, seq=0, **kw)))
+
+    assert words(source="cli", reason="patient moved") == WORDS
+    assert words(source="task", reason="motors did not acknowledge the stop") == \
+        'task (task runner): "motors did not acknowledge the stop"'
+    assert words(source="bridge-1") == "bridge-1"
+    assert words(source="cli", reason='said "stop"\nnow') == 'cli (operator): "said \\"stop\\"\\nnow"'
+    assert estop_payload_words(b'{"stamp_ns":1,"seq":0}') == "an undecodable e-stop message"
+    assert estop_payload_words(b"\xff") == "an undecodable e-stop message"
