@@ -1,12 +1,13 @@
 # cruciswab across containers (and machines): one Zenoh router plus one container per service, built from
-# ./Dockerfile (target `runtime`; the monitor's target `monitor` adds the Rerun SDK), configs mounted read-only. Secure by default (docs/security.md): every link is mutual TLS
-# and the router enforces the access control generated from the topic registry, deny by default.
+# ./Dockerfile (target `runtime`; the monitor's, `monitor`, adds the Rerun SDK), configs mounted read-only.
+# Secure by default (docs/security.md): every link is mutual TLS and the router enforces the access control
+# generated from the topic registry, deny by default.
 #
 #   swab certs init .swab/pki --host zenoh          # once: the CA and one certificate per role (SAN "zenoh")
 #   mkdir -p runs                                    # the ledger and the recordings, owned by you
 #   SWAB_PROFILE=sim docker compose --profile sim up --build    # the whole simulated stack on this host
+#   SWAB_PROFILE=sim docker compose --profile sim up --build --wait   # the same, detached, once all are healthy
 #   docker compose up kinematics motors              # only some services (the router comes with them)
-#   SWAB_PROFILE=sim docker compose --profile sim up --build --wait   # returns once every container is healthy
 #
 # Starts in any order: the router is healthy once its TLS port listens; a service once it has announced
 # itself and is still on the bus (`python -m services.common.health`: a readiness file the service refreshes
