@@ -207,3 +207,10 @@ def test_estop_reasons_are_words_not_payloads() -> None:
     assert words(source="cli", reason='said "stop"\nnow') == 'cli (operator): "said \\"stop\\"\\nnow"'
     assert estop_payload_words(b'{"stamp_ns":1,"seq":0}') == "an undecodable e-stop message"
     assert estop_payload_words(b"\xff") == "an undecodable e-stop message"
+
+
+def test_rearm_with_no_stack_says_so_in_one_line(session, keys) -> None:
+    out = io.StringIO()
+    code = recover.rearm(session, keys, "nothing there", True, 0.3, out, never_asked)
+    assert code == recover.NO_STACK, out.getvalue()
+    assert out.getvalue().count("\n") == 1 and "start it with 'swab up'" in out.getvalue(), out.getvalue()
