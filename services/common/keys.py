@@ -31,7 +31,9 @@ class Keys:
 
     @property
     def alive_all(self) -> str:
-        return self._k("alive/**")
+        # One chunk, as the registry's `alive/*`: the router's access control allows watching exactly that
+        # (a subscriber on `alive/**` is denied, and an actuator would never hear its client's token go).
+        return self._k("alive/*")
 
     # kinematics
     @property

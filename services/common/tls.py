@@ -133,6 +133,10 @@ def diagnose(endpoint: str, pki: str | Path, role: str, timeout_s: float = 3.0) 
 
 _ALERTS = {
     "unknown ca": "the router does not trust this certificate's issuer (a certificate from another CA)",
+    # An issuer of the same name but another key (every deployment's local CA is "cruciswab local CA"): the
+    # router finds the issuer by name, then the signature fails (rustls: BadSignature; the alert: decrypt_error).
+    "decrypt error": "the router rejected this certificate: its signature does not verify with the router's CA "
+                     "(a certificate from another CA of the same name, e.g. another deployment's local CA)",
     "certificate expired": "the router rejected this certificate as expired",
     "certificate required": "the router requires a client certificate (mutual TLS)",
     "bad certificate": "the router rejected this certificate (bad certificate)",
