@@ -11,6 +11,7 @@ from .body import RobotView, load_view, static_body
 from .camera import CAMERA, static_camera
 from .handlers import set_base_pose, set_view
 from .scene import log_station
+from .sinks import compact, viewer_executable
 
 AXIS_MM = 20.0
 
@@ -73,3 +74,8 @@ def static_scene(rec: rr.RecordingStream, station: str | Path | None, view: Robo
         base = log_station(rec, station)
         if base is not None:
             set_base_pose(rec, base)
+
+
+def compact_rrd(path: str | Path) -> bool:
+    """Merge a closed .rrd's chunks in place, as the live monitor does on close (for the replay converter)."""
+    return compact(Path(path), viewer_executable(""))
