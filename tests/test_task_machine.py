@@ -73,7 +73,8 @@ class RunnerAPI(RuleBasedStateMachine):
     @rule()
     def start(self) -> None:
         before, in_mouth, stock = self.r.state, self._in_mouth(), self.r.inventory.stock()
-        rep = self._send(Start, sample_id="S1", patient_id="P1")
+        # A new sample id each time: a used one is refused (Start.force), which is not what this rule checks.
+        rep = self._send(Start, sample_id=f"S1-{self.n}", patient_id="P1")
         want = before in (S.IDLE, S.DONE) and not in_mouth and bool(stock.slots_full and stock.tubes_free)
         assert rep.accepted == want, (before, in_mouth, stock, rep.reason)
 
