@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import collections
+import subprocess
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +19,8 @@ from services.monitor.camera import CAMERA, DETECTIONS, IMAGE
 from services.monitor.config import MonitorParams
 from services.monitor.handlers import MonitorLogger
 from services.monitor.layout import static_scene
-from services.monitor.sinks import Sinks
+from services.monitor.screenshot import cut
+from services.monitor.sinks import Sinks, compact, viewer_executable
 from services.monitor.tool_handlers import new_events
 from services.robot_model import model as m
 
@@ -214,3 +217,53 @@ def test_the_swab_is_drawn_while_the_cup_holds_one(tmp_path):
     assert sum(x.num_rows for x in c) == 2  # drawn when sealed, cleared when let go
     lengths = column(path, "world/robot/tip/swab", "Cylinders3D:lengths")
     assert [v for v in lengths if v] and abs(sum(lengths[0]) - VIEW.model.swab_mm) < 1e-6
+
+
+def test_rrd_stats_finds_nothing_to_optimise(tmp_path):
+    """`rerun rrd stats` on what the monitor writes: no 'unoptimized' warning (it was ~200x over the bound)."""
+    out = tmp_path / "stats.rrd"
+    sinks = Sinks(MonitorParams(save=str(out), recording_id="stats"))
+    static_scene(sinks.rec, ROOT / "configs/station.toml", VIEW)
+    lg = MonitorLogger(sinks.rec)
+    for i in range(500):
+        stamp = 1_700_000_000_000_000_000 + i * 10_000_000
+        lg.log_sample("kinematics/state", encode(kin_state(i, stamp)), stamp)
+        lg.log_sample("motors/state", encode(motor_state(i, stamp)), stamp)
+    sinks.close()
+    exe = viewer_executable("")
+    assert exe is not None
+    done = subprocess.run([exe, "rrd", "stats", str(out)], capture_output=True, text=True, timeout=120, check=True)
+    text = done.stdout + done.stderr
+    assert "Optimization check" in text and "unoptimized" not in text, text[-800:]
+
+
+def test_a_failed_compaction_keeps_the_file(tmp_path):
+    path = tmp_path / "keep.rrd"
+    path.write_bytes(b"not an rrd")
+    assert not compact(path, viewer_executable(""))
+    assert path.read_bytes() == b"not an rrd" and sorted(p.name for p in tmp_path.iterdir()) == ["keep.rrd"]
+    assert not compact(path, None)
+
+
+def test_the_monitor_does_not_serve_on_the_viewers_port():
+    """A viewer opens its own server on 9876 and, finding it taken, hands its URL over instead of opening."""
+    toml = tomllib.loads((ROOT / "configs/monitor.toml").read_text())
+    assert MonitorParams().grpc_port == toml["monitor"]["grpc_port"] == 9877
+    assert "rerun rerun+http://127.0.0.1:9877/proxy" in (ROOT / "README.md").read_text()
+
+
+def test_screenshot_cut_keeps_the_static_scene_and_drops_later_rows(tmp_path):
+    src, dst = tmp_path / "full.rrd", tmp_path / "cut.rrd"
+    rec = rr.RecordingStream("cruciswab-test", recording_id="cut")
+    rec.set_sinks(rr.FileSink(str(src)))
+    static_scene(rec, ROOT / "configs/station.toml", VIEW)
+    lg = MonitorLogger(rec)
+    t0 = 1_700_000_000_000_000_000
+    for i in range(50):  # 5 s at 10 Hz
+        lg.log_sample("motors/state", encode(motor_state(i, t0 + i * 100_000_000)), t0)
+    rec.flush()
+    rec.disconnect()
+    assert cut(src, dst, 2.0) == ("cruciswab-test", "cut")
+    r = rows(dst)
+    assert r["plots/cable_mm"] == 21 + 1  # 0.0 .. 2.0 s, + its static series style
+    assert r["world/station/holder"] == 1

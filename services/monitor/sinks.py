@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -12,6 +13,7 @@ from pathlib import Path
 
 import rerun as rr
 import rerun.blueprint as rrb
+from rerun.chunk import RrdReader
 
 from .config import MonitorParams
 
@@ -55,11 +57,25 @@ def compact(path: Path, exe: str | None, timeout_s: float = 60.0) -> bool:
         log.warning("monitor: %s not compacted (%s): kept as written", path, err[-1] if err else done.returncode)
         tmp.unlink(missing_ok=True)
         return False
+    rows = _rows(path), _rows(tmp)
+    if rows[0] is None or rows[0] != rows[1]:  # e.g. a file without its footer reads as empty
+        log.warning("monitor: %s not compacted (rows %s -> %s): kept as written", path, *rows)
+        tmp.unlink(missing_ok=True)
+        return False
     before = path.stat().st_size
     os.replace(tmp, path)
     log.info("monitor: %s compacted in %.1f s (%d -> %d bytes)", path, time.monotonic() - t0, before,
              path.stat().st_size)
     return True
+
+
+def _rows(path: Path) -> int | None:
+    """Rows in the first recording of an .rrd, from its footer's manifest (no chunk is read); None if unreadable."""
+    try:
+        summary = RrdReader(path).store().summary()
+    except (OSError, ValueError, RuntimeError):
+        return None
+    return sum(int(n) for n in re.findall(r"\brows=(\d+)", summary))
 
 
 class Sinks:
