@@ -13,14 +13,16 @@ import zenoh
 
 from services.bustools.session import ToolError, resolve
 from services.bustools.watch import period_stats
+from services.common import pki
 from services.common.bus import publisher_options
+from services.common.launch import RouterProcess
 from services.common.messages import ErrorReply, decode, encode
 from services.interfaces import topics
 from services.interfaces.kinematics import FkReply, FkRequest
 from services.interfaces.motors import MotorState
 from services.interfaces.toolhead import FrameHeader
 
-from .conftest import ROOT
+from .conftest import ROOT, free_port
 
 pytestmark = pytest.mark.integration
 
@@ -192,3 +194,25 @@ def test_period_stats_and_key_resolution():
         resolve("nothing/*", "swab")
     with pytest.raises(ToolError, match="invalid key expression"):
         resolve("motors/st**", "swab")
+
+
+def test_under_mutual_tls_a_call_that_is_not_the_operators_says_so(tmp_path, monkeypatch):
+    # The secure router (mutual TLS, the ACL generated from the registry): the operator may read its admin
+    # space, and a query it may not make is dropped by the router without a word, which the tool explains.
+    monkeypatch.delenv("SWAB_INSECURE")
+    certs = tmp_path / "pki"
+    pki.init(certs)
+    ep = f"tls/127.0.0.1:{free_port()}"
+    router = RouterProcess(ep, tmp_path / "logs", extra=["--pki", str(certs)])
+    try:
+        router.wait_ready()
+        p = swab(ep, "call", "motors/cmd", '{"cmd": "enable", "client": "op"}', "--timeout", "1", "--pki", str(certs))
+        (line,) = errors(p)
+        assert p.returncode == 1
+        assert line == ("swab call: no reply: swab/motors/cmd is not the operator's to query (docs/security.md) "
+                        "or its service is down"), line
+        p = swab(ep, "topics", "--json", "--window", "0.5", "--pki", str(certs))
+        assert p.returncode == 0, p.stderr
+        assert [s["name"] for s in json.loads(p.stdout)["sessions"]] == ["this console"]
+    finally:
+        router.stop()
