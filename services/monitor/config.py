@@ -70,6 +70,10 @@ class MonitorParams(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     # After closing, rewrite the .rrd with merged chunks (`rerun rrd optimize`): an 80 s run goes from
     # ~1900 chunks to ~50 and half the size, in about 0.5 s. A failure keeps the file as written.
     compact_on_close: bool = True
+    # Bounds of that rewrite, inside the launcher's 20 s SIGTERM grace: bigger files are left for
+    # `rerun rrd optimize` by hand (the rewrite holds the whole recording in memory).
+    compact_max_bytes: Annotated[int, msgspec.Meta(ge=0, le=1 << 40)] = 256 << 20
+    compact_timeout_s: Annotated[float, msgspec.Meta(gt=0.0, le=600.0)] = 10.0
 
 
 class MonitorConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):

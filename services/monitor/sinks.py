@@ -156,8 +156,13 @@ class Sinks:
         except RuntimeError as exc:
             log.warning("monitor: flush incomplete: %s", exc)
         self.rec.disconnect()
-        if self.params.save and self.params.compact_on_close:
-            compact(Path(self.params.save), viewer_executable(self.params.viewer_executable))
+        p, out = self.params, Path(self.params.save)
+        if p.save and p.compact_on_close and out.is_file():
+            if out.stat().st_size <= p.compact_max_bytes:
+                compact(out, viewer_executable(p.viewer_executable), p.compact_timeout_s)
+            else:
+                log.info("monitor: %s left as written (over %d bytes): `rerun rrd optimize` merges its chunks",
+                         out, p.compact_max_bytes)
         for proc in self.children:
             if proc.poll() is None:
                 proc.send_signal(signal.SIGTERM)
