@@ -43,7 +43,7 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("role", choices=pki.ROLES)
     s.add_argument("--dir", type=Path, default=pki.DEFAULT_DIR, help=dir_help)
     s.add_argument("--host", action="append", default=[], metavar="H", help="an extra host name or IP (repeatable)")
-    s.add_argument("--days", type=int, default=pki.DEFAULT_DAYS)
+    s.add_argument("--days", type=int, default=pki.DEFAULT_DAYS, help="validity of the certificate")
     s.add_argument("--reset-hosts", action="store_true", help="drop the old certificate's extra hosts")
     w = sub.add_parser("show", help="role, common name, expiry and host names of every certificate")
     w.add_argument("dir", nargs="?", type=Path, default=pki.DEFAULT_DIR, help=dir_help)

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from services.common import tls
-from services.common.bus import BusError, zenoh_config
+from services.common.bus import BusConfig, BusError, open_session
 from services.common.config import setup_logging
 from services.common.runtime import stop_on_signals
 
@@ -21,7 +21,7 @@ from .schemas import suffix_of
 if TYPE_CHECKING:
     from .result import ReadResult
 
-DEFAULT_ZENOH = "configs/zenoh/client.json5"
+DEFAULT_ZENOH = str(tls.ROOT / "configs/zenoh/client.json5")  # the project's, from any working directory
 
 
 def _bus_args(ap: argparse.ArgumentParser) -> None:
@@ -35,12 +35,23 @@ def _bus_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
 
 
+def _open_failed(cmd: str, exc: BusError, connect: list[str]) -> int:
+    """One line and the exit code of `swab` (services/console/errors.py): 3 when no router answers, else 2."""
+    text = str(exc).split(" at /", 1)[0]
+    if "Unable to connect" in text:
+        where = ", ".join(connect) or "the zenoh file's endpoint"
+        sys.stderr.write(f"swab {cmd}: no stack answers on {where} — start it with 'swab up'\n")
+        return 3
+    sys.stderr.write(f"swab {cmd}: {text}\n")
+    return 2
+
+
 def record_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="swab record", description=(
         "Record every sample, liveliness change and query under the prefix to an MCAP file. "
         "Stops on Ctrl-C / SIGTERM (or after --duration) and finishes the file; a killed recorder's "
         "file is still readable up to its last chunk (`swab replay FILE --check`)."))
-    ap.add_argument("-o", "--output", required=True, metavar="FILE.mcap")
+    ap.add_argument("-o", "--output", required=True, metavar="FILE.mcap", help="the MCAP file to write")
     ap.add_argument("keys", nargs="*", metavar="KEYS",
                     help="key expressions to record, absolute or relative to the prefix (default <prefix>/**)")
     ap.add_argument("--prefix", default="swab", help="key-expression prefix (default swab)")
@@ -58,18 +69,17 @@ def record_parser() -> argparse.ArgumentParser:
 def record_main(argv: list[str]) -> int:
     args = record_parser().parse_args(argv)
     setup_logging(args.log_level)
-    import zenoh
 
     from .recorder import Recorder
 
+    bus = BusConfig(prefix=args.prefix, zenoh=args.zenoh, connect=list(args.connect), pki=args.pki,
+                    insecure=args.insecure)
     try:
-        session = zenoh.open(zenoh_config(args.zenoh, args.connect or None, role="recorder", pki=args.pki,
-                                          insecure=args.insecure))
-    except (BusError, ValueError) as exc:
+        session = open_session(bus, "recorder")  # one attempt: no stack is said at once
+    except BusError as exc:
+        return _open_failed("record", exc, args.connect)
+    except ValueError as exc:
         sys.stderr.write(f"swab record: {exc}\n")
-        return 2
-    except Exception as exc:  # zenoh.ZError: cannot connect
-        sys.stderr.write(f"swab record: cannot open zenoh session: {exc}\n")
         return 2
     stop = threading.Event()
     stop_on_signals(stop)
@@ -132,7 +142,7 @@ def replay_parser() -> argparse.ArgumentParser:
         "(--fast). Publishers block rather than drop, so every message arrives, in order. Liveliness "
         "tokens are declared and undeclared as recorded. A truncated or corrupted file is replayed as far "
         "as it can be recovered, and the exit code is 1."))
-    ap.add_argument("file", metavar="FILE.mcap")
+    ap.add_argument("file", metavar="FILE.mcap", help="the recording to replay")
     speed = ap.add_mutually_exclusive_group()
     speed.add_argument("--speed", type=float, default=1.0, metavar="X", help="time scale (2 = twice as fast)")
     speed.add_argument("--fast", action="store_true", help="no waits: as fast as flow control allows")
@@ -171,7 +181,6 @@ def replay_main(argv: list[str]) -> int:
         return 2
     if args.to_rerun:
         return to_rerun(res, args)
-    import zenoh
 
     from .replay import Replayer
 
@@ -182,10 +191,9 @@ def replay_main(argv: list[str]) -> int:
                          "development bus in plain TCP (--insecure), never onto the robot's\n")
         return 2
     try:
-        session = zenoh.open(zenoh_config(args.zenoh, args.connect or None, insecure=True))
-    except Exception as exc:  # BusError, or zenoh.ZError when it cannot connect
-        sys.stderr.write(f"swab replay: cannot open zenoh session: {exc}\n")
-        return 2
+        session = open_session(BusConfig(zenoh=args.zenoh, connect=list(args.connect), insecure=True))
+    except BusError as exc:
+        return _open_failed("replay", exc, args.connect)
     stop = threading.Event()
     stop_on_signals(stop)
     try:

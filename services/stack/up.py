@@ -51,7 +51,7 @@ def cli(argv: list[str] | None = None) -> int:
     ap.add_argument("--insecure", action="store_true",
                     help="plain TCP, no authentication, no access control (development only; logged loudly)")
     ap.add_argument("--log-dir", default=None, help="service logs (default runs/up-<time>)")
-    ap.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    ap.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"], help="log verbosity")
     args = ap.parse_args(argv)
     setup_logging(args.log_level)
     try:
