@@ -8,8 +8,8 @@ rotates so the machine's load falls on every configuration alike:
   tls+acl+audit  mutual TLS, deny-by-default ACL and the router audit: the production router, unchanged
                  (`python -m services.stack.router --pki DIR`; the audit turns on Zenoh's ACL trace log)
 Per configuration, two sessions in two processes, with the roles the ACL expects: this process is `task`, a
-child process (bench/tls_roles.py --peer) is `motors`. `task` queries `<prefix>/motors/cmd`, which the child answers at once
-in the Zenoh callback (a few bytes: the transport's round trip, not a service's thread hop); the child
+child process (bench/tls_roles.py --peer) is `motors`. `task` queries `<prefix>/motors/cmd`, which the child
+answers at once in the Zenoh callback (a few bytes: the transport's round trip, not a service's thread hop); the child
 publishes `<prefix>/motors/state` (1 KB, the registry's delivery) at 100 Hz and flat out, and `task` takes the
 one-way latency from a CLOCK_MONOTONIC stamp in the payload (one host, one clock) in its subscriber callback.
 Also: session open time (config + identity checks, then zenoh.open: the TCP or TLS handshake), and the router
