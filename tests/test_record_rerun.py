@@ -57,4 +57,5 @@ def test_to_rerun_matches_the_live_monitor(tmp_path: Path) -> None:
     rec.disconnect()
     got, ref = rrd_rows(out), rrd_rows(ref_path)
     assert {k: v for k, v in got.items() if k in ref} == ref
-    assert any(k.startswith("camera") for k in got) and any(k.startswith("task") for k in got)
+    # The camera is a pinhole under the tip (world/robot/tip/camera), its image a child of it.
+    assert any("camera" in k for k in got) and any(k.startswith("task") for k in got)
