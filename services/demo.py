@@ -50,9 +50,9 @@ def main(argv: list[str] | None = None) -> int:
 
     # The run's directory; the run itself is named by the task runner (its id, printed at start and end).
     dir_id = time.strftime("%Y%m%d-%H%M%S") + "-" + uuid.uuid4().hex[:4]
-    out = Path(args.out) / dir_id
+    out = (Path(args.out) / dir_id).absolute()  # printed: the operator may be anywhere (swab runs in the project)
     out.mkdir(parents=True)
-    ledger_path = Path(args.out) / "ledger.sqlite"
+    ledger_path = (Path(args.out) / "ledger.sqlite").absolute()
     rrd, mcap = out / "monitor.rrd", out / "session.mcap"
     extra = {
         "monitor": ["--save", str(rrd), "--recording-id", dir_id, *(["--serve"] if args.serve else [])],
