@@ -5,7 +5,8 @@ Measures, each `--n` times:
   wall          the whole `swab status` command as the operator runs it (a fresh interpreter: imports, TLS session,
                 one liveliness get on alive/*, the Status query, close)
   import        `python -c "import services.cli"` alone (the interpreter and the console's imports)
-  old wall      the previous implementation (services/task/cli.py at OLD, argparse; `status` only asked the runner)
+  old wall      the previous implementation (services/task/cli.py at OLD, argparse; `status` only asked the runner;
+                against a secure stack it fails at once: its session had no identity)
 In one process, `--n` times: session open (TLS handshake), the liveliness get, the Status query, close.
 Prints a table and writes bench/results/cli_status.json. ~1 min.
 
@@ -95,18 +96,24 @@ def main() -> int:
             if time.monotonic() > deadline or up.poll() is not None:
                 raise SystemExit(f"the stack did not come up (logs in {logs})")
         res: dict[str, object] = {"n": args.n, "load_1min": os.getloadavg()[0]}
-        rows = {
-            "wall": [timed([SWAB, "status", "--connect", ep], env)[0] for _ in range(args.n)],
-            "import": [timed([sys.executable, "-c", "import services.cli"], env)[0] for _ in range(args.n)],
-            "old wall": [timed([sys.executable, "-c", OLD_RUNNER, str(ROOT), OLD, ep], env)[0]
-                         for _ in range(args.n)],
-        }
+        cmds = {"wall": [SWAB, "status", "--connect", ep], "import": [sys.executable, "-c", "import services.cli"],
+                "old wall": [sys.executable, "-c", OLD_RUNNER, str(ROOT), OLD, ep]}
+        rows: dict[str, list[float]] = {k: [] for k in cmds}
+        codes: dict[str, set[int]] = {k: set() for k in cmds}
+        for _ in range(args.n):  # interleaved, so the machine's load falls on each alike
+            for k, cmd in cmds.items():
+                took, rc = timed(cmd, env)
+                rows[k].append(took)
+                codes[k].add(rc)
+        # The old one never asked in a secure stack: its session had no identity (BusError, exit 1).
+        res["exit_codes"] = {k: sorted(v) for k, v in codes.items()}
         res["subprocess"] = {k: stats(v) for k, v in rows.items()}
         res["in_process"] = in_process(ep, args.n)
     finally:
         up.terminate()
         up.wait(60)
-    print(f"swab status against a secure stack, n={args.n}, load {res['load_1min']:.1f}")
+    print(f"swab status against a secure stack, n={args.n}, load {res['load_1min']:.1f}; exit codes "
+          f"{res['exit_codes']}")
     for group in ("subprocess", "in_process"):
         for k, v in res[group].items():  # type: ignore[attr-defined]
             print(f"  {k:<16} median {v['median_ms']:7.1f} ms  min {v['min_ms']:7.1f}  max {v['max_ms']:7.1f}")
