@@ -28,7 +28,7 @@ Then `swab certs check {dir}`.
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="swab certs", description="The deployment's mutual-TLS certificates.")
-    sub = p.add_subparsers(dest="cmd", required=True, metavar="{init,check,issue,show}")
+    sub = p.add_subparsers(dest="cmd", required=True, metavar="{init,check,issue,show}", help="what to do")
     dir_help = f"PKI directory (default {pki.DEFAULT_DIR})"
     i = sub.add_parser("init", help="create a local CA and one certificate per role")
     i.add_argument("dir", nargs="?", type=Path, default=pki.DEFAULT_DIR, help=dir_help)
@@ -40,7 +40,7 @@ def _parser() -> argparse.ArgumentParser:
     c.add_argument("dir", nargs="?", type=Path, default=pki.DEFAULT_DIR, help=dir_help)
     c.add_argument("--role", action="append", choices=pki.ROLES, help="check only these roles (repeatable)")
     s = sub.add_parser("issue", help="(re)issue one role's certificate from the local CA")
-    s.add_argument("role", choices=pki.ROLES)
+    s.add_argument("role", choices=pki.ROLES, help="the role whose certificate to (re)issue")
     s.add_argument("--dir", type=Path, default=pki.DEFAULT_DIR, help=dir_help)
     s.add_argument("--host", action="append", default=[], metavar="H", help="an extra host name or IP (repeatable)")
     s.add_argument("--days", type=int, default=pki.DEFAULT_DAYS, help="validity of the certificate")

@@ -32,7 +32,8 @@ def _bus_args(ap: argparse.ArgumentParser) -> None:
                     help="the deployment's certificates (default .swab/pki); the recorder's identity is `recorder`")
     ap.add_argument("--insecure", action="store_true",
                     help="plain TCP without authentication or access control (development only)")
-    ap.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    ap.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"],
+                    help="log verbosity")
 
 
 def _open_failed(cmd: str, exc: BusError, connect: list[str]) -> int:
