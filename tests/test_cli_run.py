@@ -154,3 +154,10 @@ def test_a_used_sample_id_is_refused_unless_forced_and_the_outcome_words_match_t
     mine = [r for r in rows[1:] if r.startswith((run_id, run2))]
     assert len(mine) == 2 and all(r[col:].startswith("aborted") for r in mine), led.stdout
     assert all(r[rows[0].index("sample"):].startswith("DUP-1") for r in mine), led.stdout
+    # `swab follow RUN` of the current, ended run prints its end at once; of an older run, says where to look.
+    fo = cell.swab("follow", run2)
+    assert fo.returncode == 1 and f"run {run2}: aborted in " in fo.stdout, fo.stdout + fo.stderr
+    fo = cell.swab("follow", run_id)
+    assert fo.returncode == 1
+    assert error_line(fo) == (f"swab follow: run {run_id} is not the runner's current run ({run2}) — `swab ledger` "
+                              "says how it ended")

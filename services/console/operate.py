@@ -51,11 +51,15 @@ def _simple(name: str, cmd: msgspec.Struct, opts: BusOpts) -> int:
     return OK
 
 
-def _watch(session: zenoh.Session, keys: Keys, opts: BusOpts, run_id: str | None, max_time: float) -> int:
+def _watch(session: zenoh.Session, keys: Keys, opts: BusOpts, run_id: str | None, max_time: float,
+           started: bool = False) -> int:
     """Follow a run to its end: exit 0 on success, 1 otherwise; Ctrl-C detaches (130)."""
-    if run_id is None:
+    if run_id is None or not started:
         st = task_command(session, keys, opts, build(Status, {}), "follow").state
-        if st.run_id is None or ended(st):
+        if run_id is not None and st.run_id != run_id:
+            raise CliError(f"swab follow: run {run_id} is not the runner's current run ({st.run_id or 'none'}) — "
+                           "`swab ledger` says how it ended", FAILED)
+        if st.run_id is None or (run_id is None and ended(st)):
             last = f" (the last: {summary(st)})" if st.run_id else ""
             raise CliError(f"swab follow: no run in progress{last} — start one with 'swab run'", FAILED)
         run_id = st.run_id
@@ -94,7 +98,7 @@ def run(
         st = rep.state
         say(f"run {st.run_id}: sample {sample}, patient {st.patient_ref} (the ledger links the two; Ctrl-C "
               "detaches)")
-        return _watch(session, keys, opts, st.run_id, max_time)
+        return _watch(session, keys, opts, st.run_id, max_time, started=True)
 
 
 @app.command("follow")
