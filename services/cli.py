@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import importlib
 import logging
+import os
 import sys
 from pathlib import Path
 from typing import Annotated
@@ -15,7 +16,7 @@ import typer
 from typer._click import exceptions as click_exc
 
 from services.console import ledger, operate, passthrough, safety, status
-from services.console.errors import FAILED, INTERRUPTED, OK, USAGE, CliError, exit_codes_text
+from services.console.errors import FAILED, INTERRUPTED, OK, USAGE, CliError, exit_codes_text, first_line
 
 app = typer.Typer(
     name="swab", add_completion=False, no_args_is_help=True, suggest_commands=True,
@@ -99,6 +100,12 @@ def run(argv: list[str] | None = None) -> int:
         return exc.code if isinstance(exc.code, int) else (OK if exc.code is None else FAILED)
     except BrokenPipeError:
         return OK  # `swab ledger | head`
+    except Exception as exc:  # a bug or an unforeseen failure: still one line; SWAB_DEBUG=1 shows the traceback
+        if os.environ.get("SWAB_DEBUG") == "1":
+            raise
+        sys.stderr.write(f"swab: {type(exc).__name__}: {first_line(str(exc))} — SWAB_DEBUG=1 shows the traceback "
+                         "(please report it)\n")
+        return FAILED
     return int(rv) if isinstance(rv, int) else OK
 
 
