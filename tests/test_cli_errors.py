@@ -5,6 +5,7 @@ tests/test_cli_run.py."""
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -17,9 +18,10 @@ SWAB = str(Path(sys.executable).parent / "swab")
 NO_STACK, USAGE = 3, 2
 
 
-def swab(*args: str, cwd: str | Path = "/tmp", timeout: float = 60.0) -> subprocess.CompletedProcess[str]:
+def swab(*args: str, cwd: str | Path = "/tmp", timeout: float = 60.0,
+         env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
     """The installed `swab` entry point, run from elsewhere than the project (configs come from the project)."""
-    return subprocess.run([SWAB, *args], cwd=cwd, capture_output=True, text=True, timeout=timeout)
+    return subprocess.run([SWAB, *args], cwd=cwd, capture_output=True, text=True, timeout=timeout, env=env)
 
 
 def error_line(p: subprocess.CompletedProcess[str]) -> str:
@@ -58,6 +60,18 @@ def test_the_default_endpoint_comes_from_the_project_not_the_working_directory(t
     p = swab("status", "--config", str(tmp_path / "nowhere"), cwd=tmp_path)
     assert p.returncode == USAGE
     assert error_line(p).startswith(f"no configuration set at {tmp_path / 'nowhere'} — pass --config DIR")
+
+
+def test_secure_without_certificates_or_with_a_plain_endpoint_is_one_line_with_the_fix(tmp_path: Path):
+    secure = {k: v for k, v in os.environ.items() if k != "SWAB_INSECURE"}
+    p = swab("status", "--pki", str(tmp_path / "nopki"), env=secure)
+    assert p.returncode == USAGE
+    assert error_line(p) == (f"no PKI at {tmp_path / 'nopki'} (ca.pem missing): run `swab certs init "
+                             f"{tmp_path / 'nopki'}` or point [bus].pki at the deployment's certificates "
+                             "(docs/security.md)")
+    p = swab("status", "--connect", "tcp/127.0.0.1:7447", env=secure)
+    assert p.returncode == USAGE
+    assert error_line(p).startswith("connect endpoint 'tcp/127.0.0.1:7447' is not TLS: use tls/HOST:PORT")
 
 
 @pytest.mark.parametrize(("flag", "value", "rule"), [

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import sys
 
 OK = 0
@@ -23,6 +24,9 @@ def exit_codes_text() -> str:
     return "Exit codes: " + "; ".join(f"{c} {w}" for c, w in EXIT_CODES.items()) + "."
 
 
+RUST_PATH = re.compile(r" at /\S+\.rs:\d+(:\d+)?")  # zenoh's errors end in "at /root/.cargo/...rs:388"
+
+
 class CliError(Exception):
     """An error the operator can act on: one line (what went wrong — the fix) and the exit code."""
 
@@ -35,7 +39,7 @@ class CliError(Exception):
 def first_line(text: str) -> str:
     """The first line of a library's message, without zenoh's Rust source path."""
     line = text.strip().splitlines()[0] if text.strip() else ""
-    return line.split(" at /", 1)[0].strip()
+    return RUST_PATH.sub("", line).strip()
 
 
 def say(text: str) -> None:
