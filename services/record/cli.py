@@ -15,6 +15,7 @@ from services.common import tls
 from services.common.bus import BusConfig, BusError, open_session
 from services.common.config import setup_logging
 from services.common.runtime import stop_on_signals
+from services.console.errors import first_line
 
 from .schemas import suffix_of
 
@@ -38,7 +39,7 @@ def _bus_args(ap: argparse.ArgumentParser) -> None:
 
 def _open_failed(cmd: str, exc: BusError, connect: list[str]) -> int:
     """One line and the exit code of `swab` (services/console/errors.py): 3 when no router answers, else 2."""
-    text = str(exc).split(" at /", 1)[0]
+    text = first_line(str(exc))
     if "Unable to connect" in text:
         where = ", ".join(connect) or "the zenoh file's endpoint"
         sys.stderr.write(f"swab {cmd}: no stack answers on {where} — start it with 'swab up'\n")
