@@ -96,9 +96,13 @@ def run(
         if not rep.accepted:
             raise CliError(f"swab run: refused: {rep.reason}", FAILED)
         st = rep.state
-        say(f"run {st.run_id}: sample {sample}, patient {st.patient_ref} (the ledger links the two; Ctrl-C "
-              "detaches)")
-        return _watch(session, keys, opts, st.run_id, max_time, started=True)
+        try:
+            say(f"run {st.run_id}: sample {sample}, patient {st.patient_ref} (the ledger links the two; Ctrl-C "
+                "detaches)")
+            return _watch(session, keys, opts, st.run_id, max_time, started=True)
+        except KeyboardInterrupt:  # between the start and the display: the run was started all the same
+            sys.stderr.write(DETACHED + "\n")
+            return INTERRUPTED
 
 
 @app.command("follow")
