@@ -109,8 +109,8 @@ def run(argv: list[str] | None = None) -> int:
     return int(rv) if isinstance(rv, int) else OK
 
 
-def main() -> int:
-    return run()
+def main(argv: list[str] | None = None) -> int:
+    return run(argv)
 
 
 if __name__ == "__main__":

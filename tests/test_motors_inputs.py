@@ -231,8 +231,9 @@ def test_bad_heartbeats_and_requests_are_logged_throttled_with_a_count(start_ser
     old inbox design) took 0.5 s."""
     sp = start_service("motors", motors_config(tmp_path, deadman_s=0.3))
     w = Watch(session, keys)
+    # stderr apart: the session's INSECURE warning (plain TCP in tests) must not be taken for the first line.
     beater = subprocess.Popen([sys.executable, "-c", BEATER, endpoint, "beater"], cwd=ROOT, stdout=subprocess.PIPE,
-                              stderr=subprocess.STDOUT, text=True)
+                              stderr=subprocess.DEVNULL, text=True)
     try:
         assert beater.stdout is not None and beater.stdout.readline().startswith("BEATING")
         cmd = Cmd(session, keys, "beater")

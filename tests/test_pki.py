@@ -257,7 +257,9 @@ def test_cli_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[s
 def test_swab_certs_routes_to_the_pki_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert cli.main(["certs", "init", str(tmp_path / "pki")]) == 0
     assert cli.main(["certs", "check", str(tmp_path / "pki")]) == 0
-    assert "certs" in cli.USAGE
+    capsys.readouterr()
+    assert cli.main(["--help"]) == 0
+    assert "certs" in capsys.readouterr().out
 
 
 def _tls_config(mode: str, d: Path, role: str, endpoint: str) -> zenoh.Config:

@@ -74,10 +74,13 @@ def test_two_runs_in_a_row_end_to_end(stack, tmp_path: Path):
     rows: dict[str, int] = {}
     for chunk in RrdReader(RRD.replace("{tmp}", str(tmp_path))).stream().to_chunks():
         rows[str(chunk.entity_path).lstrip("/")] = rows.get(str(chunk.entity_path).lstrip("/"), 0) + chunk.num_rows
-    for entity, least in {"world/robot/backbone": 500, "world/robot/tool": 500, "plots/cable_mm": 500,
-                          "plots/following_error_mm": 500, "plots/force/tip_n": 300,
-                          "plots/suction/pressure_kpa": 300, "camera/image": 50, "world/robot/fiducials": 20,
-                          "task/state": 10, "task/events": 50, "world/station/holder": 1}.items():
+    # The body (sheets, connectors) is redrawn at most 30 Hz; the rest at its stream's rate.
+    for entity, least in {"world/robot/sheets": 300, "world/robot/connectors": 300, "world/robot/tool": 500,
+                          "plots/cable_mm": 500, "plots/following_error_mm": 500, "plots/force/tip_n": 300,
+                          "plots/suction/pressure_kpa": 300, "world/robot/tip/camera/image": 50,
+                          "world/robot/tip/camera/detections": 20, "world/robot/fiducials": 20,
+                          "task/state": 10, "task/events": 50, "world/station/holder": 1,
+                          "world/station/rack/tubes": 1, "world/station/patient": 1}.items():
         assert rows.get(entity, 0) >= least, (entity, rows.get(entity), sorted(rows))
 
 
