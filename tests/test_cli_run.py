@@ -101,11 +101,24 @@ def test_ctrl_c_detaches_the_run_goes_on_status_shows_it_and_follow_attaches(cel
     for svc in ("sim", "platform", "kinematics", "motors", "vision", "task"):
         assert f"{svc} up" in fields["services"], st.stdout
     assert "monitor DOWN" in fields["services"], st.stdout  # not started in this stack
-    # `swab follow` attaches to the running procedure and ends with it, in the ledger's words.
-    fo = cell.swab("follow", timeout=240.0)
-    assert fo.returncode == 0, fo.stdout + fo.stderr
-    assert f"following run {run_id}" in fo.stdout and f"run {run_id}: success in " in fo.stdout, fo.stdout
-    assert "\r" not in fo.stdout and STEP_LINE.search(fo.stdout), fo.stdout
+    # `swab follow` attaches to the running procedure and ends with it, in the ledger's words: here an abort
+    # ends it (a whole run to `done` is test_task_procedure's; this one costs the suite no second run).
+    fo = subprocess.Popen([SWAB, "follow", "--connect", cell.ep], cwd="/tmp", stdout=subprocess.PIPE,
+                          stderr=subprocess.PIPE, text=True)
+    try:
+        fout = Lines(fo)
+        fout.until(f"following run {run_id}", 60.0)
+        fout.until(STEP_LINE, 60.0)
+        ab = cell.swab("abort", "--reason", "test: seen enough")
+        assert ab.returncode == 0, ab.stderr
+        fout.until(f"run {run_id}: aborted in ", 120.0)
+        frc = fo.wait(30.0)
+    finally:
+        if fo.poll() is None:
+            fo.kill()
+            fo.wait()
+    assert frc == 1, fout.seen  # the run did not succeed
+    assert all("\r" not in ln for ln in fout.seen), fout.seen
     cell.wait_idle()
 
 
