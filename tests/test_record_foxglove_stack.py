@@ -86,11 +86,13 @@ def test_stack_recording_shows_the_camera_and_the_frames_of_the_sim(stack: zenoh
                                                                      capsys: pytest.CaptureFixture[str]) -> None:
     session, keys, path = stack, Keys("swab"), tmp_path / "stack.mcap"
     recorded = [keys.kinematics_state, keys.base_state, keys.tool_camera_frame]
-    seen = Seen(session, keys, recorded)
+    # The recorder subscribes first, so the router knows it before the test's own subscriber; the wait asks for
+    # one frame more than the file must hold (the first may still race the two subscriptions).
     rec = Recorder(session, path, keys=recorded, queries=False, liveliness=False, token=False).start()
+    seen = Seen(session, keys, recorded)
     try:
         with seen.cv:
-            assert seen.cv.wait_for(lambda: seen.n[keys.tool_camera_frame] >= 3 and seen.world is not None
+            assert seen.cv.wait_for(lambda: seen.n[keys.tool_camera_frame] >= 4 and seen.world is not None
                                     and seen.n[keys.base_state] > 0 and seen.n[keys.kinematics_state] > 0, 60), seen.n
             total, world = sum(seen.n.values()), seen.world
         replies = list(session.get(f"{keys.record_status}?received={total};timeout=10", timeout=12))

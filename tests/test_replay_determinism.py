@@ -15,7 +15,9 @@ from .stack_util import config_dir
 pytestmark = pytest.mark.integration
 
 DATA = Path(__file__).resolve().parent / "data"
-CASES = [("nominal", 1.0, False), ("nominal", 10.0, False), ("nominal", 1.0, True),
+# Lossless replay at 2x (the recorded pace doubled: the timing path that 1x takes, in half the suite time), 10x
+# (the stress), and lockstep (True: barrier by barrier).
+CASES = [("nominal", 2.0, False), ("nominal", 10.0, False), ("nominal", 1.0, True),
          ("seal_retry", 10.0, False), ("seal_retry", 1.0, True), ("over_force", 10.0, False),
          ("over_force", 1.0, True)]
 
