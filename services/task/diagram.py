@@ -29,9 +29,9 @@ engine); `tests/test_task_machine.py` fails when this file is out of date.
   out. `start` is refused naming that run; `retreat` withdraws along the recorded mouth axis from the
   measured stage offset (refused when none was recorded), or the operator's `clear_swab` (`swab swab-out
   --confirm TEXT`) records that the swab is out; then `rearm`.
-- `rearm` after an e-stop or a device latch: the next preflight sends `clear_fault` to the motors, the stage
-  and the suction before it vents (the reason is in the events); latches found without a re-arm fail
-  preflight into fault with one reason naming the latched devices.
+- `rearm` after an e-stop or a device latch is the operator's `swab rearm`: it clears every device's latch on
+  `safety/clear` (refused while the e-stop still repeats), then re-arms the runner; the runner clears
+  nothing itself, and latches found in preflight fail it into fault with one reason naming the devices.
 
 ```mermaid
 """
