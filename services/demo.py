@@ -44,7 +44,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-time", type=float, default=600.0, help="give up after this many seconds")
     ap.add_argument("--insecure", action="store_true",
                     help="plain TCP without authentication or access control (development only)")
-    ap.add_argument("--serve", action="store_true", help="also serve the live Rerun stream on 127.0.0.1:9876")
+    ap.add_argument("--serve", action="store_true", help="also serve the live Rerun stream on 127.0.0.1:9877")
     args = ap.parse_args(argv)
     setup_logging("WARNING")
 

@@ -29,7 +29,7 @@ def add_sink_args(ap: argparse.ArgumentParser | argparse._ArgumentGroup) -> None
     ap.add_argument("--spawn", action=bo, default=None, help="open a local native viewer connected to the monitor")
     ap.add_argument("--web-viewer", action=bo, default=None, help="with --serve: also host the web viewer")
     ap.add_argument("--bind", default=None, metavar="IP", help="interface for --serve (default 127.0.0.1)")
-    ap.add_argument("--grpc-port", type=int, default=None, help="gRPC server port (default 9876)")
+    ap.add_argument("--grpc-port", type=int, default=None, help="gRPC server port (default [monitor] grpc_port, 9877)")
     ap.add_argument("--web-port", type=int, default=None, help="web viewer port (default 9090)")
     ap.add_argument("--recording-id", default=None, help="Rerun recording id (e.g. the run id)")
     ap.add_argument("--station", default=None, metavar="TOML", help="station file for the static scene")
