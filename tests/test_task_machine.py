@@ -225,8 +225,11 @@ class RunnerAPI(RuleBasedStateMachine):
     @invariant()
     def in_mouth_only_withdrawal_moves_the_stage_away(self) -> None:
         # With the swab in the mouth the stage never goes to another station. (A restart's run held without a
-        # recorded mouth is "maybe in the mouth" wherever the stage is: nothing moves then, fault_never_moves.)
-        if self._in_mouth() and not (self.r.ctx.interrupted is not None and self.r.ctx.mouth is None):
+        # recorded mouth is "maybe in the mouth" wherever the stage is: nothing moves then, fault_never_moves.
+        # So is a restarted runner's until its first stage measurement: it holds, and the measurement settles it
+        # - a run aborted at the tube rack restarts "maybe in the mouth" until the stage says tube_rack.)
+        held = self.r.ctx.interrupted is not None
+        if self._in_mouth() and not (held and (self.r.ctx.mouth is None or self.r.ctx.stage_measured() is None)):
             assert self.st.station == "patient"
 
 
