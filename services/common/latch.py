@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import json
 import logging
+import queue
+from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import msgspec
 import zenoh
 
-from services.common.bus import Node
+from services.common.bus import Node, RequestFailed
 from services.common.encoding import json_encoding
 from services.common.messages import CodecError, ErrorBody, ErrorReply, decode, encode, peek_id
 from services.common.runtime import ThrottledLog
@@ -135,3 +138,65 @@ def outcome(req: ClearLatch, before: str | None, after: str | None, error: str) 
     if before is None:
         return {"ok": True, "cleared": False, "message": "nothing was latched"}
     return {"ok": True, "cleared": True, "message": f"cleared by {req.client}; holding, nothing moved"}
+
+
+@dataclass
+class Applied:
+    """One clear the control thread took: its query, request, the latch before, and why it failed ("": it didn't)."""
+
+    query: zenoh.Query
+    req: ClearLatch
+    before: str | None
+    error: str = ""
+
+
+class ClearQueue:
+    """The clears between a device's command thread and its control thread (motors and stage alike).
+
+    Command thread: `submit` decodes (a bad request is refused at once). Control thread: `apply` at the start
+    of a cycle, before that cycle's e-stop is taken (an e-stop of the same cycle wins); the device then
+    answers each `Applied` after the cycle, with that cycle's measured state. `close` refuses what the
+    control loop never took.
+    """
+
+    def __init__(self, node: Node, device: str, logger: logging.Logger = log) -> None:
+        self.device = device
+        self.log = logger
+        self.intake = ClearIntake(node, logger)
+        self.handoff: queue.SimpleQueue[tuple[zenoh.Query, ClearLatch]] = queue.SimpleQueue()
+
+    def submit(self, query: zenoh.Query) -> None:
+        req = self.intake.take(query)
+        if req is not None:
+            self.handoff.put((query, req))
+
+    def apply(self, latched: Callable[[], str | None], clear: Callable[[str], None]) -> list[Applied]:
+        """Take every waiting clear: `latched()` is the latch in words (None: none), `clear(why)` clears it."""
+        out: list[Applied] = []
+        while True:
+            try:
+                query, req = self.handoff.get_nowait()
+            except queue.Empty:
+                return out
+            a = Applied(query, req, latched())
+            held = self.intake.asserted()
+            if held is not None or req.dry_run:  # the source is still held (a clear would only latch again)
+                a.error = held or ""
+                out.append(a)
+                continue
+            try:
+                clear(f"by {req.client}: {req.reason}" if req.reason else f"by {req.client}")
+            except RequestFailed as exc:
+                a.error = f"{exc.code}: {exc}"
+            except Exception as exc:  # a backend failure costs this clear (the latch stays), never the loop
+                self.log.exception("clear %s failed", req.id)
+                a.error = f"internal: {type(exc).__name__}: {exc}"
+            out.append(a)
+
+    def close(self) -> None:
+        while True:
+            try:
+                query, req = self.handoff.get_nowait()
+            except queue.Empty:
+                return
+            self.intake.refuse(query, req.id, "stopping", f"the {self.device} service is stopping; nothing was cleared")

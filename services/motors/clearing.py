@@ -3,16 +3,12 @@
 from __future__ import annotations
 
 import logging
-import queue
 from concurrent.futures import Executor
-from dataclasses import dataclass
 
-import zenoh
-
-from services.common.bus import Node, RequestFailed
-from services.common.latch import ClearIntake, outcome
+from services.common.bus import Node
+from services.common.latch import Applied, ClearQueue, outcome
 from services.interfaces.motors import MotorState, MotorStatus
-from services.interfaces.safety import ClearLatch, ClearLatchReply
+from services.interfaces.safety import ClearLatchReply
 
 from .controller import Controller
 
@@ -30,53 +26,21 @@ def latched(ctl: Controller) -> str | None:
     return None
 
 
-@dataclass
-class Applied:
-    query: zenoh.Query
-    req: ClearLatch
-    before: str | None
-    error: str = ""
-
-
 class Clears:
-    """Command thread: `submit` decodes (a bad request is refused at once). Control thread: `apply` at the
-    start of a cycle, before that cycle's e-stop is taken (an e-stop of the same cycle wins), and `answer`
-    after the cycle with its measured state; replies go out on the service's reply thread."""
+    """The motors' clears: the shared queue (services/common/latch.py ClearQueue), the controller's latch,
+    and the answer after the cycle with its measured state; replies go out on the service's reply thread."""
 
     def __init__(self, node: Node, ctl: Controller, replier: Executor) -> None:
         self.ctl = ctl
         self.replier = replier
-        self.intake = ClearIntake(node, log)
-        self.handoff: queue.SimpleQueue[tuple[zenoh.Query, ClearLatch]] = queue.SimpleQueue()
+        self.queue = ClearQueue(node, "motors", log)
+        self.intake = self.queue.intake
+        self.submit = self.queue.submit  # command thread
+        self.close = self.queue.close  # after the control loop has ended
 
-    # --- command thread ---------------------------------------------------------------------------
-    def submit(self, query: zenoh.Query) -> None:
-        req = self.intake.take(query)
-        if req is not None:
-            self.handoff.put((query, req))
-
-    # --- control thread ---------------------------------------------------------------------------
     def apply(self) -> list[Applied]:
-        out: list[Applied] = []
-        while True:
-            try:
-                query, req = self.handoff.get_nowait()
-            except queue.Empty:
-                return out
-            a = Applied(query, req, latched(self.ctl))
-            held = self.intake.asserted()
-            if held is not None or req.dry_run:  # the source is still held (a clear would only latch again)
-                a.error = held or ""
-                out.append(a)
-                continue
-            try:
-                self.ctl.clear_latch(f"by {req.client}: {req.reason}" if req.reason else f"by {req.client}")
-            except RequestFailed as exc:
-                a.error = f"{exc.code}: {exc}"
-            except Exception as exc:  # a backend failure costs this clear (the latch stays), never the loop
-                log.exception("clear %s failed", req.id)
-                a.error = f"internal: {type(exc).__name__}: {exc}"
-            out.append(a)
+        """Control thread, at a cycle's start."""
+        return self.queue.apply(lambda: latched(self.ctl), self.ctl.clear_latch)
 
     def answer(self, applied: list[Applied], state: MotorState) -> None:
         for a in applied:
@@ -92,13 +56,3 @@ class Clears:
                 self.replier.submit(self.intake.send, a.query, rep)
             except RuntimeError:  # the reply thread is gone: the service is stopping
                 a.query.drop()
-
-    # --- shutdown ---------------------------------------------------------------------------------
-    def close(self) -> None:
-        """Refuse what the control loop never took (after it has ended)."""
-        while True:
-            try:
-                query, req = self.handoff.get_nowait()
-            except queue.Empty:
-                return
-            self.intake.refuse(query, req.id, "stopping", "the motors service is stopping; nothing was cleared")
