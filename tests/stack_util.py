@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import queue
 import shutil
@@ -9,7 +10,7 @@ import threading
 import time
 import tomllib
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -135,4 +136,26 @@ def up(cfg_dir: Path, endpoint: str, log_dir: Path, extra: dict[str, list[str]] 
     return st
 
 
-__all__ = ["Watch", "config_dir", "queue", "start_run", "up"]
+@contextlib.contextmanager
+def watched_stack(cfg_dir: Path, log_dir: Path, extra: dict[str, list[str]] | None = None
+                  ) -> Iterator[tuple[str, Stack, zenoh.Session, Watch]]:
+    """The stack up on a free port, a session and a Watch on it; on exit every service must stop cleanly."""
+    from services.common.bus import BusConfig, open_session
+
+    from .conftest import free_port
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    st = up(cfg_dir, ep, log_dir, extra)
+    session = open_session(BusConfig(connect=[ep]))
+    watch = Watch(session, Keys("swab"))
+    try:
+        yield ep, st, session, watch
+    finally:
+        watch.close()
+        session.close()
+        codes = st.stop()
+        assert all(c == 0 for c in codes.values()), (codes, {n: p.output()[-2000:] for n, p in st.procs.items()
+                                                           if codes.get(n) != 0})
+
+
+__all__ = ["Watch", "config_dir", "queue", "start_run", "up", "watched_stack"]

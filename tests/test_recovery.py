@@ -12,7 +12,6 @@ from pathlib import Path
 
 import pytest
 
-from services.common.bus import BusConfig, open_session
 from services.common.keys import Keys
 from services.common.messages import decode, encode
 from services.interfaces.motors import MotorState, MotorStatus
@@ -23,9 +22,9 @@ from services.interfaces.toolhead import SuctionState
 from services.task import recover
 from services.task.clear import clear_latches, query_clear
 
-from .conftest import ROOT, free_port
+from .conftest import ROOT
 from .latch_client import clear, wait_released
-from .stack_util import Watch, config_dir, start_run, up
+from .stack_util import Watch, config_dir, start_run, watched_stack
 
 pytestmark = pytest.mark.integration
 
@@ -77,19 +76,9 @@ def never_asked(question: str) -> bool:
 
 @pytest.fixture
 def stack(tmp_path: Path) -> Iterator[tuple[str, object, Watch]]:
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    st = up(config_dir(tmp_path, services=["sim", "platform", "kinematics", "motors", "vision", "task"]), ep,
-            tmp_path / "logs")
-    session = open_session(BusConfig(connect=[ep]))
-    watch = Watch(session, Keys("swab"))
-    try:
+    cfg = config_dir(tmp_path, services=["sim", "platform", "kinematics", "motors", "vision", "task"])
+    with watched_stack(cfg, tmp_path / "logs") as (ep, _, session, watch):
         yield ep, session, watch
-    finally:
-        watch.close()
-        session.close()
-        codes = st.stop()
-        assert all(c == 0 for c in codes.values()), (codes, {n: p.output()[-2000:] for n, p in st.procs.items()
-                                                           if codes.get(n) != 0})
 
 
 def test_estop_mid_run_refused_while_held_then_swab_rearm_and_a_full_run(stack) -> None:

@@ -7,12 +7,10 @@ from pathlib import Path
 
 import pytest
 
-from services.common.bus import BusConfig, open_session
 from services.common.keys import Keys
 from services.interfaces.task import TaskStateName as S
 
-from .conftest import free_port
-from .stack_util import Watch, config_dir, start_run, up
+from .stack_util import config_dir, start_run, watched_stack
 
 pytestmark = pytest.mark.integration
 
@@ -31,18 +29,9 @@ def stack(tmp_path: Path, request: pytest.FixtureRequest):
     overrides = dict(getattr(request, "param", {}))
     services = overrides.pop("_services", ["sim", "platform", "kinematics", "motors", "vision", "task"])
     extra = {k: [a.replace("{tmp}", str(tmp_path)) for a in v] for k, v in overrides.pop("_extra", {}).items()}
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    st = up(config_dir(tmp_path, overrides, services=services), ep, tmp_path / "logs", extra)
-    session = open_session(BusConfig(connect=[ep]))
-    watch = Watch(session, Keys("swab"))
-    try:
+    cfg = config_dir(tmp_path, overrides, services=services)
+    with watched_stack(cfg, tmp_path / "logs", extra) as (_, st, session, watch):
         yield st, session, watch
-    finally:
-        watch.close()
-        session.close()
-        codes = st.stop()
-        assert all(c == 0 for c in codes.values()), (codes, {n: p.output()[-2000:] for n, p in st.procs.items()
-                                                           if codes.get(n) != 0})
 
 
 RRD = "{tmp}/monitor.rrd"
