@@ -6,7 +6,7 @@ interface; the task runner uses it to move between stations and for translations
 axes (docs/station.md, docs/platform.md).
 
 Life cycle: the stage starts `disabled` and never moves on its own. `enable` makes it `idle`; `goto` and
-`move` (from a live `client`, whose heartbeat the stage's deadman follows) make it `moving`; the motion
+`move` and `path` (from a live `client`, whose heartbeat the stage's deadman follows) make it `moving`; the motion
 ends `completed`, or by `stop`, e-stop (latched: `estop`), deadman (the client went silent), a fault
 (latched: `fault`) or `disable`. The operator's clear (`<prefix>/safety/clear`, services/interfaces/safety.py,
 not a command of this API) leaves `estop`/`fault` for `idle` (or `disabled`); the stage then holds where it
@@ -28,6 +28,10 @@ class BaseCmd(StrEnum):
     DISABLE = "disable"  # ends any motion (reason `disabled`), de-energises; fault/estop stay latched
     GOTO = "goto"  # drive to a named station's nominal pose
     MOVE = "move"  # relative move along the robot base axes (fine positioning, insertions)
+    # Consecutive relative moves, blended: the stage passes through each segment's end without stopping
+    # (the speed at a junction is at most the lower of the two segments' speeds; a segment's speed is never
+    # exceeded inside it). Replied and ended as a move: `arrived` at the last segment's end.
+    PATH = "path"
     STOP = "stop"  # controlled stop, then hold; replied once applied, with the measured state
     STATUS = "status"
 
@@ -63,17 +67,29 @@ SpeedMmS = Annotated[float, msgspec.Meta(ge=0.1, le=500.0)]
 VelocityMmS = Annotated[float, msgspec.Meta(ge=-1_000.0, le=1_000.0)]
 Velocity3 = Annotated[list[VelocityMmS], msgspec.Meta(min_length=3, max_length=3)]
 Count = Annotated[int, msgspec.Meta(ge=0, le=2**63 - 1)]
+MAX_SEGMENTS = 16
+
+
+class BaseSegment(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """One segment of a `path`: a straight relative move and the speed cap inside it."""
+
+    delta_mm: Vec3Mm  # robot base axes, from the previous segment's end (the first: from where the stage is)
+    speed_mm_s: SpeedMmS  # the path speed cap inside this segment (refused above max_move_speed_mm_s)
+
+
+Segments = Annotated[list[BaseSegment], msgspec.Meta(min_length=1, max_length=MAX_SEGMENTS)]
 
 
 class BaseRequest(Request, kw_only=True):
     cmd: BaseCmd
-    # The commanding client: required for goto/move (rejected `no_client` without a live token
+    # The commanding client: required for goto/move/path (rejected `no_client` without a live token
     # `<prefix>/alive/<client>`); the deadman stops its motion when its heartbeat stops.
     client: Name | None = None
     station: Name | None = None  # goto
     delta_mm: Vec3Mm | None = None  # move, in the current robot base frame
     speed_mm_s: SpeedMmS | None = None  # move; default from the config
-    wait: bool = False  # goto/move: reply only once the motion has ended (result arrived or stopped)
+    segments: Segments | None = None  # path: 1..16 segments, each at least 0.001 mm long
+    wait: bool = False  # goto/move/path: reply only once the motion has ended (result arrived or stopped)
 
 
 # accepted: a motion started (no wait); arrived: a waited motion completed; stopped: the stop command's

@@ -13,13 +13,14 @@ from enum import StrEnum
 
 from services.common.messages import Name, Reply, Request, Seconds, ShortText, StampNs, Vec3Mm
 
-from .platform import SpeedMmS, Velocity3
+from .platform import Segments, SpeedMmS, Velocity3
 
 
 class SimStageCmd(StrEnum):
     STATUS = "status"  # keepalive: the measured state
     GOTO = "goto"
     MOVE = "move"
+    PATH = "path"  # blended relative segments (services/interfaces/platform.py BaseCmd.PATH)
     STOP = "stop"  # stop and hold, not latched
     ESTOP = "estop"  # stop and hold, latched until `clear`
     CLEAR = "clear"  # clear the e-stop latch and the fault
@@ -30,6 +31,7 @@ class SimStageRequest(Request, kw_only=True):
     station: Name | None = None  # goto
     delta_mm: Vec3Mm | None = None  # move, along the current robot base axes
     speed_mm_s: SpeedMmS | None = None  # move; default: the stage's move speed
+    segments: Segments | None = None  # path, along the current robot base axes
 
 
 class SimStageReply(Reply, kw_only=True):
