@@ -6,6 +6,7 @@ import collections
 import re
 import socket
 import time
+import tomllib
 from pathlib import Path
 
 import cv2
@@ -13,6 +14,7 @@ import numpy as np
 import pyarrow as pa
 import pytest
 import rerun as rr
+import tomli_w
 import zenoh
 from rerun.chunk import RrdReader
 
@@ -113,9 +115,19 @@ def rrd_rows(path: Path) -> dict[str, int]:
     return dict(rows)
 
 
+def every_sample(tmp_path: Path) -> Path:
+    """configs/monitor.toml without the per-stream rates: every sample of a burst reaches the monitor."""
+    data = tomllib.loads((ROOT / "configs/monitor.toml").read_text())
+    data["monitor"]["rates"] = {}
+    path = tmp_path / "monitor-all.toml"
+    path.write_text(tomli_w.dumps(data))
+    return path
+
+
 def test_monitor_records_everything_to_rrd(start_service, session, keys, tmp_path):
     out = tmp_path / "run" / "monitor.rrd"
-    sp = start_service("monitor", extra=["--save", str(out), "--no-serve", "--no-spawn", "--recording-id", "test-run"])
+    sp = start_service("monitor", every_sample(tmp_path),
+                       extra=["--save", str(out), "--no-serve", "--no-spawn", "--recording-id", "test-run"])
     t0 = time.time_ns()
     frame = jpeg()
     for i in range(N):
@@ -210,8 +222,8 @@ def test_serve_without_any_viewer_never_stalls(start_service, session, keys, tmp
     """--serve with no viewer connected: logging and shutdown are as fast as with a file alone; loopback only."""
     grpc, web = _free_port(), _free_port()
     out = tmp_path / "served.rrd"
-    sp = start_service("monitor", extra=["--save", str(out), "--serve", "--grpc-port", str(grpc),
-                                         "--web-port", str(web)])
+    sp = start_service("monitor", every_sample(tmp_path), extra=["--save", str(out), "--serve", "--grpc-port",
+                                                                 str(grpc), "--web-port", str(web)])
     assert _listening(grpc) == ["0100007F"]  # 127.0.0.1
     t0, stamp0 = time.monotonic(), time.time_ns()
     for i in range(N):  # 100 Hz source stamps: at the monitor's max_rate_hz, none is thinned out
@@ -228,6 +240,36 @@ def test_serve_without_any_viewer_never_stalls(start_service, session, keys, tmp
     pid = int(re.search(r"web viewer started \(pid (\d+)\)", sp.output()).group(1))
     assert not Path(f"/proc/{pid}").exists() or "zombie" in Path(f"/proc/{pid}/status").read_text().lower()
     assert rrd_rows(out)["plots/cable_mm"] == N + 1  # + its static series style
+
+
+def test_rates_thin_state_streams_before_python_never_events(start_service, session, keys, tmp_path):
+    """[monitor.rates]: a burst of motor states is thinned by Zenoh to its ceiling (25 Hz by receive time) before
+    the monitor sees it; the task events after it are every one logged (events are never thinned)."""
+    start_service("monitor", extra=["--save", str(tmp_path / "thin.rrd"), "--no-serve", "--no-spawn"])
+    stamp0 = time.time_ns()
+    t0 = time.monotonic()
+    for i in range(200):
+        put(session, keys.motors_state, encode(motor_state(i, stamp0 + i * 10_000_000)))
+    burst_s = time.monotonic() - t0
+    for i in range(20):
+        put(session, keys.task_events, encode(TaskEvent(stamp_ns=stamp0 + i, seq=i, kind=TaskEventKind.NOTE,
+                                                        reason=f"note {i}")))
+    st = wait_logged(session, {"task/events": 20, "motors/state": 1})
+    # Same session and priority: the events arrived after the whole burst. At 25 Hz a burst of burst_s seconds
+    # passes at most one sample per 40 ms (+ one at each end); unthinned, all 200 would be logged.
+    assert 1 <= st.samples["motors/state"] <= 2 + int(burst_s * 25), (st.samples, burst_s)
+    assert st.samples["task/events"] == 20 and st.decimated == 0
+
+
+def test_rates_refuse_a_stream_that_is_not_periodic_state(tmp_path):
+    from services.monitor.config import load_config
+
+    data = tomllib.loads((ROOT / "configs/monitor.toml").read_text())
+    data["monitor"]["rates"] = {"task/events": 1.0}
+    path = tmp_path / "bad.toml"
+    path.write_text(tomli_w.dumps(data))
+    with pytest.raises(ValueError, match=r"not \['task/events'\]"):
+        load_config(str(path))
 
 
 def test_log_sample_for_replay_and_bad_input(tmp_path):

@@ -24,7 +24,7 @@ from .messages import CodecError, ErrorBody, ErrorReply, Reply, Request, Sequenc
 from .session import MAX_LEASE_MS, BusConfig, BusError, open_session, zenoh_config
 
 __all__ = ["MAX_LEASE_MS", "BusConfig", "BusError", "Inbound", "Node", "RequestError", "RequestFailed",
-           "open_session", "publisher_options", "request", "undeclare_all", "wait_alive", "zenoh_config"]
+           "matching", "open_session", "publisher_options", "request", "undeclare_all", "wait_alive", "zenoh_config"]
 
 log = logging.getLogger(__name__)
 
@@ -67,11 +67,12 @@ class Node:
     everything in reverse order and closes the session; use it as a context manager.
     """
 
-    def __init__(self, name: str, bus: BusConfig, clock: Clock | None = None, inbox_size: int = 10_000) -> None:
+    def __init__(self, name: str, bus: BusConfig, clock: Clock | None = None, inbox_size: int = 10_000,
+                 settings: dict[str, str] | None = None) -> None:
         self.name = name
         self.keys = Keys(bus.prefix)
         self.clock = clock or WallClock()
-        self.session = open_session(bus, name, wait=True)
+        self.session = open_session(bus, name, wait=True, settings=settings)
         self.inbox: queue.Queue[Inbound] = queue.Queue(maxsize=inbox_size)
         self.dropped = 0
         self._declared: list[Any] = []
@@ -127,6 +128,10 @@ class Node:
             self._publishers[key] = pub
             self._declared.append(pub)
         return pub
+
+    def publisher(self, key: str) -> zenoh.Publisher:
+        """The node's publisher of `key` (declared once), e.g. to ask whether anyone subscribes (matching)."""
+        return self._publisher(key)
 
     def publish(self, key: str, msg: msgspec.Struct) -> None:
         self._publisher(key).put(encode(msg))
@@ -194,6 +199,15 @@ class Node:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def matching(pub: zenoh.Publisher) -> bool:
+    """Whether any subscriber matches the publisher's key right now (through the router's ACL).
+
+    zenoh-python 1.10 returns a MatchingStatus (its `.matching`) where its stubs say bool: both are read.
+    """
+    status: Any = pub.matching_status
+    return bool(getattr(status, "matching", status))
 
 
 def undeclare_all(entities: list[Any]) -> None:

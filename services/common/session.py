@@ -88,15 +88,19 @@ def zenoh_config(path: str | Path, connect: list[str] | None = None, listen: lis
     return cfg
 
 
-def open_session(bus: BusConfig, role: str | None = None, wait: bool = False) -> zenoh.Session:
+def open_session(bus: BusConfig, role: str | None = None, wait: bool = False,
+                 settings: dict[str, str] | None = None) -> zenoh.Session:
     """A session as `role` (else bus.identity); a secure one that cannot connect says why (the TLS verdict).
 
     `wait`: retry as the zenoh file's connect/timeout_ms says (a service waits for its router); otherwise one
-    attempt, so a command says at once that no stack answers.
+    attempt, so a command says at once that no stack answers. `settings`: Zenoh config key -> JSON5 value
+    inserted over the file's (e.g. the monitor's `downsampling`).
     """
     who = bus.identity or role
     cfg = zenoh_config(bus.zenoh, bus.connect or None, bus.listen or None, role=who, pki=bus.pki,
                        insecure=bus.insecure)
+    for key, value in (settings or {}).items():
+        cfg.insert_json5(key, value)
     if not wait:
         cfg.insert_json5("connect/timeout_ms", "0")
     else:  # a service started before its router says what it waits for (compose's logs)

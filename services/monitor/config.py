@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from typing import Annotated
 
 import msgspec
@@ -32,6 +33,15 @@ class BodyParams(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     swab_head_length_mm: BodyMm = 20.0
 
 
+# The periodic state streams: the only ones the monitor thins (events, task and tool status never are).
+THINNABLE = frozenset({"motors/state", "kinematics/state", "sim/world", "base/state", "tool/force",
+                       "tool/suction/state", "tool/detections"})
+# Their default ceilings (Hz): plots and the 3D view stay smooth; the sources run at 30-100 Hz.
+DEFAULT_RATES = {"motors/state": 25.0, "kinematics/state": 30.0, "sim/world": 10.0, "base/state": 25.0,
+                 "tool/force": 25.0, "tool/suction/state": 25.0, "tool/detections": 15.0}
+RateHz = Annotated[float, msgspec.Meta(gt=0.0, le=10_000.0)]
+
+
 class MonitorParams(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     application_id: str = "cruciswab"
     # Empty: a fresh id per run. `make demo` passes the run id so the .rrd and the ledger row match.
@@ -59,6 +69,10 @@ class MonitorParams(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     camera_max_hz: Annotated[float, msgspec.Meta(gt=0.0, le=1000.0)] = 15.0
     # Periodic state streams are logged at most this often (by source stamp; 0 = every sample).
     max_rate_hz: Annotated[float, msgspec.Meta(ge=0.0, le=10_000.0)] = 100.0
+    # Per-stream ceilings (key suffix -> Hz), applied by Zenoh on the monitor's own session (downsampling on
+    # ingress, by receive time) before a sample reaches Python: a thinned sample costs no callback, no copy
+    # and no decode. Only THINNABLE keys; {} = none (every sample reaches the stamp check above).
+    rates: dict[str, RateHz] = msgspec.field(default_factory=lambda: dict(DEFAULT_RATES))
     # Bounded backlog: a monitor that falls behind drops new samples (counted) instead of lagging further.
     inbox_size: Annotated[int, msgspec.Meta(ge=10, le=1_000_000)] = 2000
     drain_timeout_s: Annotated[float, msgspec.Meta(ge=0.0, le=60.0)] = 2.0
@@ -82,4 +96,18 @@ class MonitorConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
 
 
 def load_config(path: str) -> MonitorConfig:
-    return load_toml(path, MonitorConfig)
+    cfg = load_toml(path, MonitorConfig)
+    bad = sorted(set(cfg.monitor.rates) - THINNABLE)
+    if bad:
+        raise ValueError(f"config {path}: monitor.rates may thin only the periodic state streams "
+                         f"{sorted(THINNABLE)}, not {bad}")
+    return cfg
+
+
+def downsampling(prefix: str, rates: dict[str, float]) -> dict[str, str]:
+    """The Zenoh session settings that thin each listed stream to its rate on the way in (none: {})."""
+    if not rates:
+        return {}
+    rules = [{"key_expr": f"{prefix}/{suffix}", "freq": float(hz)} for suffix, hz in sorted(rates.items())]
+    return {"downsampling": json.dumps([{"id": "monitor-rates", "flows": ["ingress"], "messages": ["put"],
+                                         "rules": rules}])}

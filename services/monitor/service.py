@@ -19,7 +19,7 @@ from services.common.runtime import stop_on_signals
 from services.interfaces.monitor import MonitorStats
 
 from .body import load_view
-from .config import MonitorConfig
+from .config import THINNABLE, MonitorConfig, downsampling
 from .handlers import HANDLERS, MonitorLogger
 from .layout import blueprint, static_scene
 from .sinks import Sinks
@@ -28,9 +28,9 @@ log = logging.getLogger(__name__)
 
 SERVICE = "monitor"
 CAMERA = "tool/camera/frame"
-# Periodic state streams (decimated to max_rate_hz); events and task/tool state changes never are.
-RATE_LIMITED = frozenset({"motors/state", "kinematics/state", "sim/world", "tool/force", "tool/suction/state",
-                          "tool/detections"})
+# Periodic state streams (decimated to max_rate_hz, and thinned by Zenoh to [monitor.rates]); events and
+# task/tool state changes never are.
+RATE_LIMITED = THINNABLE
 
 
 def frame_stamp(header: bytes | None, default_ns: int) -> int:
@@ -210,7 +210,7 @@ def main(cfg: MonitorConfig, config_path: str) -> None:
     sinks = Sinks(p, blueprint())
     try:
         static_scene(sinks.rec, p.station or None, view)
-        node = Node(SERVICE, cfg.bus, inbox_size=p.inbox_size)
+        node = Node(SERVICE, cfg.bus, inbox_size=p.inbox_size, settings=downsampling(cfg.bus.prefix, p.rates))
         svc = MonitorService(cfg, node, sinks)
         try:
             svc.declare()
