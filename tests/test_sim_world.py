@@ -1,4 +1,5 @@
-"""World physics in-process: seal and drop, contact force, insertion and break-off, stage moves, model error."""
+"""World physics in-process: seal and drop, contact force, insertion and break-off, model error (the stage:
+tests/test_sim_stage.py)."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ from services.interfaces.sim import SwabStatus
 from services.robot_model import model as m
 from services.robot_model.robot import load_model
 from services.sim.reach import pose_for
-from services.sim.stage import StageError, StageParams
+from services.sim.stage import StageParams
 from services.sim.truth import ModelError, TrueRobot
 from services.sim.world import World
 from services.station import geometry as g
@@ -187,29 +188,6 @@ def test_release_into_a_tube():
     np.testing.assert_allclose(s.tip(), rim - up * STATION.cfg.rack.inner_depth_mm, atol=1e-6)
 
 
-def test_stage_goto_move_limits():
-    w = world("home")
-    dur = w.stage.goto("patient")
-    assert dur == pytest.approx(470.0 / StageParams().transfer_speed_mm_s, rel=1e-6)
-    with pytest.raises(StageError) as ei:
-        w.stage.goto("home")
-    assert ei.value.code == "busy"
-    run(w, dur + 0.05)
-    assert not w.stage.moving
-    np.testing.assert_allclose(w.stage.offset(), 0.0, atol=1e-9)
-    dur = w.stage.move([0.0, 0.0, 100.0], 50.0)
-    assert dur == pytest.approx(2.0)
-    run(w, 1.0)
-    assert w.stage.moving and w.stage.offset()[2] == pytest.approx(50.0, abs=0.5)
-    w.stage.stop()
-    with pytest.raises(StageError) as ei:
-        w.stage.move([0.0, 0.0, 200.0], None)
-    assert ei.value.code == "out_of_range" and "travel" in str(ei.value)
-    with pytest.raises(StageError) as ei:
-        w.stage.goto("kitchen")
-    assert ei.value.code == "unknown_station"
-
-
 def test_model_error_is_about_a_millimetre():
     """The simulated robot differs from the controller's model by 0.2..1.5 mm at the tip (paper sec. 4.1)."""
     truth = TrueRobot(MODEL, ModelError())
@@ -263,50 +241,3 @@ def test_tubes_and_slots_are_consumed():
     w.set_pneumatics(False, True)
     assert "released s2 into tube t3" in run(w, 0.3)
     assert w.tube_free_depth("t3") == 0.0
-
-
-def test_stage_link_controller_side_of_the_deadman():
-    from services.interfaces.sim_stage import SimStageCmd, SimStageRequest
-    from services.sim.link import StageLink
-
-    now = [0.0]
-    w = world("home")
-    link = StageLink(w.stage, 0.1, boot_ns=7, monotonic=lambda: now[0])
-
-    def req(cmd: SimStageCmd, **kw):
-        return link.handle(SimStageRequest(id="r", stamp_ns=0, seq=0, cmd=cmd, **kw), 0, 0)
-
-    rep = req(SimStageCmd.MOVE, delta_mm=[0.0, 0.0, 100.0], speed_mm_s=20.0)
-    assert rep.moving and rep.duration_s == pytest.approx(5.0) and rep.velocity_mm_s == pytest.approx([0, 0, 20.0])
-    assert rep.boot_ns == 7 and rep.link_timeout_s == 0.1 and not rep.estop and rep.fault is None
-    # Polled within the timeout: keeps moving.
-    for _ in range(10):
-        now[0] += 0.05
-        w.step(0.05)
-        assert link.check() is None
-        req(SimStageCmd.STATUS)
-    assert w.stage.moving and w.stage.offset()[2] == pytest.approx(10.0)
-    # The host falls silent: the stage stops by itself after the timeout and latches the fault.
-    now[0] += 0.099
-    assert link.check() is None
-    now[0] += 0.002
-    text = link.check()
-    assert text is not None and "link timeout" in text and not w.stage.moving
-    with pytest.raises(StageError) as ei:
-        req(SimStageCmd.MOVE, delta_mm=[0.0, 0.0, 1.0])
-    assert ei.value.code == "fault"
-    assert req(SimStageCmd.STATUS).fault is not None
-    assert req(SimStageCmd.CLEAR).fault is None
-    # E-stop: stops and latches until clear; at rest a silent host is no fault.
-    req(SimStageCmd.MOVE, delta_mm=[0.0, 0.0, 10.0])
-    rep = req(SimStageCmd.ESTOP)
-    assert rep.estop and not rep.moving and rep.velocity_mm_s == [0.0, 0.0, 0.0]
-    with pytest.raises(StageError) as ei:
-        req(SimStageCmd.GOTO, station="patient")
-    assert ei.value.code == "estop"
-    req(SimStageCmd.CLEAR)
-    now[0] += 10.0
-    assert link.check() is None and link.fault is None
-    with pytest.raises(StageError) as ei:
-        req(SimStageCmd.GOTO)
-    assert ei.value.code == "bad_request"

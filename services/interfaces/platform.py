@@ -68,6 +68,7 @@ VelocityMmS = Annotated[float, msgspec.Meta(ge=-1_000.0, le=1_000.0)]
 Velocity3 = Annotated[list[VelocityMmS], msgspec.Meta(min_length=3, max_length=3)]
 Count = Annotated[int, msgspec.Meta(ge=0, le=2**63 - 1)]
 MAX_SEGMENTS = 16
+MIN_SEGMENT_MM = 1e-3  # the stage's resolution (1 um): a shorter path segment is refused (`bad_request`)
 
 
 class BaseSegment(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):

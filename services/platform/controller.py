@@ -23,13 +23,15 @@ from services.interfaces.platform import (
     DoneReason,
 )
 
-from .backends import Goto, Move, Refused, StageBackend, StageReading, Stop
+from .backends import Refused, StageBackend, StageReading, Stop
 from .config import PlatformParams
+from .requests import motion_command
 
 log = logging.getLogger(__name__)
 LATCHED = (BaseStatus.FAULT, BaseStatus.ESTOP)
 # Reasons that end a motion at once; the others (stop, deadman, disable) end it when the stage is at rest.
 AT_ONCE = (DoneReason.ESTOP, DoneReason.FAULT)
+MOTION = (BaseCmd.GOTO, BaseCmd.MOVE, BaseCmd.PATH)
 UNTIL_CLEARED = "held until the operator's clear (safety/clear: `swab rearm`)"
 
 
@@ -80,7 +82,7 @@ class Controller:
     def apply(self, req: BaseRequest, token: Any) -> None:
         """Accept (the reply follows at the end of this cycle, or when the motion ends) or raise RequestFailed."""
         cmd = req.cmd
-        if cmd in (BaseCmd.GOTO, BaseCmd.MOVE):
+        if cmd in MOTION:
             self._start(req, token)
         elif cmd is BaseCmd.STOP:
             self._halt(DoneReason.STOPPED, f"stop command {req.id}")
@@ -127,22 +129,7 @@ class Controller:
             raise RequestFailed("busy", "the stage is still moving (stopping): wait for rest")
         if req.client is None:
             raise RequestFailed("no_client", f"{req.cmd.value} needs the commanding client's name (`client`)")
-        if req.cmd is BaseCmd.GOTO:
-            if req.station is None or req.delta_mm is not None or req.speed_mm_s is not None:
-                raise RequestFailed("bad_request", "goto takes `station` only (no delta_mm, no speed_mm_s)")
-            command: Goto | Move = Goto(req.station)
-        else:
-            if req.delta_mm is None or req.station is not None:
-                raise RequestFailed("bad_request", "move takes `delta_mm` (robot base axes) and no station")
-            speed = self.p.move_speed_mm_s if req.speed_mm_s is None else req.speed_mm_s
-            if speed > self.p.max_move_speed_mm_s:
-                raise RequestFailed("out_of_range", f"speed {speed} mm/s above max_move_speed_mm_s "
-                                    f"{self.p.max_move_speed_mm_s}")
-            d = (float(req.delta_mm[0]), float(req.delta_mm[1]), float(req.delta_mm[2]))
-            if math.hypot(*d) / speed > self.p.max_motion_s:
-                raise RequestFailed("out_of_range", f"move of {math.hypot(*d):.1f} mm at {speed} mm/s would take "
-                                    f"{math.hypot(*d) / speed:.0f} s, above max_motion_s {self.p.max_motion_s}")
-            command = Move(d, speed)
+        command = motion_command(req, self.p)
         try:
             duration = self.backend.send_command(command)
         except Refused as exc:

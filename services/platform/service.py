@@ -17,18 +17,16 @@ from services.common.keys import Keys
 from services.common.messages import CodecError, ErrorBody, ErrorReply, decode, encode, peek_id
 from services.common.runtime import ThrottledLog, control_thread, run_paced, stop_on_signals
 from services.common.safety import ALIVE, SafetyInputs
-from services.interfaces.platform import BaseCmd, BaseReply, BaseRequest
+from services.interfaces.platform import BaseReply, BaseRequest
 
 from .backends import BackendContext, StageBackend, Stop, backend_type, create_backend
 from .clearing import Applied, Clears
 from .config import PlatformConfig
-from .controller import Controller
+from .controller import MOTION, Controller
 
 log = logging.getLogger(__name__)
 
 SERVICE = "platform"
-MOTION = (BaseCmd.GOTO, BaseCmd.MOVE)
-
 
 class PlatformService:
     """Command thread: decode, check the client, hand over. Control thread: everything else, once per cycle."""

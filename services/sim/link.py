@@ -47,7 +47,7 @@ class StageLink:
         self.requests += 1
         duration = 0.0
         cmd = req.cmd
-        if cmd in (SimStageCmd.GOTO, SimStageCmd.MOVE):
+        if cmd in (SimStageCmd.GOTO, SimStageCmd.MOVE, SimStageCmd.PATH):
             if self.estop:
                 raise StageError("estop", "the stage controller's e-stop is latched: send clear first")
             if self.fault is not None:
@@ -57,14 +57,19 @@ class StageLink:
                     raise StageError("bad_request", "goto needs station")
                 duration = self.stage.goto(req.station)
                 log.info("stage: goto %s (%.2f s)", req.station, duration)
+            elif cmd is SimStageCmd.PATH:
+                if req.segments is None or req.delta_mm is not None or req.station is not None:
+                    raise StageError("bad_request", "path needs segments (robot base axes), no delta_mm or station")
+                duration = self.stage.path([(s.delta_mm, s.speed_mm_s) for s in req.segments])
+                log.info("stage: path of %d segments (%.2f s)", len(req.segments), duration)
             else:
                 if req.delta_mm is None:
                     raise StageError("bad_request", "move needs delta_mm (robot base axes)")
                 duration = self.stage.move(req.delta_mm, req.speed_mm_s)
         elif cmd is SimStageCmd.STOP:
-            self.stage.stop()
+            self.stage.stop()  # decelerates within the limits (category 2); `moving` until at rest
         elif cmd is SimStageCmd.ESTOP:
-            self.stage.stop()
+            self.stage.halt()
             if not self.estop:
                 log.error("stage: e-stop latched by the host")
             self.estop = True
@@ -85,8 +90,8 @@ class StageLink:
 
     def check(self) -> str | None:
         """The controller side of the deadman; returns an event text when it stopped the stage."""
-        if not self.stage.moving:
-            return None
+        if not self.stage.moving or self.fault is not None:
+            return None  # at rest, or already stopping after a latched fault
         now = self._now()
         prev, self._last_check = self._last_check, now
         silent = None if self.last_rx is None else now - self.last_rx
@@ -98,7 +103,7 @@ class StageLink:
             silent = min(self._silent, silent)
         if silent is not None and silent <= self.timeout_s:
             return None
-        self.stage.stop()
+        self.stage.stop()  # STOP's ramp, then hold
         shown = "ever" if silent is None else f"{silent:.3f} s"
         self.fault = f"link timeout: no request from the host for {shown} while moving (limit {self.timeout_s} s)"
         log.error("stage stopped by itself: %s", self.fault)

@@ -3,27 +3,43 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Annotated
 
 import msgspec
 import numpy as np
 import numpy.typing as npt
 
+from services.interfaces.platform import MAX_SEGMENTS, MIN_SEGMENT_MM
 from services.station import geometry as g
 from services.station.geometry import FloatArray
 from services.station.station import Station
+
+from .stage_motion import Limits, Profile, plan_goto, plan_path, plan_stop
 
 Speed = Annotated[float, msgspec.Meta(gt=0.0, le=500.0)]
 
 
 class StageParams(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
-    transfer_speed_mm_s: Speed = 250.0  # between stations
+    transfer_speed_mm_s: Speed = 250.0  # between stations (the path speed cap of a goto)
     yaw_rate_deg_s: Annotated[float, msgspec.Meta(gt=0.0, le=360.0)] = 90.0
     move_speed_mm_s: Speed = 20.0  # default of a fine move
     max_move_speed_mm_s: Speed = 100.0
+    # Per-axis drive limits of every motion and of the controlled stop (docs/platform.md "Motion profile").
+    accel_mm_s2: Annotated[float, msgspec.Meta(ge=10.0, le=20_000.0)] = 500.0
+    jerk_mm_s3: Annotated[float, msgspec.Meta(ge=100.0, le=1_000_000.0)] = 5_000.0
+    yaw_accel_deg_s2: Annotated[float, msgspec.Meta(ge=1.0, le=10_000.0)] = 180.0
+    yaw_jerk_deg_s3: Annotated[float, msgspec.Meta(ge=10.0, le=100_000.0)] = 1_800.0
+    # How far a path's rounded corner may leave its straight segments (else slower there, down to a stop).
+    blend_tolerance_mm: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] = 0.5
     # The controller side of the deadman: with no request from its host (the platform service) for this
     # long while moving, the stage stops by itself and latches a `link timeout` fault.
     link_timeout_s: Annotated[float, msgspec.Meta(ge=0.02, le=10.0)] = 0.1
+
+    def limits(self) -> Limits:
+        return Limits(self.accel_mm_s2, self.jerk_mm_s3, math.radians(self.yaw_rate_deg_s),
+                      math.radians(self.yaw_accel_deg_s2), math.radians(self.yaw_jerk_deg_s3),
+                      self.blend_tolerance_mm)
 
 
 class StageError(ValueError):
@@ -33,17 +49,22 @@ class StageError(ValueError):
 
 
 class BaseStage:
-    """Stage pose as position (world, mm) and yaw (rad); moves at constant speed toward a target."""
+    """Stage pose as position (world, mm) and yaw (rad), driven along time-optimal, jerk-limited profiles
+    (Ruckig, stage_motion.py): goto and move rest to rest, a path blended through its junctions, a stop
+    decelerating within the limits; `halt` (the e-stop) stops within one physics step."""
 
     def __init__(self, station: Station, params: StageParams, start: str) -> None:
         self.station = station
         self.params = params
+        self.lim = params.limits()
         if start not in station.stations:
             raise ValueError(f"start station {start!r} is not one of {sorted(station.stations)}")
         self.name = start
         self.pos, self.yaw = self._nominal(start)
-        self._target: tuple[FloatArray, float] | None = None
-        self._speed = params.transfer_speed_mm_s
+        self._vel = np.zeros(4)  # x, y, z (world mm/s), yaw (rad/s)
+        self._profile: Profile | None = None
+        self._t = 0.0
+        self._stopping = False
 
     def _nominal(self, name: str) -> tuple[FloatArray, float]:
         T = self.station.stations[name]
@@ -51,7 +72,21 @@ class BaseStage:
 
     @property
     def moving(self) -> bool:
-        return self._target is not None
+        return self._profile is not None
+
+    @property
+    def stopping(self) -> bool:
+        return self._stopping
+
+    @property
+    def profile(self) -> Profile | None:
+        """The motion being followed (read-only: tests and benchmarks sample it)."""
+        return self._profile
+
+    @property
+    def elapsed_s(self) -> float:
+        """Time since the current motion (or stop) started."""
+        return self._t
 
     def stage_pose(self) -> FloatArray:
         return g.transform(g.rot_z(self.yaw), self.pos)
@@ -71,79 +106,105 @@ class BaseStage:
         if name not in self.station.stations:
             raise StageError("unknown_station", f"unknown station {name!r}; stations: {sorted(self.station.stations)}")
         self._busy()
-        self.name = name
         pos, yaw = self._nominal(name)
-        self._speed = self.params.transfer_speed_mm_s
-        return self._start(pos, yaw)
+        # The shorter way round; the target yaw is then unwrapped to the current one.
+        target = np.append(pos, self.yaw + _wrap(yaw - self.yaw))
+        profile = plan_goto(self._q(), target, self.params.transfer_speed_mm_s, self.lim)
+        self.name = name
+        return self._start(profile)
 
     def move(self, delta_base_mm: npt.ArrayLike, speed_mm_s: float | None) -> float:
         """Start a relative move along the current robot base axes; returns its duration (s)."""
+        return self.path([(delta_base_mm, speed_mm_s)])
+
+    def path(self, segments: Sequence[tuple[npt.ArrayLike, float | None]]) -> float:
+        """Start blended relative segments (robot base axes, each from the previous end); returns the duration."""
         self._busy()
-        d = np.asarray(delta_base_mm, dtype=np.float64)
-        speed = self.params.move_speed_mm_s if speed_mm_s is None else speed_mm_s
-        if speed > self.params.max_move_speed_mm_s:
-            raise StageError("out_of_range", f"speed {speed} mm/s above max_move_speed_mm_s "
-                             f"{self.params.max_move_speed_mm_s}")
-        target = self.pos + self.base_pose()[:3, :3] @ d
-        off = self.offset(target)
+        if not 1 <= len(segments) <= MAX_SEGMENTS:
+            raise StageError("bad_request", f"a path has 1..{MAX_SEGMENTS} segments, got {len(segments)}")
+        R = self.base_pose()[:3, :3]
         travel = np.asarray(self.station.cfg.stage.travel_mm)
-        if np.any(np.abs(off) > travel + 1e-9):
-            raise StageError(
-                "out_of_range",
-                f"move {d.round(3).tolist()} mm ends at offset {off.round(3).tolist()} mm from station "
-                f"{self.name!r}, beyond the travel +/-{travel.tolist()} mm",
-            )
-        self._speed = speed
-        return self._start(target, self.yaw)
+        end = self.pos.copy()
+        deltas, speeds = [], []
+        for i, (delta, speed_mm_s) in enumerate(segments, 1):
+            d = np.asarray(delta, dtype=np.float64)
+            speed = self.params.move_speed_mm_s if speed_mm_s is None else float(speed_mm_s)
+            what = "move" if len(segments) == 1 else f"segment {i}"
+            if d.shape != (3,) or not np.all(np.isfinite(d)) or not math.isfinite(speed) or speed <= 0.0:
+                raise StageError("bad_request", f"{what}: delta_mm must be 3 finite numbers and the speed positive")
+            if speed > self.params.max_move_speed_mm_s:
+                raise StageError("out_of_range", f"{what}: speed {speed} mm/s above max_move_speed_mm_s "
+                                 f"{self.params.max_move_speed_mm_s}")
+            if len(segments) > 1 and float(np.linalg.norm(d)) < MIN_SEGMENT_MM:
+                raise StageError("bad_request", f"{what}: {d.tolist()} mm is shorter than {MIN_SEGMENT_MM} mm")
+            end = end + R @ d
+            off = self.offset(end)
+            if np.any(np.abs(off) > travel + 1e-9):
+                raise StageError(
+                    "out_of_range",
+                    f"{what} {d.round(3).tolist()} mm ends at offset {off.round(3).tolist()} mm from station "
+                    f"{self.name!r}, beyond the travel +/-{travel.tolist()} mm",
+                )
+            deltas.append(R @ d)
+            speeds.append(speed)
+        if len(segments) == 1 and float(np.linalg.norm(deltas[0])) < MIN_SEGMENT_MM:
+            return 0.0  # a zero move: done at once, as before
+        try:
+            profile = plan_path(self._q(), np.asarray(deltas), speeds, self.lim)
+        except ValueError as exc:  # Ruckig found no profile: nothing starts
+            raise StageError("out_of_range", f"no stage profile for this motion: {exc}") from None
+        return self._start(profile)
 
     def velocity(self) -> FloatArray:
         """Velocity (mm/s) along the current station's robot base axes; zero at rest."""
-        if self._target is None:
-            return np.zeros(3)
-        pos, yaw = self._target
-        d = pos - self.pos
-        duration = max(float(np.linalg.norm(d)) / self._speed,
-                       abs(_wrap(yaw - self.yaw)) / math.radians(self.params.yaw_rate_deg_s))
-        if duration <= 0.0:
-            return np.zeros(3)
         nominal = self.station.station_base(self.name)
-        return np.asarray(nominal[:3, :3].T @ (d / duration))
+        return np.asarray(nominal[:3, :3].T @ self._vel[:3])
 
-    def stop(self) -> None:
-        """Stop and hold where it is (the simulated drive stops within one physics step)."""
-        self._target = None
+    def speed(self) -> float:
+        return float(np.linalg.norm(self._vel[:3]))
+
+    def stop(self) -> float:
+        """Controlled stop (category 2): decelerate within the limits, then hold; returns its duration (s)."""
+        if self._profile is None or self._stopping:
+            return 0.0 if self._profile is None else self._profile.duration - self._t
+        _, v, a = self._profile.at(self._t)
+        self._stopping = True
+        return self._start(plan_stop(self._q(), v, a, self.lim))
+
+    def halt(self) -> None:
+        """Stop at once and hold (the e-stop: the drive's maximum deceleration, within one physics step)."""
+        self._profile = None
+        self._stopping = False
+        self._vel = np.zeros(4)
+
+    def _q(self) -> FloatArray:
+        return np.append(self.pos, self.yaw)
 
     def _busy(self) -> None:
-        if self._target is not None:
-            raise StageError("busy", f"the stage is moving (station {self.name!r}); send stop first")
+        if self._profile is not None:
+            what = "stopping" if self._stopping else "moving"
+            raise StageError("busy", f"the stage is {what} (station {self.name!r}); send stop first")
 
-    def _start(self, pos: FloatArray, yaw: float) -> float:
-        self._target = (pos, yaw)
-        dist = float(np.linalg.norm(pos - self.pos))
-        turn = abs(_wrap(yaw - self.yaw))
-        duration = max(dist / self._speed, turn / math.radians(self.params.yaw_rate_deg_s))
-        if duration == 0.0:
-            self._target = None
-        return duration
+    def _start(self, profile: Profile) -> float:
+        self._profile, self._t = profile, 0.0
+        if profile.duration <= 0.0:
+            self.halt()
+        return profile.duration
 
     def step(self, dt: float) -> bool:
-        """Advance by dt seconds; True on the step the stage arrives."""
-        if self._target is None:
+        """Advance by dt seconds; True on the step the stage arrives (the end of a motion, not of a stop)."""
+        prof = self._profile
+        if prof is None:
             return False
-        pos, yaw = self._target
-        d = pos - self.pos
-        dist = float(np.linalg.norm(d))
-        turn = _wrap(yaw - self.yaw)
-        # Position and yaw finish together, so the path between stations is a straight line.
-        duration = max(dist / self._speed, abs(turn) / math.radians(self.params.yaw_rate_deg_s))
-        if duration <= dt:
-            self.pos, self.yaw = pos.copy(), yaw
-            self._target = None
-            return True
-        f = dt / duration
-        self.pos = self.pos + f * d
-        self.yaw = self.yaw + f * turn
-        return False
+        self._t = min(self._t + dt, prof.duration)
+        p, v, _ = prof.at(self._t)
+        self.pos, self.yaw = p[:3].copy(), float(p[3])
+        if self._t < prof.duration:
+            self._vel = v
+            return False
+        arrived = not self._stopping
+        self.halt()
+        return arrived
 
 
 def _wrap(a: float) -> float:

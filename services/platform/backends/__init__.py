@@ -39,11 +39,18 @@ class Move:
 
 
 @dataclass(frozen=True)
+class Path:
+    """Blended relative segments: (delta_mm along the robot base axes, speed cap mm/s) each."""
+
+    segments: tuple[tuple[tuple[float, float, float], float], ...]
+
+
+@dataclass(frozen=True)
 class Stop:
     pass
 
 
-StageCommand = Goto | Move | Stop
+StageCommand = Goto | Move | Path | Stop
 
 
 @dataclass
@@ -71,11 +78,13 @@ class BackendContext:
 class StageBackend(ABC):
     """The stage's motion controller. Every method is called from the control thread only.
 
-    `send_command` starts (goto, move) or stops a motion and returns the started motion's duration; a
+    `send_command` starts (goto, move, path) or stops a motion and returns the started motion's duration; a
     refusal raises `Refused`. After any command, `read_state` returns that command's reply (no second
     exchange); otherwise it polls, which is the controller's keepalive: the controller stops by itself
-    when the host falls silent while moving (its side of the deadman). A lost link, a controller restart
-    or a controller fault show as `fault` and stay latched until `clear_fault` (then the stage holds).
+    when the host falls silent while moving (its side of the deadman). A backend whose controller cannot
+    blend a path refuses it (`Refused("unsupported", ...)`) rather than run it as something else. A lost
+    link, a controller restart or a controller fault show as `fault` and stay latched until `clear_fault`
+    (then the stage holds).
     """
 
     @abstractmethod

@@ -10,7 +10,7 @@ from services.common.seriallink import ExchangeFailed, OnSerialLink, SerialLink
 from services.platform import protocol as sp
 from services.platform.config import SerialBackendConfig
 
-from . import Goto, Move, Refused, StageBackend, StageCommand, StageReading, Stop
+from . import Goto, Move, Path, Refused, StageBackend, StageCommand, StageReading, Stop
 
 log = logging.getLogger(__name__)
 
@@ -127,6 +127,12 @@ class SerialStageBackend(OnSerialLink, StageBackend):
             duration = self._go(target, self.cfg.transfer_speed_mm_s)
             self.station = cmd.station
             return duration
+        if isinstance(cmd, Path):
+            # The line protocol has no path: a GOTO replaces the motion in progress, with no documented
+            # junction speed or speed cap for the rest of the way. Run as stop-and-go moves it would be a
+            # different motion than asked for, so it is refused (docs/platform.md "Paths").
+            raise Refused("unsupported", "the serial stage controller cannot blend a path (docs/motor-protocol.md "
+                          "'Stage controller' has no such command): send the segments as consecutive moves")
         assert isinstance(cmd, Move)
         target = [p + d for p, d in zip(self._position(), cmd.delta_mm, strict=True)]
         self._check_target(target, self.station, f"move {list(cmd.delta_mm)}")

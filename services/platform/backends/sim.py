@@ -7,10 +7,11 @@ import logging
 import zenoh
 
 from services.common.messages import CodecError, ErrorReply, decode, encode
+from services.interfaces.platform import BaseSegment
 from services.interfaces.sim_stage import SimStageCmd, SimStageReply, SimStageRequest
 from services.platform.config import SimBackendConfig
 
-from . import BackendContext, Goto, Move, Refused, StageBackend, StageCommand, StageReading, Stop
+from . import BackendContext, Goto, Move, Path, Refused, StageBackend, StageCommand, StageReading, Stop
 
 log = logging.getLogger(__name__)
 
@@ -135,6 +136,9 @@ class SimStageBackend(StageBackend):
             if isinstance(cmd, Move):
                 return self._exchange(SimStageCmd.MOVE, delta_mm=list(cmd.delta_mm),
                                       speed_mm_s=cmd.speed_mm_s).duration_s
+            if isinstance(cmd, Path):
+                segs = [BaseSegment(delta_mm=list(d), speed_mm_s=v) for d, v in cmd.segments]
+                return self._exchange(SimStageCmd.PATH, segments=segs).duration_s
             assert isinstance(cmd, Stop)
             self._exchange(SimStageCmd.STOP)
         except LinkFailed as exc:
