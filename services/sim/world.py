@@ -89,6 +89,10 @@ class World:
     def set_cables(self, cable_mm: npt.ArrayLike, stamp_ns: int = 0, seq: int = 0) -> None:
         """A new motor state; raises CableLengthError (the shape stays) for impossible lengths."""
         L = np.asarray(cable_mm, dtype=np.float64)
+        if self.cables is not None and L.shape == self.cables.shape and np.array_equal(L, self.cables):
+            # A motor set at rest repeats its lengths exactly (integer steps): the shape is the one computed.
+            self.motor_stamp_ns, self.motor_seq = stamp_ns, seq
+            return
         a_true, tip = self.robot.tip_from_cables(L)
         self.alpha_model = m.cable_fk(self.model, L, tol_mm=2.0).alpha
         self.cables, self.alpha_true, self.tip_base = L, a_true, tip
