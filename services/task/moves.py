@@ -44,21 +44,43 @@ def follow_plan(r: RunContext, plan: PlanReply) -> Step:
 
 
 def tool_pose(r: RunContext, alpha: list[float], swab_held: bool) -> Step:
-    """The model's tool pose (base frame) for `alpha`: where the tool is when the arm is there."""
-    rep = yield Query(r.keys.kinematics_fk, FkRequest(**_hdr(r), alpha_rad=alpha, swab_held=swab_held), FkReply,
-                      r.params.timeouts.query_s)
-    return np.reshape(rep.tool_pose, (4, 4))
+    """The model's tool pose (base frame) for `alpha`: where the tool is when the arm is there.
+
+    Asked once per run and configuration: the model does not change within a run, and the same survey
+    pose is checked and then used for the placement."""
+    key = (tuple(float(a) for a in alpha), swab_held)
+    T = r.fk_cache.get(key)
+    if T is None:
+        rep = yield Query(r.keys.kinematics_fk, FkRequest(**_hdr(r), alpha_rad=list(alpha), swab_held=swab_held),
+                          FkReply, r.params.timeouts.query_s)
+        T = r.fk_cache[key] = np.reshape(rep.tool_pose, (4, 4))
+    return T.copy()
+
+
+def plan_joints(r: RunContext, start: list[float], alpha: list[float]) -> Step:
+    """A joint-space plan from `start` to `alpha` (the kinematics service's), not sent anywhere yet."""
+    m = r.params.motion
+    plan: PlanReply = yield Query(r.keys.kinematics_plan, PlanRequest(
+        **_hdr(r), mode=PlanMode.JOINT, start_alpha_rad=list(start), target_alpha_rad=list(alpha),
+        max_speed_rad_s=m.joint_speed_rad_s, max_accel_rad_s2=m.joint_accel_rad_s2, rate_hz=m.rate_hz),
+        PlanReply, r.params.timeouts.query_s)
+    return plan
 
 
 def move_joints(r: RunContext, alpha: list[float]) -> Step:
     """A joint-space move from `alpha_cmd`: the end of the last completed plan, or the measured angles
     (`arm_at_rest`) after anything interrupted the arm."""
-    m = r.params.motion
-    plan = yield Query(r.keys.kinematics_plan, PlanRequest(
-        **_hdr(r), mode=PlanMode.JOINT, start_alpha_rad=r.alpha_cmd, target_alpha_rad=alpha,
-        max_speed_rad_s=m.joint_speed_rad_s, max_accel_rad_s2=m.joint_accel_rad_s2, rate_hz=m.rate_hz),
-        PlanReply, r.params.timeouts.query_s)
+    plan = yield from plan_joints(r, r.alpha_cmd, alpha)
     yield from follow_plan(r, plan)
+
+
+def stage_segments(r: RunContext, direction: np.ndarray, segments: list[tuple[float, float]]) -> Step:
+    """Stage moves along `direction` (unit, robot base axes), one per (length mm, speed mm/s) segment, each
+    at its own speed: a fast approach, then the contact speed only where contact can happen. Segments of
+    zero length are skipped."""
+    for length, speed in segments:
+        if length > 1e-6:
+            yield from base(r, "move", delta_mm=direction * length, speed_mm_s=speed)
 
 
 def base(r: RunContext, cmd: str, station: str | None = None, delta_mm: np.ndarray | None = None,

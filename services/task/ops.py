@@ -1,7 +1,8 @@
 """What a procedure step can wait for: a query's reply, or a condition on the inputs, with a timeout.
 
 Steps are generators that yield these operations; the runner resumes them when the reply or the
-condition arrives in its inbox. Everything runs on the runner's one thread, and every timeout is measured
+condition arrives in its inbox; `all_of` runs several at once (a `Wait` on the first of their operations).
+Everything runs on the runner's one thread, and every timeout is measured
 on the runner's message clock (the newest `stamp_ns` received), so a replayed session takes exactly the
 same decisions as the live one.
 """
@@ -47,5 +48,49 @@ class Until:
     started_ns: int | None = field(default=None)
 
 
-Op = Query | Until
+@dataclass(eq=False)
+class Wait:
+    """Resume when the first of `ops` completes, with `(op, value, exc)`: a reply, a met condition, or the
+    failure (`StepFailed`, never thrown here) of one of them. The engine sends each query once, however
+    often it is yielded again; `all_of` builds on it. Identity, not equality, names an op."""
+
+    ops: list[Query | Until]
+
+
+Op = Query | Until | Wait
 Step = Generator[Op, Any, Any]
+
+
+def all_of(*steps: Step) -> Step:
+    """Run the step coroutines together (arm and stage at once); returns their results, in order.
+
+    Each branch yields `Query`/`Until` as a step does; their waits overlap. The first branch to fail ends
+    the others (their queries' replies are then ignored) and the failure goes on to the caller: the runner
+    stops every device as for any failed step.
+    """
+    gens = list(steps)
+    results: list[Any] = [None] * len(gens)
+    waiting: dict[int, Query | Until] = {}
+
+    def advance(i: int, value: Any, exc: BaseException | None) -> None:
+        try:
+            op = gens[i].throw(exc) if exc is not None else gens[i].send(value)
+        except StopIteration as stop:
+            waiting.pop(i, None)
+            results[i] = stop.value
+            return
+        if not isinstance(op, Query | Until):
+            raise TypeError(f"a branch of all_of yielded {type(op).__name__}, not a Query or an Until")
+        waiting[i] = op
+
+    try:
+        for i in range(len(gens)):
+            advance(i, None, None)
+        while waiting:
+            op, value, exc = yield Wait(list(waiting.values()))
+            i = next(k for k, o in waiting.items() if o is op)
+            advance(i, value, exc)
+    finally:
+        for g in gens:
+            g.close()
+    return results

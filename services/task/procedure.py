@@ -25,8 +25,17 @@ class Motion(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     joint_accel_rad_s2: Annotated[float, msgspec.Meta(gt=0.0, le=20.0)] = 1.5
     rate_hz: Annotated[float, msgspec.Meta(ge=10.0, le=500.0)] = 50.0
     base_speed_mm_s: Pos = 20.0
+    # Stage moves away from the patient with nothing in contact (placements over the holder and the rack,
+    # the descent to the contact zone, the lift above the sleeve, the clear after the release).
+    free_speed_mm_s: Pos = 50.0
     # Waiting for a motion's `done` event: its planned duration plus this.
     margin_s: TimeoutS = 3.0
+
+    def __post_init__(self) -> None:
+        # The contact speed is the slowest of the stage's: every contact segment is capped by it.
+        if self.slow_speed_mm_s > min(self.base_speed_mm_s, self.free_speed_mm_s):
+            raise ValueError(f"slow_speed_mm_s {self.slow_speed_mm_s} is above base_speed_mm_s "
+                             f"{self.base_speed_mm_s} or free_speed_mm_s {self.free_speed_mm_s}")
 
 
 class Timeouts(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
@@ -61,10 +70,18 @@ class Pick(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     slots_mm: Annotated[list[Offset], msgspec.Meta(min_length=1, max_length=64)] = msgspec.field(
         default_factory=lambda: [[-40.0, 0.0, 110.0]])
     approach_mm: Pos = 30.0
+    # The descent's last part before the handle, at the contact speed (then press_mm past it); the rest fast.
+    contact_mm: NonNeg = 5.0
     press_mm: NonNeg = 1.0  # past first contact, to compress the cup lip
     seal_kpa: Kpa = -20.0  # at or below this gauge pressure the seal is good
     lift_mm: Pos = 120.0
+    # The lift's first part, the swab still in its holder sleeve, at base_speed_mm_s; the rest fast.
+    sleeve_mm: NonNeg = 40.0
     retries: Count = 2
+
+    def __post_init__(self) -> None:
+        _within("pick.contact_mm", self.contact_mm, "approach_mm", self.approach_mm)
+        _within("pick.sleeve_mm", self.sleeve_mm, "lift_mm", self.lift_mm)
 
 
 class Sample(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
@@ -76,6 +93,9 @@ class Sample(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     entry_mm: Offset = msgspec.field(default_factory=lambda: [30.0, 0.0, 0.0])
     approach_mm: Pos = 20.0
     nominal_depth_mm: Pos = 100.0  # entry to the posterior pharyngeal wall
+    # The insertion at base_speed_mm_s stops this short of the nominal wall; then step_mm steps at the
+    # contact speed, each followed by a fresh force reading, until the force enters the window.
+    contact_mm: NonNeg = 10.0
     max_extra_mm: NonNeg = 12.0  # beyond nominal, searching for contact
     step_mm: Pos = 1.0
     force_min_n: ForceN = 0.3
@@ -87,6 +107,10 @@ class Sample(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     # The withdrawal after a fault or an abort with the swab in the mouth: slow, along the measured axis.
     withdraw_speed_mm_s: Pos = 5.0
 
+    def __post_init__(self) -> None:
+        _within("sample.contact_mm", self.contact_mm, "approach_mm + nominal_depth_mm",
+                self.approach_mm + self.nominal_depth_mm)
+
 
 class IntoTube(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     station: str = "tube_rack"
@@ -97,6 +121,15 @@ class IntoTube(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
         default_factory=lambda: {"t1": [-50.0, 0.0, 40.0]})
     approach_mm: Pos = 20.0
     depth_mm: Pos = 88.0  # swab tip below the rim: past the 80 mm break point, above the bottom
+    # At the contact speed: the tip's passage through the rim (from contact_mm above it to contact_mm
+    # below it) and the last settle_mm to the depth; the approach above and the shaft inside at
+    # base_speed_mm_s, as the mouth's insertion.
+    contact_mm: NonNeg = 5.0
+    settle_mm: NonNeg = 5.0
+
+    def __post_init__(self) -> None:
+        _within("into_tube.contact_mm", self.contact_mm, "approach_mm", self.approach_mm)
+        _within("into_tube.contact_mm + settle_mm", self.contact_mm + self.settle_mm, "depth_mm", self.depth_mm)
 
 
 class BreakOff(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
@@ -109,6 +142,11 @@ class BreakOff(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
 class Release(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     clear_mm: Pos = 40.0
     released_kpa: Kpa = -3.0  # at or above this gauge pressure the handle is free
+
+
+def _within(name: str, value: float, limit_name: str, limit: float) -> None:
+    if value > limit:
+        raise ValueError(f"{name} {value} is beyond {limit_name} {limit}")
 
 
 class ProcedureConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):

@@ -13,7 +13,7 @@ from services.interfaces.task import TaskStateName as S
 
 from . import moves as mv
 from .context import Mouth, RunContext
-from .ops import Step, StepFailed, Until
+from .ops import Step, StepFailed, Until, all_of
 from .recovery import aborting, await_unlatched, latched, withdrawing
 
 
@@ -54,6 +54,17 @@ def preflight(r: RunContext) -> Step:
     yield from mv.wait_input(r, "suction_hist", "a fresh suction reading", p.timeouts.services_s)
 
 
+def _arrive(r: RunContext, station: str, survey_deg: list[float], swab_held: bool) -> Step:
+    """Drive the stage to `station` while the arm takes its survey pose (and the model's tool pose for it
+    is fetched): both end where they would one after the other, the camera looks once both are at rest.
+
+    Safe together: a transfer starts where the last step left the tool (out of the holder, the mouth or
+    the tube), and a survey move only bends the arm toward its survey pose, never past it."""
+    survey = _rad(survey_deg)
+    yield from all_of(mv.base(r, "goto", station=station), mv.move_joints(r, survey),
+                      mv.tool_pose(r, survey, swab_held))
+
+
 def _place(r: RunContext, target: np.ndarray, swab_held: bool, speed: float | None = None) -> Step:
     """Bring the tool point to `target` with a base-stage move; the arm keeps its configuration.
 
@@ -75,16 +86,17 @@ def _check_axis(r: RunContext, swab_held: bool, want: np.ndarray, what: str, tol
 def pick_swab(r: RunContext) -> Step:
     p, pk = r.params, r.params.pick
     assert r.slot is not None and r.run_id is not None
-    yield from mv.base(r, "goto", station=pk.station)
-    yield from mv.move_joints(r, _rad(pk.survey_alpha_deg))
+    m = p.motion
+    yield from _arrive(r, pk.station, pk.survey_alpha_deg, swab_held=False)
     for attempt in range(pk.retries + 1):
         holder = yield from mv.locate(r, pk.object_id)
         handle = mv.at(holder, pk.slots_mm[r.slot])
         axis = holder[:3, 2]  # out of the holder's top face
         yield from _check_axis(r, False, -axis, "holder")
-        yield from _place(r, handle + axis * pk.approach_mm, swab_held=False)
-        yield from mv.base(r, "move", delta_mm=-axis * (pk.approach_mm + pk.press_mm),
-                           speed_mm_s=p.motion.slow_speed_mm_s)
+        yield from _place(r, handle + axis * pk.approach_mm, swab_held=False, speed=m.free_speed_mm_s)
+        # Down the holder axis: fast to contact_mm above the handle, then the contact speed onto it.
+        yield from mv.stage_segments(r, -axis, [(pk.approach_mm - pk.contact_mm, m.free_speed_mm_s),
+                                                (pk.contact_mm + pk.press_mm, m.slow_speed_mm_s)])
         yield from mv.suction(r, "on")
         try:
             yield from mv.wait_input(r, "suction_hist", "the suction seal", p.timeouts.seal_s,
@@ -99,7 +111,8 @@ def pick_swab(r: RunContext) -> Step:
                                  f"({f.message})") from f
             r.note(f"seal failed, re-grasping (attempt {attempt + 2})")
             continue
-        yield from mv.base(r, "move", delta_mm=axis * pk.lift_mm, speed_mm_s=p.motion.base_speed_mm_s)
+        yield from mv.stage_segments(r, axis, [(pk.sleeve_mm, m.base_speed_mm_s),
+                                               (pk.lift_mm - pk.sleeve_mm, m.free_speed_mm_s)])
         r.svc.consume_slot(r.slot, "used")  # the swab is out of its sleeve
         yield from mv.wait_input(r, "suction_hist", "the seal to hold after the lift", p.timeouts.seal_s,
                                  lambda s: _sealed(s, pk.seal_kpa))
@@ -108,8 +121,9 @@ def pick_swab(r: RunContext) -> Step:
 
 def go_to_patient(r: RunContext) -> Step:
     sp = r.params.sample
-    yield from mv.base(r, "goto", station=sp.station)
-    yield from mv.move_joints(r, _rad(sp.survey_alpha_deg))
+    # The arm straightens toward the mouth while the stage arrives: its reach along the mouth axis only grows
+    # to the survey pose's, where the station leaves the tip in front of the bite block (docs/station.md).
+    yield from _arrive(r, sp.station, sp.survey_alpha_deg, swab_held=True)
     mouth = yield from mv.locate(r, sp.object_id)
     entry = mv.at(mouth, sp.entry_mm)
     axis = -mouth[:3, 2]  # into the mouth
@@ -134,7 +148,7 @@ def sample(r: RunContext) -> Step:
     assert r.mouth is not None
     axis = r.mouth.axis
     r.entered = True  # from here on, any abort or fault first withdraws along the mouth axis
-    travel = sp.approach_mm + sp.nominal_depth_mm - 10.0  # fast part: stop short of the wall
+    travel = sp.approach_mm + sp.nominal_depth_mm - sp.contact_mm  # fast part: stop short of the wall
     yield from mv.base(r, "move", delta_mm=axis * travel, speed_mm_s=m.base_speed_mm_s)
     limit = sp.nominal_depth_mm + sp.max_extra_mm
     force = yield from _fresh_force(r)
@@ -150,8 +164,8 @@ def sample(r: RunContext) -> Step:
             sign = 1.0 if k % 2 == 0 else -1.0
             yield from mv.base(r, "move", delta_mm=lateral * sign * sp.stroke_mm, speed_mm_s=m.slow_speed_mm_s)
         yield from _dwell_in_window(r, sp.dwell_s)
-    if sp.strokes % 2 == 1 and sp.stroke_mm > 0:
-        yield from mv.base(r, "move", delta_mm=-lateral * sp.stroke_mm, speed_mm_s=m.slow_speed_mm_s)
+    # An odd number of strokes ends stroke_mm off the axis: the retract's move to the approach point undoes
+    # that too (it goes back by the measured offset), leaving the wall at once, so no separate move back.
 
 
 def retract(r: RunContext) -> Step:
@@ -165,16 +179,19 @@ def retract(r: RunContext) -> Step:
 def into_tube(r: RunContext) -> Step:
     tp, m = r.params.into_tube, r.params.motion
     assert r.tube is not None
-    yield from mv.base(r, "goto", station=tp.station)
-    yield from mv.move_joints(r, _rad(tp.survey_alpha_deg))
+    yield from _arrive(r, tp.station, tp.survey_alpha_deg, swab_held=True)
     rack = yield from mv.locate(r, tp.object_id)
     rim = mv.at(rack, tp.tubes[r.tube])
     up = rack[:3, 2]
     r.rim = (rim, up)
     r.rim_offset = r.base_offset.copy()
     yield from _check_axis(r, True, -up, "tube")
-    yield from _place(r, rim + up * tp.approach_mm, swab_held=True)
-    yield from mv.base(r, "move", delta_mm=-up * (tp.approach_mm + tp.depth_mm), speed_mm_s=m.slow_speed_mm_s)
+    yield from _place(r, rim + up * tp.approach_mm, swab_held=True, speed=m.free_speed_mm_s)
+    # Down the tube axis: the contact speed through the rim and for the last settle_mm, base speed between.
+    c = tp.contact_mm
+    yield from mv.stage_segments(r, -up, [(tp.approach_mm - c, m.base_speed_mm_s), (2 * c, m.slow_speed_mm_s),
+                                          (tp.depth_mm - c - tp.settle_mm, m.base_speed_mm_s),
+                                          (tp.settle_mm, m.slow_speed_mm_s)])
     r.svc.consume_tube(r.tube)  # the swab is in it: whatever happens next, that tube is used
 
 
@@ -182,25 +199,32 @@ def break_off(r: RunContext) -> Step:
     """Bend the swab about the rim in small steps until the bending reaction vanishes: the break.
 
     Each step tilts the tool with the tip section and moves the stage so that the swab still crosses the
-    rim at the same point: the swab pivots on the rim.
+    rim at the same point: the swab pivots on the rim. The tilt and the stage's compensation (at the contact
+    speed) run together, from the model's tool pose of the tilted arm; the next step's plan and pose are
+    fetched meanwhile, so a step costs its motion and one fresh force reading.
     """
     bp, tp = r.params.break_off, r.params.into_tube
     peak, bent = 0.0, 0.0
+    nxt = _tilted(r.alpha_cmd, bp.step_deg)
+    plan, T = yield from all_of(mv.plan_joints(r, r.alpha_cmd, nxt), mv.tool_pose(r, nxt, True))
     while bent < bp.max_bend_deg:
         bent += bp.step_deg
-        alpha = list(r.alpha_cmd)
-        alpha[3] += math.radians(bp.step_deg)
-        yield from mv.move_joints(r, alpha)
-        T = yield from mv.tool_pose(r, r.alpha_cmd, True)
         # The swab's rim crossing lies `depth_mm` up the swab from its tip.
         cross = T[:3, 3] - T[:3, 2] * tp.depth_mm
         rim = mv.still_at(r, r.rim[0], r.rim_offset)
-        yield from mv.base(r, "move", delta_mm=rim - cross, speed_mm_s=r.params.motion.slow_speed_mm_s)
+        branches = [mv.follow_plan(r, plan), mv.base(r, "move", delta_mm=rim - cross,
+                                                      speed_mm_s=r.params.motion.slow_speed_mm_s)]
+        after = _tilted(nxt, bp.step_deg)
+        if bent < bp.max_bend_deg:
+            branches += [mv.plan_joints(r, nxt, after), mv.tool_pose(r, after, True)]
+        done = yield from all_of(*branches)
         f = abs((yield from _fresh_force(r)))
         peak = max(peak, f)
         if peak > bp.force_drop_n and f < bp.force_drop_n:
             r.note(f"break detected at {bent:.1f} deg: bending reaction {peak:.2f} N -> {f:.2f} N")
             return
+        if len(done) == 4:
+            plan, T, nxt = done[2], done[3], after
     raise StepFailed("no_break", f"no break detected up to {bp.max_bend_deg:.0f} deg (peak force {peak:.2f} N)")
 
 
@@ -210,12 +234,13 @@ def release(r: RunContext) -> Step:
     yield from mv.wait_input(r, "suction_hist", "the handle to be released", r.params.timeouts.release_s,
                              lambda s: s.pressure_kpa >= rl.released_kpa and not s.sealed)
     _, up = r.rim
-    yield from mv.base(r, "move", delta_mm=up * rl.clear_mm, speed_mm_s=r.params.motion.base_speed_mm_s)
+    yield from mv.base(r, "move", delta_mm=up * rl.clear_mm, speed_mm_s=r.params.motion.free_speed_mm_s)
 
 
 def home(r: RunContext) -> Step:
-    yield from mv.base(r, "goto", station=r.params.home_station)
-    yield from mv.move_joints(r, [0.0, 0.0, 0.0, 0.0])
+    # Together: the stage leaves the rack (or wherever an abort left it, out of the mouth) while the arm
+    # straightens; in an abort the arm starts from its measured angles (recovery.aborting).
+    yield from all_of(mv.base(r, "goto", station=r.params.home_station), mv.move_joints(r, [0.0, 0.0, 0.0, 0.0]))
 
 
 STEPS = {
@@ -232,6 +257,13 @@ def make_step(r: RunContext, state: S) -> Step:
 # --- helpers ------------------------------------------------------------------------------------------
 def _rad(deg: list[float]) -> list[float]:
     return [math.radians(d) for d in deg]
+
+
+def _tilted(alpha: list[float], step_deg: float) -> list[float]:
+    """`alpha` with the tip section bent `step_deg` further (the break-off's tilt)."""
+    out = list(alpha)
+    out[3] += math.radians(step_deg)
+    return out
 
 
 def _sealed(s: Any, seal_kpa: float) -> bool:
