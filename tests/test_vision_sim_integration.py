@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import threading
 import time
 from collections.abc import Callable
@@ -206,3 +207,55 @@ def test_sim_and_tool_head_over_zenoh(start_service, session, keys, tmp_path):
         motors.close()
         for sub in (world, dets, frames, suction, force, status):
             sub.sub.undeclare()
+
+
+def _counts(output: str) -> tuple[int, int, int, int]:
+    import re
+
+    m_ = re.search(r"camera loop: (\d+) frames taken, (\d+) rendered, (\d+) detected, (\d+) JPEG encoded", output)
+    assert m_, output[-2000:]
+    taken, rendered, detected, encoded = (int(v) for v in m_.groups())
+    return taken, rendered, detected, encoded
+
+
+def test_tool_head_makes_only_what_is_subscribed_and_reuses_a_still_scene(start_service, session, keys, tmp_path):
+    """Nobody subscribed to detections or frames: the camera is read (status ok, no silence fault) but nothing is
+    rendered, detected or encoded. With a subscriber, a still scene is rendered about once per static_refresh_s
+    and its detections repeat frame after frame with their own stamps."""
+    cfg = tmp_path / "sim.toml"
+    cfg.write_text((ROOT / "configs/sim.toml").read_text().replace('start_station = "home"',
+                                                                   'start_station = "swab_holder"'))
+    status = Latest(session, keys.tool_status, ToolStatus)
+    motors = MotorFeed(session, keys.motors_state)
+    try:
+        motors.alpha = DOWN.copy()
+        start_service("sim", cfg)
+        start_service("kinematics")
+        vision = start_service("vision")
+        first = status.wait(lambda s: s.state is Health.OK and s.camera_ok, 15.0, "tool status ok")
+        # Past the 1 s frame timeout with nobody wanting an image: still ok, frames still arriving.
+        st = status.wait(lambda s: s.stamp_ns > first.stamp_ns + 1_500_000_000, 5.0, "a status 1.5 s later")
+        assert st.state is Health.OK and st.camera_ok and st.frame_age_s is not None and st.frame_age_s < 1.0, st
+        assert vision.stop() == 0
+        taken, rendered, detected, encoded = _counts(vision.output())
+        assert (taken, rendered, detected, encoded) == (0, 0, 0, 0)
+
+        dets = Latest(session, keys.tool_detections, Detections)
+        try:
+            vision = start_service("vision")
+            d0 = dets.wait(lambda x: any(e.object_id == "swab_holder" for e in x.detections), 15.0, "a detection")
+            dets.wait(lambda x: x.frame_seq >= d0.frame_seq + 20, 10.0, "20 more frames")
+            with dets.cv:
+                seen = [d for d in dets.items if d.detections]
+            pairs = list(itertools.pairwise(seen))
+            assert all(b.frame_stamp_ns > a.frame_stamp_ns and b.seq > a.seq for a, b in pairs)
+            # The same image again: the same marker poses, to the last bit, under new stamps.
+            assert any(a.detections[0].pose_camera == b.detections[0].pose_camera for a, b in pairs)
+        finally:
+            dets.sub.undeclare()
+        assert vision.stop() == 0
+        taken, rendered, detected, encoded = _counts(vision.output())
+        assert taken >= 20 and rendered < taken / 3 and detected == rendered, (taken, rendered, detected)
+    finally:
+        motors.close()
+        status.sub.undeclare()

@@ -44,6 +44,8 @@ class SimCameraConfig(msgspec.Struct, tag="sim", tag_field="type", forbid_unknow
     """Renders the tip camera from `sim/world` (the only vision code that may read it)."""
 
     render: RenderParams = msgspec.field(default_factory=RenderParams)
+    # A still scene (camera and markers where they were) is rendered again only this often; 0: every frame.
+    static_refresh_s: Annotated[float, msgspec.Meta(ge=0.0, le=60.0)] = 1.0
 
 
 class OpenCvCameraConfig(msgspec.Struct, tag="opencv", tag_field="type", forbid_unknown_fields=True, kw_only=True):

@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 import zenoh
 
-from services.common.bus import Node, publisher_options
+from services.common.bus import Node, matching, publisher_options
 from services.common.clock import WallClock, make_clock
 from services.common.config import resolve
 from services.common.inbox import Inbox
@@ -77,35 +77,68 @@ class CameraLoop:
         self.keys = node.keys
         self._det_seq, self._frame_seq = Sequencer(), Sequencer()
         self._frame_pub: Any = None
+        self._det_pub: Any = None
         self._next_jpeg = 0.0
+        # The last image and what was made of it: a still scene's camera hands the same array again.
+        self._image: Any = None
+        self._obs: list[Any] = []
+        self._jpeg: tuple[Any, bytes | None] = (None, None)
+        # Counts, logged at the end: frames taken as images, run through the detector, encoded as JPEG.
+        self.taken = self.detected = self.encoded = 0
 
     def run(self, stop: threading.Event) -> None:
-        # The registry's delivery and encoding (image/jpeg naming the FrameHeader of the attachment).
+        # The registry's delivery and encoding (image/jpeg naming the FrameHeader of the attachment). Both
+        # publishers are this loop's own, so it can ask Zenoh whether anyone subscribes to them (matching).
+        k = self.keys
         self._frame_pub = self.node.session.declare_publisher(
-            self.keys.tool_camera_frame, **publisher_options(self.keys.tool_camera_frame, self.keys.prefix))
+            k.tool_camera_frame, **publisher_options(k.tool_camera_frame, k.prefix))
+        self._det_pub = self.node.session.declare_publisher(
+            k.tool_detections, **publisher_options(k.tool_detections, k.prefix))
         link = DeviceLink("camera", "frame", self.camera.connect, self.camera.disconnect, (CameraError,),
                           self.health.set_camera, self.p.frame_timeout_s)
         times: collections.deque[float] = collections.deque(maxlen=30)
         timer = RateTimer(self.p.camera_rate_hz, stop)
+
+        def alive(now: float) -> None:
+            times.append(now)
+            fps = (len(times) - 1) / (times[-1] - times[0]) if len(times) > 1 and times[-1] > times[0] else 0.0
+            self.health.camera_ok(fps)
+
         try:
             while timer.wait():
                 now = time.monotonic()
+                # Only what someone subscribes to is made: detections at the camera rate, JPEG frames at
+                # frame_publish_hz. With neither wanted the camera is still read (its health and its
+                # silence fault stay live) but nothing is rendered, detected or encoded.
+                want_det = matching(self._det_pub)
+                want_jpeg = now >= self._next_jpeg and matching(self._frame_pub)
+                if not (want_det or want_jpeg):
+                    if link.poll(now, lambda: True if self.camera.keep_alive() else None):
+                        alive(now)
+                    continue
                 frame = link.poll(now, self.camera.read)
                 if frame is None:
                     continue
-                times.append(now)
-                fps = (len(times) - 1) / (times[-1] - times[0]) if len(times) > 1 and times[-1] > times[0] else 0.0
-                self.health.camera_ok(fps)
-                self._process(frame.image, frame.stamp_ns, frame.seq)
-                if now >= self._next_jpeg:
+                alive(now)
+                self.taken += 1
+                if want_det:
+                    self._process(frame.image, frame.stamp_ns, frame.seq)
+                if want_jpeg:
                     self._next_jpeg = now + 1.0 / self.p.frame_publish_hz
                     self._publish_jpeg(frame.image, frame.stamp_ns, frame.seq)
         finally:
             link.close()
             self._frame_pub.undeclare()
+            self._det_pub.undeclare()
+            renders = getattr(self.camera, "renders", None)
+            log.info("camera loop: %d frames taken, %s rendered, %d detected, %d JPEG encoded", self.taken,
+                     "-" if renders is None else renders, self.detected, self.encoded)
 
     def _process(self, image: np.ndarray, stamp_ns: int, frame_seq: int) -> None:
-        obs = self.detector.detect(image)
+        if image is not self._image:
+            self._image, self._obs = image, self.detector.detect(image)
+            self.detected += 1
+        obs = self._obs
         tip = self.tips.nearest(stamp_ns, int(self.p.tip_max_skew_s * 1e9))
         if tip is None:
             latest = self.tips.latest_stamp()
@@ -124,20 +157,24 @@ class CameraLoop:
             )
             for o in obs
         ]
-        self.node.publish(self.keys.tool_detections, Detections(
+        self._det_pub.put(encode(Detections(
             stamp_ns=stamp_ns, seq=self._det_seq.next(), frame_stamp_ns=stamp_ns, frame_seq=frame_seq,
             tip_stamp_ns=tip_stamp, camera=self.p.camera_name, detections=dets,
-        ))
+        )))
 
     def _publish_jpeg(self, image: np.ndarray, stamp_ns: int, frame_seq: int) -> None:
-        ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, self.p.jpeg_quality])
-        if not ok:
+        if self._jpeg[0] is not image:
+            ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, self.p.jpeg_quality])
+            self._jpeg = (image, buf.tobytes() if ok else None)
+            self.encoded += 1
+        data = self._jpeg[1]
+        if data is None:
             log.warning("JPEG encoding failed for frame %d", frame_seq)
             return
         h, w = image.shape[:2]
         header = FrameHeader(stamp_ns=stamp_ns, seq=self._frame_seq.next(), frame_seq=frame_seq, width_px=w,
                              height_px=h, camera=self.p.camera_name)
-        self._frame_pub.put(buf.tobytes(), attachment=encode(header))
+        self._frame_pub.put(data, attachment=encode(header))
 
 
 class VisionService:

@@ -69,6 +69,15 @@ class Camera(ABC):
     def read(self) -> Frame | None:
         """The next frame, or None when none is ready yet (not an error); raises CameraError."""
 
+    def keep_alive(self) -> bool:
+        """Take the device's next frame without producing an image, while nobody wants images; raises CameraError.
+
+        True when one arrived (the camera is alive), False when none is ready yet. The default reads and
+        drops the frame, so a real camera's buffer never fills with stale frames; the simulated camera
+        skips the rendering.
+        """
+        return self.read() is not None
+
 
 class ToolSensor(ABC):
     @abstractmethod

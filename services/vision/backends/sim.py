@@ -44,6 +44,14 @@ class _WorldFeed:
                 log.debug("undeclare failed: %s", exc)
             self._sub = None
 
+    def arrived(self) -> bool:
+        """Whether a sample arrived since the last call, without decoding it (the feed is alive)."""
+        try:
+            self._latest.pop()
+        except IndexError:
+            return False
+        return True
+
     def newest(self) -> WorldState | None:
         """A world state newer than the last one returned, or None."""
         try:
@@ -61,12 +69,26 @@ class _WorldFeed:
 
 
 class SimCamera(Camera):
-    """Renders the tip camera from the simulator's true camera and marker poses."""
+    """Renders the tip camera from the simulator's true camera and marker poses.
+
+    A static scene (camera and marker poses exactly as in the last rendered frame) is not rendered again
+    for `static_refresh_s`: the frame keeps the last image (the same array, so the tool head's detector and
+    JPEG encoder reuse their results too) with the new world stamp. Only the lighting drift and the
+    sensor noise, which nothing under test reads off a still scene, then change less often.
+    """
 
     def __init__(self, cfg: SimCameraConfig, intr: Intrinsics, dictionary: str, ctx: BackendContext) -> None:
         self.renderer = MarkerRenderer(intr, dictionary, cfg.render)
         self.feed = _WorldFeed(ctx)
+        self.refresh_ns = int(cfg.static_refresh_s * 1e9)
         self._seq = 0
+        self._image: Any = None
+        self._scene: tuple[Any, ...] | None = None
+        self._rendered_ns = 0
+        self.renders = 0  # frames actually rendered (the rest reused a still scene's image)
+
+    def keep_alive(self) -> bool:
+        return self.feed.arrived()
 
     def connect(self) -> None:
         self.feed.open()
@@ -81,9 +103,15 @@ class SimCamera(Camera):
             raise CameraError(str(exc)) from exc
         if w is None:
             return None
-        to_cam = g.inv(g.unflat(w.robot.camera_pose_world))
-        views = [MarkerView(mk.id, mk.size_mm, to_cam @ g.unflat(mk.pose_world)) for mk in w.markers]
-        image = self.renderer.render(views, w.stamp_ns * 1e-9)
+        scene = (tuple(w.robot.camera_pose_world), tuple((mk.id, mk.size_mm, tuple(mk.pose_world)) for mk in w.markers))
+        if (self._image is None or scene != self._scene or self.refresh_ns == 0
+                or not 0 <= w.stamp_ns - self._rendered_ns < self.refresh_ns):
+            to_cam = g.inv(g.unflat(w.robot.camera_pose_world))
+            views = [MarkerView(mk.id, mk.size_mm, to_cam @ g.unflat(mk.pose_world)) for mk in w.markers]
+            self._image = self.renderer.render(views, w.stamp_ns * 1e-9)
+            self._scene, self._rendered_ns = scene, w.stamp_ns
+            self.renders += 1
+        image = self._image
         self._seq += 1
         return Frame(image=image, stamp_ns=w.stamp_ns, seq=self._seq)
 
