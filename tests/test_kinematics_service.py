@@ -156,3 +156,61 @@ def test_state_follows_motor_states(start_service, session, keys):
     finally:
         sub.undeclare()
         pub.undeclare()
+
+
+def test_repeated_motor_states_reuse_the_state_and_unwatched_ones_are_caught_up(start_service, session, keys):
+    """A motor set at rest repeats its lengths: every motor state still gets its own kinematics state (its stamp
+    and source seq), equal to the first in everything else; after a time with nobody subscribed, the first
+    state for the new lengths is computed from them."""
+    start_service("kinematics")
+    got: list[KinematicsState] = []
+    cv = threading.Condition()
+
+    def on_state(s: zenoh.Sample) -> None:
+        with cv:
+            got.append(decode(s.payload.to_bytes(), KinematicsState))
+            cv.notify_all()
+
+    def until(pred, what: str) -> None:
+        with cv:
+            assert cv.wait_for(pred, 10.0), what
+
+    pub = session.declare_publisher(keys.motors_state)
+    sub = session.declare_subscriber(keys.kinematics_state, on_state)
+    try:
+        cables = m.cable_lengths(MODEL, ALPHA).tolist()
+        for k in range(50):  # until the subscription is routed
+            pub.put(encode(_motor_state(cables, k, 1000 + k)))
+            with cv:
+                if cv.wait_for(lambda: got, 0.2):
+                    break
+        n = len(got)
+        for k in range(5):
+            pub.put(encode(_motor_state(cables, 100 + k, 5000 + k)))
+        until(lambda: len(got) >= n + 5, "a state per repeated motor state")
+        first, rest = got[0], [s for s in got if s.source_seq >= 100]
+        assert [s.source_seq for s in rest] == [100, 101, 102, 103, 104]
+        assert [s.stamp_ns for s in rest] == [5000, 5001, 5002, 5003, 5004]
+        assert len({s.seq for s in got}) == len(got)
+        for s in rest:
+            assert (s.alpha_rad, s.tip_pose, s.tool_pose, s.backbone_mm) == \
+                (first.alpha_rad, first.tip_pose, first.tool_pose, first.backbone_mm)
+    finally:
+        sub.undeclare()
+    other = [0.1, 0.2, -0.3, 0.4]
+    for k in range(5):  # nobody subscribed: nothing to compute
+        pub.put(encode(_motor_state(m.cable_lengths(MODEL, other).tolist(), 200 + k, 6000 + k)))
+    got.clear()
+    sub = session.declare_subscriber(keys.kinematics_state, on_state)
+    try:
+        third = [-0.2, 0.3, 0.1, -0.4]
+        for k in range(50):
+            pub.put(encode(_motor_state(m.cable_lengths(MODEL, third).tolist(), 300 + k, 7000 + k)))
+            with cv:
+                if cv.wait_for(lambda: got, 0.2):
+                    break
+        assert got and got[0].source_seq >= 300, [s.source_seq for s in got]
+        np.testing.assert_allclose(got[0].alpha_rad, third, atol=1e-9)
+    finally:
+        sub.undeclare()
+        pub.undeclare()

@@ -7,10 +7,11 @@ import math
 import queue
 import threading
 
+import msgspec
 import numpy as np
 import zenoh
 
-from services.common.bus import BusConfig, Node, RequestFailed
+from services.common.bus import BusConfig, Node, RequestFailed, matching
 from services.common.clock import make_clock
 from services.common.config import resolve
 from services.common.messages import CodecError, decode
@@ -21,10 +22,8 @@ from services.interfaces.kinematics import (
     IkReply,
     IkRequest,
     KinematicsState,
-    PlanMode,
     PlanReply,
     PlanRequest,
-    Setpoint,
 )
 from services.interfaces.motors import MotorState
 from services.robot_model import ik as ik_mod
@@ -32,6 +31,7 @@ from services.robot_model import model as m
 from services.robot_model import plan as plan_mod
 from services.robot_model.robot import RobotModel, load_model
 
+from . import plans
 from .config import KinematicsConfig
 
 log = logging.getLogger(__name__)
@@ -46,13 +46,21 @@ def _flat(T: np.ndarray) -> list[float]:
 class KinematicsService:
     """Answers FK/IK/plan queries and turns every motor state into a kinematics state, on one thread."""
 
-    def __init__(self, cfg: KinematicsConfig, node: Node, model: RobotModel) -> None:
+    def __init__(self, cfg: KinematicsConfig, node: Node, model: RobotModel,
+                 cable_limits: plan_mod.CableLimits | None = None) -> None:
         self.cfg = cfg.kinematics
+        self.cable_limits = cable_limits  # every plan keeps the cables within them (the motors' config)
         self.node = node
         self.model = model
         self.keys = node.keys
-        self._alpha = np.zeros(4)  # the latest estimate: default start of IK and plans
+        self._alpha_est = np.zeros(4)  # the latest estimate: default start of IK and plans
         self._bad_state = ThrottledLog(log, "motor state rejected")
+        # The last motor state's cable lengths and what was computed from them: a motor set at rest
+        # repeats its lengths exactly (integer steps), so its states reuse the FK instead of redoing it.
+        self._cables: tuple[float, ...] | None = None
+        self._computed: tuple[tuple[float, ...], KinematicsState] | None = None
+        self._state_pub: zenoh.Publisher | None = None
+        self.fk_runs = 0  # robot states computed (the others reused one, or had nobody subscribed)
 
     def declare(self) -> None:
         k = self.keys
@@ -60,6 +68,18 @@ class KinematicsService:
         self.node.queryable(k.kinematics_ik, "ik")
         self.node.queryable(k.kinematics_plan, "plan")
         self.node.subscribe(k.motors_state, "motor_state")
+        self._state_pub = self.node.publisher(k.kinematics_state)
+
+    @property
+    def _alpha(self) -> np.ndarray:
+        """The latest estimated angles, computed from the last motor state when it was not yet."""
+        if self._cables is not None and (self._computed is None or self._computed[0] != self._cables):
+            try:
+                self._alpha_est = m.cable_fk(self.model, list(self._cables), tol_mm=self.cfg.cable_tol_mm).alpha
+            except ValueError as exc:
+                self._bad_state(exc)
+            self._cables = None  # judged once: a bad state keeps the previous estimate, as before
+        return self._alpha_est
 
     def run(self, stop: threading.Event) -> None:
         while not stop.is_set():
@@ -137,67 +157,55 @@ class KinematicsService:
 
     def plan(self, req: PlanRequest) -> PlanReply:
         start = self._alpha if req.start_alpha_rad is None else np.asarray(req.start_alpha_rad)
-        try:
-            start = m.check_alpha(self.model, start, "start_alpha_rad")
-            if req.mode is PlanMode.CARTESIAN:
-                if req.target_mm is None:
-                    raise RequestFailed("bad_request", "a cartesian plan needs target_mm")
-                p = plan_mod.plan_cartesian(
-                    self.model, start, req.target_mm, direction=req.direction,
-                    max_speed=req.max_speed_mm_s, max_accel=req.max_accel_mm_s2,
-                    rate_hz=req.rate_hz, swab_held=req.swab_held,
-                )
-            else:
-                if req.target_alpha_rad is None:
-                    raise RequestFailed("bad_request", "a joint plan needs target_alpha_rad")
-                p = plan_mod.plan_joint(
-                    self.model, start, req.target_alpha_rad,
-                    max_speed=req.max_speed_rad_s, max_accel=req.max_accel_rad_s2,
-                    rate_hz=req.rate_hz, swab_held=req.swab_held,
-                )
-        except plan_mod.PlanError as exc:
-            raise RequestFailed("plan_failed", str(exc)) from exc
-        except ValueError as exc:
-            raise RequestFailed("bad_request", str(exc)) from exc
-        points = [
-            Setpoint(t_s=float(t), cable_mm=[float(c) for c in cab], alpha_rad=[float(a) for a in al])
-            for t, cab, al in zip(p.t_s, p.cable_mm, p.alpha, strict=True)
-        ]
-        return PlanReply(
-            id=req.id, stamp_ns=self.node.clock.now_ns(), seq=self.node.seq(self.keys.kinematics_plan),
-            rate_hz=req.rate_hz, duration_s=float(p.t_s[-1]), points=points,
-            max_cable_speed_mm_s=float(np.max(p.max_cable_speed_mm_s)),
-        )
+        p = plans.make_plan(self.model, req, start, self.cable_limits)
+        return plans.reply(p, req, self.node.clock.now_ns(), self.node.seq(self.keys.kinematics_plan))
 
     # --- state ----------------------------------------------------------------------------------
     def on_motor_state(self, sample: zenoh.Sample) -> None:
         try:
             ms = decode(sample.payload.to_bytes(), MotorState)
-            res = m.cable_fk(self.model, ms.cable_mm(), tol_mm=self.cfg.cable_tol_mm)
-        except (CodecError, ValueError) as exc:
+        except CodecError as exc:
             # A bad state is not published as a robot pose; it is counted and logged (rate limited).
             self._bad_state(exc)
             return
-        self._alpha = res.alpha
-        pts, idx = m.backbone(self.model, res.alpha, self.cfg.backbone_samples)
-        state = KinematicsState(
-            stamp_ns=ms.stamp_ns, seq=self.node.seq(self.keys.kinematics_state), source_seq=ms.seq,
-            alpha_rad=[float(a) for a in res.alpha], cable_mm=ms.cable_mm(),
-            tip_pose=_flat(m.fk(self.model, res.alpha)),
-            tool_pose=_flat(m.tool_pose(self.model, res.alpha, False)),
-            backbone_mm=pts.tolist(), section_end_index=[int(i) for i in idx[1:]],
-            cable_residual_mm=float(np.max(np.abs(res.residual_mm))),
-        )
+        cables = tuple(ms.cable_mm())
+        pub = self._state_pub
+        if pub is not None and not matching(pub):
+            # Nobody subscribes to the robot state: keep the lengths, compute the angles only when a query
+            # needs them as its default start (`_alpha`).
+            self._cables = cables
+            return
+        if self._computed is None or self._computed[0] != cables:
+            try:
+                res = m.cable_fk(self.model, list(cables), tol_mm=self.cfg.cable_tol_mm)
+            except ValueError as exc:
+                self._bad_state(exc)
+                return
+            pts, idx = m.backbone(self.model, res.alpha, self.cfg.backbone_samples)
+            self._computed = (cables, KinematicsState(
+                stamp_ns=ms.stamp_ns, seq=0, source_seq=ms.seq,
+                alpha_rad=[float(a) for a in res.alpha], cable_mm=list(cables),
+                tip_pose=_flat(m.fk(self.model, res.alpha)),
+                tool_pose=_flat(m.tool_pose(self.model, res.alpha, False)),
+                backbone_mm=pts.tolist(), section_end_index=[int(i) for i in idx[1:]],
+                cable_residual_mm=float(np.max(np.abs(res.residual_mm))),
+            ))
+            self._alpha_est, self._cables = res.alpha, None
+            self.fk_runs += 1
+        # The same robot state as the last one computed, stamped as this motor state.
+        state = msgspec.structs.replace(self._computed[1], stamp_ns=ms.stamp_ns,
+                                        seq=self.node.seq(self.keys.kinematics_state), source_seq=ms.seq)
         self.node.publish(self.keys.kinematics_state, state)
 
 
 def main(cfg: KinematicsConfig, config_path: str = "configs/kinematics.toml") -> None:
     model = load_model(resolve(config_path, cfg.kinematics.robot))
+    cable_limits = plans.load_cable_limits(resolve(config_path, cfg.kinematics.motors), model)
     stop = threading.Event()
     stop_on_signals(stop)
     node = Node(SERVICE, cfg.bus, make_clock(cfg.kinematics.clock))
     try:
-        svc = KinematicsService(cfg, node, model)
+        svc = KinematicsService(cfg, node, model, cable_limits)
         svc.declare()
         node.announce()
         log.info("kinematics service up (prefix %s)", cfg.bus.prefix)
