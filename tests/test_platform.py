@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 import signal
@@ -30,6 +31,8 @@ from services.interfaces.platform import (
 )
 from services.interfaces.safety import EStop, Heartbeat
 from services.interfaces.sim import WorldState
+from services.sim.config import load_config as load_sim_config
+from services.sim.stage_motion import stop_time_s
 
 from .conftest import ROOT, free_port
 from .latch_client import assert_bad_clears_refused, old_clear_fault, one_clear, wait_released
@@ -39,6 +42,13 @@ pytestmark = pytest.mark.integration
 PERIOD_S = 1 / 50.0  # configs/platform.toml rate_hz
 DEADMAN_S = 0.1
 LINK_TIMEOUT_S = 0.1  # configs/sim.toml [sim.stage].link_timeout_s
+SIM_STAGE = load_sim_config(str(ROOT / "configs/sim.toml")).sim.stage
+STOP_20_S = stop_time_s(20.0, SIM_STAGE.limits())  # a controlled stop from a 20 mm/s move (0.13 s)
+
+
+def ramps_s(speed: float) -> float:
+    """At most what the ramps of a rest-to-rest move add to its constant-speed time."""
+    return 2.0 * (speed / SIM_STAGE.accel_mm_s2 + SIM_STAGE.accel_mm_s2 / SIM_STAGE.jerk_mm_s3)
 
 
 class Watch:
@@ -187,7 +197,8 @@ def test_starts_disabled_then_enable_move_goto_stop(start_service, session, keys
         rep = c(BaseCmd.MOVE, delta_mm=[5.0, -4.0, 10.0], speed_mm_s=100.0, wait=True)
         assert rep.result == "arrived" and rep.reason is DoneReason.COMPLETED and not rep.moving
         assert rep.offset_mm == pytest.approx([5.0, -4.0, 10.0], abs=1e-6) and rep.status is BaseStatus.IDLE
-        assert rep.duration_s == pytest.approx(math.hypot(5.0, 4.0, 10.0) / 100.0, rel=1e-6)
+        const_s = math.hypot(5.0, 4.0, 10.0) / 100.0  # the old constant-speed time; jerk-limited ramps add to it
+        assert const_s < rep.duration_s < const_s + ramps_s(100.0)
         ev = w.wait(BaseEvent, lambda e: e.kind is BaseEventKind.DONE and e.cmd_id == rep.id)
         assert ev.reason is DoneReason.COMPLETED and ev.client == "task"
         rep = c(BaseCmd.GOTO, station="patient", wait=True)
@@ -199,8 +210,9 @@ def test_starts_disabled_then_enable_move_goto_stop(start_service, session, keys
             c(BaseCmd.MOVE, delta_mm=[0.0, 0.0, 100.0], speed_mm_s=20.0, wait=True)))
         k = w.n(BaseState)
         mover.start()
-        st = w.wait(BaseState, lambda s: s.moving, after=k)
+        st = w.wait(BaseState, lambda s: s.moving and s.velocity_mm_s[2] > 19.99, after=k)  # after its ramp
         assert st.status is BaseStatus.MOVING and st.velocity_mm_s == pytest.approx([0.0, 0.0, 20.0], abs=1e-6)
+        assert all(0.0 <= s.velocity_mm_s[2] <= 20.0 + 1e-6 for s in w.since(BaseState, k))
         c.reject(BaseCmd.GOTO, "busy", station="home")
         stop = c(BaseCmd.STOP)
         assert stop.result == "stopped" and not stop.moving and stop.velocity_mm_s == [0.0, 0.0, 0.0]
@@ -321,11 +333,18 @@ def test_deadman_stops_the_stage_when_the_heartbeat_stops(start_service, session
             c(BaseCmd.MOVE, delta_mm=[0.0, 0.0, 100.0], speed_mm_s=20.0, wait=True)))
         mover.start()
         w.wait(BaseState, lambda s: s.moving, after=k)
+        w.wait(BaseState, lambda s: s.velocity_mm_s[2] > 19.99, after=k)  # at speed
         last = c.silence()
+        began = w.wait(BaseState, lambda s: s.velocity_mm_s[2] < 19.99 and s.stamp_ns > last, after=k)
         stopped = w.wait(BaseState, lambda s: not s.moving and s.stamp_ns > last, after=k)
-        dt = (stopped.stamp_ns - last) / 1e9
-        print(f"last heartbeat -> stage stopped: {dt * 1e3:.1f} ms (deadman {DEADMAN_S * 1e3:.0f} ms)")
-        assert DEADMAN_S <= dt <= 0.150
+        t_began, dt = (began.stamp_ns - last) / 1e9, (stopped.stamp_ns - last) / 1e9
+        print(f"last heartbeat -> stage decelerating: {t_began * 1e3:.1f} ms (deadman {DEADMAN_S * 1e3:.0f} ms), "
+              f"at rest: {dt * 1e3:.1f} ms (the stop ramp from 20 mm/s: {STOP_20_S * 1e3:.0f} ms)")
+        assert DEADMAN_S <= t_began <= 0.150 + PERIOD_S  # the stop is commanded, then seen one cycle later
+        assert dt - t_began <= STOP_20_S + 2 * PERIOD_S + 0.03
+        # A controlled stop: only slowing down, within the stage's deceleration.
+        ramp = [s for s in w.since(BaseState, k) if began.seq - 1 <= s.seq <= stopped.seq]
+        assert all(b.velocity_mm_s[2] <= a.velocity_mm_s[2] + 1e-6 for a, b in itertools.pairwise(ramp))
         mover.join(10.0)
         assert waiting and waiting[0].result == "stopped" and waiting[0].reason is DoneReason.DEADMAN
         ev = w.wait(BaseEvent, lambda e: e.kind is BaseEventKind.DONE and e.reason is DoneReason.DEADMAN)
@@ -352,7 +371,7 @@ def test_sim_stage_stops_by_itself_when_the_platform_freezes_and_holds_after(sta
             print(f"platform frozen -> sim stage stopped: {dt * 1e3:.1f} ms ({text})")
             silent = float(text.split("for ")[1].split(" s")[0])
             assert LINK_TIMEOUT_S - 0.001 <= silent <= LINK_TIMEOUT_S + 0.05  # the text rounds to 1 ms
-            assert dt <= LINK_TIMEOUT_S + 0.1
+            assert dt <= LINK_TIMEOUT_S + 0.1 + STOP_20_S  # with its stop ramp
         finally:
             os.kill(pid, signal.SIGCONT)
         # Back: the platform finds the controller's latched fault and holds until the operator's clear.
@@ -376,7 +395,7 @@ def test_platform_killed_mid_move_sim_stage_stops_and_a_new_platform_holds(start
         st = w.wait(WorldState, lambda x: not x.base.moving, after=w.n(WorldState))
         dt = (st.stamp_ns - killed) / 1e9
         print(f"platform killed -> sim stage stopped: {dt * 1e3:.1f} ms")
-        assert any("link timeout" in e for e in st.events) and dt <= LINK_TIMEOUT_S + 0.1
+        assert any("link timeout" in e for e in st.events) and dt <= LINK_TIMEOUT_S + 0.1 + STOP_20_S
         # A new platform process starts disabled, finds the controller's latched fault and holds.
         k = w.n(BaseState)
         start_service("platform")
@@ -429,7 +448,7 @@ def test_router_killed_mid_move_sim_stage_stops(own_router, tmp_path):
         moved = after.base.offset_mm[2] - last.base.offset_mm[2]
         print(f"router closed: {text}; travel after the last sample before: {moved:.2f} mm")
         assert LINK_TIMEOUT_S - 0.001 <= silent <= LINK_TIMEOUT_S + 0.05  # the text rounds to 1 ms
-        assert not after.base.moving and 0.0 <= moved <= 20.0 * (LINK_TIMEOUT_S + 0.15)
+        assert not after.base.moving and 0.0 <= moved <= 20.0 * (LINK_TIMEOUT_S + 0.15 + STOP_20_S / 2)
         # The platform holds too: the link was lost and the controller latched its fault.
         st = w.wait(BaseState, lambda x: x.status is BaseStatus.FAULT, timeout=10.0, after=w.n(BaseState))
         assert not st.moving

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Iterator
-from pathlib import Path
+from pathlib import Path as FsPath
 
 import pytest
 
@@ -12,7 +12,7 @@ from services.common import lineproto as lp
 from services.common.bus import RequestError
 from services.interfaces.platform import BaseCmd, BaseState, BaseStatus
 from services.platform import protocol as sp
-from services.platform.backends import Goto, Move, Refused, Stop
+from services.platform.backends import Goto, Move, Path, Refused, Stop
 from services.platform.backends.serial import SerialStageBackend
 from services.platform.config import SerialBackendConfig, StationSpec
 
@@ -34,7 +34,7 @@ def config(port: str, **kw: object) -> SerialBackendConfig:
 
 
 @pytest.fixture
-def emu(tmp_path: Path) -> Iterator[StageEmulator]:
+def emu(tmp_path: FsPath) -> Iterator[StageEmulator]:
     e = StageEmulator(link=tmp_path / "stage")
     try:
         yield e
@@ -83,6 +83,10 @@ def test_goto_move_limits_stop_and_hold(emu):
             with pytest.raises(Refused) as ei:
                 b.send_command(cmd)
             assert ei.value.code == code
+        # The line protocol cannot blend a path: refused, never run as something else (docs/platform.md).
+        with pytest.raises(Refused) as ei:
+            b.send_command(Path((((0.0, 0.0, 10.0), 20.0), ((0.0, 0.0, 5.0), 8.0))))
+        assert ei.value.code == "unsupported" and "consecutive moves" in str(ei.value)
         assert len(emu.commands) == n, "a refused command reached the controller"
         dur = b.send_command(Goto("patient"))
         assert dur == pytest.approx(470.0 / 250.0, rel=1e-3) and b.read_state().moving
@@ -172,7 +176,7 @@ def test_unplugged_controller_latches_then_reconnects_and_holds(emu):
 @pytest.mark.integration
 def test_platform_service_on_the_serial_stage(start_service, session, keys, emu, tmp_path):
     cfg = tmp_path / "platform.toml"
-    text = (Path(__file__).resolve().parents[1] / "configs/real/platform.toml").read_text()
+    text = (FsPath(__file__).resolve().parents[1] / "configs/real/platform.toml").read_text()
     cfg.write_text(text.replace('port = "/dev/cruciswab-stage"', f'port = "{emu.port}"'))
     w = Watch(session, keys)
     c = Client(session, keys)
