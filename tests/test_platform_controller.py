@@ -6,8 +6,8 @@ import pytest
 
 from services.common.bus import RequestFailed
 from services.common.clock import WallClock
-from services.interfaces.platform import BaseCmd, BaseEventKind, BaseRequest, BaseStatus, DoneReason
-from services.platform.backends import Goto, Move, Refused, StageBackend, StageCommand, StageReading, Stop
+from services.interfaces.platform import BaseCmd, BaseEventKind, BaseRequest, BaseSegment, BaseStatus, DoneReason
+from services.platform.backends import Goto, Move, Path, Refused, StageBackend, StageCommand, StageReading, Stop
 from services.platform.config import PlatformParams
 from services.platform.controller import Controller
 
@@ -30,12 +30,12 @@ class FakeStage(StageBackend):
         return StageReading(**{**self.r.__dict__, "offset_mm": list(self.r.offset_mm)})
 
     def send_command(self, cmd: StageCommand) -> float:
-        if isinstance(cmd, (Goto, Move)):
+        if isinstance(cmd, (Goto, Move, Path)):
             if self.refuse is not None:
                 raise self.refuse  # refused by the controller: nothing started
             self.r.moving = True
         self.sent.append(cmd)
-        if isinstance(cmd, (Goto, Move)):
+        if isinstance(cmd, (Goto, Move, Path)):
             return 2.0
         if isinstance(cmd, Stop) and not self.stubborn:
             self.r.moving = False
@@ -147,4 +147,35 @@ def test_refusals_start_nothing():
     with pytest.raises(RequestFailed) as ei:
         g.c.apply(BaseRequest(id="x", stamp_ns=0, seq=0, cmd=BaseCmd.MOVE, delta_mm=[0.0, 0.0, 1.0]), "x")
     assert ei.value.code == "no_client"
-    assert not [s for s in g.b.sent if isinstance(s, (Goto, Move))]
+    assert not [s for s in g.b.sent if isinstance(s, (Goto, Move, Path))]
+
+
+def test_a_path_is_checked_segment_by_segment_before_anything_is_sent():
+    g = Rig()
+    g.req(BaseCmd.ENABLE)
+    g.cycle()
+
+    def path(*segs: tuple[list[float], float], **kw: object) -> str:
+        return g.req(BaseCmd.PATH, segments=[BaseSegment(delta_mm=d, speed_mm_s=v) for d, v in segs], **kw)
+
+    for segs, code, text in (
+        ((([0.0, 0.0, 5.0], 20.0), ([0.0, 0.0, 0.0005], 8.0)), "bad_request", "path segment 2"),
+        ((([0.0, 0.0, 5.0], 20.0), ([0.0, 0.0, 5.0], 200.0)), "out_of_range", "path segment 2: speed 200"),
+        ((([0.0, 0.0, 100.0], 0.2), ([0.0, 0.0, 1.0], 8.0)), "out_of_range", "max_motion_s"),
+    ):
+        with pytest.raises(RequestFailed) as ei:
+            path(*segs)
+        assert ei.value.code == code and text in str(ei.value), ei.value
+    with pytest.raises(RequestFailed) as ei:
+        path(([0.0, 0.0, 5.0], 20.0), station="home")
+    assert ei.value.code == "bad_request" and "segments" in str(ei.value)
+    with pytest.raises(RequestFailed) as ei:
+        g.req(BaseCmd.PATH)
+    assert ei.value.code == "bad_request"
+    assert not [s for s in g.b.sent if isinstance(s, (Goto, Move, Path))] and g.c.status is BaseStatus.IDLE
+    rid = path(([0.0, 0.0, 5.0], 20.0), ([1.0, 0.0, 2.0], 8.0), wait=True)
+    assert g.b.sent[-1] == Path((((0.0, 0.0, 5.0), 20.0), ((1.0, 0.0, 2.0), 8.0)))
+    assert g.c.status is BaseStatus.MOVING and g.c.motion is not None and g.c.motion.cmd is BaseCmd.PATH
+    g.b.r.moving = False
+    out = g.cycle()
+    assert out[rid].result == "arrived" and out[rid].reason is DoneReason.COMPLETED  # type: ignore[attr-defined]
