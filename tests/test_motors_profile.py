@@ -119,3 +119,52 @@ def test_check_track_accepts_a_sampled_profile_and_refuses_too_fast_ones():
     tr = prof.Track(t, x)
     np.testing.assert_allclose(tr.sample(p.T / 2), p.sample(p.T / 2)[0], atol=5.0)
     np.testing.assert_allclose(tr.sample(p.T + 1), [800, -300])
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.lists(st.floats(min_value=-2000, max_value=2000).map(lambda v: 0.0 if abs(v) < 1e-6 else v),
+                min_size=N, max_size=N), st.floats(min_value=-1.0, max_value=1.0), alim, jlim)
+def test_jerk_limited_stop_keeps_the_shape_and_every_limit(v0, accel, am, jm):
+    """The stop ramp (Ruckig's velocity interface on the common speed factor) from a moving, accelerating
+    state: velocities keep their ratios (the arm's shape), every motor within its acceleration and jerk."""
+    v0, am, jm = np.array(v0), np.array(am), np.array(jm)
+    # The motion was accelerating (or decelerating) along its direction, within every limit.
+    k = accel * float(np.min(am / np.where(v0 == 0, np.inf, np.abs(v0)), initial=1e9))
+    d = prof.Decel.plan(np.zeros(N), v0, am, jm, a0=k * v0)
+    t = np.linspace(0.0, d.T, 2001)
+    x, v = (np.array(z) for z in zip(*(d.sample(float(s)) for s in t), strict=True))
+    np.testing.assert_allclose(v[0], v0, atol=1e-9)
+    np.testing.assert_allclose(v[-1], 0.0, atol=1e-9)
+    np.testing.assert_allclose(x[-1], d.target, atol=1e-9)
+    if d.T > 0:
+        h = np.diff(t)[:, None]
+        acc = np.diff(v, axis=0) / h
+        assert (np.abs(acc) <= am * (1 + 1e-6) + 1e-9).all()
+        jerk = np.diff(acc, axis=0) / h[1:]
+        assert (np.abs(jerk) <= jm * 1.02 + 1e-6).all()
+        frac = v / np.where(v0 == 0, 1.0, v0)
+        moving = v0 != 0
+        np.testing.assert_allclose(frac[:, moving], frac[:, moving][:, :1].repeat(moving.sum(), axis=1), atol=1e-9)
+        # It only slows down: never faster than at the start (no overshoot of the speed).
+        assert (np.abs(v) <= np.abs(v0) * (1 + 1e-9) + 1e-9).all()
+
+
+def test_the_stop_from_full_speed_takes_the_jerk_limited_time():
+    # 40 mm/s = 2037 steps/s, 400 mm/s^2, 20000 mm/s^3 (configs/motors.toml): v/a + a/j = 0.1 + 0.02 s.
+    mps = 2 * np.pi * 10 / 3200
+    d = prof.Decel.plan(np.zeros(2), [40 / mps, -40 / mps], np.full(2, 400 / mps), np.full(2, 20_000 / mps))
+    assert pytest.approx(0.12, abs=1e-6) == d.T
+    slow = prof.Decel.plan(np.zeros(1), [4 / mps], np.full(1, 400 / mps), np.full(1, 20_000 / mps))
+    assert pytest.approx(2 * np.sqrt(4 / 20_000), abs=1e-6) == slow.T  # below full acceleration: 28 ms
+
+
+def test_a_move_with_a_duration_lasts_exactly_that_and_refuses_shorter():
+    vm, am, jm = np.full(2, 1000.0), np.full(2, 10_000.0), np.full(2, 1e6)
+    fastest = prof.plan_sync([0, 0], [800, -300], vm, am, jm, scurve=True)
+    p = prof.plan_sync([0, 0], [800, -300], vm, am, jm, scurve=True, duration=2 * fastest.T)
+    assert pytest.approx(2 * fastest.T) == p.T
+    np.testing.assert_allclose(p.sample(p.T)[0], [800, -300])
+    with pytest.raises(prof.ProfileError, match=r"too short.*motor 0 travels 800 steps"):
+        prof.plan_sync([0, 0], [800, -300], vm, am, jm, scurve=True, duration=0.5 * fastest.T)
+    with pytest.raises(prof.ProfileError, match="finite"):
+        prof.plan_sync([0, 0], [np.nan, 0], vm, am, jm, scurve=True)

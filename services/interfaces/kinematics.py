@@ -30,6 +30,9 @@ Points = Annotated[list[Vec3Mm], msgspec.Meta(max_length=2000)]
 SmallMm = Annotated[float, msgspec.Meta(ge=0.0, le=10_000.0)]
 SmallRad = Annotated[float, msgspec.Meta(ge=0.0, le=7.0)]
 Samples = Annotated[int, msgspec.Meta(ge=2, le=100)]
+JerkMmS3 = Annotated[float, msgspec.Meta(gt=0.0, le=1e7)]
+JerkRadS3 = Annotated[float, msgspec.Meta(gt=0.0, le=100_000.0)]
+MAX_VIA = 16  # via points of one plan (services/robot_model/plan.py MAX_VIA)
 
 
 class FkRequest(Request, kw_only=True):
@@ -77,10 +80,12 @@ class PlanMode(StrEnum):
 
 
 class PlanRequest(Request, kw_only=True):
-    """A move from `start_alpha_rad` (default: the latest estimated state) to a target.
+    """A move from `start_alpha_rad` (default: the latest estimated state) to a target (Ruckig, docs/motion.md).
 
-    cartesian: the tool point moves on a straight line to `target_mm` (speed limits in mm/s);
-    joint: the angles move linearly to `target_alpha_rad` (speed limits in rad/s).
+    cartesian: the tool point moves on a straight line to `target_mm` (limits in mm/s, mm/s^2, mm/s^3);
+    joint: the angles move to `target_alpha_rad` (limits per joint in rad/s, rad/s^2, rad/s^3), through the
+    `via_alpha_rad` waypoints in order without stopping at them (`blend` false: at rest at each). Every plan
+    also keeps each cable within its motor's speed, acceleration and jerk limits (scaling the limits down).
     """
 
     mode: PlanMode
@@ -88,10 +93,14 @@ class PlanRequest(Request, kw_only=True):
     target_mm: Vec3Mm | None = None
     direction: UnitVec3 | None = None
     target_alpha_rad: Alpha4 | None = None
+    via_alpha_rad: Annotated[list[Alpha4], msgspec.Meta(max_length=MAX_VIA)] | None = None
+    blend: bool = True
     max_speed_mm_s: SpeedMmS = 20.0
     max_accel_mm_s2: AccelMmS2 = 50.0
+    max_jerk_mm_s3: JerkMmS3 = 1000.0
     max_speed_rad_s: SpeedRadS = 0.5
     max_accel_rad_s2: AccelRadS2 = 1.0
+    max_jerk_rad_s3: JerkRadS3 = 20.0
     rate_hz: Hz = 50.0
     swab_held: bool = False
 
@@ -107,6 +116,11 @@ class PlanReply(Reply, kw_only=True):
     duration_s: Annotated[float, msgspec.Meta(ge=0.0, le=3600.0)]
     points: Annotated[list[Setpoint], msgspec.Meta(min_length=1, max_length=20_000)]
     max_cable_speed_mm_s: Annotated[float, msgspec.Meta(ge=0.0, le=10_000.0)]
+    # When the plan passes each via point (same order as the request's `via_alpha_rad`).
+    via_t_s: Annotated[list[Annotated[float, msgspec.Meta(ge=0.0, le=3600.0)]], msgspec.Meta(max_length=MAX_VIA)] = (
+        msgspec.field(default_factory=list))
+    # The factor (0, 1] the requested limits were scaled by so that every cable stays within its motor's.
+    limit_scale: Annotated[float, msgspec.Meta(gt=0.0, le=1.0)] = 1.0
 
 
 class KinematicsState(Message, kw_only=True):

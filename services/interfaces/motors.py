@@ -103,6 +103,9 @@ class MotorState(Message, kw_only=True):
 
 # --- commands: queryable `<prefix>/motors/cmd` ------------------------------------------------------
 class Profile(StrEnum):
+    """A move's Ruckig profile: `scurve` jerk-limited (each motor's max_jerk_mm_s3), `trapezoid` only
+    acceleration-limited (the jerk unbounded); both time-optimal within the limits (docs/motion.md)."""
+
     TRAPEZOID = "trapezoid"
     SCURVE = "scurve"
 
@@ -140,7 +143,7 @@ class Move(MotorCommandBase, tag="move", kw_only=True):
     target_mm: Cables8
     duration_s: MoveSeconds | None = None
     speed_mm_s: MoveSpeedMmS | None = None
-    profile: Profile = Profile.TRAPEZOID
+    profile: Profile = Profile.SCURVE
 
 
 class Trajectory(MotorCommandBase, tag="trajectory", kw_only=True):

@@ -12,6 +12,8 @@ from services.common.config import load_toml
 
 class KinematicsParams(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     robot: str = "configs/robot.toml"
+    # The motors' config: every plan keeps each cable within its motor's speed, acceleration and jerk limits.
+    motors: str = "configs/motors.toml"
     clock: Literal["wall", "sim"] = "wall"
     backbone_samples: Annotated[int, msgspec.Meta(ge=2, le=100)] = 8
     cable_tol_mm: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] = 0.5

@@ -194,13 +194,13 @@ class Controller:
         return self._reply(cmd, target_steps=self.motion.target_steps, duration_s=self.motion.duration)
 
     def _decelerate(self, reason: DoneReason, detail: str) -> None:
-        """Replace the active motion by a synchronised ramp to rest from the current commanded velocity."""
+        """Replace the active motion by a synchronised, jerk-limited ramp to rest from its current velocity."""
         m = self.motion
         assert m is not None
         if self.setpoint is None:
             self._hold(detail)
             return
-        self.motion = self.planner.decel(m, self.setpoint, self.prev_setpoint, self.period, reason, detail)
+        self.motion = self.planner.decel(m, self.setpoint, self.period, reason, detail)
         log.warning("%s %s: decelerating to rest in %.3f s (%s)", m.kind, m.cmd_id, self.motion.duration, detail)
 
     def clear_latch(self, detail: str = "") -> None:

@@ -124,7 +124,7 @@ class Planner:
                                 cmd.duration_s, self.names)
         except prof.ProfileError as exc:
             raise RequestFailed("too_fast", str(exc)) from exc
-        motion = Motion("move", cmd.id, cmd.client, lambda t: pr.sample(t)[0], pr.T, target)
+        motion = Motion("move", cmd.id, cmd.client, pr.at, pr.T, target)
         return Prepared(cmd, start, motion, rounding)
 
     def _trajectory(self, cmd: Trajectory, start: tuple[int, ...]) -> Prepared:
@@ -161,12 +161,15 @@ class Planner:
         motion = Motion("trajectory", cmd.id, cmd.client, track.sample, track.T, target)
         return Prepared(cmd, start, motion, rounding)
 
-    def decel(self, m: Motion, setpoint: list[int], prev: list[int] | None, period: float,
-              reason: DoneReason, detail: str) -> Motion:
-        """A synchronised ramp to rest from the current commanded velocity, replacing motion `m`."""
+    def decel(self, m: Motion, setpoint: list[int], period: float, reason: DoneReason, detail: str) -> Motion:
+        """A synchronised ramp to rest (Ruckig, within every motor's acceleration and jerk limit) from the
+        current setpoint, with the velocity and acceleration of motion `m` over its last two periods (from its
+        unrounded samples: the rounded setpoints would make them noisy by a step per period), replacing `m`."""
         here = np.array(setpoint, dtype=np.float64)
-        before = np.array(prev if prev is not None else setpoint, dtype=np.float64)
-        ramp = prof.Decel.plan(here, (here - before) / period, self.amax)
+        x0, x1, x2 = (np.asarray(m.sample(max(m.t - k * period, 0.0)), dtype=np.float64) for k in (0, 1, 2))
+        v0 = (x0 - x1) / period
+        a0 = (x0 - 2.0 * x1 + x2) / (period * period)
+        ramp = prof.Decel.plan(here, v0, self.amax, self.jmax, a0)
         end = [int(v) for v in np.clip(np.round(ramp.target), self.lo, self.hi)]
         return Motion(m.kind, m.cmd_id, m.client, lambda t: ramp.sample(t)[0], ramp.T, end,
                       reason=reason, detail=detail)

@@ -1,22 +1,24 @@
-"""Synchronised motor moves in steps on the shared time scaling, stop ramps and trajectory checks: pure numpy.
+"""Synchronised motor moves and stop ramps in steps from Ruckig (services/robot_model/profile.py), trajectory checks.
 
-Every motor of a synchronised move follows the same path parameter s(t) (services/robot_model/profile.py):
-x_i(t) = x0_i + D_i s(t), so all motors start together, arrive together at T and move on a straight line in
-cable space.
+A synchronised move is Ruckig's time-optimal, jerk-limited profile of one path parameter s(t) from 0 to 1
+with the tightest motor's limits over its travel: x_i(t) = x0_i + D_i s(t), so all motors start together,
+arrive together and move on a straight line in cable space (Ruckig's phase synchronisation). A stop ramp is
+Ruckig's velocity interface on the common speed factor: every motor keeps its share of the motion and
+reaches rest within its own acceleration and jerk limits.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
 
-from services.robot_model.profile import Scaling, TooShort, fastest, lasting, sync_times
+from services.robot_model.profile import ProfileError as RuckigInputError
+from services.robot_model.profile import Ruck, TooShort, brake, line, line_limits
 
 F = npt.NDArray[np.float64]
-# The fastest move is stretched by this much so that rounding never puts a peak a hair over its limit.
-T_MARGIN = 1e-9
 
 
 class ProfileError(ValueError):
@@ -25,15 +27,16 @@ class ProfileError(ValueError):
 
 @dataclass(frozen=True)
 class SyncProfile:
-    """A synchronised point-to-point move in steps (floats): `delta` scaled by `scaling`."""
+    """A synchronised point-to-point move in steps (floats): `delta` scaled by s(t) of `scaling` (0..1)."""
 
     start: F
     delta: F
-    scaling: Scaling
+    scaling: Ruck
+    jerk_limited: bool = True
 
     @property
     def T(self) -> float:
-        return self.scaling.T
+        return self.scaling.duration
 
     @property
     def target(self) -> F:
@@ -42,14 +45,20 @@ class SyncProfile:
     def sample(self, t: float | npt.ArrayLike) -> tuple[F, F, F]:
         """Position, velocity, acceleration of every motor at time(s) t; shape (..., n)."""
         s, v, a = self.scaling.sample(t)
-        s, v, a = s[..., None], v[..., None], a[..., None]
+        s = np.clip(s, 0.0, 1.0)  # Ruckig's rounding can pass the end by ~1e-13 of the travel
         return self.start + self.delta * s, self.delta * v, self.delta * a
 
+    def at(self, t: float) -> F:
+        """The position only, for the control loop's one sample per cycle."""
+        s = min(max(self.scaling.traj.at_time(min(max(t, 0.0), self.T))[0][0], 0.0), 1.0)
+        return self.start + self.delta * s
+
     def peaks(self) -> tuple[F, F, F]:
-        """Per-motor peak |velocity|, |acceleration|, |jerk| (exact, from the closed form)."""
+        """Per-motor peak |velocity|, |acceleration|, |jerk| (exact, from Ruckig's profile; jerk inf when the
+        move is acceleration-limited only)."""
         d = np.abs(self.delta)
-        pv, pa, pj = self.scaling.peaks()
-        return d * pv, d * pa, (d * pj if np.isfinite(pj) else np.full_like(d, np.inf))
+        pv, pa, pj = (float(x[0]) for x in self.scaling.peaks())
+        return d * pv, d * pa, (d * pj if self.jerk_limited else np.where(d > 0, math.inf, 0.0))
 
 
 def plan_sync(
@@ -59,51 +68,57 @@ def plan_sync(
 ) -> SyncProfile:
     """The fastest synchronised move within the limits, or one lasting exactly `duration` s.
 
-    Raises ProfileError when `duration` is shorter than the limits allow, naming the limiting motor.
+    `scurve`: jerk-limited by jmax (Ruckig's 7-phase profile); else acceleration-limited (trapezoid). Raises
+    ProfileError when `duration` is shorter than the limits allow, naming the limiting motor.
     """
     x0 = np.asarray(start, dtype=np.float64)
     D = np.asarray(target, dtype=np.float64) - x0
     vm, am = np.asarray(vmax, dtype=np.float64), np.asarray(amax, dtype=np.float64)
     if not (np.isfinite(D).all() and (vm > 0).all() and (am > 0).all()):
         raise ProfileError("profile inputs must be finite and the limits positive")
+    jerk = scurve and jmax is not None
     dist = np.abs(D)
-    if dist.max(initial=0.0) == 0.0:  # nothing to travel: stand still for the requested time
-        return SyncProfile(x0, D, Scaling(float(duration or 0.0), 0.5, scurve))
-    limits = sync_times(dist, vm, am, jmax)
-    if duration is None:
-        best = fastest(*limits, scurve)
-        return SyncProfile(x0, D, best.slowed(best.T * (1.0 + T_MARGIN)))
     try:
-        return SyncProfile(x0, D, lasting(float(duration), *limits, scurve, margin=T_MARGIN))
+        if dist.max(initial=0.0) == 0.0:  # nothing to travel: stand still for the requested time
+            return SyncProfile(x0, D, line(0.0, 1.0, 1.0, math.inf, duration), jerk)
+        v, a, j = line_limits(dist, vm, am, jmax if jerk else None)
+        return SyncProfile(x0, D, line(1.0, v, a, j, duration), jerk)
     except TooShort as exc:
         k = int(np.argmax(dist / vm))
         who = names[k] if names else f"motor {k}"
         raise ProfileError(f"{exc} ({who} travels {dist[k]:.0f} steps)") from exc
+    except RuckigInputError as exc:
+        raise ProfileError(str(exc)) from exc
 
 
 @dataclass(frozen=True)
 class Decel:
-    """A synchronised stop from velocities v0 (steps/s): every velocity falls linearly to 0 in T s."""
+    """A synchronised stop from velocities v0 (steps/s): x0 + v0 p(t), the speed factor from 1 to 0 (Ruckig)."""
 
     start: F
     v0: F
-    T: float
+    ramp: Ruck
 
     @classmethod
-    def plan(cls, start: npt.ArrayLike, v0: npt.ArrayLike, amax: npt.ArrayLike) -> Decel:
+    def plan(cls, start: npt.ArrayLike, v0: npt.ArrayLike, amax: npt.ArrayLike,
+             jmax: npt.ArrayLike | None = None, a0: npt.ArrayLike | None = None) -> Decel:
         x0 = np.asarray(start, dtype=np.float64)
         v = np.asarray(v0, dtype=np.float64)
-        T = float(np.max(np.abs(v) / np.asarray(amax, dtype=np.float64), initial=0.0))
-        return cls(x0, v, T)
+        acc = np.zeros_like(v) if a0 is None else np.asarray(a0, dtype=np.float64)
+        ramp, _ = brake(v, acc, amax, math.inf if jmax is None else jmax)
+        return cls(x0, v, ramp)
+
+    @property
+    def T(self) -> float:
+        return self.ramp.duration
 
     @property
     def target(self) -> F:
-        return self.start + 0.5 * self.v0 * self.T
+        return self.start + self.v0 * float(self.ramp.traj.at_time(self.T)[0][0])
 
     def sample(self, t: float) -> tuple[F, F]:
-        if t >= self.T or self.T <= 0.0:
-            return self.target, np.zeros_like(self.v0)
-        return self.start + self.v0 * (t - 0.5 * t * t / self.T), self.v0 * (1.0 - t / self.T)
+        p, v, _ = self.ramp.traj.at_time(min(max(t, 0.0), self.T))
+        return self.start + self.v0 * p[0], self.v0 * v[0]
 
 
 @dataclass(frozen=True)

@@ -1,17 +1,20 @@
-"""Time scaling shared by every planner: trapezoid and S-curve ramps, fastest within limits, synchronised axes.
+"""Time-optimal, jerk-limited time scaling from Ruckig, shared by every planner; and the firmware's segment shapes.
 
-A move of one or several axes follows one path parameter s(t) rising from 0 to 1 over T s, x_i(t) =
-x0_i + D_i s(t): all axes start together, arrive together and stay on a straight line. s has an acceleration
-phase of a fraction f of T, a cruise and a mirrored deceleration; with tau = t/T and u = tau/f the normalised
-velocity during acceleration is V g(u),
-  trapezoid  g(u) = u                       (constant acceleration)
-  S-curve    g(u) = u - sin(2 pi u)/(2 pi)  (acceleration 1 - cos(2 pi u): zero at both ends, finite jerk)
-and V = 1/(1 - f) so that s(1) = 1. Peak values of s: velocity V/T, acceleration c_a V/(f T^2) with c_a = 1
-(trapezoid) or 2 (S-curve), jerk (S-curve) 2 pi V/(f^2 T^3).
+Three shapes of problem, all solved by Ruckig (community edition, offline: `intermediate_positions` is never
+set, it needs the cloud API):
+- `line`: one path parameter s from 0 to a distance, fastest within (v, a, j) or lasting exactly a duration.
+  Several axes moving on a straight line x0 + D s/|D| (the motors' synchronised moves, the Cartesian tool
+  line, a joint-space line) use it with the tightest of their limits divided by their share of the travel:
+  that is Ruckig's phase synchronisation, exact by construction (all axes start, stay on the line and arrive
+  together).
+- `segment`: several axes from one state (position, velocity) to another, time-synchronised (Ruckig
+  Synchronization.Time): the segments of a blended path through via points.
+- `brake`: a synchronised stop from a velocity vector: its scalar speed factor falls from 1 to 0 within every
+  axis's acceleration and jerk limit (Ruckig's velocity interface on one DoF), so the axes keep their
+  velocity ratios (the shape of the motion) while they stop.
+A jerk limit of inf gives Ruckig's acceleration-limited (trapezoidal) profiles.
 
-Axes with travels D_i and limits v_i, a_i, j_i constrain s only through A = max D_i/v_i (s), B = max D_i/a_i
-(s^2) and C = max D_i/j_i (s^3) (`sync_times`): the shortest T for a given f is max(V A, sqrt(c_a V B/f),
-cbrt(2 pi V C/f^2)), the same for one axis as for many.
+`shape` is the motor firmware's normalised segment shape (docs/motor-protocol.md `MOVE ... T|S`), not a planner.
 """
 
 from __future__ import annotations
@@ -21,14 +24,18 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
+import ruckig
 
 F = npt.NDArray[np.float64]
 TWO_PI = 2.0 * math.pi
-F_MIN = 1e-4  # smallest acceleration fraction the S-curve search and a stretched move consider
-_GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
+TINY = 1e-12
 
 
-class TooShort(ValueError):
+class ProfileError(ValueError):
+    """Inputs Ruckig cannot plan (non-finite, non-positive limits) or a result it refused; the text says why."""
+
+
+class TooShort(ProfileError):
     """A requested duration below what the limits allow; `t_min` is the shortest one they do."""
 
     def __init__(self, duration: float, t_min: float) -> None:
@@ -37,124 +44,189 @@ class TooShort(ValueError):
         self.t_min = t_min
 
 
-def _g(u: F, scurve: bool) -> tuple[F, F, F]:
-    """g, its integral G and its derivative g' on u in [0, 1]."""
-    if scurve:
-        g = u - np.sin(TWO_PI * u) / TWO_PI
-        G = 0.5 * u * u + (np.cos(TWO_PI * u) - 1.0) / (TWO_PI * TWO_PI)
-        dg = 1.0 - np.cos(TWO_PI * u)
-    else:
-        g, G, dg = u, 0.5 * u * u, np.ones_like(u)
-    return g, G, dg
+def _limit(name: str, v: npt.ArrayLike, n: int, allow_inf: bool = False) -> F:
+    arr = np.broadcast_to(np.asarray(v, dtype=np.float64), (n,)).copy()
+    ok = (arr > 0) & (np.isfinite(arr) | (allow_inf & np.isposinf(arr)))
+    if not ok.all():
+        raise ProfileError(f"{name} must be positive{' (inf allowed)' if allow_inf else ''} and finite, got "
+                           f"{arr.tolist()}")
+    return arr
 
 
-def shape(tau: npt.ArrayLike, f: float, scurve: bool) -> tuple[F, F, F]:
-    """Normalised position, velocity (d/dtau) and acceleration (d2/dtau2) at tau (clipped to [0, 1])."""
-    t = np.clip(np.asarray(tau, dtype=np.float64), 0.0, 1.0)
-    V = 1.0 / (1.0 - f)
-    acc = t < f
-    dec = t > 1.0 - f
-    u_a = np.where(acc, t / f, 1.0)
-    u_d = np.where(dec, (1.0 - t) / f, 1.0)
-    ga, Ga, dga = _g(u_a, scurve)
-    gd, Gd, dgd = _g(u_d, scurve)
-    s = np.where(acc, V * f * Ga, np.where(dec, 1.0 - V * f * Gd, V * f * 0.5 + V * (t - f)))
-    v = np.where(acc, V * ga, np.where(dec, V * gd, V))
-    a = np.where(acc, V * dga / f, np.where(dec, -V * dgd / f, 0.0))
-    return s, v, a
+def _finite(name: str, v: npt.ArrayLike, n: int) -> F:
+    arr = np.broadcast_to(np.asarray(v, dtype=np.float64), (n,)).copy()
+    if not np.isfinite(arr).all():
+        raise ProfileError(f"{name} must be finite, got {arr.tolist()}")
+    return arr
+
+
+def _solve(inp: ruckig.InputParameter, n: int, what: str) -> ruckig.Trajectory:
+    traj = ruckig.Trajectory(n)
+    try:
+        res = ruckig.Ruckig(n).calculate(inp, traj)
+    except (ruckig.RuckigError, RuntimeError) as exc:  # invalid input, named by Ruckig
+        raise ProfileError(f"{what}: {str(exc).strip()}") from exc
+    if res not in (ruckig.Result.Working, ruckig.Result.Finished):
+        raise ProfileError(f"{what}: Ruckig refused it ({res.name})")
+    return traj
 
 
 @dataclass(frozen=True)
-class Scaling:
-    """s(t) from 0 to 1 over `T` s with ramps of a fraction `f` of T, trapezoidal or S-curve."""
+class Ruck:
+    """A Ruckig trajectory of `dofs` axes; sample it at any time (clamped to [0, duration])."""
 
-    T: float
-    f: float
-    scurve: bool = False
+    traj: ruckig.Trajectory
+    dofs: int
+
+    @property
+    def duration(self) -> float:
+        return float(self.traj.duration)
 
     def sample(self, t: float | npt.ArrayLike) -> tuple[F, F, F]:
-        """s, ds/dt and d2s/dt2 at time(s) t; a zero-length scaling is already at its end."""
+        """Position, velocity, acceleration at time(s) t: shape (dofs,) for a scalar, (len(t), dofs) else."""
         tt = np.asarray(t, dtype=np.float64)
-        if self.T <= 0.0:
-            z = np.zeros(tt.shape)
-            return z + 1.0, z, z
-        s, v, a = shape(tt / self.T, self.f, self.scurve)
-        return s, v / self.T, a / self.T**2
+        flat = np.clip(tt.reshape(-1), 0.0, self.duration)
+        out = np.empty((3, flat.size, self.dofs))
+        sections = self.traj.profiles
+        if len(sections) == 1 and all(pr.brake.duration == 0.0 for pr in sections[0]):
+            for i, pr in enumerate(sections[0]):  # vectorised: the 7 constant-jerk phases of each axis
+                out[:, :, i] = _phases(pr, flat)
+        else:  # a brake pre-phase (a start beyond the limits): Ruckig's own sampling
+            at = self.traj.at_time
+            for k, tk in enumerate(flat):
+                p, v, a = at(float(tk))
+                out[0, k], out[1, k], out[2, k] = p, v, a
+        shp = (*tt.shape, self.dofs)
+        return out[0].reshape(shp), out[1].reshape(shp), out[2].reshape(shp)
 
-    def peaks(self) -> tuple[float, float, float]:
-        """Peak |ds/dt|, |d2s/dt2|, |d3s/dt3| (exact, from the closed form; jerk inf for the trapezoid)."""
-        if self.T <= 0.0:
-            return 0.0, 0.0, 0.0
-        V = 1.0 / (1.0 - self.f)
-        ca = 2.0 if self.scurve else 1.0
-        jerk = TWO_PI * V / (self.f**2 * self.T**3) if self.scurve else math.inf
-        return V / self.T, ca * V / (self.f * self.T**2), jerk
-
-    def slowed(self, T: float) -> Scaling:
-        """The same shape played over T >= self.T s: every peak falls, so every limit still holds."""
-        return Scaling(float(T), self.f, self.scurve)
+    def peaks(self) -> tuple[F, F, F]:
+        """Per-axis peak |velocity|, |acceleration|, |jerk|, exact from Ruckig's phase profiles."""
+        pv, pa, pj = (np.zeros(self.dofs) for _ in range(3))
+        for sect in self.traj.profiles:
+            for i, pr in enumerate(sect):
+                pv[i] = max(pv[i], *(abs(x) for x in pr.v))
+                pa[i] = max(pa[i], *(abs(x) for x in pr.a))
+                live = [abs(j) for j, dt in zip(pr.j, pr.t, strict=True) if dt > 0.0]
+                pj[i] = max(pj[i], *live, 0.0)
+        return pv, pa, pj
 
 
-def sync_times(
-    dist: npt.ArrayLike, vmax: npt.ArrayLike, amax: npt.ArrayLike, jmax: npt.ArrayLike | None = None
-) -> tuple[float, float, float | None]:
-    """A, B, C of axes travelling |dist| within vmax, amax (and jmax): what constrains their common s."""
+def _phases(pr: ruckig.Profile, t: F) -> F:
+    """(3, len(t)) position, velocity, acceleration of one axis's profile: phase k from its start state
+    (p, v, a)[k] with constant jerk j[k]."""
+    ends = np.cumsum(pr.t)
+    k = np.minimum(np.searchsorted(ends, t, side="right"), len(pr.t) - 1)
+    starts = np.concatenate([[0.0], ends[:-1]])
+    dt = np.minimum(t - starts[k], np.asarray(pr.t)[k])
+    p0, v0, a0 = (np.asarray(x)[:-1][k] for x in (pr.p, pr.v, pr.a))
+    j = np.nan_to_num(np.asarray(pr.j, dtype=np.float64), posinf=0.0, neginf=0.0)[k]
+    return np.stack([p0 + dt * (v0 + dt * (a0 / 2 + dt * j / 6)), v0 + dt * (a0 + dt * j / 2), a0 + dt * j])
+
+
+def line(distance: float, v: float, a: float, j: float, duration: float | None = None) -> Ruck:
+    """s(t) from 0 to `distance` at rest at both ends: the fastest within v, a, j (j may be inf), or exactly
+    `duration` s (TooShort when the limits need longer)."""
+    d = float(_finite("distance", distance, 1)[0])
+    if d < 0:
+        raise ProfileError(f"distance must be >= 0, got {d}")
+    inp = ruckig.InputParameter(1)
+    inp.current_position, inp.target_position = [0.0], [d]
+    inp.max_velocity = _limit("max velocity", v, 1).tolist()
+    inp.max_acceleration = _limit("max acceleration", a, 1).tolist()
+    inp.max_jerk = _limit("max jerk", j, 1, allow_inf=True).tolist()
+    if duration is not None:
+        if not (math.isfinite(duration) and duration >= 0):
+            raise ProfileError(f"duration must be finite and >= 0, got {duration}")
+        inp.minimum_duration = float(duration)
+    r = Ruck(_solve(inp, 1, "line"), 1)
+    if duration is not None and r.duration > duration * (1.0 + 1e-9) + 1e-12:
+        raise TooShort(duration, r.duration)
+    return r
+
+
+def line_limits(dist: npt.ArrayLike, vmax: npt.ArrayLike, amax: npt.ArrayLike,
+                jmax: npt.ArrayLike | None) -> tuple[float, float, float]:
+    """(v, a, j) of s in [0, 1] for axes travelling `dist` on a line: the tightest axis's limits over its travel."""
     d = np.abs(np.asarray(dist, dtype=np.float64))
-    A = float(np.max(d / np.asarray(vmax, dtype=np.float64), initial=0.0))
-    B = float(np.max(d / np.asarray(amax, dtype=np.float64), initial=0.0))
-    C = None if jmax is None else float(np.max(d / np.asarray(jmax, dtype=np.float64), initial=0.0))
-    return A, B, C
+    moving = d > TINY  # an axis travelling less stays put (its share of the line would overflow the limits)
+    if not moving.any():
+        return 1.0, 1.0, math.inf
+    n = d.size
+
+    def tight(lim: npt.ArrayLike, name: str, allow_inf: bool = False) -> float:
+        arr = _limit(name, lim, n, allow_inf)
+        return float(np.min(arr[moving] / d[moving]))
+
+    j = math.inf if jmax is None else tight(jmax, "max jerk", True)
+    return tight(vmax, "max velocity"), tight(amax, "max acceleration"), j
 
 
-def needed_T(A: float, B: float, C: float | None, f: float, scurve: bool) -> float:
-    """Shortest T for which every axis stays within its limits with acceleration fraction f."""
-    V = 1.0 / (1.0 - f)
-    ca = 2.0 if scurve else 1.0
-    T = max(V * A, math.sqrt(ca * V * B / f))
-    if scurve and C is not None:
-        T = max(T, math.cbrt(TWO_PI * V * C / (f * f)))
-    return T
+def segment(p0: npt.ArrayLike, p1: npt.ArrayLike, vmax: npt.ArrayLike, amax: npt.ArrayLike, jmax: npt.ArrayLike,
+            v0: npt.ArrayLike | None = None, v1: npt.ArrayLike | None = None,
+            lo: npt.ArrayLike | None = None, hi: npt.ArrayLike | None = None) -> Ruck:
+    """Axes from (p0, v0) to (p1, v1), accelerations zero at both ends, time-synchronised (all arrive at once),
+    each within its limits and, when given, within [lo, hi]; raises ProfileError naming what failed."""
+    a0 = np.asarray(p0, dtype=np.float64).reshape(-1)
+    n = a0.size
+    inp = ruckig.InputParameter(n)
+    inp.current_position = _finite("start", a0, n).tolist()
+    inp.target_position = _finite("target", p1, n).tolist()
+    inp.current_velocity = _finite("start velocity", 0.0 if v0 is None else v0, n).tolist()
+    inp.target_velocity = _finite("target velocity", 0.0 if v1 is None else v1, n).tolist()
+    inp.max_velocity = _limit("max velocity", vmax, n).tolist()
+    inp.max_acceleration = _limit("max acceleration", amax, n).tolist()
+    inp.max_jerk = _limit("max jerk", jmax, n, allow_inf=True).tolist()
+    inp.synchronization = ruckig.Synchronization.Time
+    if lo is not None and hi is not None:
+        inp.min_position = _finite("min position", lo, n).tolist()
+        inp.max_position = _finite("max position", hi, n).tolist()
+    return Ruck(_solve(inp, n, "segment"), n)
 
 
-def fastest(A: float, B: float, C: float | None = None, scurve: bool = False) -> Scaling:
-    """The shortest scaling within the limits that `sync_times` summarised."""
-    if A <= 0.0 and B <= 0.0 and not C:
-        return Scaling(0.0, 0.5, scurve)
-    if not scurve or C is None:
-        # Velocity and acceleration bounds meet where V A = sqrt(c_a V B/f): f = c_a B/(A^2 + c_a B), capped at
-        # 0.5 (then the move is triangular, too short to reach the velocity limit).
-        ca = 2.0 if scurve else 1.0
-        f = min(0.5, max(ca * B / (A * A + ca * B), 1e-12))
-        return Scaling(needed_T(A, B, C, f, scurve), f, scurve)
-    # T(f) is the max of a term rising in f (velocity) and terms falling in f (acceleration, jerk), so it is
-    # unimodal on (0, 0.5]: golden-section search.
-    lo, hi = F_MIN, 0.5
-    for _ in range(80):
-        a = hi - _GOLDEN * (hi - lo)
-        b = lo + _GOLDEN * (hi - lo)
-        if needed_T(A, B, C, a, scurve) < needed_T(A, B, C, b, scurve):
-            hi = b
-        else:
-            lo = a
-    f = 0.5 * (lo + hi)
-    return Scaling(needed_T(A, B, C, f, scurve), f, scurve)
+def brake(v0: npt.ArrayLike, a0: npt.ArrayLike, amax: npt.ArrayLike, jmax: npt.ArrayLike) -> tuple[Ruck, F]:
+    """The fastest synchronised stop from velocities v0 (accelerations a0) within amax, jmax per axis.
 
-
-def lasting(
-    duration: float, A: float, B: float, C: float | None = None, scurve: bool = False, margin: float = 0.0
-) -> Scaling:
-    """A scaling of exactly `duration` s within the limits, with the gentlest ramps the velocity limits allow.
-
-    The fastest one is stretched by 1 + margin first; raises TooShort when duration is below that.
+    Returns the speed factor's trajectory (one DoF: position = integral of the factor, velocity = the factor
+    from 1 to 0) and v0: axis i is at x0_i + v0_i p(t) with velocity v0_i v(t). Only the part of a0 along v0
+    is kept (the ramp keeps the direction of motion; the rest of the acceleration is dropped at once, as a
+    trapezoid would).
     """
-    best = fastest(A, B, C, scurve)
-    t_min = best.T * (1.0 + margin)
-    if duration < t_min * (1.0 - 1e-9):
-        raise TooShort(duration, t_min)
-    if A <= 0.0 and B <= 0.0:
-        return best.slowed(duration)
-    # The largest f whose cruise velocity V/duration stays within the velocity limits; never below F_MIN.
-    f = max(min(0.5, 1.0 - A / duration), F_MIN)
-    if needed_T(A, B, C, f, scurve) > duration * (1.0 + 1e-9):
-        f = best.f
-    return Scaling(float(duration), f, scurve)
+    v = _finite("velocity", v0, np.asarray(v0).size)
+    n = v.size
+    acc = _finite("acceleration", a0, n)
+    speed2 = float(v @ v)
+    inp = ruckig.InputParameter(1)
+    inp.control_interface = ruckig.ControlInterface.Velocity
+    inp.current_position = [0.0]
+    inp.current_velocity = [1.0 if speed2 > 0 else 0.0]
+    inp.target_velocity, inp.target_acceleration = [0.0], [0.0]
+    if speed2 > 0:
+        s_a, s_j = line_limits(v, np.ones(n), amax, jmax)[1:]
+        along = float(acc @ v) / speed2
+        inp.current_acceleration = [float(np.clip(along, -s_a, s_a))]
+    else:
+        s_a, s_j = 1.0, math.inf
+        inp.current_acceleration = [0.0]
+    inp.max_velocity, inp.max_acceleration, inp.max_jerk = [1.0], [s_a], [s_j]
+    return Ruck(_solve(inp, 1, "brake"), 1), v
+
+
+def shape(tau: npt.ArrayLike, f: float, scurve: bool) -> tuple[F, F, F]:
+    """The firmware's normalised segment (position, d/dtau, d2/dtau2 at tau in [0, 1]) with ramps of a fraction
+    f: trapezoid (constant acceleration) or S-curve (acceleration 1 - cos(2 pi u), zero at both ends)."""
+    t = np.clip(np.asarray(tau, dtype=np.float64), 0.0, 1.0)
+    V = 1.0 / (1.0 - f)
+    acc, dec = t < f, t > 1.0 - f
+    u_a, u_d = np.where(acc, t / f, 1.0), np.where(dec, (1.0 - t) / f, 1.0)
+
+    def g(u: F) -> tuple[F, F, F]:
+        if scurve:
+            return (u - np.sin(TWO_PI * u) / TWO_PI, 0.5 * u * u + (np.cos(TWO_PI * u) - 1.0) / TWO_PI**2,
+                    1.0 - np.cos(TWO_PI * u))
+        return u, 0.5 * u * u, np.ones_like(u)
+
+    (ga, Ga, dga), (gd, Gd, dgd) = g(u_a), g(u_d)
+    s = np.where(acc, V * f * Ga, np.where(dec, 1.0 - V * f * Gd, V * f * 0.5 + V * (t - f)))
+    vel = np.where(acc, V * ga, np.where(dec, V * gd, V))
+    a = np.where(acc, V * dga / f, np.where(dec, -V * dgd / f, 0.0))
+    return s, vel, a
