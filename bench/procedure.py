@@ -259,7 +259,7 @@ def analyse(events: list[dict[str, Any]]) -> dict[str, Any]:
         inflight.append((ts0, ts))
         if "rate_hz" in rep and "duration_s" in rep:
             last_plan = float(rep["duration_s"])
-        if req.get("cmd") in ("goto", "move"):
+        if req.get("cmd") in ("goto", "move", "path"):
             d = float(rep.get("duration_s") or 0.0)
             stage.append((ts - d, ts) if req.get("wait") else (ts, ts + d))
         if rid in plan_s:
@@ -326,6 +326,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="one quiet run per tree")
     ap.add_argument("--no-baseline", action="store_true", help="this tree only")
     ap.add_argument("--base", type=Path, default=DEFAULT_BASE, help=f"a worktree at {BASE_COMMIT}")
+    ap.add_argument("--events", type=Path, help="also write every run's task/events here (JSON)")
     ap.add_argument("--worker", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--loads", help=argparse.SUPPRESS)
     ap.add_argument("--out", type=Path, help=argparse.SUPPRESS)
@@ -340,12 +341,19 @@ def main(argv: list[str] | None = None) -> int:
             subprocess.run(["git", "worktree", "add", str(a.base), BASE_COMMIT], cwd=ROOT, check=True)
         trees["base"] = a.base
     res: dict[str, Any] = {"cpus": os.cpu_count(), "loads": loads, "base_commit": BASE_COMMIT, "trees": {}}
+    every: dict[str, Any] = {}
     for name, tree in trees.items():
         runs = run_tree(tree, loads)
+        every[name] = [{"load": r["load"], "events": r["events"]} for r in runs]
         res["trees"][name] = {"path": str(tree), "runs": [{k: v for k, v in r.items() if k != "events"}
                                                            for r in runs],
                               "quiet": _summ(runs, "quiet"), "hog": _summ(runs, "hog")}
     out: list[str] = []
+    for name in trees:
+        for r in res["trees"][name]["runs"]:
+            a = r["analysis"]
+            out.append(f"{name} {r['load']:<5} {a['total_s']:5.1f} s -> {a['end']}: " + " ".join(
+                f"{n} {v['s']:.1f}" for n, v in a["steps"].items()))
     base = res["trees"].get("base", {})
     for name in trees:
         for load in ("quiet", "hog"):
@@ -359,6 +367,8 @@ def main(argv: list[str] | None = None) -> int:
             out.append(f"{name}: total quiet {q['total_s']:.1f} s, hog {h['total_s']:.1f} s, "
                        f"loaded/quiet {h['total_s'] / q['total_s']:.3f}")
     print("\n".join(out))
+    if a.events is not None:
+        a.events.write_text(json.dumps(every))
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps(res, indent=1))
     return 0

@@ -46,6 +46,10 @@ class FakeStation:
         self.reply_stops = True
         self.stage_offsets: list[tuple[str, np.ndarray]] = []  # measured at every tick
         self.estops: list[str] = []
+        # Every stage motion started: (runner state, station, start offset, [(delta, speed cap)]; goto: no segments).
+        self.base_moves: list[tuple[str, str, np.ndarray, list[tuple[np.ndarray, float]]]] = []
+        self.paths = True  # False: a stage that cannot blend (path refused `unsupported`, as the serial one)
+        self.both_moving: list[tuple[str, str]] = []  # (runner state, station) at ticks with arm and stage moving
         self.s_estop = False  # the suction's e-stop latch (it keeps holding; on/vent/off refused)
         for s in SERVICES:
             self.deliver("alive", token(node.keys.alive(s)))
@@ -71,6 +75,8 @@ class FakeStation:
             self.answered += 1
             self._on_query(q)
         self._advance()
+        if self.m_motion is not None and self.m_status == "moving" and self.b_motion is not None:
+            self.both_moving.append((self.r.state.value, self.station))
         self._publish()
         self.drain()
         self.r.tick()
@@ -217,10 +223,21 @@ class FakeStation:
             start = self.offset if c.station == self.station else np.array([0.0, 0.0, 500.0])
             self.station = c.station
             dur, target = 0.2, np.zeros(3)
+        elif cmd == "path":
+            # Each segment at its own speed cap; the fake goes straight from the start to the end meanwhile.
+            assert c.segments is not None
+            if not self.paths:
+                return self._error(q, "unsupported", "this stage cannot blend a path")
+            start = self.offset.copy()
+            target = start + sum((np.asarray(g.delta_mm) for g in c.segments), np.zeros(3))
+            dur = sum(float(np.linalg.norm(g.delta_mm)) / g.speed_mm_s for g in c.segments)
         else:
             assert c.delta_mm is not None
             start, target = self.offset.copy(), self.offset + np.asarray(c.delta_mm)
             dur = float(np.linalg.norm(target - start)) / (c.speed_mm_s or 20.0)
+        segs = [] if cmd == "goto" else [(np.asarray(g.delta_mm), g.speed_mm_s) for g in c.segments] \
+            if c.segments is not None else [(np.asarray(c.delta_mm), c.speed_mm_s or 20.0)]
+        self.base_moves.append((self.r.state.value, self.station, start.copy(), segs))
         self.b_status = BaseStatus.MOVING
         self.b_motion = (self.t, self.t + max(1, int(dur * 1e9)), start, target, q if c.wait else None, c)
         if not c.wait:

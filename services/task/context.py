@@ -82,6 +82,7 @@ class RunContext:
     alpha_cmd: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0])
     # The model's tool pose per (alpha, swab held), as the kinematics service answered it in this run.
     fk_cache: dict[tuple[tuple[float, ...], bool], np.ndarray] = field(default_factory=dict)
+    stage_paths: bool = True  # the stage blends paths (False once it answered `unsupported`)
     base_offset: np.ndarray = field(default_factory=lambda: np.zeros(3))  # from its station's nominal pose
     base_station: str | None = None
     base_stamp_ns: int = 0  # of the reply the offset came from

@@ -9,7 +9,7 @@ import numpy as np
 from services.interfaces import motors as mm
 from services.interfaces import toolhead as vm
 from services.interfaces.kinematics import FkReply, FkRequest, PlanMode, PlanReply, PlanRequest
-from services.interfaces.platform import BaseCmd, BaseReply, BaseRequest
+from services.interfaces.platform import MAX_SEGMENTS, MIN_SEGMENT_MM, BaseCmd, BaseReply, BaseRequest, BaseSegment
 
 from .context import RunContext
 from .ops import Query, Step, StepFailed, Until
@@ -74,13 +74,39 @@ def move_joints(r: RunContext, alpha: list[float]) -> Step:
     yield from follow_plan(r, plan)
 
 
-def stage_segments(r: RunContext, direction: np.ndarray, segments: list[tuple[float, float]]) -> Step:
-    """Stage moves along `direction` (unit, robot base axes), one per (length mm, speed mm/s) segment, each
-    at its own speed: a fast approach, then the contact speed only where contact can happen. Segments of
-    zero length are skipped."""
-    for length, speed in segments:
-        if length > 1e-6:
-            yield from base(r, "move", delta_mm=direction * length, speed_mm_s=speed)
+def stage_path(r: RunContext, segments: list[tuple[np.ndarray, float]]) -> Step:
+    """Stage motion through consecutive relative moves (delta mm along the robot base axes, speed cap mm/s),
+    e.g. a fast approach, then the contact speed only where contact can happen.
+
+    One blended `path` (the stage never exceeds a segment's speed inside it, and enters a slower one at
+    that one's speed at most), or consecutive moves where the stage cannot blend (`unsupported`: nothing
+    moved). Segments shorter than the stage's resolution are dropped."""
+    segs = [(np.asarray(d, dtype=float), float(v)) for d, v in segments
+            if float(np.linalg.norm(d)) >= MIN_SEGMENT_MM]
+    if not segs:
+        return None
+    if len(segs) > 1 and r.stage_paths:
+        req = BaseRequest(**_hdr(r), cmd=BaseCmd.PATH, client=CLIENT, wait=True, segments=[
+            BaseSegment(delta_mm=[float(x) for x in d], speed_mm_s=v) for d, v in segs[:MAX_SEGMENTS]])
+        try:
+            rep = yield from _base_query(r, req, motion=True)
+        except StepFailed as f:
+            if f.code != "unsupported":
+                raise
+            r.stage_paths = False
+            r.note(f"the stage cannot blend paths ({f.message}): consecutive moves instead")
+        else:
+            if len(segs) <= MAX_SEGMENTS:
+                return rep
+            segs = segs[MAX_SEGMENTS:]
+    for d, v in segs:
+        rep = yield from base(r, "move", delta_mm=d, speed_mm_s=v)
+    return rep
+
+
+def along(direction: np.ndarray, segments: list[tuple[float, float]]) -> list[tuple[np.ndarray, float]]:
+    """(length mm, speed) segments along one unit `direction` as `stage_path` segments."""
+    return [(np.asarray(direction, dtype=float) * length, speed) for length, speed in segments]
 
 
 def base(r: RunContext, cmd: str, station: str | None = None, delta_mm: np.ndarray | None = None,
@@ -89,6 +115,11 @@ def base(r: RunContext, cmd: str, station: str | None = None, delta_mm: np.ndarr
     req = BaseRequest(**_hdr(r), cmd=BaseCmd(cmd), client=CLIENT, station=station,
                       delta_mm=None if delta_mm is None else [float(v) for v in delta_mm],
                       speed_mm_s=speed_mm_s, wait=motion)
+    return (yield from _base_query(r, req, motion))
+
+
+def _base_query(r: RunContext, req: BaseRequest, motion: bool) -> Step:
+    cmd = req.cmd.value
     rep: BaseReply = yield Query(r.keys.base_cmd, req, BaseReply, r.params.timeouts.base_s, motion=motion)
     # Where the stage is, also after an interrupted move: a retract must know how deep it really went.
     r.base_station = rep.station

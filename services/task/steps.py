@@ -65,14 +65,17 @@ def _arrive(r: RunContext, station: str, survey_deg: list[float], swab_held: boo
                       mv.tool_pose(r, survey, swab_held))
 
 
-def _place(r: RunContext, target: np.ndarray, swab_held: bool, speed: float | None = None) -> Step:
-    """Bring the tool point to `target` with a base-stage move; the arm keeps its configuration.
+def _place(r: RunContext, target: np.ndarray, swab_held: bool, speed: float | None = None,
+           then: list[tuple[np.ndarray, float]] | None = None) -> Step:
+    """Bring the tool point to `target` with a base-stage move; the arm keeps its configuration. `then`:
+    the stage path segments that follow (blended with it in one path where the stage can).
 
     The arm holds the approach orientation (its survey pose) and the stage does the translation: a 4-DOF
     arm cannot hold a position and an approach direction at once, the stage's three axes can.
     """
     T = yield from mv.tool_pose(r, r.alpha_cmd, swab_held)
-    yield from mv.base(r, "move", delta_mm=target - T[:3, 3], speed_mm_s=speed or r.params.motion.base_speed_mm_s)
+    first = (target - T[:3, 3], speed or r.params.motion.base_speed_mm_s)
+    yield from mv.stage_path(r, [first, *(then or [])])
 
 
 def _check_axis(r: RunContext, swab_held: bool, want: np.ndarray, what: str, tol_deg: float = 8.0) -> Step:
@@ -93,10 +96,11 @@ def pick_swab(r: RunContext) -> Step:
         handle = mv.at(holder, pk.slots_mm[r.slot])
         axis = holder[:3, 2]  # out of the holder's top face
         yield from _check_axis(r, False, -axis, "holder")
-        yield from _place(r, handle + axis * pk.approach_mm, swab_held=False, speed=m.free_speed_mm_s)
-        # Down the holder axis: fast to contact_mm above the handle, then the contact speed onto it.
-        yield from mv.stage_segments(r, -axis, [(pk.approach_mm - pk.contact_mm, m.free_speed_mm_s),
-                                                (pk.contact_mm + pk.press_mm, m.slow_speed_mm_s)])
+        # To the approach point, then down the holder axis: fast to contact_mm above the handle, then the
+        # contact speed onto it (and press_mm past it).
+        yield from _place(r, handle + axis * pk.approach_mm, swab_held=False, speed=m.free_speed_mm_s,
+                          then=mv.along(-axis, [(pk.approach_mm - pk.contact_mm, m.free_speed_mm_s),
+                                                (pk.contact_mm + pk.press_mm, m.slow_speed_mm_s)]))
         yield from mv.suction(r, "on")
         try:
             yield from mv.wait_input(r, "suction_hist", "the suction seal", p.timeouts.seal_s,
@@ -111,8 +115,8 @@ def pick_swab(r: RunContext) -> Step:
                                  f"({f.message})") from f
             r.note(f"seal failed, re-grasping (attempt {attempt + 2})")
             continue
-        yield from mv.stage_segments(r, axis, [(pk.sleeve_mm, m.base_speed_mm_s),
-                                               (pk.lift_mm - pk.sleeve_mm, m.free_speed_mm_s)])
+        yield from mv.stage_path(r, mv.along(axis, [(pk.sleeve_mm, m.base_speed_mm_s),
+                                                    (pk.lift_mm - pk.sleeve_mm, m.free_speed_mm_s)]))
         r.svc.consume_slot(r.slot, "used")  # the swab is out of its sleeve
         yield from mv.wait_input(r, "suction_hist", "the seal to hold after the lift", p.timeouts.seal_s,
                                  lambda s: _sealed(s, pk.seal_kpa))
@@ -186,12 +190,13 @@ def into_tube(r: RunContext) -> Step:
     r.rim = (rim, up)
     r.rim_offset = r.base_offset.copy()
     yield from _check_axis(r, True, -up, "tube")
-    yield from _place(r, rim + up * tp.approach_mm, swab_held=True, speed=m.free_speed_mm_s)
-    # Down the tube axis: the contact speed through the rim and for the last settle_mm, base speed between.
+    # To the approach point, then down the tube axis: the contact speed through the rim and for the last
+    # settle_mm, base speed before and between.
     c = tp.contact_mm
-    yield from mv.stage_segments(r, -up, [(tp.approach_mm - c, m.base_speed_mm_s), (2 * c, m.slow_speed_mm_s),
+    yield from _place(r, rim + up * tp.approach_mm, swab_held=True, speed=m.free_speed_mm_s,
+                      then=mv.along(-up, [(tp.approach_mm - c, m.base_speed_mm_s), (2 * c, m.slow_speed_mm_s),
                                           (tp.depth_mm - c - tp.settle_mm, m.base_speed_mm_s),
-                                          (tp.settle_mm, m.slow_speed_mm_s)])
+                                          (tp.settle_mm, m.slow_speed_mm_s)]))
     r.svc.consume_tube(r.tube)  # the swab is in it: whatever happens next, that tube is used
 
 
