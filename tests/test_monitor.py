@@ -297,3 +297,23 @@ def test_log_sample_for_replay_and_bad_input(tmp_path):
     assert rows["plots/cable_mm"] == 1  # only its static series style
     assert rows["world/station/swab_holder"] == 1 and rows["world/station/tubes/t1"] == 1
     assert rows["plots/force/tip_n"] == 1
+
+
+def test_a_body_at_rest_is_drawn_once(tmp_path):
+    """Kinematics states with the angles last drawn do not redraw the body (the view keeps the latest);
+    the tip and tool frames are still logged per state."""
+    path = tmp_path / "rest.rrd"
+    rec = rr.RecordingStream("cruciswab-test", recording_id="rest")
+    rec.set_sinks(rr.FileSink(str(path)))
+    t0 = 1_700_000_000_000_000_000
+    still = kin_state(3, t0)
+    for i in range(10):
+        st = KinematicsState(**{f: getattr(still, f) for f in still.__struct_fields__})
+        st.stamp_ns, st.seq = t0 + i * 40_000_000, i
+        assert log_sample(rec, "kinematics/state", encode(st), st.stamp_ns)
+    assert log_sample(rec, "kinematics/state", encode(kin_state(4, t0 + 10 * 40_000_000)), t0)
+    rec.flush()
+    rec.disconnect()
+    rows = rrd_rows(path)
+    assert rows["world/robot/sheets"] == 2  # the first state at rest, then the one that moved
+    assert rows["world/robot/tip"] == 11

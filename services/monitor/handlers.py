@@ -62,6 +62,7 @@ class MonitorLogger:
         self._sealed = False  # the suction cup's last state
         self._tool_has_swab = False  # the kinematics' tool point includes a swab
         self._body_ns: int | None = None  # source stamp of the body last drawn
+        self._body_alpha: list[float] | None = None  # and its angles
         self._base_logged = False
 
     # --- helpers used by the handlers ---------------------------------------------------------
@@ -127,10 +128,11 @@ def kinematics_state(lg: MonitorLogger, st: kin.KinematicsState, stamp_ns: int) 
     v = lg.view
     # The body from the bending angles with the kinematics' own arc model (backbone_mm is its centre line),
     # at most body_max_hz by source stamp: a smooth picture for a fraction of the cost of every state.
+    # A body at rest (the very angles last drawn) is not drawn again: the view keeps the latest one.
     period_ns = int(1e9 / v.body.body_max_hz)
-    if lg._body_ns is None or not 0 <= st.stamp_ns - lg._body_ns < period_ns:
+    if st.alpha_rad != lg._body_alpha and (lg._body_ns is None or not 0 <= st.stamp_ns - lg._body_ns < period_ns):
         log_body(lg.log, v.model, v.body, st.alpha_rad)
-        lg._body_ns = st.stamp_ns
+        lg._body_ns, lg._body_alpha = st.stamp_ns, list(st.alpha_rad)
     lg.log("world/robot/tip", _transform(st.tip_pose))
     lg.log("world/robot/tool", _transform(st.tool_pose))
     lg._tool_has_swab = swab_held(v.model, pose4(st.tip_pose), pose4(st.tool_pose))

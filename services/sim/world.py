@@ -198,8 +198,9 @@ class World:
             lateral = float(np.linalg.norm(r - axial * z))
             if axial > 0 and lateral <= cfg.radius_mm + sw.shaft_diameter_mm / 2:
                 c.force["handle"] = c.force.get("handle", 0.0) + cfg.stiffness_n_per_mm * axial
-            angle = math.degrees(g.angle_between(cup[:3, 2], z))
-            if lateral <= cfg.seal_lateral_mm and axial >= -cfg.seal_gap_mm and angle <= cfg.seal_angle_deg:
+            # The angle only for a cup close enough to seal (it was computed for every swab at every step).
+            if lateral <= cfg.seal_lateral_mm and axial >= -cfg.seal_gap_mm \
+                    and math.degrees(g.angle_between(cup[:3, 2], z)) <= cfg.seal_angle_deg:
                 found = s
         return found
 
