@@ -175,7 +175,8 @@ class KinematicsService:
             # needs them as its default start (`_alpha`).
             self._cables = cables
             return
-        if self._computed is None or self._computed[0] != cables:
+        fresh = self._computed is None or self._computed[0] != cables
+        if fresh:
             try:
                 res = m.cable_fk(self.model, list(cables), tol_mm=self.cfg.cable_tol_mm)
             except ValueError as exc:
@@ -193,9 +194,15 @@ class KinematicsService:
             self._alpha_est, self._cables = res.alpha, None
             self.fk_runs += 1
         # The same robot state as the last one computed, stamped as this motor state.
+        assert self._computed is not None
         state = msgspec.structs.replace(self._computed[1], stamp_ns=ms.stamp_ns,
                                         seq=self.node.seq(self.keys.kinematics_state), source_seq=ms.seq)
-        self.node.publish(self.keys.kinematics_state, state)
+        if fresh:
+            self.node.publish(self.keys.kinematics_state, state)  # checked against its type once
+        else:
+            # A repeat differs from the checked one only in stamp_ns and source_seq (of a motor state that
+            # decoded, so within the same bounds) and our own seq: its round-trip check would be the same.
+            self.node.publish_raw(self.keys.kinematics_state, msgspec.json.encode(state))
 
 
 def main(cfg: KinematicsConfig, config_path: str = "configs/kinematics.toml") -> None:
