@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import subprocess
 import sys
 import textwrap
@@ -316,7 +317,8 @@ def plan_points(goal_alpha: list[float], speed_rad_s: float, rate_hz: float = 50
 
 def test_deadman_stops_a_trajectory_within_deadman_s_plus_one_cycle(start_service, session, keys):
     """Heartbeats stop mid-trajectory: on the motors' own stamps, last beat heard -> ramp started within
-    deadman_s + one cycle, and -> done (every motor at rest) within 150 ms."""
+    deadman_s + one cycle, and the ramp -> done (every motor at rest) within the jerk-limited stop's time
+    from the plan's cable speed (2 sqrt(v / max_jerk): 32 ms from 5 mm/s at 20000 mm/s^3) plus two cycles."""
     start_service("motors")
     w = Watch(session, keys)
     cmd = Cmd(session, keys, "runner")
@@ -342,7 +344,7 @@ def test_deadman_stops_a_trajectory_within_deadman_s_plus_one_cycle(start_servic
         to_ramp, to_done = (ramp.stamp_ns - heard) * 1e-6, (done.stamp_ns - heard) * 1e-6
         print(f"\ndeadman: last heartbeat heard -> ramp {to_ramp:.1f} ms, -> done (at rest) {to_done:.1f} ms")
         assert to_ramp <= (0.1 + PERIOD_S + 0.02) * 1e3  # deadman_s + one cycle (+ scheduling slack)
-        assert to_done <= 150.0
+        assert to_done - to_ramp <= (2 * math.sqrt(5.0 / 20_000.0) + 2 * PERIOD_S) * 1e3
     finally:
         beats.close()
         w.close()

@@ -97,10 +97,10 @@ class PlanRequest(Request, kw_only=True):
     blend: bool = True
     max_speed_mm_s: SpeedMmS = 20.0
     max_accel_mm_s2: AccelMmS2 = 50.0
-    max_jerk_mm_s3: JerkMmS3 = 1000.0
+    max_jerk_mm_s3: JerkMmS3 = 2000.0
     max_speed_rad_s: SpeedRadS = 0.5
     max_accel_rad_s2: AccelRadS2 = 1.0
-    max_jerk_rad_s3: JerkRadS3 = 20.0
+    max_jerk_rad_s3: JerkRadS3 = 50.0
     rate_hz: Hz = 50.0
     swab_held: bool = False
 

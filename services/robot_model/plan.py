@@ -22,8 +22,8 @@ from services.robot_model.robot import N_CABLES, N_SECTIONS, FloatArray, RobotMo
 
 MAX_SETPOINTS = 20000
 MAX_VIA = 16
-DEFAULT_JOINT_JERK_RAD_S3 = 20.0
-DEFAULT_JERK_MM_S3 = 1000.0
+DEFAULT_JOINT_JERK_RAD_S3 = 50.0
+DEFAULT_JERK_MM_S3 = 2000.0
 # A larger step between consecutive IK solutions means the solver changed branch mid-path.
 MAX_JOINT_STEP_RAD = math.radians(5.0)
 # Pure re-orientation has no path length: count each radian of tool-axis turn as this many mm.
