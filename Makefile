@@ -47,6 +47,7 @@ bench: $(STAMP)
 	SWAB_INSECURE=1 $(PY) bench/vision.py
 	SWAB_INSECURE=1 $(PY) bench/recorder.py
 	SWAB_INSECURE=1 $(PY) bench/jitter.py
+	SWAB_INSECURE=1 $(PY) bench/stack.py
 	$(PY) bench/tls.py
 
 clean:
