@@ -62,8 +62,9 @@ class MonitorService:
 
     Every key but the camera goes through the node's inbox (bounded; a full inbox drops the new sample
     and counts it). Camera frames, the only large payloads, have their own small queue that drops the
-    oldest frame, and are logged at most `camera_max_hz`. State streams are logged at most `max_rate_hz`
-    by their source stamps, so a faster publisher cannot make the monitor fall behind. Stats queries
+    oldest frame, and are logged at most `camera_max_hz`. State streams are thinned by Zenoh to their
+    `[monitor.rates]` ceiling before they reach Python (config.downsampling), then logged at most
+    `max_rate_hz` by their source stamps, so a faster publisher cannot make the monitor fall behind. Stats queries
     have their own queue and are answered between two samples, never behind a backlog.
     """
 
