@@ -44,6 +44,7 @@ bench: $(STAMP)
 	$(PY) bench/kinematics.py
 	$(PY) bench/motion.py
 	SWAB_INSECURE=1 $(PY) bench/motors.py
+	SWAB_INSECURE=1 $(PY) bench/stage.py
 	SWAB_INSECURE=1 $(PY) bench/vision.py
 	SWAB_INSECURE=1 $(PY) bench/recorder.py
 	SWAB_INSECURE=1 $(PY) bench/jitter.py

@@ -125,26 +125,39 @@ def test_path_lift_slow_then_fast_accelerates_only_after_the_slow_segment():
     np.testing.assert_allclose(st.offset(), [0.0, 0.0, 120.0], atol=1e-9)
 
 
-def test_path_corner_is_rounded_within_the_tolerance_inside_the_faster_segment():
+def test_path_corner_is_an_exact_stop_and_both_segments_stay_straight():
     st = stage("swab_holder")
     a, b = np.array([50.0, 20.0, 0.0]), np.array([0.0, 0.0, -20.0])
-    st.path([(a, 20.0), (b, 8.0)])
+    dur = st.path([(a, 20.0), (b, 8.0)])
     prof = st.profile
-    assert prof is not None and 0.0 < prof.junction_mm_s[0] <= 8.0  # blended, not stopped
+    assert prof is not None and prof.junction_mm_s == [0.0]
     t_junction = prof.segment_ends_s[0]
     s = Samples(st)
     s.assert_within_limits()
     off = np.array([st.offset(p) for p in s.pos])
     k = round(t_junction / DT)
-    np.testing.assert_allclose(off[k], a, atol=0.01)  # passes through the junction
-    # The slow segment is straight (along b), the corner rounded before it, within 0.5 mm of the first one.
-    after = off[k:]
-    assert np.abs(after[:, :2] - a[:2]).max() < 1e-6 and s.speed[k:].max() <= 8.0 * (1 + 1e-9)
-    before = off[:k]
+    np.testing.assert_allclose(off[k], a, atol=1e-6)
+    assert s.speed[k] == pytest.approx(0.0, abs=1e-3)  # k is within DT / 2 of the stop
     u = a / np.linalg.norm(a)
-    dist = np.linalg.norm(before - np.outer(np.clip(before @ u, 0, np.linalg.norm(a)), u), axis=1)
-    assert dist.max() <= P.blend_tolerance_mm + 1e-9 and s.speed[:k].max() <= 20.0 * (1 + 1e-9)
+    before, after = off[: k + 1], off[k:]
+    assert np.abs(before - np.outer(before @ u, u)).max() < 1e-6 and s.speed[:k].max() <= 20.0 * (1 + 1e-9)
+    assert np.abs(after[:, :2] - a[:2]).max() < 1e-6 and s.speed[k:].max() <= 8.0 * (1 + 1e-9)
     np.testing.assert_allclose(off[-1], a + b, atol=1e-9)
+    # As fast as two moves, without the host's round trip between them.
+    two = BaseStage(STATION, P, "swab_holder")
+    both = two.move(a, 20.0)
+    Samples(two)
+    assert dur == pytest.approx(both + two.move(b, 8.0), rel=1e-9)
+
+
+def test_path_nearly_straight_on_still_blends():
+    st = stage("patient")
+    tilt = math.radians(0.05)  # below COLLINEAR_DEG: a computed axis that is straight on up to rounding
+    st.path([([0.0, 0.0, 40.0], 50.0), ([20.0 * math.sin(tilt), 0.0, 20.0 * math.cos(tilt)], 8.0)])
+    assert st.profile is not None and st.profile.junction_mm_s == [pytest.approx(8.0)]
+    s = Samples(st)
+    s.assert_within_limits()
+    assert s.speed[(s.t > 0.1) & (s.t < s.t[-1] - 0.1)].min() > 7.9
 
 
 def test_a_reversal_stops_at_the_turn():

@@ -1,8 +1,7 @@
-"""The simulated stage controller's motion profiles: time-optimal, jerk-limited (Ruckig), blended through paths."""
+"""The simulated stage controller's motion profiles: time-optimal, jerk-limited (Ruckig), blended along paths."""
 
 from __future__ import annotations
 
-import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -17,6 +16,7 @@ from services.station.geometry import FloatArray
 # edition sends those to a cloud API. Paths are chained pieces with non-zero junction velocities instead.
 DOF = 4
 _EPS = 1e-9
+COLLINEAR_DEG = 0.1  # a junction turning less than this is "straight on"
 
 
 @dataclass(frozen=True)
@@ -28,7 +28,6 @@ class Limits:
     yaw_rate_rad_s: float
     yaw_accel_rad_s2: float
     yaw_jerk_rad_s3: float
-    blend_tolerance_mm: float  # how far a blended corner may leave the straight segments
 
 
 class Profile:
@@ -56,7 +55,10 @@ class Profile:
 
 def _solve(inp: ruckig.InputParameter) -> ruckig.Trajectory:
     traj = ruckig.Trajectory(DOF)
-    res = ruckig.Ruckig(DOF).calculate(inp, traj)
+    try:
+        res = ruckig.Ruckig(DOF).calculate(inp, traj)
+    except ruckig.RuckigError as exc:  # invalid input
+        raise ValueError(f"no stage trajectory: {exc}".replace("\n", " ")) from None
     if res not in (ruckig.Result.Working, ruckig.Result.Finished):
         raise ValueError(f"no stage trajectory: ruckig says {res}")
     return traj
@@ -126,30 +128,20 @@ def _reachable(v_from: float, cap: float, length: float, a: float, j: float) -> 
     return lo
 
 
-def _corners(u: FloatArray, speeds: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Speed cap and direction at each junction: the lower segment speed, zero at a turn of 120 deg or more;
-    along the slower segment (that one stays straight, the faster one rounds the corner), else the bisector."""
+def _junction_caps(u: FloatArray, speeds: FloatArray) -> FloatArray:
+    """The speed cap at each junction: the lower of its segments' speeds where the path goes straight on
+    (within COLLINEAR_DEG), else 0: a corner is taken with an exact stop (see plan_path)."""
     n = len(speeds)
-    vj = np.zeros(n + 1)  # vj[0] (start) and vj[n] (end) stay 0
-    dirs = np.zeros((n + 1, 3))
+    cap = np.zeros(n + 1)  # cap[0] (start) and cap[n] (end) stay 0
     for k in range(1, n):
-        c = float(u[k - 1] @ u[k])
-        if c <= -0.5:
-            continue  # a turn of 120 deg or more: stop there (a blend would leave the segments too far)
-        vj[k] = min(speeds[k - 1], speeds[k])
-        if c >= 1.0 - 1e-9 or speeds[k] < speeds[k - 1]:
-            dirs[k] = u[k]
-        elif speeds[k - 1] < speeds[k]:
-            dirs[k] = u[k - 1]
-        else:
-            b = u[k - 1] + u[k]
-            dirs[k] = b / np.linalg.norm(b)
-    return vj, dirs
+        if float(u[k - 1] @ u[k]) >= math.cos(math.radians(COLLINEAR_DEG)):
+            cap[k] = min(speeds[k - 1], speeds[k])
+    return cap
 
 
 def _look_ahead(vj: FloatArray, lengths: FloatArray, lim: Limits) -> FloatArray:
-    """Junction speeds that the straight parts' lengths allow: backward (what a segment can still shed
-    before the junction after it), then forward (what it can gain after the junction before it)."""
+    """Junction speeds that the segments' lengths allow: backward (what a segment can still shed before
+    the junction after it), then forward (what it can gain after the junction before it)."""
     vj = vj.copy()
     a, j, n = lim.accel_mm_s2, lim.jerk_mm_s3, len(lengths)
     for k in range(n - 1, 0, -1):
@@ -159,65 +151,16 @@ def _look_ahead(vj: FloatArray, lengths: FloatArray, lim: Limits) -> FloatArray:
     return vj
 
 
-def _blend_mm(v: float, u: FloatArray, d: FloatArray, lim: Limits) -> float:
-    """Length of the piece that turns a velocity v*u into v*d: 1.5x the distance the turn takes at v."""
-    if v <= 0.0 or _along(d, u):
-        return 0.0
-    return 1.5 * v * _ramp_s(v * float(np.linalg.norm(u - d)), lim.accel_mm_s2, lim.jerk_mm_s3)
-
-
-def _along(v: FloatArray, u: FloatArray) -> bool:
-    return float(np.linalg.norm(np.cross(v, u))) <= _EPS + 1e-6 * float(np.linalg.norm(v))
-
-
-def _caps(u: FloatArray, speed: float, v0: FloatArray, v1: FloatArray) -> FloatArray | None:
-    """Per-axis speed caps whose norm is `speed` (so the path speed never exceeds it) and which hold the
-    boundary velocities; None when they cannot (the junction speeds must come down)."""
-    if _along(v0, u) and _along(v1, u):
-        # Collinear: a straight line, all axes in phase (the max only absorbs rounding).
-        return np.maximum(speed * np.abs(u), np.maximum(np.abs(v0), np.abs(v1)))
-    b = np.maximum(np.abs(v0), np.abs(v1))
-    room = speed * speed - float(b @ b)
-    if room < 0.0:
-        return None
-    # At least the boundary velocities, the rest of the speed along the segment; the norm is `speed`.
-    return np.sqrt(b * b + room * u * u)
-
-
-def _deviation_mm(traj: ruckig.Trajectory, a: FloatArray, b: FloatArray) -> float:
-    """The largest distance of a piece's x, y, z from the straight segment a-b (sampled every 2 ms)."""
-    d = b - a
-    ll = float(d @ d)
-    worst = 0.0
-    for t in np.linspace(0.0, traj.duration, max(3, int(traj.duration / 0.002) + 1)):
-        p = np.asarray(traj.at_time(float(t))[0][:3])
-        s = min(max(float((p - a) @ d) / ll, 0.0), 1.0)
-        worst = max(worst, float(np.linalg.norm(p - (a + s * d))))
-    return worst
-
-
-def _segment_states(k: int, points: FloatArray, u: FloatArray, lengths: FloatArray, vj: FloatArray,
-                    dirs: FloatArray, lim: Limits) -> list[tuple[FloatArray, FloatArray, bool]]:
-    """The states a segment's pieces run between: (x, y, z, velocity, blend?), a blend piece at a rounded
-    corner (at most 0.4 of the segment), a straight piece between."""
-    rs = min(_blend_mm(vj[k], u[k], dirs[k], lim), 0.4 * lengths[k])
-    re = min(_blend_mm(vj[k + 1], u[k], dirs[k + 1], lim), 0.4 * lengths[k])
-    states = [(points[k], vj[k] * dirs[k], False)]
-    if rs > 0.0:
-        states.append((points[k] + rs * u[k], vj[k] * u[k], True))
-    if re > 0.0:
-        states.append((points[k + 1] - re * u[k], vj[k + 1] * u[k], False))
-    states.append((points[k + 1], vj[k + 1] * dirs[k + 1], re > 0.0))
-    return states
-
-
 def plan_path(p0: FloatArray, deltas_world: FloatArray, speeds: Sequence[float], lim: Limits) -> Profile:
-    """Straight segments from p0 (x, y, z world mm; yaw held), passed through without stopping.
+    """Straight segments from p0 (x, y, z world mm; yaw held), each from the previous one's end.
 
-    The speed at a junction is at most the lower of its two segments' speeds and no segment's speed is
-    exceeded inside it (per-axis caps whose norm is the segment's speed). A corner (a turn below 120 deg) is
-    rounded by a short blend piece inside the faster segment, within `blend_tolerance_mm` of its straight
-    line; where that does not hold, the junction speed is halved, down to a stop at that corner.
+    Where the path goes straight on (a change of speed along one axis: approach fast then press slow,
+    lift slowly out of a sleeve then fast), the stage passes the junction without stopping, at the lower
+    of the two speeds (less where a segment is too short to reach it); it slows down inside the faster
+    segment before a slower one and speeds up only after leaving it, and no segment's speed is exceeded
+    inside it. A corner is taken with an exact stop: a corner rounded while still passing through the
+    junction, within 0.5 mm (up to 10 mm) of the segments, measured no faster than the exact stop with
+    these limits, and the stop keeps every segment exactly straight (docs/platform.md).
     """
     d = np.asarray(deltas_world, dtype=np.float64).reshape(-1, 3)
     sp = np.asarray(speeds, dtype=np.float64)
@@ -226,34 +169,21 @@ def plan_path(p0: FloatArray, deltas_world: FloatArray, speeds: Sequence[float],
         raise ValueError("a path needs segments of at least 1 um, each with a positive speed")
     u = d / lengths[:, None]
     points = np.vstack([p0[:3], p0[:3] + np.cumsum(d, axis=0)])
-    cap, dirs = _corners(u, sp)
-    n = len(sp)
-    # The straight parts are what is left between the blends (at most 0.4 of a segment at each end).
-    blends = [_blend_mm(cap[k], u[k], dirs[k], lim) + _blend_mm(cap[k + 1], u[k], dirs[k + 1], lim) for k in range(n)]
-    vj = _look_ahead(cap, np.maximum(lengths - np.array(blends), 0.2 * lengths), lim)
-    for _ in range(12 * n + 4):
-        pieces: list[ruckig.Trajectory] = []
-        segment_of: list[int] = []
-        bad: set[int] = set()
-        for k in range(n):
-            states = _segment_states(k, points, u, lengths, vj, dirs, lim)
-            for (q0, v0, _), (q1, v1, blend) in itertools.pairwise(states):
-                caps = _caps(u[k], float(sp[k]), v0, v1)
-                if caps is None:
-                    bad.add(k)
-                    break
-                traj = _solve(_input(lim, np.append(q0, p0[3]), np.append(v0, 0.0), np.append(q1, p0[3]),
-                                     np.append(v1, 0.0), caps))
-                if (blend or not (_along(v0, u[k]) and _along(v1, u[k]))) and \
-                        _deviation_mm(traj, points[k], points[k + 1]) > lim.blend_tolerance_mm:
-                    bad.add(k)
-                    break
-                pieces.append(traj)
-                segment_of.append(k)
-        if not bad:
-            return Profile(pieces, segment_of, vj[1:-1].tolist())
-        for k in bad:  # slow down the corners of a segment that failed, to a stop after a few halvings
-            for jn in (k, k + 1):
-                if 0 < jn < n:
-                    vj[jn] = 0.0 if vj[jn] < 0.05 * min(sp[jn - 1], sp[jn]) else 0.5 * vj[jn]
-    raise ValueError("no blended stage path within the limits")  # not reached: all-stop pieces always work
+    vj = _look_ahead(_junction_caps(u, sp), lengths, lim)
+    # One direction per junction, shared by both pieces (the velocity stays continuous): the mean of the
+    # two segments' directions, the same as both where the path goes exactly straight on.
+    dirs = np.zeros((len(sp) + 1, 3))
+    for k in range(1, len(sp)):
+        if vj[k] > 0.0:
+            b = u[k - 1] + u[k]
+            dirs[k] = b / np.linalg.norm(b)
+    pieces = []
+    for k in range(len(sp)):
+        # Velocities along the segment at both ends: Ruckig's phase synchronisation keeps it a straight line;
+        # per-axis caps speed * |u| make the path speed's cap exactly the segment's speed (the max only
+        # absorbs a junction within COLLINEAR_DEG).
+        v0, v1 = vj[k] * dirs[k], vj[k + 1] * dirs[k + 1]
+        caps = np.maximum(float(sp[k]) * np.abs(u[k]), np.maximum(np.abs(v0), np.abs(v1)))
+        pieces.append(_solve(_input(lim, np.append(points[k], p0[3]), np.append(v0, 0.0),
+                                    np.append(points[k + 1], p0[3]), np.append(v1, 0.0), caps)))
+    return Profile(pieces, range(len(sp)), vj[1:-1].tolist())
