@@ -156,3 +156,16 @@ def test_plan_errors_and_bad_inputs() -> None:
         pl.plan_cartesian(MODEL, np.zeros(4), [0, 0, 250], max_speed=1.0, max_accel=1.0, max_jerk=0.0, rate_hz=10)
     one = pl.plan_joint(MODEL, np.zeros(4), np.zeros(4), max_speed=1.0, max_accel=1.0, rate_hz=10)
     assert len(one.t_s) == 1 and one.duration_s == 0.0
+
+
+@settings(max_examples=15, deadline=None)
+@given(alphas, alphas, st.sampled_from([50.0, 100.0]))
+def test_a_cable_limited_plan_passes_the_motors_own_trajectory_check(a0, a1, hz) -> None:
+    """What the kinematics service returns, the motors accept: speed and acceleration per setpoint (with the
+    motors' 2 % slack, from rest into the first setpoint and back to rest after the last)."""
+    from services.motors.profile import check_track
+
+    p = pl.plan_joint(MODEL, a0, a1, max_speed=5.0, max_accel=50.0, max_jerk=2000.0, rate_hz=hz,
+                      cable_limits=CABLES)
+    check_track(p.t_s, p.cable_mm, CABLES.speed_mm_s, CABLES.accel_mm_s2, 0.02, [f"c{i}" for i in range(8)],
+                np.ones(8))
