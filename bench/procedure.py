@@ -351,9 +351,9 @@ def main(argv: list[str] | None = None) -> int:
     out: list[str] = []
     for name in trees:
         for r in res["trees"][name]["runs"]:
-            a = r["analysis"]
-            out.append(f"{name} {r['load']:<5} {a['total_s']:5.1f} s -> {a['end']}: " + " ".join(
-                f"{n} {v['s']:.1f}" for n, v in a["steps"].items()))
+            an = r["analysis"]
+            out.append(f"{name} {r['load']:<5} {an['total_s']:5.1f} s -> {an['end']}: " + " ".join(
+                f"{n} {v['s']:.1f}" for n, v in an["steps"].items()))
     base = res["trees"].get("base", {})
     for name in trees:
         for load in ("quiet", "hog"):

@@ -122,8 +122,8 @@ class IntoTube(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     approach_mm: Pos = 20.0
     depth_mm: Pos = 88.0  # swab tip below the rim: past the 80 mm break point, above the bottom
     # At the contact speed: the tip's passage through the rim (from contact_mm above it to contact_mm
-    # below it) and the last settle_mm to the depth; the approach above and the shaft inside at
-    # base_speed_mm_s, as the mouth's insertion.
+    # below it) and the last settle_mm to the depth; above the rim at free_speed_mm_s, the shaft inside at
+    # base_speed_mm_s (as the mouth's insertion short of the wall).
     contact_mm: NonNeg = 5.0
     settle_mm: NonNeg = 5.0
 

@@ -190,11 +190,11 @@ def into_tube(r: RunContext) -> Step:
     r.rim = (rim, up)
     r.rim_offset = r.base_offset.copy()
     yield from _check_axis(r, True, -up, "tube")
-    # To the approach point, then down the tube axis: the contact speed through the rim and for the last
-    # settle_mm, base speed before and between.
+    # To the approach point, then down the tube axis: free above the rim, the contact speed through the rim
+    # and for the last settle_mm, base speed for the shaft inside (as in the mouth, short of the wall).
     c = tp.contact_mm
     yield from _place(r, rim + up * tp.approach_mm, swab_held=True, speed=m.free_speed_mm_s,
-                      then=mv.along(-up, [(tp.approach_mm - c, m.base_speed_mm_s), (2 * c, m.slow_speed_mm_s),
+                      then=mv.along(-up, [(tp.approach_mm - c, m.free_speed_mm_s), (2 * c, m.slow_speed_mm_s),
                                           (tp.depth_mm - c - tp.settle_mm, m.base_speed_mm_s),
                                           (tp.settle_mm, m.slow_speed_mm_s)]))
     r.svc.consume_tube(r.tube)  # the swab is in it: whatever happens next, that tube is used
