@@ -56,7 +56,17 @@ class MarkerRenderer:
         self._xx, self._yy = (xx - w / 2) / w, (yy - h / 2) / h
         r2 = self._xx**2 + self._yy**2
         self._vignette = (1.0 - 0.35 * r2).astype(np.float32)
-        self._noise = np.empty((h, w), dtype=np.float32)
+        # The light field is gain * (V + cos(ang) * VX + sin(ang) * VY), grey levels: its three terms once.
+        self._v255 = (255.0 * self._vignette).astype(np.float32)
+        self._vx255 = (255.0 * params.gradient * self._vignette * self._xx).astype(np.float32)
+        self._vy255 = (255.0 * params.gradient * self._vignette * self._yy).astype(np.float32)
+        self._light = np.empty((h, w), dtype=np.float32)
+        # Sensor noise: a window at a random offset into a bank twice the frame's size, drawn once. Each
+        # frame's noise is i.i.d. Gaussian per pixel and a pixel's noise changes from frame to frame; drawing
+        # a fresh field every frame cost a quarter of the render.
+        self._noise_bank = np.empty(2 * h * w, dtype=np.float32)
+        if params.noise_sigma > 0:
+            cv2.randn(self._noise_bank, np.float64(0.0), np.float64(params.noise_sigma))  # type: ignore[call-overload]
 
     # --- textures -------------------------------------------------------------------------------
     def _texture(self, marker_id: int, module_px: float) -> npt.NDArray[np.float32]:
@@ -87,13 +97,16 @@ class MarkerRenderer:
         gain = p.light_min + (p.light_max - p.light_min) * (0.5 + 0.5 * math.sin(phase))
         gain *= 1.0 + 0.02 * float(self._rng.standard_normal())
         ang = 0.3 * phase
-        light = gain * self._vignette * (1.0 + p.gradient * (math.cos(ang) * self._xx + math.sin(ang) * self._yy))
-        img = img * light * 255.0
+        light = self._light
+        cv2.addWeighted(self._vx255, gain * math.cos(ang), self._vy255, gain * math.sin(ang), 0.0, dst=light)
+        cv2.scaleAdd(self._v255, gain, light, dst=light)
+        img *= light
         if p.blur_sigma_px > 0:
             img = cv2.GaussianBlur(img, (0, 0), p.blur_sigma_px)
         if p.noise_sigma > 0:
-            cv2.randn(self._noise, np.float64(0.0), np.float64(p.noise_sigma))  # type: ignore[call-overload]
-            img += self._noise
+            h, w = img.shape
+            k = int(self._rng.integers(0, h * w))
+            img += self._noise_bank[k:k + h * w].reshape(h, w)
         gray = np.clip(img, 0, 255).astype(np.uint8)
         return cv2.cvtColor(gray, cv2.COLOR_GRAY2BGR)
 
