@@ -145,8 +145,9 @@ def test_jerk_limited_stop_keeps_the_shape_and_every_limit(v0, accel, am, jm):
         frac = v / np.where(v0 == 0, 1.0, v0)
         moving = v0 != 0
         np.testing.assert_allclose(frac[:, moving], frac[:, moving][:, :1].repeat(moving.sum(), axis=1), atol=1e-9)
-        # It only slows down: never faster than at the start (no overshoot of the speed).
+        # It only slows down: never faster than at the start, and never reversing.
         assert (np.abs(v) <= np.abs(v0) * (1 + 1e-9) + 1e-9).all()
+        assert (frac[:, moving] >= -1e-9).all()
 
 
 def test_the_stop_from_full_speed_takes_the_jerk_limited_time():

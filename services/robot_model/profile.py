@@ -187,9 +187,9 @@ def brake(v0: npt.ArrayLike, a0: npt.ArrayLike, amax: npt.ArrayLike, jmax: npt.A
     """The fastest synchronised stop from velocities v0 (accelerations a0) within amax, jmax per axis.
 
     Returns the speed factor's trajectory (one DoF: position = integral of the factor, velocity = the factor
-    from 1 to 0) and v0: axis i is at x0_i + v0_i p(t) with velocity v0_i v(t). Only the part of a0 along v0
-    is kept (the ramp keeps the direction of motion; the rest of the acceleration is dropped at once, as a
-    trapezoid would).
+    from 1 to 0) and v0: axis i is at x0_i + v0_i p(t) with velocity v0_i v(t). Only a deceleration along v0
+    is kept: the acceleration across v0 (the ramp keeps the direction of motion) and any speeding up are
+    dropped at once, as a trapezoidal ramp drops all of it, so a stop never gets faster than where it began.
     """
     v = _finite("velocity", v0, np.asarray(v0).size)
     n = v.size
@@ -203,7 +203,9 @@ def brake(v0: npt.ArrayLike, a0: npt.ArrayLike, amax: npt.ArrayLike, jmax: npt.A
     if speed2 > 0:
         s_a, s_j = line_limits(v, np.ones(n), amax, jmax)[1:]
         along = float(acc @ v) / speed2
-        inp.current_acceleration = [float(np.clip(along, -s_a, s_a))]
+        # A deceleration that could not be brought to zero (within the jerk) before the speed is would overshoot
+        # into a reversal: keep at most sqrt(2 j) of it (speed factor 1).
+        inp.current_acceleration = [float(np.clip(along, -min(s_a, math.sqrt(2.0 * s_j)), 0.0))]
     else:
         s_a, s_j = 1.0, math.inf
         inp.current_acceleration = [0.0]
