@@ -1,4 +1,4 @@
-"""Inverse kinematics of the full robot: bounded least squares with seeds, and path-following Newton."""
+"""Inverse kinematics of the full robot: k-d tree seeds, a proven workspace bound, then Newton/LM polish."""
 
 from __future__ import annotations
 
@@ -7,10 +7,23 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-from scipy.optimize import least_squares
 
+from services.robot_model import iksolve as sv
 from services.robot_model import model as m
+from services.robot_model import seed
+from services.robot_model.fastkin import Chain, Vec3, pose_jacobian, position
 from services.robot_model.robot import N_SECTIONS, FloatArray, RobotModel
+
+# No physical target is a kilometre away; beyond this a target is a caller's bug (and would overflow).
+MAX_TARGET_MM = 1e6
+POS_SEEDS = 24  # nearest grid samples considered for a position target (the best few are tried)
+POSE_SEEDS = 6  # nearest grid samples (position and direction) tried for a pose target
+NEAREST_STARTS = 2  # local minima polished when looking for the nearest reachable point
+A0_NEAR_MM = 20.0  # alpha0 is tried first when its tool point is this close to the target
+KAPPA_MM_PER_RAD = 10.0  # seed order: task distance plus this times the joint distance to alpha0
+SOLVED_MM = 1e-10  # a start that gets this close ends the search
+INTERIOR_RETRY = True  # a start the projected LM leaves short gets one interior try
+DIRECT_WALK_ITERS = 12  # steps for the first start's combined converge-and-walk
 
 
 @dataclass(frozen=True)
@@ -33,101 +46,102 @@ def _check_vec3(v: npt.ArrayLike, name: str) -> FloatArray:
     return a
 
 
+def _check_target(v: npt.ArrayLike) -> FloatArray:
+    t = _check_vec3(v, "target")
+    big = float(np.abs(t).max())
+    if big > MAX_TARGET_MM:
+        raise ValueError(f"target {t.tolist()} mm is beyond +/-{MAX_TARGET_MM:g} mm on an axis: not a physical target")
+    return t
+
+
 def _check_direction(direction: npt.ArrayLike | None) -> FloatArray | None:
     if direction is None:
         return None
     u = _check_vec3(direction, "direction")
-    n = float(np.linalg.norm(u))
-    if n < 1e-9:
+    big = float(np.abs(u).max())
+    if big < 1e-9:
         raise ValueError("direction must be a nonzero vector (the tool z axis to approach along)")
-    return u / n
+    u = u / big  # scaled first so that huge components cannot overflow the norm
+    return u / float(np.linalg.norm(u))
 
 
-def _errors(
-    model: RobotModel, alpha: FloatArray, target: FloatArray, u: FloatArray | None, swab: bool
-) -> tuple[FloatArray, float, float]:
-    T = m.tool_pose(model, alpha, swab)
-    pos = float(np.linalg.norm(T[:3, 3] - target))
-    ang = 0.0 if u is None else float(np.arctan2(np.linalg.norm(np.cross(T[:3, 2], u)), T[:3, 2] @ u))
-    return T[:3, 3], pos, ang
+def _dist(p: Vec3, t: Vec3) -> float:
+    return math.sqrt((p[0] - t[0]) ** 2 + (p[1] - t[1]) ** 2 + (p[2] - t[2]) ** 2)
 
 
-def _lsq(
-    model: RobotModel,
-    x0: FloatArray,
-    target: FloatArray,
-    u: FloatArray | None,
-    swab: bool,
-    w: float,
-    reg: float,
-    ref: FloatArray,
-    tight: bool,
-) -> FloatArray:
-    """One bounded least_squares solve of [pos, w*(z - u), sqrt(reg)*(alpha - ref)]."""
-    lim = model.limit
-    sq = math.sqrt(reg)
-
-    def fun(a: FloatArray) -> FloatArray:
-        T = m.tool_pose(model, a, swab)
-        parts = [T[:3, 3] - target]
-        if u is not None:
-            parts.append(w * (T[:3, 2] - u))
-        if reg > 0:
-            parts.append(sq * (a - ref))
-        return np.concatenate(parts)
-
-    def jac(a: FloatArray) -> FloatArray:
-        Jp, Jz = m.jacobian(model, a, tool=True, swab_held=swab)
-        parts = [Jp]
-        if u is not None:
-            parts.append(w * Jz)
-        if reg > 0:
-            parts.append(sq * np.eye(N_SECTIONS))
-        return np.vstack(parts)
-
-    # The tight solve only has to get Newton's basin (see _polish): cap its work.
-    tol, nfev = (1e-15, 40) if tight else (1e-8, 200)
-    x0 = np.clip(x0, -lim * (1 - 1e-12), lim * (1 - 1e-12))
-    # trf divides by a zero step norm once the residual is exactly zero; that is harmless.
-    with np.errstate(invalid="ignore", divide="ignore"):
-        sol = least_squares(
-            fun, x0, jac=jac, bounds=(-lim, lim), method="trf", xtol=tol, ftol=tol, gtol=tol, max_nfev=nfev
-        )
-    return np.clip(np.asarray(sol.x, dtype=np.float64), -lim, lim)
+def _starts(tab: seed.SeedTable, idx: npt.NDArray[np.int64], dist: FloatArray, a0: FloatArray,
+            t: Vec3) -> list[list[float]]:  # fmt: skip
+    """alpha0 first when it is close, then the seeds by task distance plus a little joint distance."""
+    seeds = tab.alpha[idx]
+    key = dist + KAPPA_MM_PER_RAD * np.linalg.norm(seeds - a0, axis=1)
+    out = [seeds[i].tolist() for i in np.argsort(key, kind="stable")]
+    a0l = a0.tolist()
+    if _dist(position(tab.chain, a0l), t) <= A0_NEAR_MM:
+        out.insert(0, a0l)
+    return out
 
 
-def _polish(model: RobotModel, a: FloatArray, target: FloatArray, swab: bool) -> FloatArray:
-    """Minimum-norm Newton steps on position only; joints that would cross a limit are pinned there.
-
-    least_squares converges slowly to 1e-9 mm on this redundant (rank-3, 4-unknown) problem,
-    while Newton is quadratic once it is close.
-    """
-    lim = model.limit
-    free = np.abs(a) < lim
-    x = a.copy()
-    best, best_r = a.copy(), float(np.linalg.norm(m.tool_pose(model, a, swab)[:3, 3] - target))
-    # At workspace-boundary targets the Jacobian is singular and Newton is only linear (error /4 per
-    # step), hence the generous iteration count; each step is cheap.
-    for _ in range(40):
-        if best_r < 1e-12 or not free.any():
-            break
-        Jp, _ = m.jacobian(model, x, tool=True, swab_held=swab)
-        r = m.tool_pose(model, x, swab)[:3, 3] - target
-        x = x.copy()
-        x[free] -= np.linalg.lstsq(Jp[:, free], r, rcond=None)[0]
-        free &= np.abs(x) < lim
-        x = np.clip(x, -lim, lim)
-        rn = float(np.linalg.norm(m.tool_pose(model, x, swab)[:3, 3] - target))
-        if rn < best_r:
-            best, best_r = x, rn
-    return best
+def _beyond(tab: seed.SeedTable, t: FloatArray, nearest_mm: float, pos_tol: float) -> bool:
+    """The workspace bound: beyond the path length, or farther than the proven margin from every sample."""
+    return float(np.linalg.norm(t)) > tab.reach_mm + pos_tol or nearest_mm > tab.margin_mm + pos_tol
 
 
-_SEEDS = np.array(
-    [[0, 0, 0, 0], [0.6, 0.6, 0.6, 0.6], [-0.6, -0.6, -0.6, -0.6], [0.6, -0.6, 0.6, -0.6],
-     [-0.6, 0.6, -0.6, 0.6], [1.2, 0, -1.2, 0], [0, 1.2, 0, -1.2], [-1.2, 0, 1.2, 0], [0, -1.2, 0, 1.2]],
-    dtype=np.float64,
-)  # fmt: skip
+def _outside(tab: seed.SeedTable, t: FloatArray, pos_tol: float) -> bool:
+    return _beyond(tab, t, float(tab.tree.query(t)[0]), pos_tol)
+
+
+def _local(ch: Chain, start: list[float], t: Vec3) -> tuple[list[float], Vec3, float]:
+    """Projected LM (quadratic even when the solution has a joint on its limit); when it stalls short,
+    the interior variant, which steers joints off their limits instead of pinning them there."""
+    x, p, pe = sv.lm_position(ch, start, t, stall_abort=True)
+    if pe > SOLVED_MM and INTERIOR_RETRY:
+        xi, pi, pei = sv.lm_position(ch, start, t, stall_abort=True, interior=True)
+        if pei < pe:
+            return xi, pi, pei
+    return x, p, pe
+
+
+def _position(tab: seed.SeedTable, t: FloatArray, a0: FloatArray, pos_tol: float,
+              slide: bool) -> tuple[list[float], Vec3, float]:  # fmt: skip
+    """Angles, tool point and distance of the best position solution (the nearest point if none)."""
+    ch, tt = tab.chain, (float(t[0]), float(t[1]), float(t[2]))
+    dist, idx = tab.tree.query(t, k=POS_SEEDS)
+    outside = _beyond(tab, t, float(dist[0]), pos_tol)
+    ends: list[tuple[float, list[float], Vec3]] = []
+    if not outside:
+        starts = _starts(tab, idx, dist, a0, tt)
+        if slide:
+            # Converge and walk toward alpha0 at once (the walk's steps also correct the position);
+            # the separate LM below only runs when this start does not make it.
+            xs, ps, _, pes = sv.along(ch, starts[0], tt, goal=a0.tolist(), iters=DIRECT_WALK_ITERS)
+            if pes <= SOLVED_MM:
+                return xs, ps, pes
+        for start in starts:
+            x, p, pe = _local(ch, start, tt)
+            ends.append((pe, x, p))
+            if pe <= SOLVED_MM:
+                break
+        ends.sort(key=lambda e: e[0])
+    if not ends or ends[0][0] > pos_tol:
+        # Unreachable (or a start that stalled): polish the most promising local minima fully.
+        firsts = [(float(d), tab.alpha[i].tolist()) for d, i in zip(dist, idx, strict=True)]
+        pool = [(e[0], e[1]) for e in ends[:NEAREST_STARTS]] or firsts[:NEAREST_STARTS]
+        for _, start in pool:
+            x, p, pe = sv.lm_position(ch, start, tt, iters=100)
+            ends.append((pe, x, p))
+        ends.sort(key=lambda e: e[0])
+    pe, x, p = ends[0]
+    if SOLVED_MM < pe <= pos_tol:
+        # Reached but short of full accuracy (a slow singular approach): finish it without the stall rule.
+        xf, pf, pef = sv.lm_position(ch, x, tt, iters=60)
+        if pef < pe:
+            x, p, pe = xf, pf, pef
+    if slide and pe <= pos_tol:
+        # The solutions form a curve: walk along it to the point locally nearest alpha0.
+        xs, ps, _, pes = sv.along(ch, x, tt, goal=a0.tolist())
+        if pes <= max(pe, SOLVED_MM):
+            x, p, pe = xs, ps, pes
+    return x, p, pe
 
 
 def solve_ik(
@@ -142,15 +156,18 @@ def solve_ik(
     dir_weight_mm: float = 50.0,
     reg: float = 1e-2,
 ) -> IkResult:
-    """Tool-point IK with optional approach direction (tool z axis), continuing from alpha0.
+    """Tool-point IK with optional approach direction (tool z axis), from a cold start or near alpha0.
 
-    4 angles against 3 position (+2 direction) equations: without a direction the solutions form a
-    curve and the first solve adds reg*|alpha - alpha0|^2 (mm^2/rad^2) to pick the point of that
-    curve nearest alpha0; a second solve drops it so the position is exact. With a direction the
-    system is over-determined: the solution minimises |pos err|^2 + (dir_weight_mm*|z - u|)^2, i.e.
-    1 deg of direction error costs as much as dir_weight_mm*pi/180 mm of position error.
+    Starts come from a k-d tree over a joint grid (services/robot_model/seed.py), and a target farther
+    than its proven margin from every sample is rejected before any iteration; see docs/kinematics-ik.md.
+    4 angles against 3 position equations: the solutions form a curve, and with reg > 0 the result is
+    the point of that curve locally nearest alpha0 (zero when omitted). With a direction, position is
+    the hard constraint: a pose within both tolerances of the weighted fit |pos err|^2 +
+    (dir_weight_mm*|z - u|)^2 is reachable; otherwise the reason says whether the position is outside
+    the workspace (naming the nearest reachable point) or the direction is not achievable there
+    (naming the best direction residual found).
     """
-    t = _check_vec3(target, "target")
+    t = _check_target(target)
     u = _check_direction(direction)
     a0 = np.zeros(N_SECTIONS) if alpha0 is None else m.check_alpha(model, alpha0, "alpha0")
     for name, val in (
@@ -162,87 +179,61 @@ def solve_ik(
             raise ValueError(f"{name} must be positive and finite, got {val}")
     if not (math.isfinite(reg) and reg >= 0):
         raise ValueError(f"reg must be >= 0 and finite, got {reg}")
-
-    def attempt(start: FloatArray) -> tuple[FloatArray, FloatArray, float, float]:
-        a = _lsq(model, start, t, u, swab_held, dir_weight_mm, reg, a0, tight=False)
-        if u is None:
-            # Unregularised refinement: Newton first (quadratic, cheap); the tight least_squares
-            # solve only when Newton cannot finish (limits, singular boundary points).
-            a = _polish(model, a, t, swab_held)
-            if _errors(model, a, t, u, swab_held)[1] > 1e-10:
-                a = _polish(model, _lsq(model, a, t, u, swab_held, dir_weight_mm, 0.0, a0, tight=True), t, swab_held)
-        else:
-            a = _lsq(model, a, t, u, swab_held, dir_weight_mm, 0.0, a0, tight=True)
-        p, pe, de = _errors(model, a, t, u, swab_held)
-        return a, p, pe, de
-
-    def score(pe: float, de: float) -> float:
-        return pe * pe + (dir_weight_mm * de) ** 2
-
-    best = attempt(a0)
-    if best[2] > pos_tol_mm or best[3] > dir_tol_rad:
-        # The branch next to alpha0 failed: search others before calling the target unreachable.
-        for seed in _SEEDS * model.limit / np.radians(85.0):
-            cand = attempt(seed)
-            if score(cand[2], cand[3]) < score(best[2], best[3]):
-                best = cand
-            if best[2] <= pos_tol_mm and best[3] <= dir_tol_rad:
-                break
-    a, p, pe, de = best
-    return _result(model, a, p, pe, de, pos_tol_mm, dir_tol_rad)
+    tab = seed.table(model, swab_held)
+    if u is None:
+        x, p, pe = _position(tab, t, a0, pos_tol_mm, slide=reg > 0)
+        return _result(model, x, p, pe, 0.0, pos_tol_mm, dir_tol_rad)
+    return _pose(model, tab, t, u, a0, pos_tol_mm, dir_tol_rad, dir_weight_mm)
 
 
-def _result(
-    model: RobotModel, a: FloatArray, p: FloatArray, pe: float, de: float, pos_tol: float, dir_tol: float
-) -> IkResult:
-    reachable = pe <= pos_tol and de <= dir_tol
-    if reachable:
-        reason = "ok"
-    elif pe > pos_tol:
+def _pose(model: RobotModel, tab: seed.SeedTable, t: FloatArray, u: FloatArray, a0: FloatArray,
+          pos_tol: float, dir_tol: float, w: float) -> IkResult:  # fmt: skip
+    ch = tab.chain
+    tt, uu = (float(t[0]), float(t[1]), float(t[2])), (float(u[0]), float(u[1]), float(u[2]))
+    if not _outside(tab, t, pos_tol):
+        dist, idx = tab.pose_tree().query(np.concatenate([t, seed.DIR_SCALE_MM * u]), k=POSE_SEEDS)
+        starts = [tab.alpha[i].tolist() for i in idx]
+        p0, z0, _, _ = pose_jacobian(ch, a0.tolist())
+        if _dist(p0, tt) + seed.DIR_SCALE_MM * _dist(z0, uu) <= float(dist[0]):
+            starts.insert(0, a0.tolist())
+        for start in starts:
+            x, p, z = sv.lm_pose(ch, start, tt, uu, w)
+            pe, de = _dist(p, tt), sv.angle(z, uu)
+            if pe <= pos_tol and de <= dir_tol:
+                # Position is the hard constraint: make it exact with the spare freedom serving u.
+                xs, ps, zs, pes = sv.along(ch, x, tt, u=uu, iters=10)
+                des = sv.angle(zs, uu)
+                if pes <= min(pe, SOLVED_MM) and des <= dir_tol:
+                    x, p, pe, de = xs, ps, pes, des
+                return _result(model, x, p, pe, de, pos_tol, dir_tol)
+    # No pose within both tolerances: is the position alone reachable?
+    x, p, pe = _position(tab, t, a0, pos_tol, slide=False)
+    z = pose_jacobian(ch, x)[1]
+    if pe <= pos_tol:
+        # Best direction on the solution curve from the position solution (a local optimum).
+        xs, ps, zs, pes = sv.along(ch, x, tt, u=uu)
+        if pes <= pos_tol and sv.angle(zs, uu) < sv.angle(z, uu):
+            x, p, z, pe = xs, ps, zs, pes
+    return _result(model, x, p, pe, sv.angle(z, uu), pos_tol, dir_tol)
+
+
+def _result(model: RobotModel, x: list[float], p: Vec3, pe: float, de: float, pos_tol: float,
+            dir_tol: float) -> IkResult:  # fmt: skip
+    a = np.array(x, dtype=np.float64)
+    pt = np.array(p, dtype=np.float64)
+    if pe > pos_tol:
         reason = (
             f"target outside the workspace: position residual {pe:.4g} mm > {pos_tol} mm; "
-            f"nearest reachable tool point {np.round(p, 3).tolist()}"
+            f"nearest reachable tool point {np.round(pt, 3).tolist()}"
+        )
+    elif de > dir_tol:
+        reason = (
+            f"approach direction not achievable at this point (the position is reachable): best direction "
+            f"residual found {math.degrees(de):.3f} deg > {math.degrees(dir_tol):.3f} deg"
         )
     else:
-        reason = (
-            f"approach direction not achievable at this point: direction residual "
-            f"{math.degrees(de):.3f} deg > {math.degrees(dir_tol):.3f} deg"
-        )
-    return IkResult(a, m.cable_lengths(model, a), pe, de, reachable, p, reason)
-
-
-def _constrained_newton(
-    model: RobotModel, a: FloatArray, t: FloatArray, u: FloatArray | None, swab: bool, iters: int = 30
-) -> FloatArray | None:
-    """Newton on position; with a direction, also turn the tool axis toward u inside the redundancy.
-
-    Each step solves min |Jz d + (z - u)|^2 subject to Jp d = -(p - t) (KKT system), so the position
-    constraint is met exactly while the spare degree of freedom serves the direction.
-    Returns None if a step would leave the joint limits (caller falls back to the global solver).
-    """
-    lim = model.limit
-    for _ in range(iters):
-        T = m.tool_pose(model, a, swab)
-        Jp, Jz = m.jacobian(model, a, tool=True, swab_held=swab)
-        rp = T[:3, 3] - t
-        if u is None:
-            step = -np.linalg.lstsq(Jp, rp, rcond=None)[0]
-        else:
-            K = np.zeros((7, 7))
-            K[:4, :4] = Jz.T @ Jz + 1e-9 * np.eye(4)
-            K[:4, 4:], K[4:, :4] = Jp.T, Jp
-            rhs = np.concatenate([-Jz.T @ (T[:3, 2] - u), -rp])
-            step = np.linalg.lstsq(K, rhs, rcond=None)[0][:4]
-        big = float(np.abs(step).max())
-        if big > 0.2:  # keep steps local: a long step would hop to another branch
-            step *= 0.2 / big
-        an = a + step
-        if np.any(np.abs(an) > lim):
-            return None
-        a = an
-        if big < 1e-11:
-            break
-    return a
+        reason = "ok"
+    return IkResult(a, m.cable_lengths(model, a), pe, de, reason == "ok", pt, reason)
 
 
 def track_ik(
@@ -258,18 +249,29 @@ def track_ik(
     """IK for a target close to alpha_prev (path following), continuous along a path.
 
     Position is a hard constraint; a direction is served by the spare degree of freedom as well as
-    it can be (see _constrained_newton) and must end within dir_tol_rad to count as reachable.
-    Falls back to solve_ik (position only, from alpha_prev) when the local Newton fails.
+    it can be (iksolve.along) and must end within dir_tol_rad to count as reachable. Falls back to
+    solve_ik (position only, from alpha_prev) when the local Newton fails; a fallback whose position
+    misses the tolerance is never returned as a solution.
     """
-    t = _check_vec3(target, "target")
+    t = _check_target(target)
     u = _check_direction(direction)
     a0 = m.check_alpha(model, alpha_prev, "alpha_prev")
-    a = _constrained_newton(model, a0.copy(), t, u, swab_held)
-    if a is None or _errors(model, a, t, u, swab_held)[1] > min(pos_tol_mm, 1e-6):
+    ch = seed.chain(model, swab_held)
+    tt = (float(t[0]), float(t[1]), float(t[2]))
+    uu = None if u is None else (float(u[0]), float(u[1]), float(u[2]))
+    if uu is None:
+        x, p, pe = sv.lm_position(ch, a0.tolist(), tt, iters=30)
+        z = (0.0, 0.0, 1.0)
+    else:
+        x, p, z, pe = sv.along(ch, a0.tolist(), tt, u=uu)
+    if pe > min(pos_tol_mm, 1e-6):
         base = solve_ik(model, t, alpha0=a0, swab_held=swab_held, pos_tol_mm=pos_tol_mm)
-        a = base.alpha
-        if base.reachable and u is not None:
-            turned = _constrained_newton(model, a, t, u, swab_held)
-            a = base.alpha if turned is None else turned
-    p, pe, de = _errors(model, a, t, u, swab_held)
-    return _result(model, a, p, pe, de, pos_tol_mm, dir_tol_rad)
+        x, p, pe = base.alpha.tolist(), (float(base.tool_point[0]), float(base.tool_point[1]),
+                                         float(base.tool_point[2])), base.position_residual_mm  # fmt: skip
+        z = pose_jacobian(ch, x)[1]
+        if base.reachable and uu is not None:
+            xs, ps, zs, pes = sv.along(ch, x, tt, u=uu)
+            if pes <= pos_tol_mm:  # the turn must keep the position, or it is not taken
+                x, p, z, pe = xs, ps, zs, pes
+    de = 0.0 if uu is None else sv.angle(z, uu)
+    return _result(model, x, p, pe, de, pos_tol_mm, dir_tol_rad)

@@ -12,6 +12,8 @@ from services.robot_model import model as m
 from services.robot_model.robot import FloatArray, RobotModel
 
 SERIES_REACH_TOL_MM = 1e-6
+# Beyond this a target is a caller's bug, and its squares would overflow (same bound as ik.MAX_TARGET_MM).
+MAX_TARGET_MM = 1e6
 
 
 @dataclass(frozen=True)
@@ -62,8 +64,27 @@ def _series_check(model: RobotModel) -> None:
 
 
 def series_fk(model: RobotModel, alpha: npt.ArrayLike) -> FloatArray:
-    """(N,3) series-unit tip (top of section 2's connector) from (N,2) angles, eqs. (10)-(12)."""
-    a = np.atleast_2d(np.asarray(alpha, dtype=np.float64))
+    """(N,3) series-unit tip (top of section 2's connector) from (N,2) or (2,) angles, eqs. (10)-(12).
+
+    Angles must be finite and within sections 1-2's limits; anything else is a ValueError naming it.
+    """
+    raw = np.asarray(alpha, dtype=np.float64)
+    if raw.shape != (2,) and (raw.ndim != 2 or raw.shape[1] != 2):
+        raise ValueError(f"series angles must have shape (2,) or (N, 2) (sections 1 and 2), got {raw.shape}")
+    a = np.atleast_2d(raw)
+    lim = model.limit[:2]
+
+    def where(bad: npt.NDArray[np.bool_]) -> tuple[int, int, str]:
+        row, col = (int(v) for v in np.argwhere(bad)[0])
+        return row, col, f"series angle {f'row {row} ' if a.shape[0] > 1 else ''}section {model.section_names[col]}"
+
+    if not np.isfinite(a).all():
+        row, col, name = where(~np.isfinite(a))
+        raise ValueError(f"{name} is not finite: {a[row, col]}")
+    if (np.abs(a) > lim + m.LIMIT_TOL_RAD).any():
+        row, col, name = where(np.abs(a) > lim + m.LIMIT_TOL_RAD)
+        deg, lim_deg = np.degrees(a[row, col]), np.degrees(lim[col])
+        raise ValueError(f"{name} = {deg:.4f} deg is beyond the limit +/-{lim_deg:.4f} deg")
     return _series_point(model, a[:, 0], a[:, 1])
 
 
@@ -104,6 +125,10 @@ def ik_series(model: RobotModel, targets: npt.ArrayLike) -> SeriesIkResult:
         raise ValueError(f"series targets must have shape (3,) or (N, 3), got {t.shape}")
     if not np.isfinite(t2).all():
         raise ValueError(f"series target row {int(np.argwhere(~np.isfinite(t2))[0, 0])} is not finite")
+    if (np.abs(t2) > MAX_TARGET_MM).any():
+        row = int(np.argwhere(np.abs(t2) > MAX_TARGET_MM)[0, 0])
+        raise ValueError(f"series target row {row} {t2[row].tolist()} mm is beyond +/-{MAX_TARGET_MM:g} mm: "
+                         "not a physical target")  # fmt: skip
     S1, S2, d1, d2 = model.S[0], model.S[1], model.d[0], model.d[1]
     lim1, lim2 = np.full(len(t2), model.limit[0]), np.full(len(t2), model.limit[1])
     a2 = _monotone_solve(*_sideways(S2, d2), t2[:, 1], -lim2, lim2)
@@ -123,32 +148,69 @@ def ik_series(model: RobotModel, targets: npt.ArrayLike) -> SeriesIkResult:
 def _series_nearest(
     model: RobotModel, t: FloatArray, a1: FloatArray, a2: FloatArray
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Bounded Levenberg-Marquardt from several starts; keeps the closest local minimum."""
+    """Bounded Newton on |p - t|^2 / 2 from several starts; keeps the closest local minimum.
+
+    Far from the surface Gauss-Newton (J^T J alone) is only linear (the residual times the surface's
+    curvature is as large as J^T J), so it stopped short of the minimum: the Hessian here keeps the
+    second-order term sum_k r_k d2p_k (central differences of the exact Jacobian), and the loop runs
+    until the projected gradient or the step vanishes.
+    """
     lim = model.limit[:2]
     grid = np.linspace(-0.8, 0.8, 3)
     starts = [(a1, a2)] + [(np.full_like(a1, u * lim[0]), np.full_like(a2, v * lim[1])) for u in grid for v in grid]
     best_p, best_a1, best_a2 = _series_point(model, a1, a2), a1, a2
     best = np.linalg.norm(best_p - t, axis=1)
     for s1, s2 in starts:
-        x = np.stack([s1, s2], axis=1)
-        mu = np.full(len(t), 1e-3)
-        r = _series_point(model, x[:, 0], x[:, 1]) - t
-        cost = (r * r).sum(axis=1)
-        for _ in range(60):
-            J = _series_jac(model, x[:, 0], x[:, 1])
-            A = np.einsum("nki,nkj->nij", J, J) + mu[:, None, None] * np.eye(2)
-            g = np.einsum("nki,nk->ni", J, r)
-            xn = np.clip(x - np.linalg.solve(A, g[..., None])[..., 0], -lim, lim)
-            rn = _series_point(model, xn[:, 0], xn[:, 1]) - t
-            cn = (rn * rn).sum(axis=1)
-            ok = cn <= cost
-            x = np.where(ok[:, None], xn, x)
-            r = np.where(ok[:, None], rn, r)
-            cost = np.where(ok, cn, cost)
-            mu = np.where(ok, mu * 0.3, mu * 10.0)
-        d = np.sqrt(cost)
+        x = _newton_nearest(model, t, np.stack([s1, s2], axis=1), lim)
+        d = np.linalg.norm(_series_point(model, x[:, 0], x[:, 1]) - t, axis=1)
         better = d < best
         best = np.where(better, d, best)
         best_a1 = np.where(better, x[:, 0], best_a1)
         best_a2 = np.where(better, x[:, 1], best_a2)
     return best_a1, best_a2, _series_point(model, best_a1, best_a2)
+
+
+def _newton_nearest(model: RobotModel, t: FloatArray, x: FloatArray, lim: FloatArray, iters: int = 100) -> FloatArray:
+    """(N,2) local minimisers of |p(x) - t|^2 in the box, damped Newton with a projected active set."""
+    h = 1e-6
+    eye = np.eye(2)
+    mu = np.full(len(t), 1e-6)
+    r = _series_point(model, x[:, 0], x[:, 1]) - t
+    cost = (r * r).sum(axis=1)
+    done = np.zeros(len(t), dtype=bool)
+    for _ in range(iters):
+        J = _series_jac(model, x[:, 0], x[:, 1])  # (N,3,2)
+        g = np.einsum("nki,nk->ni", J, r)
+        # Second-order term: d/dx_j of J[:, :, i] by central differences of the exact Jacobian.
+        D = np.stack([(_series_jac(model, x[:, 0] + h * e[0], x[:, 1] + h * e[1])
+                       - _series_jac(model, x[:, 0] - h * e[0], x[:, 1] - h * e[1])) / (2 * h) for e in eye],
+                     axis=-1)  # (N,3,2,2) fmt: skip
+        H = np.einsum("nki,nkj->nij", J, J) + np.einsum("nk,nkij->nij", r, D)
+        H = 0.5 * (H + np.swapaxes(H, 1, 2))
+        # A joint on its bound whose gradient points outward stays there.
+        pinned = ((x >= lim) & (g < 0)) | ((x <= -lim) & (g > 0))
+        gp = np.where(pinned, 0.0, g)
+        keep = ~pinned
+        Hp = H * (keep[:, :, None] & keep[:, None, :]) + eye * pinned[:, :, None]
+        scale = np.maximum(np.abs(Hp).max(axis=(1, 2)), 1e-12)
+        A = Hp + (mu * scale)[:, None, None] * eye
+        # Indefinite H (a saddle, or far out on a concave stretch): damp until positive definite.
+        det, tr = A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] ** 2, A[:, 0, 0] + A[:, 1, 1]
+        bad = (det <= 0) | (tr <= 0)
+        A = np.where(bad[:, None, None], A + (np.abs(np.linalg.eigvalsh(A)).max(axis=1) * 2)[:, None, None] * eye, A)
+        step = -np.linalg.solve(A, gp[..., None])[..., 0]
+        xn = np.clip(x + step, -lim, lim)
+        rn = _series_point(model, xn[:, 0], xn[:, 1]) - t
+        cn = (rn * rn).sum(axis=1)
+        ok = (cn <= cost) & ~done
+        moved = np.abs(xn - x).max(axis=1)
+        x = np.where(ok[:, None], xn, x)
+        r = np.where(ok[:, None], rn, r)
+        flat = np.abs(gp).max(axis=1) <= 1e-13 * (1.0 + np.sqrt(cost))
+        done |= (ok & ((moved < 1e-14) | (cost - cn <= 1e-16 * cost))) | flat
+        cost = np.where(ok, cn, cost)
+        mu = np.where(ok, np.maximum(mu * 0.1, 1e-12), mu * 10.0)
+        done |= mu > 1e8
+        if done.all():
+            break
+    return x
