@@ -40,7 +40,7 @@ class Samples:
             t += DT
             ts.append(t)
             pos.append(st.pos.copy())
-            vel.append(st._vel[:3].copy())
+            vel.append(st.velocity_world())
             yaw.append(st.yaw)
         assert not st.moving, "the stage did not come to rest"
         self.t, self.pos, self.vel, self.yaw = np.array(ts), np.array(pos), np.array(vel), np.array(yaw)

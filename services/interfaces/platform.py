@@ -28,9 +28,10 @@ class BaseCmd(StrEnum):
     DISABLE = "disable"  # ends any motion (reason `disabled`), de-energises; fault/estop stay latched
     GOTO = "goto"  # drive to a named station's nominal pose
     MOVE = "move"  # relative move along the robot base axes (fine positioning, insertions)
-    # Consecutive relative moves, blended: the stage passes through each segment's end without stopping
-    # (the speed at a junction is at most the lower of the two segments' speeds; a segment's speed is never
-    # exceeded inside it). Replied and ended as a move: `arrived` at the last segment's end.
+    # Consecutive relative moves in one motion: where the path goes straight on, the stage passes the
+    # junction without stopping, at most at the lower of the two segments' speeds; a corner is an exact
+    # stop; a segment's speed is never exceeded inside it (docs/platform.md "Paths"). Replied and ended as
+    # a move: `arrived` at the last segment's end. Serial controllers refuse it (`unsupported`).
     PATH = "path"
     STOP = "stop"  # controlled stop, then hold; replied once applied, with the measured state
     STATUS = "status"

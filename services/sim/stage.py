@@ -47,8 +47,8 @@ class StageError(ValueError):
 
 class BaseStage:
     """Stage pose as position (world, mm) and yaw (rad), driven along time-optimal, jerk-limited profiles
-    (Ruckig, stage_motion.py): goto and move rest to rest, a path blended through its junctions, a stop
-    decelerating within the limits; `halt` (the e-stop) stops within one physics step."""
+    (Ruckig, stage_motion.py): goto and move rest to rest, a path through its straight-on junctions
+    without stopping, a stop decelerating within the limits; `halt` (the e-stop) within one physics step."""
 
     def __init__(self, station: Station, params: StageParams, start: str) -> None:
         self.station = station
@@ -156,6 +156,10 @@ class BaseStage:
         """Velocity (mm/s) along the current station's robot base axes; zero at rest."""
         nominal = self.station.station_base(self.name)
         return np.asarray(nominal[:3, :3].T @ self._vel[:3])
+
+    def velocity_world(self) -> FloatArray:
+        """Velocity (mm/s) along the world axes (the stage's drive axes): what its limits apply to."""
+        return self._vel[:3].copy()
 
     def speed(self) -> float:
         return float(np.linalg.norm(self._vel[:3]))
