@@ -215,9 +215,9 @@ def main(argv: list[str] | None = None) -> int:
     for r in rows:
         path = "" if r["path_s"] is None else f"{r['path_s']:7.3f}"
         save = "" if r["path_s"] is None else f"{r['path_s'] - r['ruckig_s']:+.3f} s"
-        plan_ms = "" if r["plan_ms"] is None else f"{r['plan_ms']:8.2f}"
+        plan_txt = "" if r["plan_ms"] is None else f"{r['plan_ms']:8.2f}"
         print(f"{r['name']:52s} {r['segments']:4d} {r['old_s']:7.3f} {r['ruckig_s']:9.3f} {path:>7s} {save:>16s}"
-              f" {plan_ms:>8s}  {r['junction_mm_s'] or ''}")
+              f" {plan_txt:>8s}  {r['junction_mm_s'] or ''}")
     tot_old = sum(r["old_s"] for r in rows)
     tot_new = sum(r["ruckig_s"] for r in rows)
     tot_best = sum(r["path_s"] if r["path_s"] is not None else r["ruckig_s"] for r in rows)

@@ -178,4 +178,4 @@ def test_a_path_is_checked_segment_by_segment_before_anything_is_sent():
     assert g.c.status is BaseStatus.MOVING and g.c.motion is not None and g.c.motion.cmd is BaseCmd.PATH
     g.b.r.moving = False
     out = g.cycle()
-    assert out[rid].result == "arrived" and out[rid].reason is DoneReason.COMPLETED  # type: ignore[attr-defined]
+    assert out[rid].result == "arrived" and out[rid].reason is DoneReason.COMPLETED
