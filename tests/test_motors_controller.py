@@ -342,3 +342,32 @@ def _prepared_or_refused(r: Rig, c: MotorCommand) -> None:
 
 
 PLAN_RIG = Rig().ready()
+
+
+@pytest.mark.parametrize("after_cycles", [3, 40])
+def test_a_stop_mid_trajectory_keeps_the_direction_never_reverses_and_is_within_the_limits(after_cycles):
+    """The Ruckig stop ramp from a kinematics plan while it accelerates (3 cycles in) or cruises: every motor
+    keeps moving the way it went until rest (no reversal), within its acceleration limit, and the ramp lasts
+    what the stop's reply said."""
+    from services.robot_model.plan import plan_joint
+
+    r = Rig().ready()
+    p = plan_joint(MODEL, [0.0] * 4, [0.4, -0.3, 0.5, 0.6], max_speed=0.5, max_accel=1.0, rate_hz=50.0)
+    pts = [Setpoint(t_s=float(t), cable_mm=[float(c) for c in cab], alpha_rad=[float(a) for a in al])
+           for t, cab, al in zip(p.t_s, p.cable_mm, p.alpha, strict=True)]
+    r.cmd(Trajectory(id="plan", points=pts, **B))
+    r.run(after_cycles)
+    before = np.array([[m.setpoint_steps for m in s.motors] for s in r.states[-2:]], dtype=float)
+    rep = r.cmd(Stop(id="s", **B))
+    assert rep.duration_s is not None and rep.duration_s > 0
+    n0 = len(r.states)
+    r.until(lambda s: s.status is MotorStatus.IDLE)
+    ramp = np.array([[m.setpoint_steps for m in s.motors] for s in r.states[n0 - 1:]], dtype=float)
+    assert abs((len(r.states) - n0) * 0.01 - rep.duration_s) <= 0.021  # the cycles it took, within two
+    direction = np.sign(before[-1] - before[0])
+    steps = np.diff(ramp, axis=0) * direction
+    assert (steps >= -1.0).all(), "a motor reversed during the stop"  # one step of rounding
+    acc = np.abs(np.diff(np.vstack([before, ramp[1:]]), 2, axis=0)) / 0.01**2
+    amax = np.array([a.amax for a in r.axes])
+    assert (acc <= amax * 1.05 + 2 / 0.01**2).all()  # two steps of rounding
+    assert r.events(EventKind.DONE)[-1].reason is DoneReason.STOPPED
