@@ -19,6 +19,7 @@ import sys
 import tempfile
 import threading
 import time
+import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -40,7 +41,9 @@ from services.sim.stage_motion import stop_time_s  # noqa: E402
 from services.station.station import load_station  # noqa: E402
 
 BASELINE = "0548b8f"
-SLOW, BASE, FREE = 8.0, 20.0, 50.0  # configs/procedure.toml [motion] slow, base and free stage speeds
+_MOTION = tomllib.loads((ROOT / "configs/procedure.toml").read_text())["motion"]
+# The procedure's stage speeds (configs/procedure.toml [motion]): contact, fine, free.
+SLOW, BASE, FREE = (float(_MOTION[k]) for k in ("slow_speed_mm_s", "base_speed_mm_s", "free_speed_mm_s"))
 Z = np.array([0.0, 0.0, 1.0])  # the robot base axis the insertions run along
 
 # (name, start station, segments [(delta_mm base axes, speed)]); sequences run as stop-and-go or as a path.
@@ -54,8 +57,8 @@ MOVES: list[tuple[str, str, list[tuple[np.ndarray, float]]]] = [
     ("one contact step (1 mm)", "patient", [(1.0 * Z, SLOW)]),
     ("one stroke (3 mm lateral)", "patient", [(np.array([3.0, 0.0, 0.0]), SLOW)]),
     ("retract from the mouth (115 mm)", "patient", [(-115.0 * Z, BASE)]),
-    ("into the tube (15 base, 10 slow, 78 base, 5 slow)", "tube_rack",
-     [(15.0 * Z, BASE), (10.0 * Z, SLOW), (78.0 * Z, BASE), (5.0 * Z, SLOW)]),
+    ("into the tube (15 free, 10 slow, 78 base, 5 slow)", "tube_rack",
+     [(15.0 * Z, FREE), (10.0 * Z, SLOW), (78.0 * Z, BASE), (5.0 * Z, SLOW)]),
     ("break-off follow step (1.5 mm)", "tube_rack", [(np.array([1.0, 0.0, 1.1]), SLOW)]),
     ("clear the rack (40 mm)", "tube_rack", [(-40.0 * Z, FREE)]),
     ("place then descend (30 lateral + 25 free + 6 slow)", "swab_holder",
@@ -80,7 +83,7 @@ def load_old_stage() -> Any:
 BUS_SEQUENCES = [
     ("descent onto the handle (25 free + 6 slow)", [(25.0, FREE), (6.0, SLOW)]),
     ("lift out of the sleeve (40 base + 80 free)", [(40.0, BASE), (80.0, FREE)]),
-    ("into the tube (15 base, 10 slow, 78 base, 5 slow)", [(15.0, BASE), (10.0, SLOW), (78.0, BASE), (5.0, SLOW)]),
+    ("into the tube (15 free, 10 slow, 78 base, 5 slow)", [(15.0, FREE), (10.0, SLOW), (78.0, BASE), (5.0, SLOW)]),
 ]
 
 
