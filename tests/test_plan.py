@@ -47,9 +47,10 @@ def test_joint_plan_respects_every_limit_and_ends_exactly_at_the_target(a0, a1, 
         # Synchronised: every moving joint has covered the same fraction of its travel at every setpoint (a
         # straight line in joint space), so they all start together and arrive together, at the end.
         moving = np.abs(a1 - a0) > 1e-3
-        frac = (p.alpha[:, moving] - a0[moving]) / (a1 - a0)[moving]
-        np.testing.assert_allclose(frac, frac[:, :1].repeat(frac.shape[1], axis=1), atol=1e-9)
-        assert (frac <= 1.0 + 1e-12).all() and (np.diff(frac[:, 0]) >= -1e-12).all()
+        if moving.any():
+            frac = (p.alpha[:, moving] - a0[moving]) / (a1 - a0)[moving]
+            np.testing.assert_allclose(frac, frac[:, :1].repeat(frac.shape[1], axis=1), atol=1e-9)
+            assert (frac <= 1.0 + 1e-12).all() and (np.diff(frac[:, 0]) >= -1e-12).all()
     assert np.allclose(p.cable_mm, m.cable_lengths_batch(MODEL, p.alpha))
     assert math.isclose(p.duration_s, p.t_s[-1])
 
