@@ -300,20 +300,20 @@ def test_log_sample_for_replay_and_bad_input(tmp_path):
 
 
 def test_a_body_at_rest_is_drawn_once(tmp_path):
-    """Kinematics states with the angles last drawn do not redraw the body (the view keeps the latest);
-    the tip and tool frames are still logged per state."""
+    """Kinematics states with the angles last drawn redraw the body only at body_rest_hz (2 Hz; the view keeps
+    the latest); the tip and tool frames are still logged per state."""
     path = tmp_path / "rest.rrd"
     rec = rr.RecordingStream("cruciswab-test", recording_id="rest")
     rec.set_sinks(rr.FileSink(str(path)))
     t0 = 1_700_000_000_000_000_000
     still = kin_state(3, t0)
-    for i in range(10):
+    for i in range(30):  # 1.2 s at 25 Hz
         st = KinematicsState(**{f: getattr(still, f) for f in still.__struct_fields__})
         st.stamp_ns, st.seq = t0 + i * 40_000_000, i
         assert log_sample(rec, "kinematics/state", encode(st), st.stamp_ns)
-    assert log_sample(rec, "kinematics/state", encode(kin_state(4, t0 + 10 * 40_000_000)), t0)
+    assert log_sample(rec, "kinematics/state", encode(kin_state(4, t0 + 30 * 40_000_000)), t0)
     rec.flush()
     rec.disconnect()
     rows = rrd_rows(path)
-    assert rows["world/robot/sheets"] == 2  # the first state at rest, then the one that moved
-    assert rows["world/robot/tip"] == 11
+    assert rows["world/robot/sheets"] == 3 + 1  # at rest at 0, 0.52 and 1.04 s (2 Hz), then the one that moved
+    assert rows["world/robot/tip"] == 31

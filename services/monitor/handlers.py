@@ -128,9 +128,11 @@ def kinematics_state(lg: MonitorLogger, st: kin.KinematicsState, stamp_ns: int) 
     v = lg.view
     # The body from the bending angles with the kinematics' own arc model (backbone_mm is its centre line),
     # at most body_max_hz by source stamp: a smooth picture for a fraction of the cost of every state.
-    # A body at rest (the very angles last drawn) is not drawn again: the view keeps the latest one.
-    period_ns = int(1e9 / v.body.body_max_hz)
-    if st.alpha_rad != lg._body_alpha and (lg._body_ns is None or not 0 <= st.stamp_ns - lg._body_ns < period_ns):
+    # A body at rest (the very angles last drawn) is drawn again only at body_rest_hz: the view keeps the
+    # latest one, and a viewer that joins after the server dropped old data still gets one soon.
+    rest = st.alpha_rad == lg._body_alpha
+    period_ns = int(1e9 / (v.body.body_rest_hz if rest else v.body.body_max_hz))
+    if lg._body_ns is None or not 0 <= st.stamp_ns - lg._body_ns < period_ns:
         log_body(lg.log, v.model, v.body, st.alpha_rad)
         lg._body_ns, lg._body_alpha = st.stamp_ns, list(st.alpha_rad)
     lg.log("world/robot/tip", _transform(st.tip_pose))
