@@ -111,8 +111,7 @@ class _Events:
 
     def wait_end(self, n0: int, timeout_s: float) -> list[dict[str, Any]]:
         def ended() -> bool:
-            return any(e["kind"] == "transition" and e["dest"] in ("done", "fault", "idle", "aborting")
-                       for e in self.items[n0:])
+            return any(e["kind"] == "transition" and e["dest"] in ("done", "fault", "idle") for e in self.items[n0:])
         with self.cv:
             self.cv.wait_for(ended, timeout_s)
             return list(self.items[n0:])
@@ -134,7 +133,7 @@ def worker(tree: Path, loads: list[str], out: Path) -> None:
 
     from services.common.bus import BusConfig, open_session, request
     from services.common.keys import Keys
-    from services.interfaces.task import Refill, Start, TaskReply
+    from services.interfaces.task import Start, TaskReply
     from services.stack.config import load_stack
     from services.stack.launcher import Stack
 
@@ -143,7 +142,11 @@ def worker(tree: Path, loads: list[str], out: Path) -> None:
     ep = f"tcp/127.0.0.1:{_free_port()}"
     extra = {"monitor": ["--save", str(tmp / "monitor.rrd"), "--no-serve", "--no-spawn"]}
     st = Stack(load_stack(cfg), cfg, "sim", tmp / "logs", ep, extra)
-    st.start()
+    try:
+        st.start()
+    except BaseException:
+        st.stop()  # whatever came up before the failure
+        raise
     session = open_session(BusConfig(connect=[ep]))
     keys = Keys("swab")
     evs = _Events(session, keys)
@@ -160,8 +163,6 @@ def worker(tree: Path, loads: list[str], out: Path) -> None:
             hogs = [subprocess.Popen([sys.executable, "-c", HOG]) for _ in range(os.cpu_count() or 1)] \
                 if load == "hog" else []
             try:
-                rep = cmd(Refill(**hdr()))
-                assert rep.accepted, rep.reason
                 n0 = len(evs.items)
                 t0 = time.monotonic()
                 rep = cmd(Start(**hdr(), sample_id=f"B{i}", patient_id="P1"))
@@ -176,6 +177,9 @@ def worker(tree: Path, loads: list[str], out: Path) -> None:
             runs.append({"load": load, "wall_s": wall, "events": events})
             print(f"  {tree.name}: run {i + 1}/{len(loads)} ({load}): {wall:.1f} s, "
                   f"{_end_state(events)}", file=sys.stderr, flush=True)
+            if _end_state(events).startswith("fault"):
+                print(f"  {tree.name}: the runner is in fault: the other runs are skipped", file=sys.stderr)
+                break
     finally:
         evs.sub.undeclare()
         session.close()
@@ -292,14 +296,18 @@ def _summ(runs: list[dict[str, Any]], load: str) -> dict[str, Any] | None:
 
 
 def run_tree(tree: Path, loads: list[str]) -> list[dict[str, Any]]:
-    with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as f:
-        out = Path(f.name)
-    env = {**os.environ, "SWAB_INSECURE": "1", "PYTHONPATH": str(tree)}
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", str(tree), "--loads", ",".join(loads),
-           "--out", str(out)]
-    subprocess.run(cmd, cwd=tree, env=env, check=True)
-    runs = json.loads(out.read_text())
-    out.unlink()
+    """The runs in stacks of four: the simulated station holds four swabs and four tubes (a refill of the
+    runner's inventory does not restock the simulator), so each stack runs slots 0-3 and tubes t1-t4."""
+    runs: list[dict[str, Any]] = []
+    for k in range(0, len(loads), 4):
+        with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as f:
+            out = Path(f.name)
+        env = {**os.environ, "SWAB_INSECURE": "1", "PYTHONPATH": str(tree)}
+        cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", str(tree), "--loads",
+               ",".join(loads[k:k + 4]), "--out", str(out)]
+        subprocess.run(cmd, cwd=tree, env=env, check=True)
+        runs += json.loads(out.read_text())
+        out.unlink()
     for r in runs:
         r["analysis"] = analyse(r["events"])
     return runs
@@ -326,6 +334,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="one quiet run per tree")
     ap.add_argument("--no-baseline", action="store_true", help="this tree only")
     ap.add_argument("--base", type=Path, default=DEFAULT_BASE, help=f"a worktree at {BASE_COMMIT}")
+    ap.add_argument("--tree", type=Path, default=ROOT, help="the tree measured as `new` (default: this one; a "
+                    "copy of it keeps a run off files being edited meanwhile)")
     ap.add_argument("--events", type=Path, help="also write every run's task/events here (JSON)")
     ap.add_argument("--worker", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--loads", help=argparse.SUPPRESS)
@@ -334,8 +344,10 @@ def main(argv: list[str] | None = None) -> int:
     if a.worker is not None:
         worker(a.worker, a.loads.split(","), a.out)
         return 0
-    loads = ["quiet"] if a.quick else ["quiet", "hog"] * a.runs
-    trees = {"new": ROOT}
+    # quiet, hog, hog, quiet per stack: slots 0 and 3 (x -40/+40 mm) and tubes t1/t4 quiet, the inner ones
+    # loaded, so each condition sees the same station geometry.
+    loads = ["quiet"] if a.quick else (["quiet", "hog", "hog", "quiet"] * a.runs)[:2 * a.runs]
+    trees = {"new": a.tree.resolve()}
     if not a.no_baseline:
         if not (a.base / "services").is_dir():
             subprocess.run(["git", "worktree", "add", str(a.base), BASE_COMMIT], cwd=ROOT, check=True)

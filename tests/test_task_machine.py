@@ -40,8 +40,8 @@ GATED = msgspec.structs.replace(PARAMS, sample=msgspec.structs.replace(PARAMS.sa
 
 
 def test_diagram_in_docs_is_current():
-    assert (ROOT / "docs/task-machine.md").read_text() == diagram.render(), \
-        "docs/task-machine.md is stale: run python -m services.task.diagram"
+    generated = (ROOT / "docs/task-machine.md").read_text().split(diagram.MARK)[0]
+    assert generated == diagram.render(), "docs/task-machine.md is stale: run python -m services.task.diagram"
 
 
 class RunnerAPI(RuleBasedStateMachine):
@@ -260,3 +260,5 @@ def test_procedure_geometry_matches_the_station_design():
     np.testing.assert_allclose(-markers["patient"][:3, 2], st.patient[:3, 0], atol=1e-9)
     p = st.cfg.patient
     assert PARAMS.sample.nominal_depth_mm == pytest.approx(p.lips_mm + p.target_depth_mm)
+    # The lift leaves the sleeve at base speed: the whole sleeve, not less.
+    assert PARAMS.pick.sleeve_mm >= st.cfg.holder.sleeve_depth_mm

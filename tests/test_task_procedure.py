@@ -5,6 +5,7 @@ from __future__ import annotations
 import sqlite3
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from services.common.keys import Keys
@@ -259,3 +260,107 @@ def test_pause_holds_after_the_segment_and_resume_continues(stack, tmp_path: Pat
         assert _end(watch).state == S.IDLE
     finally:
         sub.undeclare()
+
+
+def _moves(watch) -> list[tuple[str, dict, dict]]:
+    """(state, request, reply) of every stage motion the runner sent, from task/events."""
+    import json
+
+    state, sent, out = "", {}, []
+    for e in watch.events:
+        if e.kind == "transition" and e.dest is not None:
+            state = e.dest.value
+        elif e.kind == "command" and e.key.endswith("base/cmd"):
+            if e.request:
+                req = json.loads(e.request)
+                sent[req["id"]] = (state, req)
+            elif e.reply:
+                rep = json.loads(e.reply)
+                if rep.get("id") in sent:
+                    st_, req = sent.pop(rep["id"])
+                    if req["cmd"] in ("move", "path", "goto"):
+                        out.append((st_, req, rep))
+    return out
+
+
+def test_contact_at_contact_speed_while_arm_and_stage_move_together(tmp_path: Path):
+    """The stage as measured (base/state) enters each contact zone at the contact speed: the last
+    contact_mm + press_mm onto the handle, the rim crossing and the last settle_mm into the tube, and never
+    faster than the base speed at the patient; meanwhile arm and stage do move together (each arrival)."""
+    import threading
+
+    from services.common.bus import BusConfig, open_session
+    from services.common.messages import decode
+    from services.interfaces.motors import MotorState, MotorStatus
+    from services.interfaces.platform import BaseState
+    from services.task.config import load_procedure
+
+    cfg = config_dir(tmp_path, {}, services=["sim", "platform", "kinematics", "motors", "vision", "task"])
+    p = load_procedure(str(cfg / "procedure.toml"))
+    m = p.motion
+    keys = Keys("swab")
+    base: list[BaseState] = []
+    arm_moving: list[int] = []
+    lock = threading.Lock()
+
+    def on_base(s):
+        with lock:
+            base.append(decode(s.payload.to_bytes(), BaseState))
+
+    def on_motors(s):
+        ms = decode(s.payload.to_bytes(), MotorState)
+        if ms.status == MotorStatus.MOVING:
+            with lock:
+                arm_moving.append(ms.stamp_ns)
+
+    with watched_stack(cfg, tmp_path / "logs") as (ep, _, session, watch):
+        rec = open_session(BusConfig(connect=[ep]))
+        subs = [rec.declare_subscriber(keys.base_state, on_base), rec.declare_subscriber(keys.motors_state, on_motors)]
+        try:
+            start_run(session, keys)
+            state = _end(watch, 240)
+        finally:
+            for s in subs:
+                s.undeclare()
+            rec.close()
+    assert state.state == S.DONE, (watch.transitions(), watch.last_error())
+    moves = _moves(watch)
+    with lock:
+        states = sorted(base, key=lambda b: b.stamp_ns)
+        arm = sorted(arm_moving)
+
+    def speeds_near_end(st_: str, cmd: str, k: int, lo_mm: float, hi_mm: float) -> list[float]:
+        """|v| of base/state samples during the k-th `cmd` of state `st_` whose remaining travel to the
+        motion's end lies in [lo_mm, hi_mm] (the motion's last segments are along one axis)."""
+        mv = [x for x in moves if x[0] == st_ and x[1]["cmd"] == cmd][k]
+        end = np.asarray(mv[2]["offset_mm"])
+        t1 = mv[2]["stamp_ns"]
+        t0 = t1 - int((mv[2]["duration_s"] + 0.5) * 1e9)
+        out = [float(np.linalg.norm(b.velocity_mm_s)) for b in states if t0 <= b.stamp_ns <= t1 and b.moving
+               and lo_mm <= np.linalg.norm(np.asarray(b.offset_mm) - end) <= hi_mm]
+        assert out, (st_, cmd, k, lo_mm, hi_mm)
+        return out
+
+    tol = 1.02  # the measured speed is a finite difference of rounded positions
+    pk, tp = p.pick, p.into_tube
+    onto_handle = speeds_near_end("pick_swab", "path", 0, 0.0, pk.contact_mm + pk.press_mm - 0.3)
+    assert max(onto_handle) <= m.slow_speed_mm_s * tol
+    assert max(speeds_near_end("into_tube", "path", 0, 0.0, tp.settle_mm - 0.3)) <= m.slow_speed_mm_s * tol
+    rim = speeds_near_end("into_tube", "path", 0, tp.depth_mm - tp.contact_mm + 0.3, tp.depth_mm + tp.contact_mm - 0.3)
+    assert max(rim) <= m.slow_speed_mm_s * tol
+    # The cuts are real: the same motions run faster where nothing is in contact.
+    assert max(speeds_near_end("into_tube", "path", 0, tp.settle_mm + 5.0, tp.depth_mm - tp.contact_mm - 5.0)) \
+        > m.slow_speed_mm_s * 1.5
+    # Near the patient: never above the base speed (the arrival's transfer ends before the placement).
+    for st_ in ("sample", "retract"):
+        for _, _, rep in (x for x in moves if x[0] == st_):
+            t1 = rep["stamp_ns"]
+            t0 = t1 - int(rep["duration_s"] * 1e9)
+            v = [float(np.linalg.norm(b.velocity_mm_s)) for b in states if t0 <= b.stamp_ns <= t1]
+            assert max(v, default=0.0) <= m.base_speed_mm_s * tol, (st_, max(v))
+    # Arm and stage together: a motor state of a moving arm inside each arrival's transfer.
+    for st_ in ("pick_swab", "go_to_patient", "into_tube", "home"):
+        _, _, rep = next(x for x in moves if x[0] == st_ and x[1]["cmd"] == "goto")
+        t1 = rep["stamp_ns"]
+        t0 = t1 - int(rep["duration_s"] * 1e9)
+        assert any(t0 < t < t1 for t in arm), st_

@@ -204,3 +204,28 @@ def test_a_condition_timeout_in_a_branch_fails_the_step(tmp_path: Path):
     start(r, st)
     assert st.run(lambda: r.state not in (S.PREFLIGHT, S.PICK_SWAB), 30)
     assert "something that never comes: not within 0.5 s" in (r.last_error or ""), r.last_error
+
+
+@pytest.mark.parametrize(("table", "key", "value", "words"), [
+    ("pick", "contact_mm", 40.0, "pick.contact_mm 40.0 is beyond approach_mm 30.0"),
+    ("pick", "sleeve_mm", 130.0, "pick.sleeve_mm 130.0 is beyond lift_mm 120.0"),
+    ("into_tube", "settle_mm", 90.0, "into_tube.contact_mm + settle_mm 95.0 is beyond depth_mm 88.0"),
+    ("motion", "slow_speed_mm_s", 30.0, "slow_speed_mm_s 30.0 is above base_speed_mm_s 20.0"),
+])
+def test_contact_zones_and_speeds_that_cannot_hold_are_refused(tmp_path: Path, table, key, value, words):
+    """A contact zone longer than its move, or a contact speed above the others, is a config error that
+    names it: a run never starts with a contact segment it cannot keep."""
+    import tomllib
+
+    import tomli_w
+
+    from services.common.config import ConfigError
+    from services.task.config import load_procedure
+
+    from .conftest import ROOT
+
+    data = tomllib.loads((ROOT / "configs/procedure.toml").read_text())
+    data[table][key] = value
+    (tmp_path / "p.toml").write_text(tomli_w.dumps(data))
+    with pytest.raises(ConfigError, match=words.replace("+", r"\+")):
+        load_procedure(str(tmp_path / "p.toml"))

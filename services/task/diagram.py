@@ -37,6 +37,10 @@ engine); `tests/test_task_machine.py` fails when this file is out of date.
 """
 
 
+# Sections written by hand (the timing table) follow this line; regenerating keeps them.
+MARK = "\n<!-- written by hand below this line: python -m services.task.diagram keeps it -->\n"
+
+
 def render() -> str:
     text = mermaid()
     # transitions puts the title in a front matter without a `title:` key, which mermaid rejects.
@@ -46,7 +50,8 @@ def render() -> str:
 
 def main(argv: list[str] | None = None) -> int:
     out = Path((argv or sys.argv[1:] or ["docs/task-machine.md"])[0])
-    out.write_text(render())
+    old = out.read_text() if out.is_file() else ""
+    out.write_text(render() + (old[old.index(MARK):] if MARK in old else ""))
     return 0
 
 
