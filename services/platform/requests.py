@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 
 from services.common.bus import RequestFailed
-from services.interfaces.platform import MIN_SEGMENT_MM, BaseCmd, BaseRequest
+from services.interfaces.platform import MAX_SEGMENTS, MIN_SEGMENT_MM, BaseCmd, BaseRequest
 
 from .backends import Goto, Move, Path
 from .config import PlatformParams
@@ -26,8 +26,8 @@ def motion_command(req: BaseRequest, p: PlatformParams) -> Goto | Move | Path:
         _check_duration(p, math.hypot(*d) / speed, f"move of {math.hypot(*d):.1f} mm at {speed} mm/s")
         return Move(d, speed)
     if req.segments is None or req.delta_mm is not None or req.station is not None or req.speed_mm_s is not None:
-        raise RequestFailed("bad_request", "path takes `segments` (1..16 of {delta_mm, speed_mm_s}) only "
-                            "(no station, delta_mm or speed_mm_s)")
+        raise RequestFailed("bad_request", f"path takes `segments` (1..{MAX_SEGMENTS} of {{delta_mm, speed_mm_s}})"
+                            " only (no station, delta_mm or speed_mm_s)")
     segments = []
     total_mm = total_s = 0.0
     for i, seg in enumerate(req.segments, 1):

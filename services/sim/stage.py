@@ -169,8 +169,13 @@ class BaseStage:
         if self._profile is None or self._stopping:
             return 0.0 if self._profile is None else self._profile.duration - self._t
         _, v, a = self._profile.at(self._t)
+        try:
+            profile = plan_stop(self._q(), v, a, self.lim)
+        except ValueError:  # no stop profile (not expected): a stop must never fail, so stop at once
+            self.halt()
+            return 0.0
         self._stopping = True
-        return self._start(plan_stop(self._q(), v, a, self.lim))
+        return self._start(profile)
 
     def halt(self) -> None:
         """Stop at once and hold (the e-stop: the drive's maximum deceleration, within one physics step)."""
