@@ -43,7 +43,7 @@ PERIOD_S = 1 / 50.0  # configs/platform.toml rate_hz
 DEADMAN_S = 0.1
 LINK_TIMEOUT_S = 0.1  # configs/sim.toml [sim.stage].link_timeout_s
 SIM_STAGE = load_sim_config(str(ROOT / "configs/sim.toml")).sim.stage
-STOP_20_S = stop_time_s(20.0, SIM_STAGE.limits())  # a controlled stop from a 20 mm/s move (0.13 s)
+STOP_20_S = stop_time_s(20.0, SIM_STAGE.limits())  # a quick stop from a 20 mm/s move (13 ms)
 
 
 def ramps_s(speed: float) -> float:
@@ -195,7 +195,7 @@ def test_starts_disabled_then_enable_move_goto_stop(start_service, session, keys
         w.wait(BaseEvent, lambda e: e.kind is BaseEventKind.ENABLED)
 
         rep = c(BaseCmd.MOVE, delta_mm=[5.0, -4.0, 10.0], speed_mm_s=100.0, wait=True)
-        assert rep.result == "arrived" and rep.reason is DoneReason.COMPLETED and not rep.moving
+        assert rep.result == "arrived" and rep.reason is DoneReason.COMPLETED and not rep.moving, rep
         assert rep.offset_mm == pytest.approx([5.0, -4.0, 10.0], abs=1e-6) and rep.status is BaseStatus.IDLE
         const_s = math.hypot(5.0, 4.0, 10.0) / 100.0  # the old constant-speed time; jerk-limited ramps add to it
         assert const_s < rep.duration_s < const_s + ramps_s(100.0)

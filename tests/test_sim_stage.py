@@ -48,10 +48,17 @@ class Samples:
         self.acc = np.diff(self.vel, axis=0) / DT
         self.jerk = np.diff(self.acc, axis=0) / DT
 
-    def assert_within_limits(self) -> None:
-        """Per axis: |a| <= accel, |j| <= jerk (finite differences never exceed the true maximum)."""
-        assert np.abs(self.acc).max() <= P.accel_mm_s2 * (1 + 1e-6) + 1e-6, np.abs(self.acc).max()
-        assert np.abs(self.jerk).max() <= P.jerk_mm_s3 * (1 + 1e-6) + 1e-3, np.abs(self.jerk).max()
+    def assert_within_limits(self, stop_index: int | None = None) -> None:
+        """Per axis: |a| <= accel, |j| <= jerk (finite differences never exceed the true maximum); from
+        `stop_index` on (a controlled stop) the quick-stop limits."""
+        n = len(self.acc) if stop_index is None else stop_index
+        acc, jerk = np.abs(self.acc[:n]), np.abs(self.jerk[:max(n - 1, 0)])
+        assert acc.max() <= P.accel_mm_s2 * (1 + 1e-6) + 1e-6, acc.max()
+        assert jerk.max() <= P.jerk_mm_s3 * (1 + 1e-6) + 1e-3, jerk.max()
+        if stop_index is not None:
+            acc, jerk = np.abs(self.acc[stop_index:]), np.abs(self.jerk[stop_index:])
+            assert acc.max() <= P.stop_accel_mm_s2 * (1 + 1e-6) + 1e-6, acc.max()
+            assert jerk.max() <= P.stop_jerk_mm_s3 * (1 + 1e-6) + 1e-3, jerk.max()
 
 
 def test_goto_is_jerk_limited_and_synchronised():
@@ -175,7 +182,7 @@ def test_stop_mid_path_decelerates_within_the_limits_and_holds():
     i = s.stop_index
     v0 = s.speed[i]
     assert v0 > 50.0 and not s.arrived
-    s.assert_within_limits()
+    s.assert_within_limits(stop_index=i)
     assert np.all(np.diff(s.speed[i:]) <= 1e-9)  # only slows down
     took = s.t[-1] - s.t[i]
     assert took == pytest.approx(stop_time_s(v0, P.limits()), abs=2 * DT) and took < 1.0  # stop_timeout_s

@@ -30,13 +30,20 @@ class StageParams(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     jerk_mm_s3: Annotated[float, msgspec.Meta(ge=100.0, le=1_000_000.0)] = 5_000.0
     yaw_accel_deg_s2: Annotated[float, msgspec.Meta(ge=1.0, le=10_000.0)] = 180.0
     yaw_jerk_deg_s3: Annotated[float, msgspec.Meta(ge=10.0, le=100_000.0)] = 1_800.0
+    # Every controlled stop (stop, deadman, disable, link timeout): the drives' quick-stop deceleration.
+    stop_accel_mm_s2: Annotated[float, msgspec.Meta(ge=10.0, le=50_000.0)] = 5_000.0
+    stop_jerk_mm_s3: Annotated[float, msgspec.Meta(ge=100.0, le=10_000_000.0)] = 500_000.0
+    stop_yaw_accel_deg_s2: Annotated[float, msgspec.Meta(ge=1.0, le=10_000.0)] = 720.0
+    stop_yaw_jerk_deg_s3: Annotated[float, msgspec.Meta(ge=10.0, le=1_000_000.0)] = 72_000.0
     # The controller side of the deadman: with no request from its host (the platform service) for this
     # long while moving, the stage stops by itself and latches a `link timeout` fault.
     link_timeout_s: Annotated[float, msgspec.Meta(ge=0.02, le=10.0)] = 0.1
 
     def limits(self) -> Limits:
         return Limits(self.accel_mm_s2, self.jerk_mm_s3, math.radians(self.yaw_rate_deg_s),
-                      math.radians(self.yaw_accel_deg_s2), math.radians(self.yaw_jerk_deg_s3))
+                      math.radians(self.yaw_accel_deg_s2), math.radians(self.yaw_jerk_deg_s3),
+                      self.stop_accel_mm_s2, self.stop_jerk_mm_s3, math.radians(self.stop_yaw_accel_deg_s2),
+                      math.radians(self.stop_yaw_jerk_deg_s3))
 
 
 class StageError(ValueError):

@@ -28,6 +28,12 @@ class Limits:
     yaw_rate_rad_s: float
     yaw_accel_rad_s2: float
     yaw_jerk_rad_s3: float
+    # The drives' quick-stop deceleration (CiA 402's quick-stop option), used by every controlled stop:
+    # motions are gentle for the flexible arm's sake, a stop near a person must be short.
+    stop_accel_mm_s2: float = 5_000.0
+    stop_jerk_mm_s3: float = 500_000.0
+    stop_yaw_accel_rad_s2: float = 12.5
+    stop_yaw_jerk_rad_s3: float = 1_250.0
 
 
 class Profile:
@@ -87,14 +93,14 @@ def plan_goto(p0: FloatArray, p1: FloatArray, speed_mm_s: float, lim: Limits) ->
 
 
 def plan_stop(p: FloatArray, v: FloatArray, a: FloatArray, lim: Limits) -> Profile:
-    """A controlled stop from the current state (Ruckig's velocity interface to zero), within the limits."""
+    """A controlled stop from the current state (Ruckig's velocity interface to zero), within the quick-stop limits."""
     inp = ruckig.InputParameter(DOF)
     inp.control_interface = ruckig.ControlInterface.Velocity
     inp.current_position, inp.current_velocity, inp.current_acceleration = list(p), list(v), list(a)
     inp.target_velocity, inp.target_acceleration = [0.0] * DOF, [0.0] * DOF
     inp.max_velocity = [1e6] * DOF  # unused by the velocity interface, but validated
-    inp.max_acceleration = [lim.accel_mm_s2] * 3 + [lim.yaw_accel_rad_s2]
-    inp.max_jerk = [lim.jerk_mm_s3] * 3 + [lim.yaw_jerk_rad_s3]
+    inp.max_acceleration = [lim.stop_accel_mm_s2] * 3 + [lim.stop_yaw_accel_rad_s2]
+    inp.max_jerk = [lim.stop_jerk_mm_s3] * 3 + [lim.stop_yaw_jerk_rad_s3]
     inp.synchronization = ruckig.Synchronization.Phase  # a straight stop from a straight motion
     return Profile([_solve(inp)])
 
