@@ -49,6 +49,7 @@ bench: $(STAMP)
 	SWAB_INSECURE=1 $(PY) bench/recorder.py
 	SWAB_INSECURE=1 $(PY) bench/jitter.py
 	SWAB_INSECURE=1 $(PY) bench/stack.py
+	SWAB_INSECURE=1 $(PY) bench/procedure.py
 	$(PY) bench/tls.py
 
 clean:
