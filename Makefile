@@ -42,6 +42,7 @@ lint: $(STAMP)
 # loopback routers); bench/tls.py measures what mutual TLS and the access control add.
 bench: $(STAMP)
 	$(PY) bench/kinematics.py
+	$(PY) bench/ik.py
 	$(PY) bench/motion.py
 	SWAB_INSECURE=1 $(PY) bench/motors.py
 	SWAB_INSECURE=1 $(PY) bench/stage.py

@@ -16,14 +16,15 @@ from services.robot_model.robot import N_SECTIONS, FloatArray, RobotModel
 
 # No physical target is a kilometre away; beyond this a target is a caller's bug (and would overflow).
 MAX_TARGET_MM = 1e6
-POS_SEEDS = 24  # nearest grid samples considered for a position target (the best few are tried)
+POS_SEEDS = 24  # nearest samples considered for a position target (each distinct one is tried in turn)
 POSE_SEEDS = 6  # nearest grid samples (position and direction) tried for a pose target
-NEAREST_STARTS = 2  # local minima polished when looking for the nearest reachable point
+NEAREST_STARTS = 1  # local minima (the closest tries' ends) polished into the nearest reachable point
 A0_NEAR_MM = 20.0  # alpha0 is tried first when its tool point is this close to the target
 KAPPA_MM_PER_RAD = 10.0  # seed order: task distance plus this times the joint distance to alpha0
 SOLVED_MM = 1e-10  # a start that gets this close ends the search
-INTERIOR_RETRY = True  # a start the projected LM leaves short gets one interior try
+DISTINCT_RAD = 0.2  # seeds closer than this (max norm) to a tried start or its end are skipped
 DIRECT_WALK_ITERS = 12  # steps for the first start's combined converge-and-walk
+WALK_LEFT_RAD = 1e-6  # a walk toward alpha0 whose curve gradient is still above this goes on
 
 
 @dataclass(frozen=True)
@@ -94,7 +95,7 @@ def _local(ch: Chain, start: list[float], t: Vec3) -> tuple[list[float], Vec3, f
     """Projected LM (quadratic even when the solution has a joint on its limit); when it stalls short,
     the interior variant, which steers joints off their limits instead of pinning them there."""
     x, p, pe = sv.lm_position(ch, start, t, stall_abort=True)
-    if pe > SOLVED_MM and INTERIOR_RETRY:
+    if pe > SOLVED_MM:
         xi, pi, pei = sv.lm_position(ch, start, t, stall_abort=True, interior=True)
         if pei < pe:
             return xi, pi, pei
@@ -113,21 +114,32 @@ def _position(tab: seed.SeedTable, t: FloatArray, a0: FloatArray, pos_tol: float
         if slide:
             # Converge and walk toward alpha0 at once (the walk's steps also correct the position);
             # the separate LM below only runs when this start does not make it.
-            xs, ps, _, pes = sv.along(ch, starts[0], tt, goal=a0.tolist(), iters=DIRECT_WALK_ITERS)
+            goal = a0.tolist()
+            xs, ps, _, pes = sv.along(ch, starts[0], tt, goal=goal, iters=DIRECT_WALK_ITERS)
             if pes <= SOLVED_MM:
+                if sv.walk_left(ch, xs, goal) > WALK_LEFT_RAD:  # the step budget ran out mid-walk
+                    xw, pw, _, pew = sv.along(ch, xs, tt, goal=goal)
+                    if pew <= SOLVED_MM:
+                        xs, ps, pes = xw, pw, pew
                 return xs, ps, pes
+        seen: list[list[float]] = []
         for start in starts:
+            # A start next to one already tried (or to where one ended) follows it into the same
+            # local minimum: skip it, so the budget goes to other branches of the solution set.
+            if any(max(abs(a - b) for a, b in zip(start, q, strict=True)) < DISTINCT_RAD for q in seen):
+                continue
             x, p, pe = _local(ch, start, tt)
             ends.append((pe, x, p))
+            seen += [start, x]
             if pe <= SOLVED_MM:
                 break
         ends.sort(key=lambda e: e[0])
     if not ends or ends[0][0] > pos_tol:
-        # Unreachable (or a start that stalled): polish the most promising local minima fully.
+        # Unreachable (or every start stalled): Newton to the nearest point from the most promising.
         firsts = [(float(d), tab.alpha[i].tolist()) for d, i in zip(dist, idx, strict=True)]
         pool = [(e[0], e[1]) for e in ends[:NEAREST_STARTS]] or firsts[:NEAREST_STARTS]
         for _, start in pool:
-            x, p, pe = sv.lm_position(ch, start, tt, iters=100)
+            x, p, pe = sv.nearest(ch, start, tt)
             ends.append((pe, x, p))
         ends.sort(key=lambda e: e[0])
     pe, x, p = ends[0]

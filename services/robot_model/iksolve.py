@@ -13,10 +13,10 @@ CONVERGED_MM = 1e-11
 # Longest joint step (rad) per iteration: a long linearised step would hop to another branch.
 MAX_STEP_RAD = 0.3
 # lm_position(stall_abort=True): this many steps in a row that do not halve a distance above STALL_MM.
-STALLS = 3
+STALLS = 2
 STALL_MM = 1e-3
-# along(): a walk step shorter than this (rad) ends the walk; what is left is position correction.
-WALK_DONE_RAD = 1e-6
+# along(): a walk ends when its curve gradient (goal) or step (direction) is below this (rad).
+WALK_DONE_RAD = 1e-8
 # Interior steps: starts this far inside the limits; a joint's step shrinks within this of the limit.
 INTERIOR_INSET_RAD = 0.02
 INTERIOR_SCALE_RAD = 0.2
@@ -186,7 +186,10 @@ def _solve_small(H: list[list[float]], b: Vec) -> Vec | None:
 
 
 def lm_pose(ch: Chain, a: Vec, t: Vec3, u: Vec3, w: float, iters: int = 40) -> tuple[Vec, Vec3, Vec3]:
-    """Bounded LM on |p - t|^2 + w^2 |z - u|^2 (4 angles, 6 residuals); returns angles, point, z axis."""
+    """Bounded LM on |p - t|^2 + w^2 |z - u|^2 (4 angles, 6 residuals); returns angles, point, z axis.
+
+    Gives up like lm_position(stall_abort=True): a pose out of reach is settled elsewhere (ik._pose).
+    """
     lim = ch.lim
     x = [min(max(v, -lo), lo) for v, lo in zip(a, lim, strict=True)]
 
@@ -198,6 +201,7 @@ def lm_pose(ch: Chain, a: Vec, t: Vec3, u: Vec3, w: float, iters: int = 40) -> t
 
     p, z, J, r, cost = evaluate(x)
     mu = 1e-9
+    stalls = 0
     for _ in range(iters):
         if cost <= CONVERGED_MM * CONVERGED_MM:
             break
@@ -219,6 +223,9 @@ def lm_pose(ch: Chain, a: Vec, t: Vec3, u: Vec3, w: float, iters: int = 40) -> t
         d = _clamp_step(d)
         xn = [min(max(x[j] + d[j], -lim[j]), lim[j]) for j in range(N_SECTIONS)]
         pn, zn, Jn, rn, cn = evaluate(xn)
+        stalls = stalls + 1 if cn > 0.25 * cost and cn > STALL_MM * STALL_MM else 0
+        if stalls >= STALLS:
+            break
         if cn < cost:
             small = cost - cn <= 1e-15 * cost and max(abs(xn[j] - x[j]) for j in range(N_SECTIONS)) < 1e-12
             x, p, z, J, r, cost = xn, pn, zn, Jn, rn, cn
@@ -274,19 +281,21 @@ def along(
             # -g is linear where the curve bends; a secant on g makes it superlinear.
             g = sum(n[j] * (x[j] - goal[j]) for j in range(N_SECTIONS))
             h = (g - g_prev) / (s_acc - s_prev) if k > 0 and s_acc != s_prev else 1.0
-            lam = -g / h if h > 0.2 else -g
+            lam = -g / min(max(h, 0.2), 5.0)
             s_prev, g_prev = s_acc, g
+            walked = abs(g) < WALK_DONE_RAD
         else:
             assert u is not None
             jn = [sum(Jz[j][k] * n[j] for j in range(N_SECTIONS)) for k in range(3)]
             e = [z[k] - u[k] + sum(Jz[j][k] * d0[j] for j in range(N_SECTIONS)) for k in range(3)]
             nn = jn[0] * jn[0] + jn[1] * jn[1] + jn[2] * jn[2]
             lam = -(jn[0] * e[0] + jn[1] * e[1] + jn[2] * e[2]) / nn if nn > 1e-18 else 0.0
+            walked = abs(lam) < WALK_DONE_RAD
         if any(abs(x[j] + d0[j]) > lim[j] for j in range(N_SECTIONS)):
             break  # the correction itself needs a joint beyond its limit: the curve ends here
         lo, hi = _lambda_range(x, d0, n, lim)
         lam = min(max(lam, lo, -MAX_STEP_RAD), hi, MAX_STEP_RAD)
-        if abs(lam) < WALK_DONE_RAD:
+        if walked or abs(lam) < 1e-15:
             if _dot(r, r) <= CONVERGED_MM * CONVERGED_MM:
                 break  # at the goal's foot on the curve, and on the target
             lam = 0.0  # only the position correction is left
@@ -311,7 +320,68 @@ def along(
     return x, p, z, math.sqrt(_dot(r, r))
 
 
+def walk_left(ch: Chain, a: Vec, goal: Vec) -> float:
+    """|d/ds of |a - goal|^2 / 2| along the solution curve at a: zero where along() has finished."""
+    n = null_vector(pose_jacobian(ch, a)[2])
+    return 0.0 if n is None else abs(sum(n[j] * (a[j] - goal[j]) for j in range(N_SECTIONS)))
+
+
 def angle(z: Vec3, u: Vec3) -> float:
     """Angle (rad) between the unit vectors z and u, accurate near 0 and pi."""
     cx, cy, cz = z[1] * u[2] - z[2] * u[1], z[2] * u[0] - z[0] * u[2], z[0] * u[1] - z[1] * u[0]
     return math.atan2(math.sqrt(cx * cx + cy * cy + cz * cz), _dot(z, u))
+
+
+def nearest(ch: Chain, a: Vec, t: Vec3, iters: int = 30, h: float = 1e-6) -> tuple[Vec, Vec3, float]:
+    """Local minimiser of |p(a) - t| in the joint box by damped Newton (the nearest reachable point).
+
+    Far outside the workspace Gauss-Newton (lm_position) is only linear: the residual times the
+    surface's curvature is as large as J^T J. The Hessian here adds sum_k r_k d2p_k, from forward
+    differences of the exact Jacobian, so it converges in a few steps; the gradient stays exact.
+    """
+    lim = ch.lim
+    x = [min(max(v, -lo), lo) for v, lo in zip(a, lim, strict=True)]
+    p, _, J, _ = pose_jacobian(ch, x)
+    r = _sub(p, t)
+    cost = _dot(r, r)
+    mu = 1e-9
+    for _ in range(iters):
+        g = [_dot(J[j], r) for j in range(N_SECTIONS)]
+        free = [j for j in range(N_SECTIONS) if not ((x[j] >= lim[j] and g[j] < 0) or (x[j] <= -lim[j] and g[j] > 0))]
+        if not free or max(abs(g[j]) for j in free) <= 1e-12 * (1.0 + math.sqrt(cost)) * 100.0:
+            break
+        D: dict[int, list[Vec3]] = {}
+        for j in free:
+            xh = list(x)
+            xh[j] += h if x[j] + h <= lim[j] else -h
+            Jh = pose_jacobian(ch, xh)[2]
+            s = (xh[j] - x[j])
+            D[j] = [((Jh[i][0] - J[i][0]) / s, (Jh[i][1] - J[i][1]) / s, (Jh[i][2] - J[i][2]) / s) for i in free]
+        H = [[_dot(J[i], J[j]) + 0.5 * (_dot(r, D[j][qi]) + _dot(r, D[i][qj])) for qj, j in enumerate(free)]
+             for qi, i in enumerate(free)]  # fmt: skip
+        scale = max(H[q][q] for q in range(len(free)))
+        while True:
+            Hm = [[H[i][j] + (mu * scale if i == j else 0.0) for j in range(len(free))] for i in range(len(free))]
+            dF = _solve_small(Hm, [-g[j] for j in free])
+            if dF is not None:
+                break
+            mu = max(mu * 100.0, 1e-6)  # indefinite (a saddle or a concave stretch): damp toward gradient descent
+        d = [0.0] * N_SECTIONS
+        for q, j in enumerate(free):
+            d[j] = dF[q]
+        d = _clamp_step(d)
+        xn = [min(max(x[j] + d[j], -lim[j]), lim[j]) for j in range(N_SECTIONS)]
+        pn, _, Jn, _ = pose_jacobian(ch, xn)
+        rn = _sub(pn, t)
+        cn = _dot(rn, rn)
+        if cn <= cost:
+            done = cost - cn <= 1e-15 * cost or max(abs(xn[j] - x[j]) for j in range(N_SECTIONS)) < 1e-13
+            x, p, J, r, cost = xn, pn, Jn, rn, cn
+            mu = max(mu * 0.1, 1e-12)
+            if done:
+                break
+        else:
+            mu *= 10.0
+            if mu > 1e8:
+                break
+    return x, p, math.sqrt(cost)

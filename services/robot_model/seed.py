@@ -65,9 +65,14 @@ def lever_bounds(model: RobotModel, swab_held: bool) -> FloatArray:
 
 
 def grid_counts(rho: FloatArray, total: int = GRID_TOTAL) -> list[int]:
-    """Points per joint in proportion to its lever bound: that minimises sum(rho_i * spacing_i) for the total."""
+    """Points per joint in proportion to its lever bound: that minimises sum(rho_i * spacing_i) for the total.
+
+    Odd counts, so that 0 is a node as well as the limits: the workspace's folds (e.g. sections 2 and 4 on
+    their limits, 1 and 3 straight) are reachable only at such configurations, and Newton only creeps
+    toward them (the distance shrinks with the square of the angle error), so they need exact seeds.
+    """
     scale = (total / float(np.prod(rho))) ** (1.0 / N_SECTIONS)
-    return [max(3, round(scale * float(r))) for r in rho]
+    return [max(3, 2 * round((scale * float(r) - 1.0) / 2.0) + 1) for r in rho]
 
 
 def reach_bound(model: RobotModel, swab_held: bool) -> float:
