@@ -63,13 +63,15 @@ class Health:
             self._estop, self._client, self._deadman = estop, client, deadman
 
     def status(self, stamp_ns: int, seq: int) -> ToolStatus:
-        now = time.monotonic()
         with self._lock:
+            # Read under the lock: a loop that reports between a clock read outside and the lock would make
+            # an age negative, which ToolStatus refuses (the tool head then exited with a codec error).
+            now = time.monotonic()
             cam = self._camera or self._stale("camera: no frame", self._frame_at, self.frame_timeout_s, now)
             sen = self._sensor or self._stale("sensor: no reading", self._reading_at, self.reading_timeout_s, now)
             faults = [f for f in (cam, sen, self._kin, self._estop) if f]
-            fa = None if self._frame_at is None else min(now - self._frame_at, 86_400.0)
-            ra = None if self._reading_at is None else min(now - self._reading_at, 86_400.0)
+            fa = None if self._frame_at is None else min(max(now - self._frame_at, 0.0), 86_400.0)
+            ra = None if self._reading_at is None else min(max(now - self._reading_at, 0.0), 86_400.0)
             return ToolStatus(
                 stamp_ns=stamp_ns, seq=seq, state=State.FAULT if faults else State.OK,
                 fault="; ".join(faults)[:1024] if faults else None,
