@@ -22,7 +22,7 @@ _LOCK = threading.RLock()
 # About this many grid configurations per table (a few MB; see grid_counts for how they are spread).
 GRID_TOTAL = 50_000
 # Plus this many scrambled-Sobol configurations: even seeds in joint space where the grid is coarse.
-SOBOL_TOTAL = 2**16
+SOBOL_TOTAL = 2**14
 # The direction tree compares positions with direction error scaled by this (mm per unit of |z - u|).
 DIR_SCALE_MM = 50.0
 
