@@ -12,6 +12,7 @@ from services.robot_model import iksolve as sv
 from services.robot_model import model as m
 from services.robot_model import seed
 from services.robot_model.fastkin import Chain, Vec3, pose_jacobian, position
+from services.robot_model.iklinalg import angle
 from services.robot_model.robot import N_SECTIONS, FloatArray, RobotModel
 
 # No physical target is a kilometre away; beyond this a target is a caller's bug (and would overflow).
@@ -210,11 +211,11 @@ def _pose(model: RobotModel, tab: seed.SeedTable, t: FloatArray, u: FloatArray, 
             starts.insert(0, a0.tolist())
         for start in starts:
             x, p, z = sv.lm_pose(ch, start, tt, uu, w)
-            pe, de = _dist(p, tt), sv.angle(z, uu)
+            pe, de = _dist(p, tt), angle(z, uu)
             if pe <= pos_tol and de <= dir_tol:
                 # Position is the hard constraint: make it exact with the spare freedom serving u.
                 xs, ps, zs, pes = sv.along(ch, x, tt, u=uu, iters=10)
-                des = sv.angle(zs, uu)
+                des = angle(zs, uu)
                 if pes <= min(pe, SOLVED_MM) and des <= dir_tol:
                     x, p, pe, de = xs, ps, pes, des
                 return _result(model, x, p, pe, de, pos_tol, dir_tol)
@@ -224,9 +225,9 @@ def _pose(model: RobotModel, tab: seed.SeedTable, t: FloatArray, u: FloatArray, 
     if pe <= pos_tol:
         # Best direction on the solution curve from the position solution (a local optimum).
         xs, ps, zs, pes = sv.along(ch, x, tt, u=uu)
-        if pes <= pos_tol and sv.angle(zs, uu) < sv.angle(z, uu):
+        if pes <= pos_tol and angle(zs, uu) < angle(z, uu):
             x, p, z, pe = xs, ps, zs, pes
-    return _result(model, x, p, pe, sv.angle(z, uu), pos_tol, dir_tol)
+    return _result(model, x, p, pe, angle(z, uu), pos_tol, dir_tol)
 
 
 def _result(model: RobotModel, x: list[float], p: Vec3, pe: float, de: float, pos_tol: float,
@@ -285,5 +286,5 @@ def track_ik(
             xs, ps, zs, pes = sv.along(ch, x, tt, u=uu)
             if pes <= pos_tol_mm:  # the turn must keep the position, or it is not taken
                 x, p, z, pe = xs, ps, zs, pes
-    de = 0.0 if uu is None else sv.angle(z, uu)
+    de = 0.0 if uu is None else angle(z, uu)
     return _result(model, x, p, pe, de, pos_tol_mm, dir_tol_rad)
