@@ -47,6 +47,7 @@ MARGINS: dict[str, dict[str, Any]] = {
     "sim.toml": {"sim": {"stage": {"link_timeout_s": 0.5}}},
 }
 END_STATES = ("done", "fault", "idle")
+TARGET_IDLE_PCT, TARGET_RUN_PCT, TARGET_MB = 25.0, 50.0, 500.0
 
 
 # --- child: one tree's stack, measured -------------------------------------------------------------
@@ -274,9 +275,16 @@ def table(res: dict[str, Any]) -> str:
     lines.append("| **total** | " + " | ".join(" / ".join(tot(t, w, f) for t in trees) for _, w, f in cols) + " |")
     for t in trees:
         r = res[t].get("running")
+        idle = res[t]["idle"]["services"]
+        pss = sum(s["pss_mb"] for s in idle.values())
+        line = f"\n{t}: idle window {res[t]['idle']['wall_s']:.1f} s, whole stack PSS {pss:.0f} MB"
         if r:
-            lines.append(f"\n{t}: run {r['wall_s']:.1f} s, outcome {r['outcome']}; idle window "
-                         f"{res[t]['idle']['wall_s']:.1f} s; start-up {res[t]['startup_s']:.1f} s")
+            work = sum(s["cpu_pct"] for s in r["services"].values()) * r["wall_s"] / 100
+            line += (f"; run {r['wall_s']:.1f} s, outcome {r['outcome']}, {work:.0f} core-seconds for the run, "
+                     f"PSS at its end {sum(s['pss_mb'] for s in r['services'].values()):.0f} MB")
+        lines.append(line)
+    lines.append(f"\ntargets (issue 14): idle <= {TARGET_IDLE_PCT:.0f} %, running <= {TARGET_RUN_PCT:.0f} % of a core, "
+                 f"memory <= {TARGET_MB:.0f} MB")
     return "\n".join(lines)
 
 
