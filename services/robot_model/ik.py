@@ -93,10 +93,11 @@ def _outside(tab: seed.SeedTable, t: FloatArray, pos_tol: float) -> bool:
 
 
 def _local(ch: Chain, start: list[float], t: Vec3) -> tuple[list[float], Vec3, float]:
-    """Projected LM (quadratic even when the solution has a joint on its limit); when it stalls short,
-    the interior variant, which steers joints off their limits instead of pinning them there."""
+    """Projected LM (quadratic even when the solution has a joint on its limit); when it stalls short on a
+    limit, the interior variant, which steers joints off their limits instead of pinning them there."""
     x, p, pe = sv.lm_position(ch, start, t, stall_abort=True)
-    if pe > SOLVED_MM:
+    # The interior variant only helps where the projected one got pinned on a limit.
+    if pe > SOLVED_MM and any(abs(v) >= lo for v, lo in zip(x, ch.lim, strict=True)):
         xi, pi, pei = sv.lm_position(ch, start, t, stall_abort=True, interior=True)
         if pei < pe:
             return xi, pi, pei
