@@ -130,9 +130,10 @@ def test_seal_always_fails_aborts(stack, tmp_path: Path):
     assert row[2] == "aborted" and "seal_failed" in row[3]
 
 
-# The patient sits 15 mm closer than the procedure assumes, on a stiffer wall: the fast part of the insertion
-# presses into the pharynx and the force passes the limit.
-@pytest.mark.parametrize("stack", [{"station.toml": {"patient": {"stiffness_n_per_mm": 1.0}},
+# The patient sits 15 mm closer than the procedure assumes, on a very stiff wall: the guarded insertion's stop
+# comes one sensor period and one stage cycle after first contact, too late at 10 N/mm (0.2 mm past the window's
+# floor is the limit): the force passes the limit during the fast part.
+@pytest.mark.parametrize("stack", [{"station.toml": {"patient": {"stiffness_n_per_mm": 10.0}},
                                     "procedure.toml": {"sample": {"nominal_depth_mm": 115.0}}}], indirect=True)
 def test_over_force_in_the_throat_withdraws_without_contact(stack, tmp_path: Path):
     """A fault during sampling: stop, then the slow withdrawal along the measured axis, with no collision."""

@@ -44,7 +44,8 @@ def _check_out_and_never_dragged(r, st) -> None:
 
 # --- E: a fault in the throat -----------------------------------------------------------------------
 def _over_force(r, st) -> None:
-    st.wall_mm = 70.0  # the patient sits closer: the fast insertion meets the wall hard
+    # The patient leans in mid-insertion: the wall is suddenly 6 mm behind the swab tip (3 N, over the limit).
+    st.wall_mm = st.depth_mm() - 6.0
 
 
 def _lost_vision(r, st) -> None:
@@ -62,7 +63,7 @@ def _bug(r, st) -> None:
 @pytest.mark.parametrize("inject", [_over_force, _lost_vision, _bug])
 def test_a_fault_in_the_throat_withdraws_the_swab_automatically(tmp_path: Path, inject):
     r, st = make(tmp_path)
-    _in_sample(r, st, 40.0 if inject is not _over_force else 0.0)
+    _in_sample(r, st, 40.0)
     n_base = len(queries(st, "base/cmd"))
     inject(r, st)
     assert st.run(lambda: r.state == S.FAULT and r._last_state == S.FAULT and S.WITHDRAWING.value in

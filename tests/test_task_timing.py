@@ -99,7 +99,8 @@ def test_each_approach_is_one_blended_path(tmp_path: Path):
     descent = paths[0].segments
     assert [s.speed_mm_s for s in descent] == [m.free_speed_mm_s, m.free_speed_mm_s, m.slow_speed_mm_s]
     assert np.linalg.norm(descent[-1].delta_mm) == pytest.approx(pk.contact_mm + pk.press_mm)
-    assert len(paths) == 3  # the descent onto the handle, the lift, the descent into the tube
+    # The descent onto the handle, the lift, the guarded insertion into the mouth, the descent into the tube.
+    assert len(paths) == 4
     assert not any("cannot blend" in n for n in notes(st))
 
 
@@ -229,3 +230,37 @@ def test_contact_zones_and_speeds_that_cannot_hold_are_refused(tmp_path: Path, t
     (tmp_path / "p.toml").write_text(tomli_w.dumps(data))
     with pytest.raises(ConfigError, match=words.replace("+", r"\+")):
         load_procedure(str(tmp_path / "p.toml"))
+
+
+def test_the_guarded_insertion_stops_at_first_contact(tmp_path: Path):
+    """One guarded path into the mouth (base speed, then the contact speed near the wall), stopped by the first
+    force reading in the window: an acknowledged stop in `sample`, the swab just past first contact."""
+    _r, st = _run(tmp_path)
+    sp, m = PARAMS.sample, PARAMS.motion
+    sent = [q.msg(BaseRequest) for q in queries(st, "base/cmd")]
+    (i,) = [k for k, c in enumerate(sent) if c.cmd.value == "path"
+            and [s.speed_mm_s for s in c.segments] == [m.base_speed_mm_s, m.slow_speed_mm_s]]
+    length = sum(float(np.linalg.norm(s.delta_mm)) for s in sent[i].segments)
+    assert length == pytest.approx(sp.approach_mm + sp.nominal_depth_mm + sp.max_extra_mm)
+    assert sent[i + 1].cmd.value == "stop"  # the guard's stop follows the path at once
+    (note,) = [n for n in notes(st) if "contact at" in n]
+    depth = float(note.split("contact at ")[1].split(" mm")[0])
+    first = st.wall_mm + sp.force_min_n / st.k_n_per_mm  # where the force reaches the window's floor
+    assert first - 1e-6 <= depth <= first + m.slow_speed_mm_s * 0.1, (depth, first)
+
+
+def test_no_contact_within_the_limit_fails_without_passing_it(tmp_path: Path):
+    r, st = make(tmp_path)
+    sp = PARAMS.sample
+    st.wall_mm = 200.0  # nothing to meet
+    start(r, st)
+    depths: list[float] = []
+
+    def ended() -> bool:
+        if r.state == S.SAMPLE:
+            depths.append(st.depth_mm())
+        return r.state in (S.DONE, S.FAULT, S.IDLE)
+    assert st.run(ended, 300), transitions(st)
+    assert "no_contact" in (r.last_error or ""), r.last_error
+    assert transitions(st)[:5] == [*NOMINAL[:3], "sample", "aborting"], transitions(st)
+    assert sp.nominal_depth_mm < max(depths) <= sp.nominal_depth_mm + sp.max_extra_mm + 1e-6, max(depths)

@@ -20,12 +20,12 @@ CLIENT = "task"
 DEVICE_CODES = {"estop": "estop", "fault": "device_fault"}
 
 
-def _hdr(r: RunContext) -> dict[str, Any]:
+def header(r: RunContext) -> dict[str, Any]:
     return {"id": r.next_id(), "stamp_ns": r.world.now_ns(), "seq": 0}
 
 
 def motors_cmd(r: RunContext, cls: type, motion: bool = False, **kw: Any) -> Query:
-    return Query(r.keys.motors_cmd, cls(**_hdr(r), client=CLIENT, **kw), mm.MotorReply,
+    return Query(r.keys.motors_cmd, cls(**header(r), client=CLIENT, **kw), mm.MotorReply,
                  r.params.timeouts.query_s, motion=motion)
 
 
@@ -51,7 +51,7 @@ def tool_pose(r: RunContext, alpha: list[float], swab_held: bool) -> Step:
     key = (tuple(float(a) for a in alpha), swab_held)
     T = r.fk_cache.get(key)
     if T is None:
-        rep = yield Query(r.keys.kinematics_fk, FkRequest(**_hdr(r), alpha_rad=list(alpha), swab_held=swab_held),
+        rep = yield Query(r.keys.kinematics_fk, FkRequest(**header(r), alpha_rad=list(alpha), swab_held=swab_held),
                           FkReply, r.params.timeouts.query_s)
         T = r.fk_cache[key] = np.reshape(rep.tool_pose, (4, 4))
     return T.copy()
@@ -61,7 +61,7 @@ def plan_joints(r: RunContext, start: list[float], alpha: list[float]) -> Step:
     """A joint-space plan from `start` to `alpha` (the kinematics service's), not sent anywhere yet."""
     m = r.params.motion
     plan: PlanReply = yield Query(r.keys.kinematics_plan, PlanRequest(
-        **_hdr(r), mode=PlanMode.JOINT, start_alpha_rad=list(start), target_alpha_rad=list(alpha),
+        **header(r), mode=PlanMode.JOINT, start_alpha_rad=list(start), target_alpha_rad=list(alpha),
         max_speed_rad_s=m.joint_speed_rad_s, max_accel_rad_s2=m.joint_accel_rad_s2, rate_hz=m.rate_hz),
         PlanReply, r.params.timeouts.query_s)
     return plan
@@ -86,7 +86,7 @@ def stage_path(r: RunContext, segments: list[tuple[np.ndarray, float]]) -> Step:
     if not segs:
         return None
     if len(segs) > 1 and r.stage_paths:
-        req = BaseRequest(**_hdr(r), cmd=BaseCmd.PATH, client=CLIENT, wait=True, segments=[
+        req = BaseRequest(**header(r), cmd=BaseCmd.PATH, client=CLIENT, wait=True, segments=[
             BaseSegment(delta_mm=[float(x) for x in d], speed_mm_s=v) for d, v in segs[:MAX_SEGMENTS]])
         try:
             rep = yield from _base_query(r, req, motion=True)
@@ -112,15 +112,19 @@ def along(direction: np.ndarray, segments: list[tuple[float, float]]) -> list[tu
 def base(r: RunContext, cmd: str, station: str | None = None, delta_mm: np.ndarray | None = None,
          speed_mm_s: float | None = None, motion: bool = True) -> Step:
     """A base-stage command, replied to when the stage has stopped; a motion that does not arrive fails."""
-    req = BaseRequest(**_hdr(r), cmd=BaseCmd(cmd), client=CLIENT, station=station,
+    req = BaseRequest(**header(r), cmd=BaseCmd(cmd), client=CLIENT, station=station,
                       delta_mm=None if delta_mm is None else [float(v) for v in delta_mm],
                       speed_mm_s=speed_mm_s, wait=motion)
     return (yield from _base_query(r, req, motion))
 
 
 def _base_query(r: RunContext, req: BaseRequest, motion: bool) -> Step:
-    cmd = req.cmd.value
     rep: BaseReply = yield Query(r.keys.base_cmd, req, BaseReply, r.params.timeouts.base_s, motion=motion)
+    return apply_base_reply(r, rep, req.cmd.value, motion)
+
+
+def apply_base_reply(r: RunContext, rep: BaseReply, cmd: str, motion: bool) -> BaseReply:
+    """Take in a stage reply (where the stage is, the mark); a motion that did not arrive fails the step."""
     # Where the stage is, also after an interrupted move: a retract must know how deep it really went.
     r.base_station = rep.station
     r.base_offset = np.asarray(rep.offset_mm, dtype=float)
@@ -133,7 +137,7 @@ def _base_query(r: RunContext, req: BaseRequest, motion: bool) -> Step:
 
 
 def suction(r: RunContext, cmd: str) -> Step:
-    req = vm.SuctionCommand(**_hdr(r), cmd=vm.SuctionCmd(cmd), client=CLIENT)
+    req = vm.SuctionCommand(**header(r), cmd=vm.SuctionCmd(cmd), client=CLIENT)
     rep = yield Query(r.keys.tool_suction_cmd, req, vm.SuctionReply, r.params.timeouts.query_s)
     mark_reply(r, rep.stamp_ns, "suction reply")
     return rep

@@ -93,11 +93,10 @@ class Sample(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     entry_mm: Offset = msgspec.field(default_factory=lambda: [30.0, 0.0, 0.0])
     approach_mm: Pos = 20.0
     nominal_depth_mm: Pos = 100.0  # entry to the posterior pharyngeal wall
-    # The insertion at base_speed_mm_s stops this short of the nominal wall; then step_mm steps at the
-    # contact speed, each followed by a fresh force reading, until the force enters the window.
+    # One guarded insertion (services/task/guarded.py): at base_speed_mm_s to this short of the nominal
+    # wall, then at the contact speed; the first force reading at or above force_min_n stops the stage.
     contact_mm: NonNeg = 10.0
     max_extra_mm: NonNeg = 12.0  # beyond nominal, searching for contact
-    step_mm: Pos = 1.0
     force_min_n: ForceN = 0.3
     force_max_n: ForceN = 1.5
     force_limit_n: ForceN = 2.0
@@ -137,6 +136,9 @@ class BreakOff(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     max_bend_deg: Annotated[float, msgspec.Meta(gt=0.0, le=60.0)] = 40.0
     # The break shows as the bending reaction on the force sensor falling below this after a rise above it.
     force_drop_n: ForceN = 0.15
+    # The rim compensation runs as long as the tilt it compensates (the swab pivots on the rim instead of
+    # sliding along it), at the contact speed at least and at most this.
+    max_compensation_mm_s: Pos = 20.0
 
 
 class Release(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):

@@ -13,6 +13,7 @@ from services.interfaces.task import TaskStateName as S
 
 from . import moves as mv
 from .context import Mouth, RunContext
+from .guarded import guarded_path
 from .ops import Step, StepFailed, Until, all_of
 from .recovery import aborting, await_unlatched, latched, withdrawing
 
@@ -152,15 +153,17 @@ def sample(r: RunContext) -> Step:
     assert r.mouth is not None
     axis = r.mouth.axis
     r.entered = True  # from here on, any abort or fault first withdraws along the mouth axis
-    travel = sp.approach_mm + sp.nominal_depth_mm - sp.contact_mm  # fast part: stop short of the wall
-    yield from mv.base(r, "move", delta_mm=axis * travel, speed_mm_s=m.base_speed_mm_s)
+    # One guarded path from the approach point: at base_speed_mm_s to `contact_mm` short of the nominal wall,
+    # then at the contact speed up to `max_extra_mm` past it; the first force reading at or above the window's
+    # floor stops the stage (also during the fast part, should the wall be nearer than nominal).
     limit = sp.nominal_depth_mm + sp.max_extra_mm
-    force = yield from _fresh_force(r)
-    while force < sp.force_min_n:
-        if r.mouth.insertion_mm(r.base_offset) + sp.step_mm > limit:
-            raise StepFailed("no_contact", f"no contact within {limit:.0f} mm of the entry")
-        yield from mv.base(r, "move", delta_mm=axis * sp.step_mm, speed_mm_s=m.slow_speed_mm_s)
-        force = yield from _fresh_force(r)
+    fast = sp.approach_mm + sp.nominal_depth_mm - sp.contact_mm
+    slow = limit - r.mouth.insertion_mm(r.base_offset) - fast
+    hit = yield from guarded_path(r, mv.along(axis, [(fast, m.base_speed_mm_s), (slow, m.slow_speed_mm_s)]),
+                                  "force_hist", lambda f: f.force_n >= sp.force_min_n, "first contact")
+    if hit is None:
+        raise StepFailed("no_contact", f"no contact within {limit:.0f} mm of the entry")
+    r.note(f"contact at {r.mouth.insertion_mm(r.base_offset):.1f} mm past the entry ({hit.force_n:.2f} N)")
     lateral = np.cross(axis, [0.0, 0.0, 1.0]) if abs(axis[2]) < 0.9 else np.cross(axis, [1.0, 0.0, 0.0])
     lateral = lateral / np.linalg.norm(lateral)
     for k in range(sp.strokes):
@@ -204,9 +207,9 @@ def break_off(r: RunContext) -> Step:
     """Bend the swab about the rim in small steps until the bending reaction vanishes: the break.
 
     Each step tilts the tool with the tip section and moves the stage so that the swab still crosses the
-    rim at the same point: the swab pivots on the rim. The tilt and the stage's compensation (at the contact
-    speed) run together, from the model's tool pose of the tilted arm; the next step's plan and pose are
-    fetched meanwhile, so a step costs its motion and one fresh force reading.
+    rim at the same point: the swab pivots on the rim. The tilt and the stage's compensation (lasting as long
+    as the tilt, `_compensation_speed`) run together, from the model's tool pose of the tilted arm; the next
+    step's plan and pose are fetched meanwhile, so a step costs its motion and one fresh force reading.
     """
     bp, tp = r.params.break_off, r.params.into_tube
     peak, bent = 0.0, 0.0
@@ -218,7 +221,7 @@ def break_off(r: RunContext) -> Step:
         cross = T[:3, 3] - T[:3, 2] * tp.depth_mm
         rim = mv.still_at(r, r.rim[0], r.rim_offset)
         branches = [mv.follow_plan(r, plan), mv.base(r, "move", delta_mm=rim - cross,
-                                                      speed_mm_s=r.params.motion.slow_speed_mm_s)]
+                                                      speed_mm_s=_compensation_speed(r, rim - cross, plan))]
         after = _tilted(nxt, bp.step_deg)
         if bent < bp.max_bend_deg:
             branches += [mv.plan_joints(r, nxt, after), mv.tool_pose(r, after, True)]
@@ -269,6 +272,14 @@ def _tilted(alpha: list[float], step_deg: float) -> list[float]:
     out = list(alpha)
     out[3] += math.radians(step_deg)
     return out
+
+
+def _compensation_speed(r: RunContext, delta_mm: np.ndarray, tilt: Any) -> float:
+    """The rim compensation's speed: as long as its tilt takes (together the swab pivots on the rim rather
+    than sliding along it, as it did when the tilt came first), within the contact speed and the cap."""
+    slow, cap = r.params.motion.slow_speed_mm_s, r.params.break_off.max_compensation_mm_s
+    synced = float(np.linalg.norm(delta_mm)) / max(float(tilt.duration_s), 1e-3)
+    return min(max(synced, slow), max(cap, slow))
 
 
 def _sealed(s: Any, seal_kpa: float) -> bool:
