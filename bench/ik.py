@@ -21,7 +21,7 @@ from scipy.optimize import least_squares, minimize
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from services.robot_model import ik, seed  # noqa: E402
+from services.robot_model import fastkin, ik, iksolve, seed  # noqa: E402
 from services.robot_model import model as m  # noqa: E402
 from services.robot_model.robot import DEFAULT_CONFIG, RobotModel, load_model  # noqa: E402
 
@@ -72,6 +72,13 @@ def unreachable_targets(model: RobotModel, n: int, rng: np.random.Generator) -> 
         out.append(p + d * (best - p @ d + rng.uniform(0.5, 20.0)))
         kinds.append("0.5-20 mm outside")
     return np.array(out), kinds
+
+
+def timeit_us(fn: Callable[[], Any], number: int = 2000) -> float:
+    t0 = time.perf_counter()
+    for _ in range(number):
+        fn()
+    return (time.perf_counter() - t0) / number * 1e6
 
 
 def stats(name: str, times_s: list[float], ok: list[bool], err_mm: list[float], **extra: Any) -> dict[str, Any]:
@@ -152,11 +159,13 @@ def main(argv: list[str] | None = None) -> int:
         named = "outside the workspace" in r.reason and "nearest reachable tool point" in r.reason
         return (not r.reachable) and named, r.position_residual_mm
 
-    for k in range(len(U)):
-        if ik._beyond(tab, U[k], float(tab.tree.query(U[k])[0]), POS_TOL_MM):
-            bound_hits += 1
+    by_bound = [k for k in range(len(U)) if ik._beyond(tab, U[k], float(tab.tree.query(U[k])[0]), POS_TOL_MM)]
+    bound_hits = len(by_bound)
+    rest = [k for k in range(len(U)) if k not in set(by_bound)]
     rows.append(run("unreachable: rejected with the nearest point", list(range(len(U))), unreach,
                     rejected_by_bound=bound_hits, kinds={k: kinds.count(k) for k in set(kinds)}))  # fmt: skip
+    rows.append(run("  of which proven by the bound", by_bound, unreach))
+    rows.append(run("  of which not (tries, then the nearest point)", rest, unreach))
     ub = list(range(min(len(U), nb // 4 or 1)))
     rows.append(run(f"OLD unreachable ({BASELINE})", ub, lambda k: unreach(k, old)))
     rows.append(run("scipy least_squares on the unreachable", ub,
@@ -165,6 +174,31 @@ def main(argv: list[str] | None = None) -> int:
     rows.append(run("direction not achievable ([0,0,255] pointing down)", list(range(20)),
                     lambda k: (lambda r: ("direction not achievable" in r.reason, r.position_residual_mm))(
                         ik.solve_ik(model, [0, 0, 255], direction=[0, 0, -1]))))  # fmt: skip
+
+    # Load-independent work: tool-pose+Jacobian evaluations per call (counted in a separate, untimed pass).
+    calls = [0]
+    real = fastkin.pose_jacobian
+
+    def counted(*a: Any) -> Any:
+        calls[0] += 1
+        return real(*a)
+
+    work: dict[str, dict[str, float]] = {}
+    for name, items, fn in (("solve_ik cold", list(range(n)), new_pos), ("track_ik", list(range(n)), track),
+                            ("unreachable", list(range(len(U))), unreach)):  # fmt: skip
+        per = []
+        for mod in (iksolve, ik):
+            mod.pose_jacobian = counted  # type: ignore[attr-defined]
+        try:
+            for it in items:
+                calls[0] = 0
+                fn(it)
+                per.append(calls[0])
+        finally:
+            for mod in (iksolve, ik):
+                mod.pose_jacobian = real  # type: ignore[attr-defined]
+        work[name] = {"median": float(np.median(per)), "p99": float(np.percentile(per, 99)), "max": float(max(per))}
+    t_pj = min(timeit_us(lambda: real(tab.chain, [0.3, -0.2, 0.5, 0.1])) for _ in range(5))
 
     by = {r["name"]: r for r in rows}
     new_same = by["new solve_ik on the same targets"]
@@ -181,13 +215,16 @@ def main(argv: list[str] | None = None) -> int:
           f"{bound_hits}/{len(U)} unreachable rejected by the bound before any iteration")
     print(f"new solve_ik median: {ratios['vs_scipy_median']:.1f}x faster than plain scipy, "
           f"{ratios['vs_old_median']:.1f}x faster than the old solver (same targets, same run)")
+    for name, wk in work.items():
+        print(f"{name}: {wk['median']:.0f} / {wk['p99']:.0f} / {wk['max']:.0f} pose+Jacobian evaluations per call "
+              f"(median / p99 / max), each {t_pj:.1f} us here")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     meta = {"python": platform.python_version(), "numpy": np.__version__, "machine": platform.machine(),
             "seed": args.seed, "quick": args.quick, "baseline_commit": BASELINE, "loadavg": os.getloadavg(),
             "seed_build_s": build_s, "seed_configurations": len(tab.alpha), "margin_mm": tab.margin_mm,
-            "wall_s": time.perf_counter() - t0}  # fmt: skip
-    out.write_text(json.dumps({"meta": meta, "ratios": ratios, "results": rows}, indent=1))
+            "wall_s": time.perf_counter() - t0, "pose_jacobian_us": t_pj}  # fmt: skip
+    out.write_text(json.dumps({"meta": meta, "ratios": ratios, "work": work, "results": rows}, indent=1))
     print(f"wrote {out}")
     return 0
 
