@@ -102,7 +102,7 @@ class Sample(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     force_limit_n: ForceN = 2.0
     strokes: Count = 3
     stroke_mm: NonNeg = 3.0
-    dwell_s: NonNeg = 1.2  # contact time per stroke inside the window
+    dwell_s: NonNeg = 1.2  # contact time per stroke inside the window, from the stroke's start
     # The withdrawal after a fault or an abort with the swab in the mouth: slow, along the measured axis.
     withdraw_speed_mm_s: Pos = 5.0
 

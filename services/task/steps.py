@@ -167,10 +167,12 @@ def sample(r: RunContext) -> Step:
     lateral = np.cross(axis, [0.0, 0.0, 1.0]) if abs(axis[2]) < 0.9 else np.cross(axis, [1.0, 0.0, 0.0])
     lateral = lateral / np.linalg.norm(lateral)
     for k in range(sp.strokes):
+        # A stroke's contact time starts with its motion: the swab rubs the wall while it strokes.
+        began_ns = r.mark
         if sp.stroke_mm > 0:
             sign = 1.0 if k % 2 == 0 else -1.0
             yield from mv.base(r, "move", delta_mm=lateral * sign * sp.stroke_mm, speed_mm_s=m.slow_speed_mm_s)
-        yield from _dwell_in_window(r, sp.dwell_s)
+        yield from _dwell_in_window(r, began_ns, sp.dwell_s)
     # An odd number of strokes ends stroke_mm off the axis: the retract's move to the approach point undoes
     # that too (it goes back by the measured offset), leaving the wall at once, so no separate move back.
 
@@ -292,10 +294,11 @@ def _fresh_force(r: RunContext) -> Step:
     return float(fo.force_n)
 
 
-def _dwell_in_window(r: RunContext, dwell_s: float) -> Step:
-    """Hold for `dwell_s` (by the readings' own stamps), then check the force of the last reading."""
+def _dwell_in_window(r: RunContext, began_ns: int, dwell_s: float) -> Step:
+    """Hold until `dwell_s` after `began_ns` (by the readings' own stamps: a stroke's contact time counts its
+    motion), then check the force of the next reading."""
     sp = r.params.sample
-    mv.mark(r, r.mark + int(dwell_s * 1e9))
+    mv.mark(r, began_ns + int(dwell_s * 1e9))
     f = yield from _fresh_force(r)
     if not sp.force_min_n <= f <= sp.force_max_n:
         r.note(f"tip force {f:.2f} N outside the window {sp.force_min_n}-{sp.force_max_n} N")
