@@ -80,10 +80,11 @@ def test_stop_mid_path_decelerates_and_is_acknowledged_at_rest(start_service, se
         assert waiting and waiting[0].result == "stopped" and waiting[0].reason is DoneReason.STOPPED
         assert fast.offset_mm[2] < waiting[0].offset_mm[2] < 100.0 and waiting[0].offset_mm == stop.offset_mm
         ramp = [s for s in w.since(BaseState, k) if s.seq >= fast.seq]
-        # Decelerated (several cycles, not one step), only slowing down once the stop applied.
+        # Decelerated by the drives' quick stop (20 ms from 50 mm/s: a cycle or two), only slowing down once
+        # the stop applied, never reversing.
         top = max(range(len(ramp)), key=lambda i: ramp[i].velocity_mm_s[2])
         after = ramp[top:]
-        assert sum(1 for s in after if s.moving) >= 3
+        assert after[0].moving and not after[-1].moving and all(s.velocity_mm_s[2] >= 0.0 for s in after)
         assert all(b.velocity_mm_s[2] <= a.velocity_mm_s[2] + 1e-6 for a, b in itertools.pairwise(after))
         still(w, w.n(BaseState))
 
