@@ -405,8 +405,9 @@ def test_500_hz_control_rate(start_service, session, keys, tmp_path):
         with client(session, keys, "fast"):
             cmd(Enable)
             cmd(Home)
-            w.event(lambda e: e.kind is EventKind.HOMED)
-            w.state(lambda s: s.seq > 200)  # past the start-up transient
+            homed = w.event(lambda e: e.kind is EventKind.HOMED)
+            # Past the start-up transient (states at rest are a 10 Hz keepalive: wait by stamp, not by seq).
+            w.state(lambda s: s.stamp_ns > homed.stamp_ns + 0.4e9)
             k = len(w.states)
             rep = cmd(Move, target_mm=target([0.2, 0.2, -0.2, 0.3]), duration_s=0.5, profile=Profile.SCURVE)
             w.event(lambda e: e.kind is EventKind.DONE and e.cmd_id == rep.id)

@@ -78,6 +78,9 @@ class MotorsParams(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     robot: str = "configs/robot.toml"
     clock: Literal["wall", "sim"] = "wall"
     rate_hz: Annotated[float, msgspec.Meta(ge=1.0, le=2_000.0)] = 100.0
+    # motors/state at rest (nothing moving, homing or changing): a keepalive at this rate instead of one
+    # state per control cycle (services/common/cadence.py); the control loop itself keeps `rate_hz`.
+    idle_state_hz: Annotated[float, msgspec.Meta(ge=1.0, le=2_000.0)] = 10.0
     # Margin added on both sides of the kinematic cable range to make the soft limits (checked at load).
     limit_margin_mm: Annotated[float, msgspec.Meta(ge=0.0, le=50.0)] = 2.0
     max_following_error_mm: SmallPos = 0.5
@@ -187,6 +190,9 @@ def check_against_model(cfg: MotorsParams, model: RobotModel) -> None:
 
 def load_config(path: str) -> MotorsConfig:
     cfg = load_toml(path, MotorsConfig)
+    if cfg.motors.idle_state_hz > cfg.motors.rate_hz:
+        raise ConfigError(f"config {path}: [motors].idle_state_hz {cfg.motors.idle_state_hz} is above rate_hz "
+                          f"{cfg.motors.rate_hz} (at most one state per control cycle)")
     try:
         model = load_model(resolve(path, cfg.motors.robot))
     except ValueError as exc:

@@ -38,6 +38,18 @@ def motor_state(ctl: Controller, stamp_ns: int, seq: int, overruns: int) -> Moto
     )
 
 
+def in_motion(st: MotorState) -> bool:
+    """Moving, homing or stopping: every such state is published (the control rate)."""
+    return st.status in (MotorStatus.MOVING, MotorStatus.HOMING) or st.decelerating or any(
+        m.velocity_mm_s != 0.0 for m in st.motors)
+
+
+def rest_key(st: MotorState) -> tuple[object, ...]:
+    """Everything a state says but its stamp, seq and counters: a change is published at once."""
+    return (st.status, st.homed, st.enabled, st.fault, st.estop_ns, st.active_cmd_id, st.active_client,
+            st.decelerating, st.client_heard_ns is None, st.motors)
+
+
 def following_fault(ctl: Controller, r: BackendState) -> str | None:
     """Why it is a fault (or None): a motor lags its previous setpoint by more than the limit.
 

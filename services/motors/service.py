@@ -10,6 +10,7 @@ import time
 
 from services.common import realtime
 from services.common.bus import Node, RequestFailed
+from services.common.cadence import StateCadence
 from services.common.clock import make_clock
 from services.common.inbox import Inbox
 from services.common.keys import Keys
@@ -23,13 +24,16 @@ from .config import MotorsConfig, axes
 from .controller import MOTION_CMDS, Controller
 from .intake import Intake, Job, settle
 from .planning import Replan
-from .report import measured
+from .report import in_motion, measured, rest_key
 
 log = logging.getLogger(__name__)
 
 SERVICE = "motors"
 HALTING = (Stop, Hold, Disable)  # cancel every motion command that arrived or was stamped before them
 MAX_CLIENTS = 256  # clients whose last halt stamp is kept (beyond: the arrival rule alone)
+# After the last cycle that moved or changed anything, states stay at the control rate this long: the
+# first at-rest state and those stamped after that cycle's events (a `done`) go out at once.
+REST_TAIL_S = 0.1
 
 
 class MotorsService:
@@ -50,6 +54,8 @@ class MotorsService:
         self.cut_before = 0
         self.halt_stamp: dict[str, int] = {}
         self.cycle_stats: list[float] = []  # cycle start times (monotonic), kept only when benchmarking
+        # motors/state: every cycle's while anything moves or changes, `idle_state_hz` at rest.
+        self.cadence = StateCadence(cfg.motors.idle_state_hz, 1.0 / cfg.motors.rate_hz, REST_TAIL_S)
 
     def declare(self) -> None:
         # E-stop and heartbeats raw (services/common/safety.py), then the commands and the operator's clear.
@@ -88,14 +94,18 @@ class MotorsService:
                 ctl.estop(*estop)
             self._take_commands(applied)
             ctl.deadman(self.deadman, stamp)
-            state = ctl.cycle(stamp, self.node.seq(self.keys.motors_state), overruns)
+            state = ctl.cycle(stamp, 0, overruns)  # its seq once it is published
         except Exception as exc:  # a backend bug or I/O error must stop the motors, not the loop
             log.exception("control cycle failed")
             ctl.set_fault(f"control cycle failed: {type(exc).__name__}: {exc}")
-            state = ctl.state(stamp, self.node.seq(self.keys.motors_state), overruns)
+            state = ctl.state(stamp, 0, overruns)
         if ctl.halts != halts:  # e-stop, fault or deadman: nothing that arrived so far may start
             self.cut_before = self.intake.arrived + 1
-        self.node.publish(self.keys.motors_state, state)
+        # A cycle that applied a command or a clear, or emitted an event, is always published: its replies
+        # name this state (state_seq, measured_ns).
+        if self.cadence.due(bool(applied or clears or ctl.events) or in_motion(state), rest_key(state)):
+            state.seq = self.node.seq(self.keys.motors_state)
+            self.node.publish(self.keys.motors_state, state)
         # Acknowledged after the cycle that applied them, with what it measured (MotorReply).
         for job, rep in applied:
             rep.received_ns = job.received_ns

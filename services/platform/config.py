@@ -54,6 +54,11 @@ BackendConfig = SimBackendConfig | SerialBackendConfig
 class PlatformParams(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     clock: Literal["wall", "sim"] = "wall"
     rate_hz: Annotated[float, msgspec.Meta(ge=5.0, le=500.0)] = 50.0
+    # At rest (no motion, the stage still, nothing changing for a moment) the cycle, and with it the
+    # controller exchange, runs at `idle_rate_hz`; a command, a clear or an e-stop wakes it at once
+    # (services/common/cadence.WakingTimer). base/state at rest: `idle_state_hz`, at most one per cycle.
+    idle_rate_hz: Annotated[float, msgspec.Meta(ge=2.0, le=500.0)] = 10.0
+    idle_state_hz: Annotated[float, msgspec.Meta(ge=1.0, le=500.0)] = 10.0
     # A moving stage stops when its commanding client's heartbeat is older than this (or its token goes).
     deadman_s: Annotated[float, msgspec.Meta(ge=0.01, le=5.0)] = 0.1
     move_speed_mm_s: Speed = 20.0  # default of a fine move
@@ -71,6 +76,9 @@ class PlatformConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
 def check(cfg: PlatformConfig, path: str = "") -> None:
     p = cfg.platform
     where = f"config {path}: " if path else ""
+    if not p.idle_state_hz <= p.idle_rate_hz <= p.rate_hz:
+        raise ConfigError(f"{where}platform: need idle_state_hz {p.idle_state_hz} <= idle_rate_hz {p.idle_rate_hz} "
+                          f"<= rate_hz {p.rate_hz}")
     if p.move_speed_mm_s > p.max_move_speed_mm_s:
         raise ConfigError(f"{where}platform.move_speed_mm_s {p.move_speed_mm_s} > max_move_speed_mm_s "
                           f"{p.max_move_speed_mm_s}")

@@ -10,14 +10,15 @@ import msgspec
 import zenoh
 
 from services.common.bus import Node, RequestFailed
+from services.common.cadence import StateCadence, WakingTimer
 from services.common.clock import make_clock
 from services.common.encoding import json_encoding
 from services.common.inbox import Inbox
 from services.common.keys import Keys
 from services.common.messages import CodecError, ErrorBody, ErrorReply, decode, encode, peek_id
-from services.common.runtime import ThrottledLog, control_thread, run_paced, stop_on_signals
+from services.common.runtime import ThrottledLog, control_thread, stop_on_signals
 from services.common.safety import ALIVE, SafetyInputs
-from services.interfaces.platform import BaseReply, BaseRequest
+from services.interfaces.platform import BaseReply, BaseRequest, BaseState
 
 from .backends import BackendContext, StageBackend, Stop, backend_type, create_backend
 from .clearing import Applied, Clears
@@ -27,6 +28,22 @@ from .controller import MOTION, Controller
 log = logging.getLogger(__name__)
 
 SERVICE = "platform"
+# After the last cycle that moved or changed anything, the loop and base/state stay at the control rate this
+# long: the first at-rest state and those stamped after that cycle's events go out at once.
+REST_TAIL_S = 0.1
+
+
+class WakingSafety(SafetyInputs):
+    """The shared safety inputs, whose e-stop callback also wakes a control loop resting between cycles."""
+
+    def __init__(self, wake: threading.Event, node: Node, deadman_s: float, cycle_s: float) -> None:
+        super().__init__(node, deadman_s, log, cycle_s=cycle_s)
+        self.wake = wake
+
+    def on_estop(self, sample: zenoh.Sample) -> None:
+        super().on_estop(sample)  # the flag first: the woken cycle must find it
+        self.wake.set()
+
 
 class PlatformService:
     """Command thread: decode, check the client, hand over. Control thread: everything else, once per cycle."""
@@ -36,12 +53,17 @@ class PlatformService:
         self.node = node
         self.keys: Keys = node.keys
         self.backend = backend
-        self.safety = SafetyInputs(node, cfg.platform.deadman_s, log, cycle_s=1.0 / cfg.platform.rate_hz)
+        # Set by a command, a clear or an e-stop: a loop resting at idle_rate_hz runs its next cycle at once.
+        self.wake = threading.Event()
+        self.safety = WakingSafety(self.wake, node, cfg.platform.deadman_s, 1.0 / cfg.platform.rate_hz)
         self.deadman = self.safety.deadman
         self.ctl = Controller(cfg.platform, backend, node.clock, backend_type(cfg.backend))
         self.handoff: queue.SimpleQueue[tuple[zenoh.Query, BaseRequest]] = queue.SimpleQueue()
         self.clears = Clears(node, self.ctl)  # the operator's clear (safety/clear)
         self._rejected = ThrottledLog(log, "base request rejected")
+        p = cfg.platform
+        self.cadence = StateCadence(p.idle_state_hz, 1.0 / p.idle_rate_hz, REST_TAIL_S)
+        self.timer: WakingTimer | None = None
 
     def declare(self) -> None:
         # E-stop and heartbeats raw (services/common/safety.py), then the commands and the operator's clear.
@@ -51,10 +73,15 @@ class PlatformService:
 
     # --- command thread -------------------------------------------------------------------------
     def run_commands(self, stop: threading.Event) -> None:
-        inbox = Inbox(self.node, {"cmd": self._on_query, "clear": self.clears.submit, ALIVE: self.safety.on_token},
+        inbox = Inbox(self.node, {"cmd": self._on_query, "clear": self._on_clear, ALIVE: self.safety.on_token},
                       log)
         while not stop.is_set():
             inbox.pump(0.1)
+        self.wake.set()  # a resting control loop notices the stop at once
+
+    def _on_clear(self, query: zenoh.Query) -> None:
+        self.clears.submit(query)
+        self.wake.set()
 
     def _on_query(self, query: zenoh.Query) -> None:
         payload = query.payload.to_bytes() if query.payload is not None else b""
@@ -75,6 +102,7 @@ class PlatformService:
         if req.client is not None:
             self.deadman.beat(req.client)
         self.handoff.put((query, req))
+        self.wake.set()
 
     def reply_error(self, query: zenoh.Query, rid: str | None, code: str, message: str) -> None:
         """An error reply; the log line is throttled (a client repeating a bad request must not flood it)."""
@@ -88,11 +116,26 @@ class PlatformService:
 
     # --- control thread -------------------------------------------------------------------------
     def control_loop(self, stop: threading.Event) -> None:
-        run_paced(self.cfg.platform.rate_hz, stop, self._cycle, self._shutdown, log)
+        """As runtime.run_paced, at the control rate while active and at idle_rate_hz at rest (woken at once
+        by a command, a clear or an e-stop); however it ends, `stop` is set and the stage brought to rest."""
+        p = self.cfg.platform
+        self.timer = timer = WakingTimer(p.rate_hz, p.idle_rate_hz, stop, self.wake)
+        try:
+            while timer.wait(idle=self.cadence.resting):
+                self._cycle(timer.overruns)
+        finally:
+            stop.set()
+            try:
+                self._shutdown()
+            except Exception as exc:
+                log.error("final stop failed: %s", exc)
+            log.info("control loop stopped (%d overruns, %d wakes at rest, %d states at rest not published)",
+                     timer.overruns, timer.woken, self.cadence.skipped)
 
     def _cycle(self, overruns: int) -> None:
         ctl = self.ctl
         clears: list[Applied] = []
+        took = False
         try:
             # Clears before the e-stop: one received in this very cycle is newer than any clear's decision.
             clears = self.clears.apply()
@@ -104,6 +147,7 @@ class PlatformService:
                     query, req = self.handoff.get_nowait()
                 except queue.Empty:
                     break
+                took = True
                 try:
                     ctl.apply(req, query)
                 except RequestFailed as exc:
@@ -117,8 +161,14 @@ class PlatformService:
             log.exception("control cycle failed")
             ctl.set_fault(f"control cycle failed: {type(exc).__name__}: {exc}")
         stamp = self.node.clock.now_ns()
-        state = ctl.state(stamp, self.node.seq(self.keys.base_state), self.cfg.platform.rate_hz, overruns)
-        self.node.publish(self.keys.base_state, state)
+        state = ctl.state(stamp, 0, self.cfg.platform.rate_hz, overruns)  # its seq once it is published
+        # Active: a motion, a moving stage, replies waiting for rest, a request, clear or event in this cycle,
+        # or a link exchange failing (the loss is then counted at the control rate, as while moving).
+        active = (ctl.motion is not None or state.moving or bool(ctl.parked or ctl.out or ctl.events or clears)
+                  or took or self.backend.failing())
+        if self.cadence.due(active, _rest_key(state)):
+            state.seq = self.node.seq(self.keys.base_state)
+            self.node.publish(self.keys.base_state, state)
         events, ctl.events = ctl.events, []
         for ev in events:
             ev.seq = self.node.seq(self.keys.base_events)
@@ -157,6 +207,12 @@ class PlatformService:
                 items.append(self.handoff.get_nowait())
             except queue.Empty:
                 return items
+
+
+def _rest_key(st: BaseState) -> tuple[object, ...]:
+    """Everything a state says but its stamp, seq and counters: a change is published at once."""
+    return (st.status, st.station, st.offset_mm, st.velocity_mm_s, st.moving, st.active_cmd_id, st.active_client,
+            st.fault, st.estop_ns, st.connected)
 
 
 def main(cfg: PlatformConfig, config_path: str = "configs/platform.toml") -> None:

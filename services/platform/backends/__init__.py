@@ -114,6 +114,11 @@ class StageBackend(ABC):
     def clear_fault(self) -> None:
         """Clear the controller's latch and the backend's own; a fault whose cause persists comes back."""
 
+    def failing(self) -> bool:
+        """An exchange failed since the last good one and the loss is not latched yet: the service then polls
+        at its control rate even at rest, so `max_failures` in a row take as long as while moving."""
+        return False
+
 
 def _make_sim(cfg: BackendConfig, ctx: BackendContext) -> StageBackend:
     from .sim import SimStageBackend

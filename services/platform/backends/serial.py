@@ -101,6 +101,9 @@ class SerialStageBackend(OnSerialLink, StageBackend):
         return math.dist(self._position(), target) / speed
 
     # --- interface --------------------------------------------------------------------------------
+    def failing(self) -> bool:
+        return self.link.failures > 0 and self.link.fault is None
+
     def read_state(self) -> StageReading:
         if not self._fresh:
             self._command("Q", poll=True)

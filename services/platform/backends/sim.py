@@ -117,6 +117,9 @@ class SimStageBackend(StageBackend):
             log.debug("sim stage %s failed: %s", cmd, exc)
 
     # --- interface ------------------------------------------------------------------------------
+    def failing(self) -> bool:
+        return 0 < self.failures < self.cfg.max_failures
+
     def connect(self) -> None:
         self._try(SimStageCmd.STATUS)
 
