@@ -264,3 +264,17 @@ def test_no_contact_within_the_limit_fails_without_passing_it(tmp_path: Path):
     assert "no_contact" in (r.last_error or ""), r.last_error
     assert transitions(st)[:5] == [*NOMINAL[:3], "sample", "aborting"], transitions(st)
     assert sp.nominal_depth_mm < max(depths) <= sp.nominal_depth_mm + sp.max_extra_mm + 1e-6, max(depths)
+
+
+def test_a_strokes_dwell_counts_from_the_stroke_start(tmp_path: Path):
+    """The swab rubs the wall while it strokes: each stroke's contact time (dwell_s) starts with its motion,
+    so one stroke follows the previous one dwell_s later (by the commands' own stamps), not dwell_s after it ended."""
+    _, st = _run(tmp_path)
+    sp, m = PARAMS.sample, PARAMS.motion
+    strokes = [c for c in (q.msg(BaseRequest) for q in queries(st, "base/cmd"))
+               if c.cmd.value == "move" and c.speed_mm_s == m.slow_speed_mm_s
+               and c.delta_mm is not None and np.linalg.norm(c.delta_mm) == pytest.approx(sp.stroke_mm)]
+    assert len(strokes) == sp.strokes
+    gaps = np.diff([c.stamp_ns for c in strokes]) / 1e9
+    stroke_s = sp.stroke_mm / m.slow_speed_mm_s
+    assert np.all(gaps >= sp.dwell_s - 1e-3) and np.all(gaps < sp.dwell_s + stroke_s / 2), gaps
