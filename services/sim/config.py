@@ -19,6 +19,10 @@ class SimParams(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     clock: Literal["wall", "sim"] = "wall"
     rate_hz: Annotated[float, msgspec.Meta(ge=10.0, le=2_000.0)] = 100.0  # physics steps
     publish_hz: Annotated[float, msgspec.Meta(gt=0.0, le=500.0)] = 50.0  # sim/world
+    # A world whose truth has not changed for rest_after_s (nothing moves, nothing touches) is published at
+    # rest_publish_hz instead: the tool head's simulated readings keep fresh stamps within its timeouts.
+    rest_publish_hz: Annotated[float, msgspec.Meta(ge=2.5, le=500.0)] = 10.0
+    rest_after_s: Annotated[float, msgspec.Meta(ge=0.0, le=60.0)] = 1.0
     start_station: str = "home"
     # Fault injection for tests and demos: this many grasps fail to seal before one holds.
     seal_failures: Annotated[int, msgspec.Meta(ge=0, le=1000)] = 0

@@ -12,6 +12,7 @@ import threading
 import time
 from typing import Any
 
+import msgspec
 import zenoh
 
 from services.common.bus import Node
@@ -30,6 +31,7 @@ from services.station.station import load_station
 
 from .config import SimConfig
 from .link import StageLink
+from .snapshot import RestThinning
 from .stage import StageError
 from .world import World
 
@@ -58,6 +60,8 @@ class SimService:
         self._link_q: queue.SimpleQueue[zenoh.Query] = queue.SimpleQueue()
         self._link_qbl: Any = None
         self._bad_state = ThrottledLog(log, "motor state rejected, robot shape unchanged")
+        self.published = 0  # sim/world samples sent
+        self.thinning = RestThinning(cfg.sim.rate_hz, cfg.sim.publish_hz, cfg.sim.rest_publish_hz, cfg.sim.rest_after_s)
 
     def declare(self) -> None:
         self.node.subscribe(self.keys.motors_state, "motor_state")
@@ -82,7 +86,7 @@ class SimService:
 
     def run(self, stop: threading.Event) -> None:
         timer = RateTimer(self.cfg.rate_hz, stop)
-        every = max(1, round(self.cfg.rate_hz / self.cfg.publish_hz))
+        every = self.thinning.every
         last = time.monotonic()
         k = 0
         while timer.wait():
@@ -97,11 +101,19 @@ class SimService:
                     self.world.events = [*self.world.events, stopped][-32:]
                 snap = None
                 if k % every == 0:
-                    snap = self.world.snapshot(self.node.clock.now_ns(), self.node.seq(self.keys.sim_world))
+                    snap = self.world.snapshot(self.node.clock.now_ns(), 0)
             for ev in events:
                 log.info("world: %s", ev)
             if snap is not None:
-                self.node.publish(self.keys.sim_world, snap)
+                due = self.thinning.due(k, snap)
+                if due is not None:
+                    snap.seq = self.node.seq(self.keys.sim_world)
+                    if due:
+                        # It differs from the checked one only in stamps and seqs: the same round-trip check.
+                        self.node.publish_raw(self.keys.sim_world, msgspec.json.encode(snap))
+                    else:
+                        self.node.publish(self.keys.sim_world, snap)
+                    self.published += 1
             k += 1
 
     def run_link(self, stop: threading.Event) -> None:

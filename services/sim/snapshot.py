@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
+import msgspec
 import numpy as np
 
 from services.interfaces.sim import BaseTruth, MarkerPose, RobotTruth, SwabTruth, ToolTruth, WorldState
@@ -13,31 +14,92 @@ from services.station import geometry as g
 if TYPE_CHECKING:
     from .world import Swab, World
 
+_replace = msgspec.structs.replace
+
 
 def snapshot(w: World, stamp_ns: int, seq: int) -> WorldState:
-    base = w.stage.base_pose()
-    tip_w = base @ w.tip_base
-    model_tip = m.fk(w.model, w.alpha_model)
+    """The world now. Parts whose inputs did not change since the last call are the same (immutable by
+    convention) objects as then: a world at rest is mostly published, not recomputed."""
+    base, tip_w, _ = w.poses()
+    cache = w.snap_cache
+    rkey = (w.tip_base.tobytes(), base.tobytes(), w.alpha_model.tobytes(), w.alpha_true.tobytes())
+    robot = _cached(cache, "robot", rkey, lambda: _robot(w, tip_w))
+    st = w.stage
+    bkey = (base.tobytes(), st.name, st.moving, np.asarray(st.pos, dtype=np.float64).tobytes())
+    base_truth = _cached(cache, "base", bkey, lambda: BaseTruth(
+        station=st.name, pose_world=g.flat(base), offset_mm=[float(v) for v in st.offset()], moving=st.moving))
+    mkey = tuple((mk.id, mk.object, mk.size_mm, mk.pose.tobytes()) for mk in w.st.markers)
+    markers = _cached(cache, "markers", mkey, lambda: [
+        MarkerPose(id=mk.id, object=mk.object, size_mm=mk.size_mm, pose_world=g.flat(mk.pose)) for mk in w.st.markers])
     held = w.held()
-    robot = RobotTruth(
+    return WorldState(
+        stamp_ns=stamp_ns, seq=seq, robot=_replace(robot, motor_stamp_ns=w.motor_stamp_ns, motor_seq=w.motor_seq),
+        base=base_truth,
+        tool=ToolTruth(pump_on=w.pump_on, vent_open=w.vent_open, pressure_kpa=float(w.pressure),
+                       sealed=w.sealed, holding=None if held is None else held.id,
+                       force_n=float(np.clip(w.force, -1000.0, 1000.0)), contact=w.contact),
+        swabs=[_cached(cache, f"swab {s.id}", _swab_key(s), lambda s=s: swab_truth(s)) for s in w.swabs],
+        markers=markers, collisions=w.collisions, last_collision=w.last_collision, events=list(w.events),
+    )
+
+
+def same_truth(a: WorldState, b: WorldState) -> bool:
+    """Whether two snapshots tell the same truth: equal but for their stamps and the motor state they name."""
+    return _replace(a, stamp_ns=b.stamp_ns, seq=b.seq, robot=_replace(
+        a.robot, motor_stamp_ns=b.robot.motor_stamp_ns, motor_seq=b.robot.motor_seq)) == b
+
+
+class RestThinning:
+    """Which snapshots `sim/world` sends: every one (publish_hz) while the truth changes or anything touches,
+    one in rest_publish_hz once it has been unchanged for rest_after_s.
+
+    A change goes out at the next publish step, as at full rate; at rest the simulated sensors' readings
+    (made from sim/world by the tool head) keep fresh stamps within their timeouts.
+    """
+
+    def __init__(self, rate_hz: float, publish_hz: float, rest_publish_hz: float, rest_after_s: float) -> None:
+        self.every = max(1, round(rate_hz / publish_hz))  # physics steps per snapshot
+        self.rest_every = self.every * max(1, round(rate_hz / rest_publish_hz / self.every))  # on the publish grid
+        self.quiet_steps = round(rest_after_s * rate_hz)
+        self._told: WorldState | None = None  # the last truth checked and sent
+        self._changed_at = 0  # the step of the last change of the truth (or of a contact, a moving stage)
+
+    def due(self, k: int, snap: WorldState) -> bool | None:
+        """For the snapshot of step k: None (not sent), False (send, a new truth: checked), True (send, the
+        same truth as the last one checked)."""
+        same = self._told is not None and same_truth(self._told, snap)
+        # Anything touching keeps the full rate even while still: the force is a safety input.
+        if not same or snap.tool.contact is not None or snap.tool.force_n != 0.0 or snap.base.moving:
+            self._changed_at = k
+        if k - self._changed_at >= self.quiet_steps and k % self.rest_every != 0:
+            return None
+        if not same:
+            self._told = snap
+        return same
+
+
+def _cached(cache: dict[str, tuple[Any, Any]], name: str, key: Any, make: Any) -> Any:
+    hit = cache.get(name)
+    if hit is None or hit[0] != key:
+        hit = (key, make())
+        cache[name] = hit
+    return hit[1]
+
+
+def _robot(w: World, tip_w: np.ndarray) -> RobotTruth:
+    model_tip = m.fk(w.model, w.alpha_model)
+    return RobotTruth(
         motor_stamp_ns=w.motor_stamp_ns, motor_seq=w.motor_seq,
         alpha_model_rad=[float(a) for a in w.alpha_model], alpha_true_rad=[float(a) for a in w.alpha_true],
         tip_pose_base=g.flat(w.tip_base), tip_pose_world=g.flat(tip_w),
         camera_pose_world=g.flat(tip_w @ w.model.camera),
         model_tip_error_mm=float(np.linalg.norm(w.tip_base[:3, 3] - model_tip[:3, 3])),
     )
-    return WorldState(
-        stamp_ns=stamp_ns, seq=seq, robot=robot,
-        base=BaseTruth(station=w.stage.name, pose_world=g.flat(base),
-                       offset_mm=[float(v) for v in w.stage.offset()], moving=w.stage.moving),
-        tool=ToolTruth(pump_on=w.pump_on, vent_open=w.vent_open, pressure_kpa=float(w.pressure),
-                       sealed=w.sealed, holding=None if held is None else held.id,
-                       force_n=float(np.clip(w.force, -1000.0, 1000.0)), contact=w.contact),
-        swabs=[swab_truth(s) for s in w.swabs],
-        markers=[MarkerPose(id=mk.id, object=mk.object, size_mm=mk.size_mm, pose_world=g.flat(mk.pose))
-                 for mk in w.st.markers],
-        collisions=w.collisions, last_collision=w.last_collision, events=list(w.events),
-    )
+
+
+def _swab_key(s: Swab) -> tuple[Any, ...]:
+    return (s.status, s.pose.tobytes(), s.length, s.broken, s.head, s.tube, s.insertion, s.bend_deg,
+            s.sampled, s.contact_s, s.peak_force)
 
 
 def swab_truth(s: Swab) -> SwabTruth:

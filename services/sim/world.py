@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -84,6 +85,14 @@ class World:
         # Fault injection: the first N grasps leak (a fouled cup lip); each attempt ends when the pump stops.
         self.seal_failures_left = seal_failures
         self._leaking_attempt = False
+        # Pure geometry of a still robot on a still stage, kept by the inputs it depends on (by value, so an
+        # in-place change cannot go unseen): the physics steps 100 times a second, mostly at rest.
+        self._cup_offset = self.robot.tool_offset(0.0)
+        self._to_patient = g.inv(station.patient)
+        self._to_rack = g.inv(station.rack)
+        self._poses: tuple[tuple[bytes, float, bytes], FloatArray, FloatArray, FloatArray] | None = None
+        self._seal: tuple[tuple[object, ...], Swab | None, dict[str, float]] | None = None
+        self.snap_cache: dict[str, tuple[Any, Any]] = {}  # snapshot.py's parts, by their inputs
 
     # --- inputs ---------------------------------------------------------------------------------
     def set_cables(self, cable_mm: npt.ArrayLike, stamp_ns: int = 0, seq: int = 0) -> None:
@@ -105,12 +114,25 @@ class World:
         self.pump_on, self.vent_open = pump_on, vent_open
 
     # --- poses ----------------------------------------------------------------------------------
+    def poses(self) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """(base, tip, cup) world poses, computed again only when the stage or the robot shape changed.
+
+        Shared arrays: callers must not modify them.
+        """
+        st = self.stage
+        key = (self.tip_base.tobytes(), float(st.yaw), np.asarray(st.pos, dtype=np.float64).tobytes())
+        if self._poses is None or self._poses[0] != key:
+            base = st.base_pose()
+            tip = base @ self.tip_base
+            self._poses = (key, base, tip, tip @ self._cup_offset)
+        return self._poses[1], self._poses[2], self._poses[3]
+
     def tip_world(self) -> FloatArray:
-        return self.stage.base_pose() @ self.tip_base
+        return self.poses()[1].copy()
 
     def cup_world(self) -> FloatArray:
         """The cup end (tool point without a swab), z along the tool axis."""
-        return self.tip_world() @ self.robot.tool_offset(0.0)
+        return self.poses()[2].copy()
 
     def held(self) -> Swab | None:
         return next((s for s in self.swabs if s.status is SwabStatus.HELD), None)
@@ -136,7 +158,7 @@ class World:
         ev: list[str] = []
         if self.stage.step(dt):
             ev.append(f"stage arrived at {self.stage.name} offset {self.stage.offset().round(2).tolist()}")
-        cup = self.cup_world()
+        cup = self.poses()[2]
         held = self.held()
         c = Contacts()
         if held is not None:
@@ -187,6 +209,17 @@ class World:
 
     def _seal_candidate(self, cup: FloatArray, c: Contacts) -> Swab | None:
         """A free standing swab whose handle end the cup sits on within tolerance; adds the press force."""
+        # Geometry only: the same cup over the same swabs gives the same answer (a robot at rest).
+        key = (cup.tobytes(), *((s.status, s.broken, s.pose.tobytes()) for s in self.swabs))
+        if self._seal is None or self._seal[0] != key:
+            press = Contacts()
+            self._seal = (key, self._seal_geometry(cup, press), press.force)
+        _, found, force = self._seal
+        for k, v in force.items():
+            c.force[k] = c.force.get(k, 0.0) + v
+        return found
+
+    def _seal_geometry(self, cup: FloatArray, c: Contacts) -> Swab | None:
         cfg, sw = self.st.cfg.cup, self.st.cfg.swab
         found = None
         for s in self.swabs:
@@ -270,7 +303,7 @@ class World:
             if s.insertion >= self.st.cfg.swab.breakpoint_mm and s.bend_deg >= rk.break_angle_deg:
                 ev.append(self._break(s, name))
             return
-        local = g.apply(g.inv(self.st.rack), tip)
+        local = g.apply(self._to_rack, tip)
         half = np.asarray(rk.size_mm) / 2
         if abs(local[0]) <= half[0] and abs(local[1]) <= half[1] and local[2] < rk.rim_height_mm:
             c.collisions.add("tube_rack")
@@ -289,7 +322,7 @@ class World:
     def _mouth(self, cup: FloatArray, held: Swab | None, c: Contacts) -> None:
         """Collisions with the bite block, the oral cavity and the face (ground truth for evaluation)."""
         p = self.st.cfg.patient
-        to_local = g.inv(self.st.patient)
+        to_local = self._to_patient
         cl = g.apply(to_local, cup[:3, 3])
         if cl[0] > -1.0 and abs(cl[1]) < p.flange_mm[0] and abs(cl[2]) < p.flange_mm[1]:
             c.collisions.add("robot_face")
