@@ -9,6 +9,7 @@ import sqlite3
 import tempfile
 import threading
 from pathlib import Path
+from typing import Any
 
 import msgspec
 import numpy as np
@@ -306,3 +307,59 @@ def test_measured_insertion_and_mouth_geometry(tmp_path: Path):
     assert r.ctx.insertion_mm() == pytest.approx(st.depth_mm(), abs=1.0)
     assert r.ctx.may_be_in_mouth()
     np.testing.assert_allclose(r.ctx.mouth.axis, [0, 0, 1], atol=1e-9)
+
+
+# --- H: the histories are bounded by age, never below the running run's mark ------------------------
+def test_history_drops_inputs_by_age_but_keeps_all_since_the_hold():
+    from services.task.world import History
+
+    class M(msgspec.Struct):
+        stamp_ns: int
+
+    now, hold = [0], [None]
+    h = History(100, keep_ns=10, now_ns=lambda: now[0], hold=lambda: hold[0])
+    for t in range(50):
+        now[0] = t
+        h.append(M(t))
+    assert [m.stamp_ns for m in h] == list(range(39, 50))  # stamped within 10 of the clock
+    hold[0] = 42
+    for t in range(50, 80):
+        now[0] = t
+        h.append(M(t))
+    assert h[0].stamp_ns == 42 and len(h) == 80 - 42  # a run's mark holds every input since it
+    hold[0] = None
+    now[0] = 1000
+    h.append(M(1000))
+    assert [m.stamp_ns for m in h] == [1000]  # never empty: the newest stays
+    capped = History(5, keep_ns=10**9, now_ns=lambda: 0)
+    for t in range(9):
+        capped.append(M(t))
+    assert [m.stamp_ns for m in capped] == [4, 5, 6, 7, 8]  # and the count bound as before
+
+
+def _run_log(tmp_path: Path, history_s: float) -> tuple[list[str], list[tuple[str, bytes]], Any]:
+    r, st = make(tmp_path, cfg=TaskParams(clock="sim", history_s=history_s))
+    start(r, st)
+    assert st.run(lambda: r.state in (S.DONE, S.FAULT, S.IDLE), 200) and r.state == S.DONE, r.last_error
+    sent = [(q.key, q.payload) for q in st.tr.sent]
+    return transitions(st), sent, (r, st)
+
+
+def test_no_wait_needs_an_input_older_than_its_mark(tmp_path: Path):
+    """A run whose histories keep only what the mark holds (history_s a microsecond) sends exactly the same
+    commands and queries, with the same stamps, and makes the same transitions as one with the default
+    bound: no wait ever picked an input that the age bound drops."""
+    a = _run_log(tmp_path / "a", 5.0)
+    b = _run_log(tmp_path / "b", 1e-6)
+    assert a[0] == b[0] and a[0][-1] == "done"
+    assert len(a[1]) == len(b[1]) > 20 and a[1] == b[1]
+
+
+def test_histories_stay_bounded_between_runs(tmp_path: Path):
+    """After a run and 20 s of inputs at 50 Hz, each history holds about history_s (5 s) of them."""
+    _, _, (r, st) = _run_log(tmp_path, 5.0)
+    st.run(lambda: False, 20.0)
+    w = r.world
+    for h in (w.motors_hist, w.kin_hist, w.base_hist, w.suction_hist, w.force_hist):
+        assert 0 < len(h) <= 5.0 * 50 + 2, len(h)
+    assert all(len(h) <= 5.0 * 50 + 2 for h in w.detections.values())

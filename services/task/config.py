@@ -34,6 +34,10 @@ class TaskParams(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     clock: Literal["wall", "sim"] = "wall"
     past_s: WindowS = 30.0
     future_s: WindowS = 0.5
+    # Inputs of each kind kept for the waits (services/task/world.py History): those stamped within this of
+    # the message clock, and during a run every one since the run's mark, however old (the bound can never
+    # drop an input a wait needs). Only memory depends on it: ~500 decoded states per 100 Hz stream at 5 s.
+    history_s: Annotated[float, msgspec.Meta(gt=0.0, le=600.0)] = 5.0
 
 
 class TaskConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):

@@ -14,7 +14,7 @@ from services.common.runtime import ThrottledLog
 from services.interfaces import topics
 
 from .window import StampWindow
-from .world import History, World
+from .world import World
 
 log = logging.getLogger(__name__)
 
@@ -47,6 +47,10 @@ STREAMS: dict[str, tuple[str, str | None, str | None]] = {
     "detections": ("tool/detections", None, None),
 }
 TYPES: dict[str, Any] = {tag: topics.BY_SUFFIX[suffix].type for tag, (suffix, _, _) in STREAMS.items()}
+
+
+def _frame_stamp(fd: Any) -> int:
+    return int(fd[0].frame_stamp_ns)
 
 
 class Inputs:
@@ -91,7 +95,11 @@ class Inputs:
             getattr(w, hist).append(msg)
         if tag == "detections":
             for d in msg.detections:
-                w.detections.setdefault(d.object_id, History(1024)).append((msg, d))
+                dh = w.detections.get(d.object_id)
+                if dh is None:
+                    # Waits pick a detection by its frame's stamp (moves.locate): the age bound uses it too.
+                    dh = w.detections[d.object_id] = w.history(1024, _frame_stamp)
+                dh.append((msg, d))
         return True
 
     def _throttled(self, tag: str) -> ThrottledLog:

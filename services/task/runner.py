@@ -66,7 +66,8 @@ class Runner:
         self.procedures = [params.name]
         self._mono = monotonic
         self.window = StampWindow(self.cfg.clock, self.cfg.past_s, self.cfg.future_s, wall_ns)
-        self.world = World(clock=node.clock) if isinstance(node.clock, SimClock) else World()
+        clock = node.clock if isinstance(node.clock, SimClock) else SimClock()
+        self.world = World(clock=clock, history_s=self.cfg.history_s)
         self.inputs = Inputs(self.world, self.window)
         self.proc = Procedure()
         self.machine = build_machine(self.proc, after_state_change=self._after_change)
@@ -98,8 +99,7 @@ class Runner:
         self._runs = 0
         self._trigger_reason = ""
         self._last_state = S.IDLE
-        self._auto_withdrawals = 0
-        self._next_state_s = 0.0
+        self._auto_withdrawals, self._next_state_s = 0, 0.0
         self.heartbeat: HeartbeatThread | None = None
         self.rearmed: str | None = None  # why the operator re-armed: the next preflight clears the latches
         interrupted.hold(self)
@@ -167,8 +167,10 @@ class Runner:
             self.stops.on_end(*item)
         elif tag == "alive":
             self.inputs.on_alive(item)
-        elif not self.inputs.on_sample(tag, item):
-            return
+        else:  # the histories keep every input since the running run's mark (it only moves forward in a run)
+            self.world.hold_ns = self.ctx.mark if self.state in STEPPING else None
+            if not self.inputs.on_sample(tag, item):
+                return
         self._supervise()
         self.engine.poll()
 

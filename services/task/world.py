@@ -12,20 +12,43 @@ from services.interfaces.kinematics import KinematicsState
 from services.interfaces.motors import MotorEvent, MotorState
 from services.interfaces.platform import BaseEvent, BaseState
 
-HISTORY = 4096  # inputs of each kind kept, newest last (about 80 s at 50 Hz)
+HISTORY = 4096  # inputs of each kind kept at most, newest last (about 40 s at 100 Hz)
+HISTORY_S = 5.0  # and only those stamped within this of the message clock, unless a run still needs them
 MAX_EVENTS = 256
 
 
-class History:
-    """Inputs of one kind in arrival order, newest last, each with its arrival number (bounded)."""
+def _stamp_of(x: Any) -> int:
+    return int(x.stamp_ns)
 
-    def __init__(self, maxlen: int = HISTORY) -> None:
+
+class History:
+    """Inputs of one kind in arrival order, newest last, each with its arrival number (bounded).
+
+    Bounded by count (`maxlen`) and by age: on each append, the oldest inputs stamped more than `keep_ns`
+    before the message clock go, but never one stamped at or after `hold()` (the running run's mark): every
+    wait scans only inputs stamped at or after the mark it starts from, the mark never moves back within a
+    run, and a wait's scan looks at what is already kept in the same dispatch that starts it (StepEngine),
+    so no wait can need an input this drops. At 100 Hz the age bound keeps 500 inputs instead of 4096.
+    """
+
+    def __init__(self, maxlen: int = HISTORY, keep_ns: int | None = None, now_ns: Callable[[], int] | None = None,
+                 hold: Callable[[], int | None] = lambda: None, stamp: Callable[[Any], int] = _stamp_of) -> None:
         self._items: deque[tuple[int, Any]] = deque(maxlen=maxlen)
         self._n = 0
+        self._keep_ns, self._now, self._hold, self._stamp = keep_ns, now_ns, hold, stamp
 
     def append(self, x: Any) -> None:
         self._n += 1
         self._items.append((self._n, x))
+        if self._keep_ns is None or self._now is None:
+            return
+        floor = self._now() - self._keep_ns
+        held = self._hold()
+        if held is not None:
+            floor = min(floor, held)
+        items, stamp = self._items, self._stamp
+        while len(items) > 1 and stamp(items[0][1]) < floor:
+            items.popleft()
 
     def __iter__(self) -> Iterator[Any]:
         return (x for _, x in self._items)
@@ -83,9 +106,11 @@ class Scan:
 @dataclass
 class World:
     """Inputs as received (stamps inside the window only). `clock` is the newest accepted `stamp_ns`:
-    decisions use only it."""
+    decisions use only it. The histories keep `history_s` of inputs, and all since `hold_ns` (see History)."""
 
     clock: SimClock = field(default_factory=SimClock)
+    history_s: float = HISTORY_S
+    hold_ns: int | None = None  # the running run's mark (the runner sets it; None between runs)
     motors: MotorState | None = None
     kin: KinematicsState | None = None
     base: BaseState | None = None
@@ -103,6 +128,14 @@ class World:
     alive: set[str] = field(default_factory=set)
     estop: str | None = None
     paused: bool = False
+
+    def __post_init__(self) -> None:
+        for name in ("motors_hist", "kin_hist", "base_hist", "suction_hist", "force_hist"):
+            setattr(self, name, self.history())
+
+    def history(self, maxlen: int = HISTORY, stamp: Callable[[Any], int] = _stamp_of) -> History:
+        """A history bounded by `history_s` of the message clock and by the running run's mark."""
+        return History(maxlen, int(self.history_s * 1e9), self.now_ns, lambda: self.hold_ns, stamp)
 
     def now_ns(self) -> int:
         return self.clock.now_ns()
