@@ -243,7 +243,7 @@ def test_serve_without_any_viewer_never_stalls(start_service, session, keys, tmp
 
 
 def test_rates_thin_state_streams_before_python_never_events(start_service, session, keys, tmp_path):
-    """[monitor.rates]: a burst of motor states is thinned by Zenoh to its ceiling (25 Hz by receive time) before
+    """[monitor.rates]: a burst of motor states is thinned by Zenoh to its ceiling (10 Hz by receive time) before
     the monitor sees it; the task events after it are every one logged (events are never thinned)."""
     start_service("monitor", extra=["--save", str(tmp_path / "thin.rrd"), "--no-serve", "--no-spawn"])
     stamp0 = time.time_ns()
@@ -255,9 +255,9 @@ def test_rates_thin_state_streams_before_python_never_events(start_service, sess
         put(session, keys.task_events, encode(TaskEvent(stamp_ns=stamp0 + i, seq=i, kind=TaskEventKind.NOTE,
                                                         reason=f"note {i}")))
     st = wait_logged(session, {"task/events": 20, "motors/state": 1})
-    # Same session and priority: the events arrived after the whole burst. At 25 Hz a burst of burst_s seconds
-    # passes at most one sample per 40 ms (+ one at each end); unthinned, all 200 would be logged.
-    assert 1 <= st.samples["motors/state"] <= 2 + int(burst_s * 25), (st.samples, burst_s)
+    # Same session and priority: the events arrived after the whole burst. At 10 Hz a burst of burst_s seconds
+    # passes at most one sample per 100 ms (+ one at each end); unthinned, all 200 would be logged.
+    assert 1 <= st.samples["motors/state"] <= 2 + int(burst_s * 10), (st.samples, burst_s)
     assert st.samples["task/events"] == 20 and st.decimated == 0
 
 

@@ -37,9 +37,10 @@ class BodyParams(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
 # The periodic state streams: the only ones the monitor thins (events, task and tool status never are).
 THINNABLE = frozenset({"motors/state", "kinematics/state", "sim/world", "base/state", "tool/force",
                        "tool/suction/state", "tool/detections"})
-# Their default ceilings (Hz): plots and the 3D view stay smooth; the sources run at 30-100 Hz.
-DEFAULT_RATES = {"motors/state": 25.0, "kinematics/state": 30.0, "sim/world": 10.0, "base/state": 25.0,
-                 "tool/force": 25.0, "tool/suction/state": 25.0, "tool/detections": 15.0}
+# Their default ceilings (Hz): what a person watching can follow (the sources run at 30-100 Hz). Each logged
+# sample costs the monitor 1-8 ms of rerun encoding, so these set its CPU; the recorder keeps every sample.
+DEFAULT_RATES = {"motors/state": 10.0, "kinematics/state": 20.0, "sim/world": 5.0, "base/state": 10.0,
+                 "tool/force": 15.0, "tool/suction/state": 10.0, "tool/detections": 10.0}
 RateHz = Annotated[float, msgspec.Meta(gt=0.0, le=10_000.0)]
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import collections
+import contextlib
 import logging
 import queue
 import threading
@@ -13,7 +14,7 @@ import msgspec
 import rerun as rr
 import zenoh
 
-from services.common.bus import Node, send_reply
+from services.common.bus import Inbound, Node, send_reply
 from services.common.config import resolve
 from services.common.runtime import stop_on_signals
 from services.interfaces.monitor import MonitorStats
@@ -31,6 +32,8 @@ CAMERA = "tool/camera/frame"
 # Periodic state streams (decimated to max_rate_hz, and thinned by Zenoh to [monitor.rates]); events and
 # task/tool state changes never are.
 RATE_LIMITED = THINNABLE
+WAKE = "_wake"  # an inbox item that only wakes the loop (a camera frame or a stats query is waiting)
+IDLE_WAIT_S = 0.5  # the loop's longest sleep with nothing queued (it wakes at once on anything)
 
 
 def frame_stamp(header: bytes | None, default_ns: int) -> int:
@@ -91,12 +94,21 @@ class MonitorService:
                 self.node.on_sample(key, self._on_camera)
             else:
                 self.node.subscribe(key, suffix)
-        self._stats_q = self.node.session.declare_queryable(stats_key(self.node), self.queries.append)
+        self._stats_q = self.node.session.declare_queryable(stats_key(self.node), self._on_query)
 
     def undeclare(self) -> None:
         if self._stats_q is not None:
             self._stats_q.undeclare()
             self._stats_q = None
+
+    def _wake(self) -> None:
+        # A full inbox keeps the loop turning anyway: the wake-up is not needed then (and not a lost sample).
+        with contextlib.suppress(queue.Full):
+            self.node.inbox.put_nowait(Inbound(WAKE, None))
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        self.queries.append(query)
+        self._wake()
 
     def _on_camera(self, sample: zenoh.Sample) -> None:
         # Zenoh thread: copy out and append; a full deque silently drops its oldest frame.
@@ -104,21 +116,31 @@ class MonitorService:
             self.dropped_camera += 1
         att = sample.attachment
         self.camera.append((sample.payload.to_bytes(), att.to_bytes() if att is not None else None, time.time_ns()))
+        self._wake()
 
     def run(self, stop: threading.Event) -> None:
         next_stats = time.monotonic() + self.p.stats_period_s
         while not stop.is_set():
             self._answer()
             try:
-                item = self.node.inbox.get(timeout=0.01)
+                # Blocks until something arrives (samples, and a wake-up for a frame or a query), or a frame
+                # held back by camera_max_hz is due: no polling while the bus is quiet.
+                item = self.node.inbox.get(timeout=self._wait_s(next_stats))
             except queue.Empty:
                 item = None
-            if item is not None:
+            if item is not None and item.tag != WAKE:
                 self._handle(item.tag, item.item)
             self._camera()
             if time.monotonic() >= next_stats:
                 next_stats += self.p.stats_period_s
                 log.info("monitor: %s", self._summary())
+
+    def _wait_s(self, next_stats: float) -> float:
+        now = time.monotonic()
+        until = min(next_stats, now + IDLE_WAIT_S)
+        if self.camera:
+            until = min(until, self._last_camera + 1.0 / self.p.camera_max_hz)
+        return max(0.0, until - now)
 
     def drain(self) -> None:
         """After the subscribers are gone: log what is still queued, within `drain_timeout_s`."""
@@ -128,7 +150,8 @@ class MonitorService:
                 item = self.node.inbox.get_nowait()
             except queue.Empty:
                 break
-            self._handle(item.tag, item.item)
+            if item.tag != WAKE:
+                self._handle(item.tag, item.item)
         self.discarded = self.node.inbox.qsize()
         if self.discarded:
             log.warning("monitor: %d queued samples not logged (shutdown drain took over %.1f s)",
