@@ -45,8 +45,12 @@ def first_json(text: str) -> dict:
     return json.loads(text[text.index("{"):])
 
 
-def test_topics_echo_hz_and_encodings_on_a_running_service(start_service, endpoint, session, keys):
-    start_service("motors")
+def test_topics_echo_hz_and_encodings_on_a_running_service(start_service, endpoint, session, keys, tmp_path):
+    # At rest the motors publish a 10 Hz keepalive; here every cycle's state, so the rate is the nominal one.
+    cfg = tmp_path / "motors.toml"
+    text = (ROOT / "configs/motors.toml").read_text().replace("idle_state_hz = 10.0", f"idle_state_hz = {NOMINAL_HZ}")
+    cfg.write_text(text.replace('"configs/robot.toml"', f'"{ROOT / "configs/robot.toml"}"'))
+    start_service("motors", cfg)
 
     # Every registry key, its type and publisher; a live rate for the publishing service's stream.
     p = swab(endpoint, "topics", "--json", "--window", "1.5")

@@ -75,7 +75,8 @@ class MotorReading(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
 
 
 class MotorState(Message, kw_only=True):
-    """`<prefix>/motors/state`, published once per control cycle, stamped at the start of the cycle.
+    """`<prefix>/motors/state`: every control cycle's while anything moves, homes or changes, a keepalive at
+    `idle_state_hz` at rest (`seq` counts the published ones); stamped at the start of its cycle.
 
     `estop_ns` is when the latched e-stop was received (service clock): every state stamped at or after
     it has status `estop` and zero velocity. `overruns` counts control deadlines missed so far.

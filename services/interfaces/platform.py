@@ -114,7 +114,8 @@ class BaseReply(Reply, kw_only=True):
 
 
 class BaseState(Message, kw_only=True):
-    """`<prefix>/base/state`, once per control cycle, stamped when the backend was read."""
+    """`<prefix>/base/state`: every control cycle's while moving, stopping or changing, `idle_state_hz` at rest;
+    stamped when the backend was read. `rate_hz` is the control rate while moving."""
 
     status: BaseStatus
     station: Name

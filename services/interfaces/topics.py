@@ -97,17 +97,19 @@ TOPICS: tuple[Topic, ...] = (
     Topic("kinematics/ik", kin.IkRequest, Q, "kinematics", ("demo",), reply=kin.IkReply),
     Topic("kinematics/plan", kin.PlanRequest, Q, "kinematics", ("task", "demo"), reply=kin.PlanReply),
     Topic("kinematics/state", kin.KinematicsState, S, "kinematics", ("vision", "task", "monitor"), delivery=D,
-          rate_hz=100.0, doc="the robot's estimated state, one per motor state (same stamp)"),
+          rate_hz=100.0, doc="the robot's estimated state, one per motor state (same stamp): 100 Hz moving, "
+              "10 Hz at rest"),
     # motors
     Topic("motors/cmd", mot.MotorCommand, Q, "motors", ("task", "bench"), reply=mot.MotorReply,
           doc="replies after the control cycle that applied the command, with that cycle's measurement"),
     Topic("motors/state", mot.MotorState, S, "motors", ("kinematics", "sim", "task", "monitor"), delivery=D,
-          rate_hz=100.0),
+          rate_hz=100.0, doc="every control cycle's (100 Hz) while moving, homing or changing; 10 Hz at rest"),
     Topic("motors/events", mot.MotorEvent, S, "motors", ("task", "monitor")),
     # base stage
     Topic("base/cmd", plat.BaseRequest, Q, "platform", ("task",), reply=plat.BaseReply,
           doc="enable/disable/goto/move/stop/status; stops answered at rest"),
-    Topic("base/state", plat.BaseState, S, "platform", ("task", "monitor"), delivery=D, rate_hz=50.0),
+    Topic("base/state", plat.BaseState, S, "platform", ("task", "monitor"), delivery=D, rate_hz=50.0,
+          doc="every control cycle's (50 Hz) while moving, stopping or changing; 10 Hz at rest"),
     Topic("base/events", plat.BaseEvent, S, "platform", ("task",)),
     # tool head
     Topic("tool/detections", th.Detections, S, "vision", ("task", "monitor"), rate_hz=30.0),
@@ -122,7 +124,8 @@ TOPICS: tuple[Topic, ...] = (
           doc="ground truth: simulated backends and tests only, never decisions"),
     Topic("sim/tool/cmd", sim.PneumaticsRequest, Q, "sim", ("vision",), reply=sim.PneumaticsReply),
     Topic("sim/stage/cmd", sim_stage.SimStageRequest, Q, "sim", ("platform",), reply=sim_stage.SimStageReply,
-          doc="the simulated stage controller's link, polled every cycle by the platform's sim backend"),
+          doc="the simulated stage controller's link, polled every cycle by the platform's sim backend (50 Hz "
+              "moving, 10 Hz at rest)"),
     # task
     Topic("task/cmd", tsk.TaskCommand, Q, "task", ("operator",), reply=tsk.TaskReply,
           doc="start/pause/resume/abort/confirm/status/rearm/retreat/refill, each only in the state that expects it"),
