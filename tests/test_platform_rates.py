@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import signal
 import statistics
 import threading
 import time
@@ -134,6 +136,30 @@ def test_link_loss_at_rest_still_faults(start_service, session, keys):
         print(f"\nsim stopped at rest -> link lost: {(st.stamp_ns - gone) * 1e-6:.0f} ms")
         assert "link lost" in (st.fault or "") and not st.connected and not st.moving
         c.reject(BaseCmd.MOVE, "fault", delta_mm=[0.0, 0.0, 1.0])
+
+
+@pytest.mark.integration
+def test_frozen_simulator_at_rest_is_a_lost_link_within_the_documented_time(start_service, session, keys):
+    """SIGSTOP the simulator at rest: its replies stop (each exchange times out after reply_timeout_s); the
+    first failure switches the loop to the control rate, so max_failures in a row latch "link lost" within
+    1 / idle_rate_hz + max_failures x reply_timeout_s (0.1 + 3 x 0.05 s); the faulted state follows the
+    e-stop sent on the fault (one more timeout), plus scheduling (docs/platform.md "At rest")."""
+    with stage(start_service, session, keys) as r:
+        c, w = r.c, r.w
+        c(BaseCmd.ENABLE)
+        resting(w)
+        k = w.n(BaseState)
+        os.kill(r.sim.proc.pid, signal.SIGSTOP)
+        frozen = time.time_ns()
+        try:
+            st = w.wait(BaseState, lambda s: s.status is BaseStatus.FAULT, after=k)
+        finally:
+            os.kill(r.sim.proc.pid, signal.SIGCONT)
+        took = (st.stamp_ns - frozen) * 1e-9
+        bound = IDLE_S + (3 + 1) * 0.05  # + the e-stop the service sends the controller on the fault, also lost
+        print(f"\nsimulator frozen at rest -> link lost: {took * 1e3:.0f} ms (bound {bound * 1e3:.0f} ms)")
+        assert "link lost" in (st.fault or "") and not st.connected
+        assert took <= bound + 0.15
 
 
 def test_sim_link_polled_at_the_rest_rate_never_times_out_and_moving_keeps_its_timeout():
