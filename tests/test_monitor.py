@@ -10,6 +10,7 @@ import tomllib
 from pathlib import Path
 
 import cv2
+import msgspec
 import numpy as np
 import pyarrow as pa
 import pytest
@@ -317,3 +318,22 @@ def test_a_body_at_rest_is_drawn_once(tmp_path):
     rows = rrd_rows(path)
     assert rows["world/robot/sheets"] == 3 + 1  # at rest at 0, 0.52 and 1.04 s (2 Hz), then the one that moved
     assert rows["world/robot/tip"] == 31
+
+
+def test_a_stream_at_rest_is_logged_at_rest_hz_and_a_change_at_once(start_service, session, keys, tmp_path):
+    """Motor states that differ only in stamp and seq are logged at rest_hz (5 Hz by their stamps); the first
+    one that differs is logged at once, and so is every task event."""
+    start_service("monitor", every_sample(tmp_path), extra=["--save", str(tmp_path / "rest.rrd"), "--no-serve",
+                                                            "--no-spawn"])
+    stamp0 = time.time_ns()
+    put(session, keys.motors_state, encode(motor_state(2, stamp0 - 10**9)))
+    wait_logged(session, {"motors/state": 1})  # the subscription is live: no state of the burst is lost
+    still = motor_state(3, stamp0)
+    for i in range(50):  # 0.49 s of states 10 ms apart: logged at 0, 0.2 and 0.4 s
+        put(session, keys.motors_state, encode(msgspec.structs.replace(still, stamp_ns=stamp0 + i * 10_000_000,
+                                                                       seq=i)))
+    put(session, keys.motors_state, encode(motor_state(4, stamp0 + 50 * 10_000_000)))  # it moved
+    wait_logged(session, {"motors/state": 1 + 3 + 1})
+    put(session, keys.task_events, encode(TaskEvent(stamp_ns=stamp0, seq=0, kind=TaskEventKind.NOTE, reason="x")))
+    st = wait_logged(session, {"task/events": 1})  # queued behind every motor state: all of them handled
+    assert st.samples["motors/state"] == 1 + 3 + 1 and st.decimated == 0, st.samples

@@ -96,10 +96,11 @@ class MonitorLogger:
             self.log(path, rr.Scalars(float(value)))
 
     # --- entry point ----------------------------------------------------------------------------
-    def log_sample(self, key_suffix: str, payload: bytes, stamp_ns: int) -> bool:
+    def log_sample(self, key_suffix: str, payload: bytes, stamp_ns: int, decoded: Any = None) -> bool:
         """Log one sample of `<prefix>/<key_suffix>`; `stamp_ns` (receive time) is used when the message has none.
 
-        The payload is decoded with the key's type from the topic registry (binary keys are passed as bytes).
+        The payload is decoded with the key's type from the topic registry (binary keys are passed as bytes),
+        unless the caller already did (`decoded`).
         Returns False for a key without a handler or a payload that does not decode (counted, never raised).
         """
         handler = HANDLERS.get(key_suffix)
@@ -108,7 +109,8 @@ class MonitorLogger:
             self.unhandled[key_suffix] += 1
             return False
         try:
-            msg: Any = payload if topic.type is None else decode(payload, topic.type)
+            msg: Any = decoded if decoded is not None else payload if topic.type is None else decode(
+                payload, topic.type)
             handler(self, msg, stamp_ns)
         except (CodecError, ValueError) as exc:
             self.invalid[key_suffix] += 1

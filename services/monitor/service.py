@@ -16,7 +16,9 @@ import zenoh
 
 from services.common.bus import Inbound, Node, send_reply
 from services.common.config import resolve
+from services.common.messages import CodecError, decode
 from services.common.runtime import stop_on_signals
+from services.interfaces import topics
 from services.interfaces.monitor import MonitorStats
 
 from .body import load_view
@@ -34,6 +36,16 @@ CAMERA = "tool/camera/frame"
 RATE_LIMITED = THINNABLE
 WAKE = "_wake"  # an inbox item that only wakes the loop (a camera frame or a stats query is waiting)
 IDLE_WAIT_S = 0.5  # the loop's longest sleep with nothing queued (it wakes at once on anything)
+
+
+# Fields that change from sample to sample of a stream at rest: stamps, sequence numbers, loop counters.
+_VOLATILE = frozenset({"seq", "rate_hz", "overruns"})
+
+
+def rest_content(msg: msgspec.Struct) -> tuple[Any, ...]:
+    """A sample's content but for its stamps and counters: equal for two samples of a stream at rest."""
+    return tuple(getattr(msg, f) for f in msg.__struct_fields__
+                 if f not in _VOLATILE and not f.endswith(("_ns", "_seq")))
 
 
 def frame_stamp(header: bytes | None, default_ns: int) -> int:
@@ -85,6 +97,9 @@ class MonitorService:
         self._last_camera = 0.0
         self._period_ns = int(1e9 / self.p.max_rate_hz) if self.p.max_rate_hz > 0 else 0
         self._last_stamp: dict[str, int] = {}
+        self._rest_ns = int(1e9 / self.p.rest_hz) if self.p.rest_hz > 0 else 0
+        self._rest: dict[str, tuple[tuple[Any, ...], int]] = {}  # per stream: content and stamp last logged
+        self.rested = 0  # samples of a stream at rest not logged (rest_hz)
         self._stats_q: Any = None
 
     def declare(self) -> None:
@@ -169,18 +184,37 @@ class MonitorService:
     def _handle(self, tag: str, item: object) -> None:
         assert isinstance(item, zenoh.Sample)
         payload = item.payload.to_bytes()
-        if self._period_ns and tag in RATE_LIMITED:
+        if tag in RATE_LIMITED and (self._period_ns or self._rest_ns):
+            msg: Any = None
             try:
-                stamp = _stamp.decode(payload).stamp_ns
-            except (msgspec.DecodeError, msgspec.ValidationError):
+                if self._rest_ns:
+                    msg = decode(payload, topics.BY_SUFFIX[tag].type)
+                    stamp = msg.stamp_ns
+                else:
+                    stamp = _stamp.decode(payload).stamp_ns
+            except (msgspec.DecodeError, msgspec.ValidationError, CodecError):
                 stamp = None  # the handler reports it
             if stamp is not None:
                 last = self._last_stamp.get(tag)
-                if last is not None and 0 <= stamp - last < self._period_ns:
+                if self._period_ns and last is not None and 0 <= stamp - last < self._period_ns:
                     self.decimated += 1
                     return
+                if msg is not None and self._at_rest(tag, msg):
+                    self.rested += 1
+                    return
                 self._last_stamp[tag] = stamp
+            self.logger.log_sample(tag, payload, time.time_ns(), msg)
+            return
         self.logger.log_sample(tag, payload, time.time_ns())
+
+    def _at_rest(self, tag: str, msg: Any) -> bool:
+        """The same content as the sample last logged, less than 1 / rest_hz after it (by source stamp)."""
+        content = rest_content(msg)
+        last = self._rest.get(tag)
+        if last is not None and last[0] == content and 0 <= msg.stamp_ns - last[1] < self._rest_ns:
+            return True
+        self._rest[tag] = (content, msg.stamp_ns)
+        return False
 
     def _camera(self, force: bool = False) -> None:
         if not self.camera:
@@ -212,7 +246,7 @@ class MonitorService:
         per_key = ", ".join(f"{k}={v}" for k, v in sorted(lg.samples.items()))
         bad = sum(lg.invalid.values())
         return (f"logged {total} samples ({per_key}); {sum(lg.rows.values())} rows in {len(lg.rows)} entities; "
-                f"invalid {bad}, decimated {self.decimated}, inbox dropped {self.node.dropped}, "
+                f"invalid {bad}, decimated {self.decimated}, at rest {self.rested}, inbox dropped {self.node.dropped}, "
                 f"camera dropped {self.dropped_camera} (+{self.skipped_camera} over the rate limit), "
                 f"discarded at shutdown {self.discarded}")
 
