@@ -9,7 +9,8 @@ Per tree: the stack comes up, settles, then an idle window (nothing commanded), 
 (`start` on task/cmd, as the tests send it) measured from the accepted start to the end of the run. CPU is
 the process's (and its children's) user+system time over the window divided by the wall time; RSS is the
 mean of samples taken every 0.5 s (max alongside); USS and PSS are read once at the end of each window.
-"router" is the launcher's own process: the embedded router, the stack's operator session, this sampler.
+"router" is the launcher's own process: the embedded router, the stack's operator session and supervision
+(`swab up`'s process), without this sampler's own CPU (its thread's time, subtracted and reported apart).
 
 Only the safety margins are loosened (the moving actuators' deadmen and the simulated stage link 0.5 s, as
 tests/stack_util.FAST does), so a stall of this shared machine does not end the measured run in a fault;
@@ -141,12 +142,17 @@ class Sampler:
 
     def window(self, done: threading.Event, max_s: float) -> dict[str, Any]:
         """Measure until `done` is set or `max_s` passes."""
+        tt0 = time.thread_time()  # this sampler's own CPU, spent in the launcher's process: not the stack's
         c0, t0 = self._cpu(), time.monotonic()
         rss: dict[str, list[int]] = {n: [] for n in self.procs}
         while not done.wait(self.period_s) and time.monotonic() - t0 < max_s:
             for n, v in self._rss().items():
                 rss[n].append(v)
         c1, t1 = self._cpu(), time.monotonic()
+        own = time.thread_time() - tt0
+        for n, p in self.procs.items():
+            if p.pid == os.getpid():
+                c1[n] -= own
         full = self._full()
         wall = t1 - t0
         mb = 1 / 2**20
@@ -154,7 +160,7 @@ class Sampler:
                    "rss_mb": round(mb * sum(rss[n]) / max(1, len(rss[n])), 1),
                    "rss_max_mb": round(mb * max(rss[n], default=0), 1),
                    "uss_mb": round(mb * full[n][0], 1), "pss_mb": round(mb * full[n][1], 1)} for n in self.procs}
-        return {"wall_s": round(wall, 2), "services": per}
+        return {"wall_s": round(wall, 2), "services": per, "sampler_cpu_pct": round(100 * own / wall, 1)}
 
 
 def child(root: Path, out: Path, idle_s: float, settle_s: float, run: bool, run_timeout_s: float) -> None:
@@ -277,7 +283,8 @@ def table(res: dict[str, Any]) -> str:
         r = res[t].get("running")
         idle = res[t]["idle"]["services"]
         pss = sum(s["pss_mb"] for s in idle.values())
-        line = f"\n{t}: idle window {res[t]['idle']['wall_s']:.1f} s, whole stack PSS {pss:.0f} MB"
+        line = (f"\n{t}: idle window {res[t]['idle']['wall_s']:.1f} s, whole stack PSS {pss:.0f} MB (the bench's "
+                f"sampler, not counted: {res[t]['idle'].get('sampler_cpu_pct', 0):.1f} % idle)")
         if r:
             work = sum(s["cpu_pct"] for s in r["services"].values()) * r["wall_s"] / 100
             line += (f"; run {r['wall_s']:.1f} s, outcome {r['outcome']}, {work:.0f} core-seconds for the run, "
