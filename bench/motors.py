@@ -88,6 +88,8 @@ def config_for(rate: float, tmp: Path) -> Path:
     text = text.replace("rate_hz = 100.0", f"rate_hz = {rate}", 1)
     text = text.replace('robot = "configs/robot.toml"', f'robot = "{ROOT / "configs/robot.toml"}"', 1)
     text = text.replace("deadman_s = 0.1", "deadman_s = 5.0", 1)  # the bench client beats at 20 Hz
+    # Every cycle's state, also at rest (the rate and jitter are measured from the states' stamps).
+    text = text.replace("idle_state_hz = 10.0", f"idle_state_hz = {rate}", 1)
     p = tmp / f"motors-{int(rate)}.toml"
     p.write_text(text)
     return p
