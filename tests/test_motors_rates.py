@@ -7,6 +7,7 @@ import time
 
 import numpy as np
 import pytest
+import zenoh
 
 from services.common.cadence import StateCadence, WakingTimer
 from services.common.messages import encode
@@ -113,4 +114,45 @@ def test_rest_keepalive_full_rate_moving_and_the_first_rest_state_at_once(start_
                 prev = next(s for s in w.states if s.seq == hit.seq - 1)
             assert prev.status is MotorStatus.IDLE and prev.stamp_ns <= hit.estop_ns
     finally:
+        w.close()
+
+
+@pytest.mark.integration
+def test_kinematics_follows_every_published_state_at_rest_and_moving(start_service, session, keys, tmp_path):
+    """One kinematics/state per motor state (same stamp, source_seq = its seq), with the keepalive at rest
+    and at the full rate while moving: the consumers see every state the motors publish."""
+    from services.common.messages import decode
+    from services.interfaces.kinematics import KinematicsState
+
+    start_service("motors", motors_config(tmp_path))
+    start_service("kinematics")
+    w = Watch(session, keys)
+    kin: list[KinematicsState] = []
+    cv = threading.Condition()
+
+    def on_kin(sample: zenoh.Sample) -> None:
+        with cv:
+            kin.append(decode(sample.payload.to_bytes(), KinematicsState))
+            cv.notify_all()
+
+    sub = session.declare_subscriber(keys.kinematics_state, on_kin)
+    cmd = Cmd(session, keys, "kin")
+    try:
+        with client(session, keys, "kin"):
+            cmd(Enable)
+            cmd(Home)
+            homed = w.event(lambda e: e.kind is EventKind.HOMED)
+            rest = rate_over(w, homed.stamp_ns + int(0.3e9), 1.0)
+            rep = cmd(Move, target_mm=target([0.1, 0.0, -0.1, 0.0]), duration_s=0.4)
+            done = w.event(lambda e: e.kind is EventKind.DONE and e.cmd_id == rep.id)
+            moved = rate_over(w, rep.measured_ns or 0, (done.stamp_ns - (rep.measured_ns or 0)) * 1e-9 + 0.05)
+            last = moved[-1]
+        with cv:  # kinematics follows a cycle or two behind
+            assert cv.wait_for(lambda: any(k.source_seq >= last.seq for k in kin), 10.0)
+            mine = {s.seq: s.stamp_ns for s in rest + moved}
+            got = {k.source_seq: k.stamp_ns for k in kin if k.source_seq in mine}
+        assert got == mine, sorted(set(mine) - set(got))[:5]
+        assert len(rest) <= 1.5 * IDLE_HZ and len(moved) >= 0.8 * 0.4 / PERIOD_S
+    finally:
+        sub.undeclare()
         w.close()
