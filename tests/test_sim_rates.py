@@ -58,6 +58,20 @@ def test_a_still_world_is_sent_at_the_rest_rate_and_a_change_at_once():
     assert not np.allclose(snaps[0].robot.tip_pose_world, fresh(world("home")).robot.tip_pose_world)
 
 
+def test_a_vented_cup_settles_and_the_world_is_still_again():
+    """The pressure reaches its target exactly (it does not creep through denormals for minutes), so a world
+    after a run is sent at the rest rate again."""
+    w = world("home")
+    w.set_pneumatics(True, False)
+    th = RestThinning(RATE_HZ, PUBLISH_HZ, REST_HZ, REST_AFTER_S)
+    steps(w, th, 0, 100)
+    assert w.pressure < -2.0
+    w.set_pneumatics(False, True)
+    sent, _ = steps(w, th, 100, 300)  # 3 s: settled within about 1 s, then 1 s at the full rate
+    assert w.pressure == 0.0
+    assert sent[-5:] == list(range(350, 400, 10))
+
+
 def test_a_pressed_cup_keeps_the_full_rate_while_still():
     """Anything touching (the force is a safety input) is sent at the full rate, changed or not."""
     w = world("swab_holder")

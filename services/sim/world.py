@@ -26,6 +26,8 @@ from .truth import ModelError, TrueRobot
 
 # A released swab whose head is at least this deep in a tube stays in it.
 STAYS_IN_TUBE_MM = 20.0
+# A pressure this close to where it tends is there (the board's noise is 0.1 kPa, its resolution coarser).
+SETTLED_KPA = 1e-6
 
 
 @dataclass
@@ -206,6 +208,10 @@ class World:
             # Pump off, valve closed: a sealed cup leaks back slowly; an open one equalises at once.
             target, tau = 0.0, (cup.leak_tau_s if self.sealed else cup.vent_tau_s)
         self.pressure += (target - self.pressure) * (1.0 - math.exp(-dt / tau))
+        if abs(target - self.pressure) < SETTLED_KPA:
+            # Settled: the exponential would creep on through denormals for minutes, so a cup at rest
+            # would never look still (sim/world keeps its full rate while anything changes).
+            self.pressure = target
 
     def _seal_candidate(self, cup: FloatArray, c: Contacts) -> Swab | None:
         """A free standing swab whose handle end the cup sits on within tolerance; adds the press force."""

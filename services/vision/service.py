@@ -38,6 +38,9 @@ log = logging.getLogger(__name__)
 
 SERVICE = "vision"
 AGES = re.compile(r"\d+(\.\d+)? s\b")
+# A fault's appearance (or end) is published within this: the tool status is a report, not a safety input
+# (the safety inputs tool/force and tool/suction/state come from the sensor loop, every reading).
+STATUS_CHECK_S = 0.05
 
 
 def _flat(T: np.ndarray) -> list[float]:
@@ -212,12 +215,19 @@ class VisionService:
                    threading.Thread(target=self.suction.run, args=(stop,), name="sensor", daemon=True)]
         for t in threads:
             t.start()
-        timer = RateTimer(100.0, stop)
         next_status, last_sent = 0.0, None
+        next_check = time.monotonic()
         try:
-            while timer.wait():
+            while not stop.is_set():
+                # Inputs are routed as they arrive (a suction command reaches the sensor loop at once); the
+                # health is looked at every STATUS_CHECK_S, not on a 100 Hz poll.
+                wait = next_check - time.monotonic()
+                if wait > 0.0:
+                    self.inbox.pump(timeout_s=wait)
+                    continue
                 self.inbox.pump()
                 now = time.monotonic()
+                next_check = max(next_check + STATUS_CHECK_S, now)
                 status = self.health.status(self.node.clock.now_ns(), 0)
                 # A change is a new problem or one gone, not an age that grew ("no frame for 1.2 s").
                 key = (status.state, AGES.sub("", status.fault or ""))
