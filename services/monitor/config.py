@@ -40,7 +40,7 @@ THINNABLE = frozenset({"motors/state", "kinematics/state", "sim/world", "base/st
 # Their default ceilings (Hz): what a person watching can follow (the sources run at 30-100 Hz). Each logged
 # sample costs the monitor 1-8 ms of rerun encoding, so these set its CPU; the recorder keeps every sample.
 DEFAULT_RATES = {"motors/state": 10.0, "kinematics/state": 20.0, "sim/world": 5.0, "base/state": 10.0,
-                 "tool/force": 15.0, "tool/suction/state": 10.0, "tool/detections": 10.0}
+                 "tool/force": 15.0, "tool/suction/state": 10.0, "tool/detections": 5.0}
 RateHz = Annotated[float, msgspec.Meta(gt=0.0, le=10_000.0)]
 
 
@@ -68,7 +68,7 @@ class MonitorParams(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     body: BodyParams = msgspec.field(default_factory=BodyParams)
     # Camera frames wait in their own queue that drops the oldest, so video never delays anything else.
     camera_queue: Annotated[int, msgspec.Meta(ge=1, le=1000)] = 4
-    camera_max_hz: Annotated[float, msgspec.Meta(gt=0.0, le=1000.0)] = 15.0
+    camera_max_hz: Annotated[float, msgspec.Meta(gt=0.0, le=1000.0)] = 10.0
     # Periodic state streams are logged at most this often (by source stamp; 0 = every sample).
     max_rate_hz: Annotated[float, msgspec.Meta(ge=0.0, le=10_000.0)] = 100.0
     # A state stream at rest (the sample equal to the last one logged but for its stamps and counters) is
