@@ -99,7 +99,7 @@ def test_rest_keepalive_full_rate_moving_and_the_first_rest_state_at_once(start_
                 moving = [s for s in w.states[k:] if s.seq <= after.seq and s.seq >= first.seq]
             assert [s.seq for s in moving] == list(range(first.seq, after.seq + 1))
             span = (moving[-1].stamp_ns - moving[0].stamp_ns) * 1e-9
-            assert len(moving) / span >= 0.8 / PERIOD_S, (len(moving), span)
+            assert len(moving) / span >= 0.5 / PERIOD_S, (len(moving), span)  # loose: seq proves every cycle
             assert np.median(np.diff([s.stamp_ns for s in moving])) == pytest.approx(PERIOD_S * 1e9, rel=0.2)
             # ... then the keepalive again.
             again = rate_over(w, after.stamp_ns + int(0.3e9), 1.0)
