@@ -102,3 +102,24 @@ def test_cached_parts_equal_a_fresh_computation(start: str):
         for x in (w, ref):
             x.stage.pos = x.stage.pos + np.array([0.0, 0.0, 1.0])  # a teleport, in place of a motion
     assert w.held() is w.swab("s2") and MODEL is w.model
+
+
+def test_the_sag_centroid_in_closed_form_is_the_backbone_polyline_mean():
+    """TrueRobot sums each section's samples in closed form: the same centroid, droop and tip as the mean of
+    `m.backbone(model, alpha, SAG_SAMPLES)` it replaces."""
+    from services.robot_model import model as m
+    from services.sim.truth import GRAVITY_BASE, SAG_SAMPLES, ModelError, TrueRobot
+    from services.station import geometry as g
+
+    robot = TrueRobot(MODEL, ModelError())
+    rng = np.random.default_rng(3)
+    configs = [*rng.uniform(-MODEL.limit, MODEL.limit, (300, 4)), np.zeros(4), MODEL.limit, -MODEL.limit,
+               np.array([1e-12, -1e-12, 0.0, 1e-9])]
+    for a in configs:
+        pts, _ = m.backbone(MODEL, a, SAG_SAMPLES)
+        np.testing.assert_allclose(robot.centroid(a), pts.mean(axis=0), atol=1e-11)
+        moment = np.cross(pts.mean(axis=0), GRAVITY_BASE)
+        R = g.rot_axis(moment, robot.err.sag_rad_per_m * float(np.linalg.norm(moment)) * 1e-3)
+        T = m.fk(MODEL, a)
+        np.testing.assert_allclose(robot.tip(a)[:3, 3], R @ T[:3, 3], atol=1e-9)
+        np.testing.assert_allclose(robot.tip(a)[:3, :3], R @ T[:3, :3], atol=1e-12)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Annotated
 
 import msgspec
@@ -9,12 +10,14 @@ import numpy as np
 import numpy.typing as npt
 
 from services.robot_model import model as m
-from services.robot_model.robot import N_CABLES, RobotModel
+from services.robot_model.robot import N_CABLES, N_SECTIONS, RobotModel
 from services.station import geometry as g
 from services.station.geometry import FloatArray
 
 # Gravity in the robot base frame: base y points down (configs/station.toml, [stage]).
 GRAVITY_BASE = np.array([0.0, 1.0, 0.0])
+# Backbone samples per section whose centroid the sag acts on.
+SAG_SAMPLES = 4
 
 
 class ModelError(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
@@ -54,17 +57,41 @@ class TrueRobot:
 
     def sag(self, alpha: FloatArray) -> FloatArray:
         """Rotation (3x3) about the base from gravity acting on the backbone's centroid."""
+        return self._sag(alpha, m.section_frames(self.model, alpha))
+
+    def _sag(self, alpha: FloatArray, frames: list[FloatArray]) -> FloatArray:
         if self.err.sag_rad_per_m == 0.0:
             return np.eye(3)
-        pts, _ = m.backbone(self.model, alpha, 4)
-        moment = np.cross(pts.mean(axis=0), GRAVITY_BASE)  # mm; its direction is the droop axis
+        c, gv = self.centroid(alpha, frames), GRAVITY_BASE
+        # c x gravity (mm; its direction is the droop axis), written out: np.cross costs more than the rest.
+        moment = np.array([c[1] * gv[2] - c[2] * gv[1], c[2] * gv[0] - c[0] * gv[2], c[0] * gv[1] - c[1] * gv[0]])
         lever = float(np.linalg.norm(moment))
         return g.rot_axis(moment, self.err.sag_rad_per_m * lever * 1e-3)
 
+    def centroid(self, alpha: FloatArray, frames: list[FloatArray] | None = None) -> FloatArray:
+        """Mean of the backbone polyline `m.backbone(model, alpha, SAG_SAMPLES)` (base, samples, connector tops),
+        summed per section in closed form: the polyline itself cost 0.3 ms per motor state in motion."""
+        mdl = self.model
+        a = np.asarray(alpha, dtype=np.float64)
+        frames = m.section_frames(mdl, a) if frames is None else frames
+        t = np.arange(1, SAG_SAMPLES + 1) / SAG_SAMPLES
+        phi = t[None, :] * a[:, None]
+        su = (t[None, :] * mdl.S[:, None] * m.g1(phi)).sum(axis=1)  # in-plane offsets of each section's samples
+        sw = (t[None, :] * mdl.S[:, None] * m.g2(phi)).sum(axis=1)
+        total = np.zeros(3)
+        base = np.eye(4)
+        for i in range(N_SECTIONS):
+            ct, st = math.cos(mdl.theta[i]), math.sin(mdl.theta[i])
+            total += base[:3, :3] @ np.array([ct * su[i], st * su[i], sw[i]]) + SAG_SAMPLES * base[:3, 3]
+            base = frames[i]
+            total += base[:3, 3]
+        return total / (1 + N_SECTIONS * (SAG_SAMPLES + 1))
+
     def tip(self, alpha_true: FloatArray) -> FloatArray:
         """True tip pose in the base frame for the true angles."""
-        T = m.fk(self.model, alpha_true)
-        R = self.sag(alpha_true)
+        frames = m.section_frames(self.model, alpha_true)
+        T = frames[-1]
+        R = self._sag(alpha_true, frames)
         out = np.eye(4)
         out[:3, :3] = R @ T[:3, :3]
         out[:3, 3] = R @ T[:3, 3]
