@@ -170,7 +170,7 @@ def test_monitor_records_everything_to_rrd(start_service, session, keys, tmp_pat
     assert RrdReader(out).recordings()[0].recording_id == "test-run"
     assert RrdReader(out).blueprints(), "the blueprint is in the file"
     rows = rrd_rows(out)
-    assert rows["world/robot/sheets"] == N // 4  # 100 Hz states, the body drawn at most 30 Hz
+    assert rows["world/robot/sheets"] == len(range(0, N, 7))  # 100 Hz states, the body at most 15 Hz: every 7th
     assert rows["world/robot/tip"] == N + 1 and rows["world/robot/tool"] == N + 1  # + the static axes
     # The swab as the kinematics' tool point says: held from N // 2 on (logged once, on the change).
     assert rows["world/robot/tip/swab"] == 1
@@ -280,7 +280,7 @@ def test_log_sample_for_replay_and_bad_input(tmp_path):
     rec.set_sinks(rr.FileSink(str(path)))
     t0 = 1_700_000_000_000_000_000
     for i in range(5):
-        stamp = t0 + i * 40_000_000  # 25 Hz: under the body's 30 Hz, every state is drawn
+        stamp = t0 + i * 100_000_000  # 10 Hz: under the body's 15 Hz, every state is drawn
         assert log_sample(rec, "kinematics/state", encode(kin_state(i, stamp)), stamp)
     assert not log_sample(rec, "no/such/key", b"{}", t0)
     assert not log_sample(rec, "motors/state", b'{"stamp_ns": -1}', t0)

@@ -162,7 +162,7 @@ def test_recording_has_body_camera_detections_and_few_chunks(tmp_path):
     sinks.close()
 
     r = rows(out)
-    drawn = n // 4  # states 10 ms apart, the body at most 30 Hz: every 4th
+    drawn = len(range(0, n, 7))  # states 10 ms apart, the body at most 15 Hz: every 7th
     assert r["world/robot/sheets"] == drawn and r["world/robot/connectors"] == drawn
     assert r["world/robot/tip"] == n + 1  # + the static axes: the tip frame keeps the full rate
     seg = VIEW.body.segments_per_section

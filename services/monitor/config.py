@@ -25,7 +25,7 @@ class BodyParams(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     sheet_width_mm: BodyMm = 20.0
     connector_radius_mm: BodyMm = 21.0  # paper sec. 2: "a radius of 21 mm"
     segments_per_section: Annotated[int, msgspec.Meta(ge=1, le=64)] = 8
-    body_max_hz: Annotated[float, msgspec.Meta(gt=0.0, le=1000.0)] = 30.0  # the tip frames keep the full rate
+    body_max_hz: Annotated[float, msgspec.Meta(gt=0.0, le=1000.0)] = 15.0  # the tip frames keep the full rate
     body_rest_hz: Annotated[float, msgspec.Meta(gt=0.0, le=1000.0)] = 2.0  # a body at rest (same angles)
     # The cup and the swab, as configs/station.toml [cup] radius_mm and [swab] (lengths come from robot.toml).
     cup_radius_mm: BodyMm = 5.0
