@@ -85,23 +85,35 @@ def test_a_pressed_cup_keeps_the_full_rate_while_still():
 
 @pytest.mark.parametrize("start", ["home", "swab_holder"])
 def test_cached_parts_equal_a_fresh_computation(start: str):
-    """Two worlds in lockstep, one with every cache dropped before each step and snapshot: the same physics."""
+    """Two worlds in lockstep, one with every cache dropped and no step skipped: the same physics, also across
+    still stretches (where the world skips its steps as fixed points) ended by a change."""
     w, ref = world(start), world(start)
     slot = STATION.slots[1]
-    for i, dz in enumerate([3.0, 1.0, 1.0, 0.5]):
-        for x in (w, ref):
-            place(x, slot[:3, 3] + slot[:3, 2] * dz, slot[:3, 2], False)
-            if i == 2:
-                x.set_pneumatics(True, False)
-        for _ in range(30):
+
+    def press(dz: float):
+        return lambda x: place(x, slot[:3, 3] + slot[:3, 2] * dz, slot[:3, 2], False)
+
+    def lift(x: World) -> None:
+        x.stage.pos = x.stage.pos + np.array([0.0, 0.0, 1.0])  # a teleport, in place of a motion
+
+    actions = [press(30.0), press(3.0), lift, press(1.0), lambda x: x.set_pneumatics(True, False), press(0.5),
+               lift, lambda x: x.set_pneumatics(False, False), lambda x: x.set_pneumatics(False, True),
+               press(40.0), lambda x: x.set_pneumatics(True, False), lambda x: x.set_pneumatics(False, True)]
+    skipped = 0
+    for i, act in enumerate(actions):
+        act(w)
+        act(ref)
+        for _ in range(150):
+            fixed = w._fixed is not None
             ev = w.step(0.01)
-            ref._poses, ref._seal = None, None
-            assert ref.step(0.01) == ev
-            assert (w.force, w.contact, w.sealed, w.pressure) == (ref.force, ref.contact, ref.sealed, ref.pressure)
+            skipped += fixed
+            ref._poses, ref._seal, ref._fixed = None, None, None
+            assert ref.step(0.01) == ev, i
+            assert (w.force, w.contact, w.sealed, w.pressure) == (ref.force, ref.contact, ref.sealed, ref.pressure), i
             assert w.snapshot(1, 1) == fresh(ref), i
-        for x in (w, ref):
-            x.stage.pos = x.stage.pos + np.array([0.0, 0.0, 1.0])  # a teleport, in place of a motion
-    assert w.held() is w.swab("s2") and MODEL is w.model
+    assert w.swab("s2").status == ref.swab("s2").status
+    assert skipped > 300  # the still stretches were skipped, not stepped
+    assert MODEL is w.model
 
 
 def test_the_sag_centroid_in_closed_form_is_the_backbone_polyline_mean():

@@ -95,6 +95,7 @@ class World:
         self._poses: tuple[tuple[bytes, float, bytes], FloatArray, FloatArray, FloatArray] | None = None
         self._seal: tuple[tuple[object, ...], Swab | None, dict[str, float]] | None = None
         self.snap_cache: dict[str, tuple[Any, Any]] = {}  # snapshot.py's parts, by their inputs
+        self._fixed: tuple[object, ...] | None = None  # the state a step last left unchanged (step skips it)
 
     # --- inputs ---------------------------------------------------------------------------------
     def set_cables(self, cable_mm: npt.ArrayLike, stamp_ns: int = 0, seq: int = 0) -> None:
@@ -157,6 +158,31 @@ class World:
     # --- stepping -------------------------------------------------------------------------------
     def step(self, dt: float) -> list[str]:
         """Advance dt seconds; returns the events of this step (also kept in `events`)."""
+        before = self._still_state()
+        if before is not None and before == self._fixed:
+            return []  # a fixed point of the physics: this step would change nothing either
+        ev = self._step(dt)
+        after = self._still_state() if not ev else None
+        self._fixed = after if after is not None and after == before else None
+        return ev
+
+    def _still_state(self) -> tuple[object, ...] | None:
+        """Everything a step reads and writes, for a world where nothing can depend on dt (the stage at rest,
+        no swab held: no contact time accumulates; the pressure at its target); else None.
+
+        Two equal states with a step between them that changed nothing are a fixed point: every later step
+        from the same state changes nothing too, whatever its dt.
+        """
+        if self.stage.moving or any(s.status is SwabStatus.HELD for s in self.swabs) \
+                or self.pressure != self._pressure_target()[0]:
+            return None
+        st = self.stage
+        return (self.tip_base.tobytes(), float(st.yaw), np.asarray(st.pos, dtype=np.float64).tobytes(),
+                self.pump_on, self.vent_open, self.pressure, self.sealed, self.force, self.contact,
+                self.seal_failures_left, self._leaking_attempt, self.collisions, frozenset(self._colliding),
+                *((s.status, s.broken, s.pose.tobytes()) for s in self.swabs))
+
+    def _step(self, dt: float) -> list[str]:
         ev: list[str] = []
         if self.stage.step(dt):
             ev.append(f"stage arrived at {self.stage.name} offset {self.stage.offset().round(2).tolist()}")
@@ -198,15 +224,18 @@ class World:
         self.events = (self.events + ev)[-32:]
         return ev
 
-    def _pressure(self, dt: float) -> None:
+    def _pressure_target(self) -> tuple[float, float]:
+        """(kPa the cup tends to, time constant s) for the valves and the seal as they are."""
         cup = self.st.cfg.cup
         if self.vent_open:
-            target, tau = 0.0, cup.vent_tau_s
-        elif self.pump_on:
-            target, tau = (cup.vacuum_kpa, cup.pump_tau_s) if self.sealed else (cup.open_kpa, cup.vent_tau_s)
-        else:
-            # Pump off, valve closed: a sealed cup leaks back slowly; an open one equalises at once.
-            target, tau = 0.0, (cup.leak_tau_s if self.sealed else cup.vent_tau_s)
+            return 0.0, cup.vent_tau_s
+        if self.pump_on:
+            return (cup.vacuum_kpa, cup.pump_tau_s) if self.sealed else (cup.open_kpa, cup.vent_tau_s)
+        # Pump off, valve closed: a sealed cup leaks back slowly; an open one equalises at once.
+        return 0.0, (cup.leak_tau_s if self.sealed else cup.vent_tau_s)
+
+    def _pressure(self, dt: float) -> None:
+        target, tau = self._pressure_target()
         self.pressure += (target - self.pressure) * (1.0 - math.exp(-dt / tau))
         if abs(target - self.pressure) < SETTLED_KPA:
             # Settled: the exponential would creep on through denormals for minutes, so a cup at rest
