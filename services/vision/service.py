@@ -273,6 +273,9 @@ class VisionService:
 
 def main(cfg: VisionConfig, config_path: str = "configs/vision.toml") -> None:
     p = cfg.vision
+    # OpenCV's own worker threads gain nothing on 640x480 frames and cost a quarter more CPU per frame
+    # (render + detect + JPEG: 5.3 -> 4.0 ms of CPU, the same wall time): the camera loop is the parallelism.
+    cv2.setNumThreads(1)
     model = load_model(resolve(config_path, p.robot))
     stop = threading.Event()
     stop_on_signals(stop)
