@@ -20,6 +20,7 @@ from services.station import geometry as g
 from services.station.geometry import FloatArray
 from services.station.station import Station
 
+from .contacts import mouth, swab_contacts
 from .snapshot import snapshot
 from .stage import BaseStage, StageParams
 from .truth import ModelError, TrueRobot
@@ -210,8 +211,8 @@ class World:
             ev.append(self._release(held))
             held = None
         if held is not None and not held.broken:
-            self._swab_contacts(held, dt, c, ev)
-        self._mouth(cup, held, c)
+            swab_contacts(self, held, dt, c, ev)
+        mouth(self, cup, held, c)
         self.force = float(sum(c.force.values()))
         self.contact = max(c.force, key=lambda k: c.force[k]) if c.force else None
         if held is not None:
@@ -299,83 +300,6 @@ class World:
         lift = -float(d @ z)
         lateral = float(np.linalg.norm(d + lift * z))
         return lateral < 3.0 and lift < self.st.cfg.holder.sleeve_depth_mm
-
-    def _swab_contacts(self, s: Swab, dt: float, c: Contacts, ev: list[str]) -> None:
-        """Throat contact, tube insertion, tube bottom and break-off for the held, unbroken swab."""
-        tip, z = s.tip(), s.pose[:3, 2]
-        p = self.st.cfg.patient
-        P0, n = self.st.target()
-        d = tip - P0
-        pen = -float(d @ n)
-        lateral = float(np.linalg.norm(d + pen * n))
-        if pen > 0 and lateral <= p.surface_radius_mm and pen < 50.0:
-            fn = p.stiffness_n_per_mm * pen
-            c.force["throat"] = fn * max(0.0, -float(n @ z))
-            if lateral <= p.target_radius_mm and fn >= p.sample_force_n:
-                s.contact_s += dt
-                if not s.sampled and s.contact_s >= p.sample_time_s:
-                    s.sampled = True
-                    ev.append(f"{s.id} sampled")
-        rk = self.st.cfg.rack
-        up = self.st.rack[:3, 2]
-        s.tube, s.insertion, s.bend_deg = None, 0.0, 0.0
-        for name, rim in self.st.tube_rims.items():
-            depth = float((rim - tip) @ up)
-            zu = float(z @ up)
-            if depth <= 0 or zu >= -1e-6:
-                continue
-            sc = float((rim - s.pose[:3, 3]) @ up) / zu  # distance along the swab to the rim plane
-            cross = s.pose[:3, 3] + sc * z
-            if not (0.0 <= sc <= s.length) or np.linalg.norm(cross - rim) > rk.inner_radius_mm + 0.5:
-                continue
-            s.tube, s.insertion = name, s.length - sc
-            s.bend_deg = math.degrees(g.angle_between(z, -up))
-            free = self.tube_free_depth(name, s)  # a used tube is blocked by what is already in it
-            if depth > free:
-                c.force["tube_bottom"] = rk.bottom_stiffness_n_per_mm * (depth - free) * -zu
-            if s.bend_deg > rk.bend_free_deg:
-                c.force["bend"] = rk.bend_stiffness_n_per_deg * (s.bend_deg - rk.bend_free_deg)
-            if s.insertion >= self.st.cfg.swab.breakpoint_mm and s.bend_deg >= rk.break_angle_deg:
-                ev.append(self._break(s, name))
-            return
-        local = g.apply(self._to_rack, tip)
-        half = np.asarray(rk.size_mm) / 2
-        if abs(local[0]) <= half[0] and abs(local[1]) <= half[1] and local[2] < rk.rim_height_mm:
-            c.collisions.add("tube_rack")
-
-    def _break(self, s: Swab, tube: str) -> str:
-        bp = self.st.cfg.swab.breakpoint_mm
-        rim, up = self.st.tube_rims[tube], self.st.rack[:3, 2]
-        # The head piece drops to the tube bottom; the handle part stays on the cup.
-        free = self.tube_free_depth(tube, s)
-        pose = g.transform(g.frame_from_normal_up(-up, self.st.rack[:3, 1]), rim - up * (free - bp))
-        s.head = HeadPiece(tube=tube, pose_world=g.flat(pose), length_mm=bp)
-        s.length -= bp
-        s.broken, s.insertion = True, 0.0
-        return f"{s.id} broke at the rim of {tube} ({s.bend_deg:.1f} deg)"
-
-    def _mouth(self, cup: FloatArray, held: Swab | None, c: Contacts) -> None:
-        """Collisions with the bite block, the oral cavity and the face (ground truth for evaluation)."""
-        p = self.st.cfg.patient
-        to_local = self._to_patient
-        cl = g.apply(to_local, cup[:3, 3])
-        if cl[0] > -1.0 and abs(cl[1]) < p.flange_mm[0] and abs(cl[2]) < p.flange_mm[1]:
-            c.collisions.add("robot_face")
-        if held is None:
-            return
-        h, t = g.apply(to_local, held.pose[:3, 3]), g.apply(to_local, held.tip())
-        r = self.st.cfg.swab.head_diameter_mm / 2
-        if h[0] < 0.0 < t[0]:
-            f = -h[0] / (t[0] - h[0])
-            y, zz = h[1:] + f * (t[1:] - h[1:])
-            inside = abs(y) <= p.opening_mm[0] / 2 - r and abs(zz) <= p.opening_mm[1] / 2 - r
-            near = abs(y) < 3 * p.flange_mm[0] and abs(zz) < 3 * p.flange_mm[1]
-            if near and not inside:
-                c.collisions.add("bite_block")
-        if p.lips_mm < t[0] < p.lips_mm + p.target_depth_mm and (
-            abs(t[1]) > p.cavity_mm[0] / 2 - r or abs(t[2]) > p.cavity_mm[1] / 2 - r
-        ):
-            c.collisions.add("oral_cavity")
 
     # --- output ---------------------------------------------------------------------------------
     def snapshot(self, stamp_ns: int, seq: int) -> WorldState:
