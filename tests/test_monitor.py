@@ -321,7 +321,7 @@ def test_a_body_at_rest_is_drawn_once(tmp_path):
 
 
 def test_a_stream_at_rest_is_logged_at_rest_hz_and_a_change_at_once(start_service, session, keys, tmp_path):
-    """Motor states that differ only in stamp and seq are logged at rest_hz (5 Hz by their stamps); the first
+    """Motor states that differ only in stamp and seq are logged at rest_hz (2 Hz by their stamps); the first
     one that differs is logged at once, and so is every task event."""
     start_service("monitor", every_sample(tmp_path), extra=["--save", str(tmp_path / "rest.rrd"), "--no-serve",
                                                             "--no-spawn"])
@@ -329,11 +329,11 @@ def test_a_stream_at_rest_is_logged_at_rest_hz_and_a_change_at_once(start_servic
     put(session, keys.motors_state, encode(motor_state(2, stamp0 - 10**9)))
     wait_logged(session, {"motors/state": 1})  # the subscription is live: no state of the burst is lost
     still = motor_state(3, stamp0)
-    for i in range(50):  # 0.49 s of states 10 ms apart: logged at 0, 0.2 and 0.4 s
+    for i in range(100):  # 0.99 s of states 10 ms apart: logged at 0 and 0.5 s
         put(session, keys.motors_state, encode(msgspec.structs.replace(still, stamp_ns=stamp0 + i * 10_000_000,
                                                                        seq=i)))
-    put(session, keys.motors_state, encode(motor_state(4, stamp0 + 50 * 10_000_000)))  # it moved
-    wait_logged(session, {"motors/state": 1 + 3 + 1})
+    put(session, keys.motors_state, encode(motor_state(4, stamp0 + 100 * 10_000_000)))  # it moved
+    wait_logged(session, {"motors/state": 1 + 2 + 1})
     put(session, keys.task_events, encode(TaskEvent(stamp_ns=stamp0, seq=0, kind=TaskEventKind.NOTE, reason="x")))
     st = wait_logged(session, {"task/events": 1})  # queued behind every motor state: all of them handled
-    assert st.samples["motors/state"] == 1 + 3 + 1 and st.decimated == 0, st.samples
+    assert st.samples["motors/state"] == 1 + 2 + 1 and st.decimated == 0, st.samples

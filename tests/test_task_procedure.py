@@ -66,10 +66,10 @@ def test_two_runs_in_a_row_end_to_end(stack, tmp_path: Path):
         rows[str(chunk.entity_path).lstrip("/")] = rows.get(str(chunk.entity_path).lstrip("/"), 0) + chunk.num_rows
     # The body (sheets, connectors) is redrawn at most 15 Hz (configs/monitor.toml), while the arm moves: a few
     # seconds per run now that its survey moves overlap the transfers; the rest at its stream's rate,
-    # as thinned by configs/monitor.toml (motors 10 Hz, kinematics 20 Hz, a stream at rest 5 Hz: 257 cable
-    # and 354 tool rows seen for the two runs).
-    for entity, least in {"world/robot/sheets": 100, "world/robot/connectors": 100, "world/robot/tool": 200,
-                          "plots/cable_mm": 150, "plots/following_error_mm": 150, "plots/force/tip_n": 300,
+    # as thinned by configs/monitor.toml (motors 10 Hz, kinematics 20 Hz, a stream at rest 2 Hz: 181 body, 191
+    # cable and 270 tool rows seen for the two runs).
+    for entity, least in {"world/robot/sheets": 100, "world/robot/connectors": 100, "world/robot/tool": 150,
+                          "plots/cable_mm": 120, "plots/following_error_mm": 120, "plots/force/tip_n": 300,
                           "plots/suction/pressure_kpa": 300, "world/robot/tip/camera/image": 50,
                           "world/robot/tip/camera/detections": 20, "world/robot/fiducials": 20,
                           "task/state": 10, "task/events": 50, "world/station/holder": 1,

@@ -73,7 +73,7 @@ class MonitorParams(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     max_rate_hz: Annotated[float, msgspec.Meta(ge=0.0, le=10_000.0)] = 100.0
     # A state stream at rest (the sample equal to the last one logged but for its stamps and counters) is
     # logged at most this often (0 = every sample); any change is logged at once.
-    rest_hz: Annotated[float, msgspec.Meta(ge=0.0, le=10_000.0)] = 5.0
+    rest_hz: Annotated[float, msgspec.Meta(ge=0.0, le=10_000.0)] = 2.0
     # Per-stream ceilings (key suffix -> Hz), applied by Zenoh on the monitor's own session (downsampling on
     # ingress, by receive time) before a sample reaches Python: a thinned sample costs no callback, no copy
     # and no decode. Only THINNABLE keys; {} = none (every sample reaches the stamp check above).
