@@ -252,3 +252,13 @@ def test_seed_table_is_built_once_per_model_parameters() -> None:
     assert seed.table(shorter, False).reach_mm < a.reach_mm
     t = m.tool_pose(shorter, np.radians([20, -30, 40, 10]))[:3, 3]
     assert ik.solve_ik(shorter, t).reachable
+
+
+@pytest.mark.parametrize("alpha", [(0.0, 1.0, 0.0, 1.4835298641951802), (0.0, 1.140625, 0.0, 1.4835298641951802)])
+def test_a_workspace_corner_is_reached(alpha: tuple[float, ...]) -> None:
+    """Hypothesis found these (swab held, the tip section on its 85 deg limit): the distinct seeds stall in local
+    minima next to an isolated solution; the near-miss fallback (skipped seeds, then bounded least squares) finds it."""
+    target = m.tool_pose(M, np.asarray(alpha), True)[:3, 3]
+    r = ik.solve_ik(M, target, swab_held=True)
+    assert r.reachable, r.reason
+    assert r.position_residual_mm <= 1e-9

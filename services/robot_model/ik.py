@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
+from scipy.optimize import least_squares
 
 from services.robot_model import iksolve as sv
 from services.robot_model import model as m
@@ -19,6 +20,8 @@ from services.robot_model.robot import N_SECTIONS, FloatArray, RobotModel
 MAX_TARGET_MM = 1e6
 POS_SEEDS = 24  # nearest samples considered for a position target (each distinct one is tried in turn)
 POSE_SEEDS = 6  # nearest grid samples (position and direction) tried for a pose target
+BOUNDED_STARTS = 8  # seeds given to the bounded last resort after a near miss
+NEAR_MISS_MM = 1.0  # every seeded try ended this close: maybe a boundary corner, worth the last resort
 NEAREST_STARTS = 1  # local minima (the closest tries' ends) polished into the nearest reachable point
 A0_NEAR_MM = 20.0  # alpha0 is tried first when its tool point is this close to the target
 KAPPA_MM_PER_RAD = 10.0  # seed order: task distance plus this times the joint distance to alpha0
@@ -104,6 +107,27 @@ def _local(ch: Chain, start: list[float], t: Vec3) -> tuple[list[float], Vec3, f
     return x, p, pe
 
 
+def _swap(e: tuple[list[float], Vec3, float]) -> tuple[float, list[float], Vec3]:
+    return e[2], e[0], e[1]
+
+
+def _bounded(ch: Chain, start: list[float], t: Vec3) -> tuple[float, list[float], Vec3]:
+    """scipy's bounded trust-region least squares on the position residual, from `start`."""
+    def fun(a: FloatArray) -> FloatArray:
+        return np.subtract(position(ch, a.tolist()), t)
+
+    def jac(a: FloatArray) -> FloatArray:
+        return np.array(pose_jacobian(ch, a.tolist())[2]).T
+
+    lim = np.asarray(ch.lim)
+    x0 = np.clip(start, -lim, lim)
+    sol = least_squares(fun, x0, jac=jac, bounds=(-lim, lim), method="trf", xtol=1e-15, ftol=1e-15, gtol=1e-15,
+                        max_nfev=100)
+    x = [float(v) for v in np.clip(sol.x, -lim, lim)]
+    p = position(ch, x)
+    return _dist(p, t), x, p
+
+
 def _position(tab: seed.SeedTable, t: FloatArray, a0: FloatArray, pos_tol: float,
               slide: bool) -> tuple[list[float], Vec3, float]:  # fmt: skip
     """Angles, tool point and distance of the best position solution (the nearest point if none)."""
@@ -144,6 +168,19 @@ def _position(tab: seed.SeedTable, t: FloatArray, a0: FloatArray, pos_tol: float
             x, p, pe = sv.nearest(ch, start, tt)
             ends.append((pe, x, p))
         ends.sort(key=lambda e: e[0])
+    if not outside and ends and SOLVED_MM < ends[0][0] <= NEAR_MISS_MM:
+        # Rare: a near miss on the boundary, where the distinct seeds stalled in local minima (a corner of the
+        # workspace: joints on their limits, the solution set shrunk to a point). Then the seeds skipped as
+        # too close to a tried one, in turn, and scipy's bounded trust-region solve from the best end as the
+        # slow but sure last resort; farther misses go straight to the nearest point.
+        for start in [q for q in starts if q not in seen][:BOUNDED_STARTS]:
+            ends.append(_swap(_local(ch, start, tt)))
+            if ends[-1][0] <= SOLVED_MM:
+                break
+        ends.sort(key=lambda e: e[0])
+        if ends[0][0] > SOLVED_MM:
+            ends.append(_bounded(ch, ends[0][1], tt))
+            ends.sort(key=lambda e: e[0])
     pe, x, p = ends[0]
     if SOLVED_MM < pe <= pos_tol:
         # Reached but short of full accuracy (a slow singular approach): finish it without the stall rule.
