@@ -29,6 +29,7 @@ from services.interfaces.motors import MotorState
 from services.robot_model import ik as ik_mod
 from services.robot_model import model as m
 from services.robot_model import plan as plan_mod
+from services.robot_model import seed
 from services.robot_model.robot import RobotModel, load_model
 
 from . import plans
@@ -208,6 +209,8 @@ class KinematicsService:
 def main(cfg: KinematicsConfig, config_path: str = "configs/kinematics.toml") -> None:
     model = load_model(resolve(config_path, cfg.kinematics.robot))
     cable_limits = plans.load_cable_limits(resolve(config_path, cfg.kinematics.motors), model)
+    # The IK seed tables before the service is announced, so no request pays for building them (0.1-1.4 s).
+    log.info("IK seed tables built in %.2f s", seed.warm(model))
     stop = threading.Event()
     stop_on_signals(stop)
     node = Node(SERVICE, cfg.bus, make_clock(cfg.kinematics.clock))
