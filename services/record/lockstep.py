@@ -137,21 +137,52 @@ def _json(text: str) -> Any:
         return text
 
 
+def _fields(e: TaskEvent) -> tuple[Any, ...]:
+    return (e.kind, e.dest, e.trigger, e.key, e.reason if e.kind != "command" else "")
+
+
+def _segments(events: list[TaskEvent]) -> list[list[TaskEvent]]:
+    """The events cut at every one that is not a command (transitions, notes): within a segment the step's
+    branches run together (`ops.all_of`: arm and stage at once, with live kinematics replies), so what the
+    runner decided is each key's own sequence there, not how the keys interleave."""
+    out: list[list[TaskEvent]] = [[]]
+    for e in events:
+        if e.kind == "command":
+            out[-1].append(e)
+        else:
+            out += [[e], []]
+    return out
+
+
+def _by_key(events: list[TaskEvent]) -> dict[str, list[tuple[int, TaskEvent]]]:
+    keys: dict[str, list[tuple[int, TaskEvent]]] = {}
+    for i, e in enumerate(events):
+        keys.setdefault(e.key, []).append((i, e))
+    return keys
+
+
 def compare(recorded: list[TaskEvent], replayed: list[TaskEvent], tol: float = 1e-9) -> list[str]:
-    """Every difference between two runs' outputs: kinds, transitions, command keys and payloads."""
+    """Every difference between two runs' outputs: kinds, transitions, notes in order; between them, each key's
+    commands and replies in order with their payloads (keys may interleave differently: concurrent branches)."""
     out = []
     if len(recorded) != len(replayed):
         out.append(f"{len(recorded)} recorded events, {len(replayed)} replayed")
-    for i, (a, b) in enumerate(zip(recorded, replayed, strict=False)):
-        fa = (a.kind, a.dest, a.trigger, a.key, a.reason if a.kind != "command" else "")
-        fb = (b.kind, b.dest, b.trigger, b.key, b.reason if b.kind != "command" else "")
-        if fa != fb:
-            out.append(f"event {i}: {fa} != {fb}")
-            continue
-        for part in ("request", "reply"):
-            d = _close(_strip(_json(getattr(a, part))), _strip(_json(getattr(b, part))), tol, part)
-            if d is not None:
-                out.append(f"event {i} ({a.kind} {a.trigger} {a.key}): {d}")
+    at = 0
+    for sa, sb in zip(_segments(recorded), _segments(replayed), strict=False):
+        ka, kb = _by_key(sa), _by_key(sb)
+        for key in sorted(set(ka) | set(kb)):
+            la, lb = ka.get(key, []), kb.get(key, [])
+            if len(la) != len(lb):
+                out.append(f"events {at}-{at + len(sa)}: {len(la)} recorded on {key!r}, {len(lb)} replayed")
+            for (i, a), (_, b) in zip(la, lb, strict=False):
+                if _fields(a) != _fields(b):
+                    out.append(f"event {at + i}: {_fields(a)} != {_fields(b)}")
+                    continue
+                for part in ("request", "reply"):
+                    d = _close(_strip(_json(getattr(a, part))), _strip(_json(getattr(b, part))), tol, part)
+                    if d is not None:
+                        out.append(f"event {at + i} ({a.kind} {a.trigger} {a.key}): {d}")
+        at += len(sa)
     return out
 
 

@@ -5,8 +5,8 @@ Each runs the whole simulated stack with the tests' fast procedure, records the 
 - nominal.mcap: the full procedure, done;
 - seal_retry.mcap: the first grasp does not seal, the second does; aborted by the operator in front of the
   patient (the rest repeats the nominal run);
-- over_force.mcap: the patient sits closer than assumed: over-force in the throat, fault, the automatic
-  withdrawal out of the mouth, fault.
+- over_force.mcap: the patient sits closer than assumed, on a very stiff wall the guarded insertion cannot
+  stop at in time: over-force in the throat, fault, the automatic withdrawal out of the mouth, fault.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ SLOW_MOTORS = {"motors.toml": {"motors": {"rate_hz": 50.0}}}
 SCENARIOS = {
     "nominal": {},
     "seal_retry": {"sim.toml": {"sim": {"seal_failures": 1}}},
-    "over_force": {"station.toml": {"patient": {"stiffness_n_per_mm": 1.0}},
+    "over_force": {"station.toml": {"patient": {"stiffness_n_per_mm": 10.0}},
                    "procedure.toml": {"sample": {"nominal_depth_mm": 115.0}}},
 }
 END = {TaskStateName.DONE, TaskStateName.FAULT, TaskStateName.IDLE}
