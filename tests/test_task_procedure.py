@@ -356,10 +356,13 @@ def test_contact_at_contact_speed_while_arm_and_stage_move_together(tmp_path: Pa
     assert max(speeds_near_end("into_tube", "path", 0, tp.settle_mm + 5.0, tp.depth_mm - tp.contact_mm - 5.0)) \
         > m.slow_speed_mm_s * 1.5
     # Near the patient: never above the base speed (the arrival's transfer ends before the placement).
+    began = {e.dest.value: e.stamp_ns for e in watch.events if e.kind == "transition" and e.dest is not None}
     for st_ in ("sample", "retract"):
         for _, _, rep in (x for x in moves if x[0] == st_):
             t1 = rep["stamp_ns"]
-            t0 = t1 - int(rep["duration_s"] * 1e9)
+            # A guarded path stopped at first contact replies with its planned duration: the window starts
+            # no earlier than the state (before it, the transfer to the patient ran at its own speed).
+            t0 = max(t1 - int(rep["duration_s"] * 1e9), began[st_])
             v = [float(np.linalg.norm(b.velocity_mm_s)) for b in states if t0 <= b.stamp_ns <= t1]
             assert max(v, default=0.0) <= m.base_speed_mm_s * tol, (st_, max(v))
     # Arm and stage together: a motor state of a moving arm inside each arrival's transfer.
