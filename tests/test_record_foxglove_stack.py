@@ -26,12 +26,13 @@ from .test_record_foxglove import rot_of
 
 
 class Seen:
-    """What this session saw on the recorded keys (camera headers by image), and the last world state."""
+    """What this session saw on the recorded keys (camera headers by image: a still scene's frames share one
+    JPEG, so several), and the last world state."""
 
     def __init__(self, session: zenoh.Session, keys: Keys, recorded: list[str]) -> None:
         self.cv = threading.Condition()
         self.n: dict[str, int] = dict.fromkeys(recorded, 0)
-        self.headers: dict[bytes, FrameHeader] = {}
+        self.headers: dict[bytes, list[FrameHeader]] = {}
         self.world: WorldState | None = None
         self.keys = keys
         self.subs = [session.declare_subscriber(k, self._on) for k in recorded]
@@ -42,7 +43,7 @@ class Seen:
         with self.cv:
             self.n[key] += 1
             if key == self.keys.tool_camera_frame and s.attachment is not None:
-                self.headers[data] = decode(s.attachment.to_bytes(), FrameHeader)
+                self.headers.setdefault(data, []).append(decode(s.attachment.to_bytes(), FrameHeader))
             self.cv.notify_all()
 
     def _on_world(self, s: zenoh.Sample) -> None:
@@ -109,8 +110,8 @@ def test_stack_recording_shows_the_camera_and_the_frames_of_the_sim(stack: zenoh
     imgs = [d for t, d in msgs if t == "/camera"]
     assert len(imgs) >= 3
     for d in imgs:
-        h = seen.headers[base64.b64decode(d["data"])]
-        assert d["timestamp"] == {"sec": h.stamp_ns // 10**9, "nsec": h.stamp_ns % 10**9}
+        stamps = [{"sec": h.stamp_ns // 10**9, "nsec": h.stamp_ns % 10**9} for h in seen.headers[base64.b64decode(d["data"])]]
+        assert d["timestamp"] in stamps
 
     # world -> base (station pose + stage offset) is the simulator's true base pose.
     last: dict[str, dict[str, Any]] = {}

@@ -57,6 +57,9 @@ class Job:
     prep: Prepared | None = None
     replans: int = 0
     received_ns: int = 0
+    # A motion the worker refused: the control thread answers it, `cancelled` first if a stop cut it.
+    cmd: MotorCommand | None = None
+    refused: RequestFailed | None = None
 
 
 def settle(fut: Future[MotorReply], result: MotorReply | None = None, exc: BaseException | None = None) -> None:
@@ -183,7 +186,10 @@ class Intake:
             job.prep = self.ctl.prepare(cmd)
             self.handoff.put(job)
         except RequestFailed as exc:
-            settle(job.future, exc=exc)
+            # Its checks may have used a position a stop left behind: the control thread answers it, with
+            # `cancelled` when a stop, hold or disable came first (the same rule as for a prepared one).
+            job.cmd, job.refused = cmd, exc
+            self.handoff.put(job)
         except Exception as exc:  # a bug must cost one request, never the service
             log.exception("preparing %s failed", job.rid)
             settle(job.future, exc=RequestFailed("internal", f"{type(exc).__name__}: {exc}"))

@@ -126,13 +126,15 @@ class MotorsService:
             fut = job.future
             if not fut.running() and not fut.set_running_or_notify_cancel():
                 continue  # timed out before we took it: its reply already says nothing was done
-            assert job.prep is not None
-            cmd = job.prep.cmd
+            cmd = job.prep.cmd if job.prep is not None else job.cmd
+            assert cmd is not None
             try:
                 if isinstance(cmd, (*MOTION_CMDS, Home)) and (
                         job.arrival < self.cut_before or cmd.stamp_ns < self.halt_stamp.get(cmd.client, -1)):
                     raise RequestFailed("cancelled", "a stop, hold or disable sent after this command, or an "
                                         "e-stop, fault or deadman stop since it arrived, came first: not started")
+                if job.refused is not None or job.prep is None:
+                    raise job.refused or RequestFailed("internal", "a command without a plan")
                 rep = self.ctl.apply(job.prep)
             except Replan:
                 self.intake.replan(job)
