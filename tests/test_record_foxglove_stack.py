@@ -110,7 +110,8 @@ def test_stack_recording_shows_the_camera_and_the_frames_of_the_sim(stack: zenoh
     imgs = [d for t, d in msgs if t == "/camera"]
     assert len(imgs) >= 3
     for d in imgs:
-        stamps = [{"sec": h.stamp_ns // 10**9, "nsec": h.stamp_ns % 10**9} for h in seen.headers[base64.b64decode(d["data"])]]
+        headers = seen.headers[base64.b64decode(d["data"])]
+        stamps = [{"sec": h.stamp_ns // 10**9, "nsec": h.stamp_ns % 10**9} for h in headers]
         assert d["timestamp"] in stamps
 
     # world -> base (station pose + stage offset) is the simulator's true base pose.
