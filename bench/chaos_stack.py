@@ -17,6 +17,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from benchutil import free_port
+
 from services.common.launch import ROOT, ServiceProcess
 from services.stack.config import load_stack, service_config_path
 from tests.stack_util import config_dir
@@ -24,10 +26,6 @@ from tests.stack_util import config_dir
 ROUTER = "router"
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 class Router:

@@ -18,13 +18,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+from benchutil import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 SWAB = str(Path(sys.executable).parent / "swab")
@@ -38,12 +39,6 @@ mod.__package__ = "services.task"
 exec(compile(src, "oldcli.py", "exec"), mod.__dict__)
 sys.exit(mod.main(["status", "--connect", sys.argv[3]]))
 """
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def timed(cmd: list[str], env: dict[str, str]) -> tuple[float, int]:

@@ -16,7 +16,6 @@ import argparse
 import json
 import os
 import platform
-import socket
 import subprocess
 import sys
 import tempfile
@@ -30,6 +29,8 @@ import zenoh
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchutil import free_port  # noqa: E402
+
 from services.common.bus import request, wait_alive, zenoh_config  # noqa: E402
 from services.common.keys import Keys  # noqa: E402
 from services.common.launch import ServiceProcess, open_router  # noqa: E402
@@ -42,10 +43,6 @@ KEYS = Keys("swab")
 CLIENT = "bench"
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def pct(v: list[float] | np.ndarray, q: float) -> float:

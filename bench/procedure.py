@@ -29,7 +29,6 @@ import itertools
 import json
 import os
 import shutil
-import socket
 import subprocess
 import sys
 import tempfile
@@ -38,6 +37,8 @@ import time
 import tomllib
 from pathlib import Path
 from typing import Any
+
+from benchutil import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 BASE_COMMIT = "0548b8f"
@@ -84,10 +85,6 @@ def _config(tree: Path, tmp: Path) -> Path:
     return d
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 class _Events:
@@ -139,7 +136,7 @@ def worker(tree: Path, loads: list[str], out: Path) -> None:
 
     tmp = Path(tempfile.mkdtemp(prefix="swab-bench-proc-"))
     cfg = _config(tree, tmp)
-    ep = f"tcp/127.0.0.1:{_free_port()}"
+    ep = f"tcp/127.0.0.1:{free_port()}"
     extra = {"monitor": ["--save", str(tmp / "monitor.rrd"), "--no-serve", "--no-spawn"]}
     st = Stack(load_stack(cfg), cfg, "sim", tmp / "logs", ep, extra)
     try:

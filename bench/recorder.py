@@ -6,7 +6,6 @@ import argparse
 import json
 import platform
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -20,6 +19,8 @@ import zenoh
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from benchutil import free_port  # noqa: E402
 
 from services.common.bus import wait_alive, zenoh_config  # noqa: E402
 from services.common.keys import Keys  # noqa: E402
@@ -44,10 +45,6 @@ def camera_frame(i: int) -> bytes:
     return cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 85])[1].tobytes()
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def wait_written(session: zenoh.Session, n: int, timeout: float) -> dict[str, Any]:

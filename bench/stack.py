@@ -26,7 +26,6 @@ import contextlib
 import json
 import os
 import shutil
-import socket
 import subprocess
 import sys
 import tempfile
@@ -36,6 +35,8 @@ import tomllib
 import uuid
 from pathlib import Path
 from typing import Any
+
+from benchutil import free_port
 
 HERE = Path(__file__).resolve().parent
 MAIN = HERE.parent
@@ -79,10 +80,6 @@ def _config_dir(root: Path, tmp: Path) -> Path:
     return d
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 class Sampler:
@@ -177,7 +174,7 @@ def child(root: Path, out: Path, idle_s: float, settle_s: float, run: bool, run_
 
     tmp = Path(tempfile.mkdtemp(prefix="bench-stack-"))
     cfg_dir = _config_dir(root, tmp)
-    ep = f"tcp/127.0.0.1:{_free_port()}"
+    ep = f"tcp/127.0.0.1:{free_port()}"
     extra = {"monitor": ["--save", str(tmp / "monitor.rrd"), "--no-serve", "--no-spawn"]}
     st = Stack(load_stack(cfg_dir), cfg_dir, "sim", tmp / "logs", ep, extra)
     result: dict[str, Any] = {"root": str(root)}
