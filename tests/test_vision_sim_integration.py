@@ -212,7 +212,8 @@ def test_sim_and_tool_head_over_zenoh(start_service, session, keys, tmp_path):
 def _counts(output: str) -> tuple[int, int, int, int]:
     import re
 
-    m_ = re.search(r"camera loop: (\d+) frames taken, (\d+) rendered, (\d+) detected, (\d+) JPEG encoded", output)
+    m_ = re.search(r"camera loop: (\d+) frames taken, (\d+) rendered, (\d+) detected "
+                   r"\(\d+ searched in full, \d+ in windows\), (\d+) JPEG encoded", output)
     assert m_, output[-2000:]
     taken, rendered, detected, encoded = (int(v) for v in m_.groups())
     return taken, rendered, detected, encoded
@@ -255,7 +256,9 @@ def test_tool_head_makes_only_what_is_subscribed_and_reuses_a_still_scene(start_
             dets.sub.undeclare()
         assert vision.stop() == 0
         taken, rendered, detected, encoded = _counts(vision.output())
-        assert taken >= 20 and rendered < taken / 3 and detected == rendered, (taken, rendered, detected)
+        # A still image is searched at most twice: in the tracker's windows when new, once in full after.
+        assert taken >= 20 and rendered < taken / 3 and rendered <= detected <= 2 * rendered, (taken, rendered,
+                                                                                            detected)
     finally:
         motors.close()
         status.sub.undeclare()

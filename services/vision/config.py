@@ -68,6 +68,9 @@ class MarkerConfig(msgspec.Struct, forbid_unknown_fields=True):
 class DetectorConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     dictionary: Literal["DICT_4X4_50", "DICT_5X5_50", "DICT_6X6_50", "DICT_APRILTAG_36h11"] = "DICT_4X4_50"
     refine: Literal["none", "subpix", "contour", "apriltag"] = "subpix"
+    # Tracking (tracker.py): frames are searched only around the markers of the last frame, and in full
+    # every this many frames, when nothing is tracked, or when a tracked marker is lost. 1: every frame in full.
+    full_frame_every: Annotated[int, msgspec.Meta(ge=1, le=300)] = 6
 
 
 class SimSensorConfig(msgspec.Struct, tag="sim", tag_field="type", forbid_unknown_fields=True, kw_only=True):

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import logging
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -34,6 +34,11 @@ class Observation:
     corners_px: FloatArray  # (4,2) TL, TR, BR, BL as detected
 
 
+def gray_of(image: npt.NDArray[np.uint8]) -> npt.NDArray[np.uint8]:
+    """The grey channel the detector reads, from a BGR or an already grey frame."""
+    return image if image.ndim == 2 else np.asarray(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY))
+
+
 def square_points(size_mm: float) -> FloatArray:
     """Marker corners in the marker frame, in the order ArucoDetector and SOLVEPNP_IPPE_SQUARE use."""
     h = size_mm / 2.0
@@ -53,19 +58,29 @@ class FiducialDetector:
         self.unknown = 0  # markers seen that are not in the configuration
 
     def detect(self, image: npt.NDArray[np.uint8]) -> list[Observation]:
-        gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-        corners, ids, _ = self._det.detectMarkers(gray)
+        """Every configured marker in a BGR or grey frame."""
+        return self.detect_in(gray_of(image), [(0, 0, image.shape[1], image.shape[0])])
+
+    def detect_in(self, gray: npt.NDArray[np.uint8], rects: Sequence[tuple[int, int, int, int]]) -> list[Observation]:
+        """The configured markers lying wholly inside any of `rects` (x0, y0, x1, y1; disjoint), in frame pixels.
+
+        Each rectangle is searched as its own image and its corners moved back by its offset: the
+        thresholds and the corner refinement are local, so a marker well inside a rectangle gets the same
+        corners as in a full-frame search (to 1e-4 px; tests/test_vision_tracker.py).
+        """
         out: list[Observation] = []
-        if ids is None:
-            return out
-        for c, mid in zip(corners, ids.reshape(-1), strict=True):
-            spec = self.markers.get(int(mid))
-            if spec is None:
-                self.unknown += 1
+        for x0, y0, x1, y1 in rects:
+            corners, ids, _ = self._det.detectMarkers(gray[y0:y1, x0:x1])
+            if ids is None:
                 continue
-            obs = self._pose(c.reshape(4, 2).astype(np.float64), spec)
-            if obs is not None:
-                out.append(obs)
+            for c, mid in zip(corners, ids.reshape(-1), strict=True):
+                spec = self.markers.get(int(mid))
+                if spec is None:
+                    self.unknown += 1
+                    continue
+                obs = self._pose(c.reshape(4, 2).astype(np.float64) + np.array([x0, y0], dtype=np.float64), spec)
+                if obs is not None:
+                    out.append(obs)
         return out
 
     def _pose(self, img_pts: FloatArray, spec: MarkerConfig) -> Observation | None:

@@ -60,7 +60,16 @@ class MarkerRenderer:
         self._v255 = (255.0 * self._vignette).astype(np.float32)
         self._vx255 = (255.0 * params.gradient * self._vignette * self._xx).astype(np.float32)
         self._vy255 = (255.0 * params.gradient * self._vignette * self._yy).astype(np.float32)
-        self._light = np.empty((h, w), dtype=np.float32)
+        # The blurred background under each light term: blur and light commute on smooth fields, so the lit
+        # background of a frame is gain * (BV + cos(ang) * BVX + sin(ang) * BVY).
+        sharp = self._background
+        blurred = cv2.GaussianBlur(sharp, (0, 0), params.blur_sigma_px) if params.blur_sigma_px > 0 else sharp
+        self._bv, self._bvx, self._bvy = (np.asarray(blurred * t, dtype=np.float32)
+                                          for t in (self._v255, self._vx255, self._vy255))
+        # Context a marker patch needs around it for its blur to equal the full frame's (kernel radius).
+        self._pad = math.ceil(4.0 * params.blur_sigma_px) + 1
+        self._lit = np.empty((h, w), dtype=np.float32)
+        self._zeros = np.zeros((h, w), dtype=np.float32)
         # Sensor noise: a window at a random offset into a bank twice the frame's size, drawn once. Each
         # frame's noise is i.i.d. Gaussian per pixel and a pixel's noise changes from frame to frame; drawing
         # a fresh field every frame cost a quarter of the render.
@@ -87,59 +96,120 @@ class MarkerRenderer:
 
     # --- rendering ------------------------------------------------------------------------------
     def render(self, markers: Sequence[MarkerView], t_s: float) -> Image:
-        """One frame at time t_s (drives the slow lighting change); BGR uint8."""
+        """One frame at time t_s (drives the slow lighting change); BGR uint8 (grey in all three channels)."""
+        return np.asarray(cv2.cvtColor(self.render_gray(markers, t_s), cv2.COLOR_GRAY2BGR), dtype=np.uint8)
+
+    def render_gray(self, markers: Sequence[MarkerView], t_s: float) -> npt.NDArray[np.uint8]:
+        """One frame at time t_s as a single grey channel (what the detector reads); uint8.
+
+        The image is blur(background and markers * light) + noise. The light field is smooth, so it is
+        applied after the blur (the difference is under 0.1 grey level), and the blurred, lit background's
+        three light terms are computed once: a frame costs two full-frame passes for the light, one for the
+        noise and the conversion, and the markers are composited and blurred in their own patches only.
+        """
         p = self.params
-        img = self._background.copy()
-        for mk in markers:
-            self._draw(img, mk)
         # Illumination: slow sinusoidal gain, a per-frame flicker, a slowly turning gradient, vignetting.
         phase = 2 * math.pi * t_s / p.light_period_s
         gain = p.light_min + (p.light_max - p.light_min) * (0.5 + 0.5 * math.sin(phase))
         gain *= 1.0 + 0.02 * float(self._rng.standard_normal())
         ang = 0.3 * phase
-        light = self._light
-        cv2.addWeighted(self._vx255, gain * math.cos(ang), self._vy255, gain * math.sin(ang), 0.0, dst=light)
-        cv2.scaleAdd(self._v255, gain, light, dst=light)
-        img *= light
-        if p.blur_sigma_px > 0:
-            img = cv2.GaussianBlur(img, (0, 0), p.blur_sigma_px)
+        gc, gs = gain * math.cos(ang), gain * math.sin(ang)
+        lit = self._lit
+        cv2.addWeighted(self._bvx, gc, self._bvy, gs, 0.0, dst=lit)
+        cv2.scaleAdd(self._bv, gain, lit, dst=lit)
+        placed = [pl for pl in (self._place(mk) for mk in markers) if pl is not None]
+        h, w = lit.shape
+        for x0, y0, x1, y1 in merged([pad(pl.rect, self._pad, w, h) for pl in placed]):
+            # The patch with the blur's context around it, so its inner part equals a full-frame blur.
+            X0, Y0, X1, Y1 = pad((x0, y0, x1, y1), self._pad, w, h)
+            patch = self._background[Y0:Y1, X0:X1].copy()
+            for pl in placed:
+                self._paint(patch, X0, Y0, pl)
+            if p.blur_sigma_px > 0:
+                patch = cv2.GaussianBlur(patch, (0, 0), p.blur_sigma_px)
+            light = cv2.addWeighted(self._vx255[y0:y1, x0:x1], gc, self._vy255[y0:y1, x0:x1], gs, 0.0)
+            cv2.scaleAdd(self._v255[y0:y1, x0:x1], gain, light, dst=light)
+            cv2.multiply(patch[y0 - Y0:y1 - Y0, x0 - X0:x1 - X0], light, dst=lit[y0:y1, x0:x1])
         if p.noise_sigma > 0:
-            h, w = img.shape
             k = int(self._rng.integers(0, h * w))
-            img += self._noise_bank[k:k + h * w].reshape(h, w)
-        gray = np.clip(img, 0, 255).astype(np.uint8)
-        return cv2.cvtColor(gray, cv2.COLOR_GRAY2BGR)
+            noise = self._noise_bank[k:k + h * w].reshape(h, w)
+        else:
+            noise = self._zeros
+        # Saturated to 0..255; the -0.5 makes the rounding conversion truncate, as np.clip + astype did.
+        return np.asarray(cv2.addWeighted(lit, 1.0, noise, 1.0, -0.5, dtype=cv2.CV_8U), dtype=np.uint8)
 
-    def _draw(self, img: npt.NDArray[np.float32], mk: MarkerView) -> None:
+    def _place(self, mk: MarkerView) -> Placement | None:
+        """Where a marker lands in the frame (its bounding rectangle, corners and mip level), or None."""
         T = np.asarray(mk.T_cam_marker, dtype=np.float64)
         centre, normal = T[:3, 3], T[:3, 2]
         if centre[2] <= NEAR_MM or float(normal @ centre) >= 0.0:
-            return  # behind the camera, or seen from the back
+            return None  # behind the camera, or seen from the back
         half = mk.size_mm / 2 * (self._bits + 2 * QUIET_MODULES) / self._bits
         corners = np.array([[-half, half, 0], [half, half, 0], [half, -half, 0], [-half, -half, 0]])
         pc = corners @ T[:3, :3].T + T[:3, 3]
         if np.any(pc[:, 2] <= NEAR_MM):
-            return
+            return None
         uv, _ = cv2.projectPoints(pc, np.zeros(3), np.zeros(3), self.K, self.dist)
-        dst = uv.reshape(4, 2)
-        h, w = img.shape
+        dst = np.asarray(uv.reshape(4, 2), dtype=np.float64)
+        h, w = self._background.shape
         x0, y0 = np.floor(dst.min(axis=0)).astype(int) - 1
         x1, y1 = np.ceil(dst.max(axis=0)).astype(int) + 2
-        x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+        x0, y0, x1, y1 = max(int(x0), 0), max(int(y0), 0), min(int(x1), w), min(int(y1), h)
+        if x1 <= x0 or y1 <= y0:
+            return None
+        side_px = float(np.linalg.norm(dst[1] - dst[0]))
+        return Placement((x0, y0, x1, y1), dst, self._texture(mk.id, side_px / (self._bits + 2 * QUIET_MODULES)))
+
+    def _paint(self, patch: npt.NDArray[np.float32], ox: int, oy: int, pl: Placement) -> None:
+        """Composites a placed marker into `patch`, whose top-left pixel is (ox, oy) in the frame."""
+        ph, pw = patch.shape
+        x0, y0, x1, y1 = max(pl.rect[0], ox), max(pl.rect[1], oy), min(pl.rect[2], ox + pw), min(pl.rect[3], oy + ph)
         if x1 <= x0 or y1 <= y0:
             return
-        side_px = float(np.linalg.norm(dst[1] - dst[0]))
-        tex = self._texture(mk.id, side_px / (self._bits + 2 * QUIET_MODULES))
+        tex = pl.tex
         n = tex.shape[0]
         # Texel centres are at integers, so the texture's outer edges are at -0.5 and n - 0.5.
         src = np.array([[-0.5, -0.5], [n - 0.5, -0.5], [n - 0.5, n - 0.5], [-0.5, n - 0.5]], dtype=np.float32)
-        H = cv2.getPerspectiveTransform(src, (dst - [x0, y0]).astype(np.float32))
+        H = cv2.getPerspectiveTransform(src, (pl.corners - [x0, y0]).astype(np.float32))
         size = (x1 - x0, y1 - y0)
         warped = cv2.warpPerspective(tex, H, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                                      borderValue=0)
         # Coverage of each pixel by the marker plate, for antialiased edges against the background.
         alpha = cv2.warpPerspective(np.ones_like(tex), H, size, flags=cv2.INTER_LINEAR,
                                     borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        roi = img[y0:y1, x0:x1]
+        roi = patch[y0 - oy:y1 - oy, x0 - ox:x1 - ox]
         roi *= 1.0 - alpha
         roi += warped
+
+
+Rect = tuple[int, int, int, int]  # x0, y0, x1, y1: pixel columns x0..x1-1, rows y0..y1-1
+
+
+@dataclass(frozen=True)
+class Placement:
+    rect: Rect
+    corners: FloatArray  # (4,2) the plate's projected corners, pixels
+    tex: npt.NDArray[np.float32]
+
+
+def pad(r: Rect, by: int, w: int, h: int) -> Rect:
+    """`r` grown by `by` pixels on every side, clipped to a w x h frame."""
+    return max(r[0] - by, 0), max(r[1] - by, 0), min(r[2] + by, w), min(r[3] + by, h)
+
+
+def merged(rects: Sequence[Rect]) -> list[Rect]:
+    """Rectangles with every overlapping pair replaced by their union, until none overlap."""
+    out = list(rects)
+    i = 0
+    while i < len(out):
+        a = out[i]
+        for j in range(i + 1, len(out)):
+            b = out[j]
+            if a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]:
+                out[i] = (min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3]))
+                del out[j]
+                i = 0  # the union may now overlap one already looked at
+                break
+        else:
+            i += 1
+    return out

@@ -33,6 +33,7 @@ from .detector import FiducialDetector, to_base
 from .health import Health
 from .link import DeviceLink
 from .suction import SuctionLoop
+from .tracker import Tracker
 
 log = logging.getLogger(__name__)
 
@@ -85,6 +86,8 @@ class CameraLoop:
         # The last image and what was made of it: a still scene's camera hands the same array again.
         self._image: Any = None
         self._obs: list[Any] = []
+        self._full = False  # whether the last image was searched in full
+        self.tracker = Tracker(detector, p.detector.full_frame_every)
         self._jpeg: tuple[Any, bytes | None] = (None, None)
         # Counts, logged at the end: frames taken as images, run through the detector, encoded as JPEG.
         self.taken = self.detected = self.encoded = 0
@@ -134,12 +137,16 @@ class CameraLoop:
             self._frame_pub.undeclare()
             self._det_pub.undeclare()
             renders = getattr(self.camera, "renders", None)
-            log.info("camera loop: %d frames taken, %s rendered, %d detected, %d JPEG encoded", self.taken,
-                     "-" if renders is None else renders, self.detected, self.encoded)
+            log.info("camera loop: %d frames taken, %s rendered, %d detected (%d searched in full, %d in windows), "
+                     "%d JPEG encoded", self.taken, "-" if renders is None else renders, self.detected,
+                     self.tracker.full, self.tracker.windowed, self.encoded)
 
     def _process(self, image: np.ndarray, stamp_ns: int, frame_seq: int) -> None:
-        if image is not self._image:
-            self._image, self._obs = image, self.detector.detect(image)
+        # A new image is searched where the tracker expects its markers; the same image again (a still
+        # scene) once more in full, so what a window missed is found in the next frame, then reused.
+        if image is not self._image or not self._full:
+            self._obs, self._full = self.tracker.detect(image, full=image is self._image)
+            self._image = image
             self.detected += 1
         obs = self._obs
         tip = self.tips.nearest(stamp_ns, int(self.p.tip_max_skew_s * 1e9))
@@ -167,7 +174,9 @@ class CameraLoop:
 
     def _publish_jpeg(self, image: np.ndarray, stamp_ns: int, frame_seq: int) -> None:
         if self._jpeg[0] is not image:
-            ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, self.p.jpeg_quality])
+            # Always a three-channel JPEG, whatever the camera delivers (a grey frame is the same picture).
+            bgr = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR) if image.ndim == 2 else image
+            ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, self.p.jpeg_quality])
             self._jpeg = (image, buf.tobytes() if ok else None)
             self.encoded += 1
         data = self._jpeg[1]

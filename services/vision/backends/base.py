@@ -24,7 +24,7 @@ class SensorError(RuntimeError):
 
 @dataclass(frozen=True)
 class Frame:
-    image: npt.NDArray[np.uint8]  # BGR, height x width x 3
+    image: npt.NDArray[np.uint8]  # BGR, height x width x 3, or grey, height x width
     stamp_ns: int  # when the image was taken
     seq: int  # the camera's frame counter
 

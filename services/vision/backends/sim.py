@@ -69,7 +69,10 @@ class _WorldFeed:
 
 
 class SimCamera(Camera):
-    """Renders the tip camera from the simulator's true camera and marker poses.
+    """Renders the tip camera from the simulator's true camera and marker poses, as grey frames.
+
+    The rendered scene is grey, so the frame is its one channel (what the detector reads): the tool head
+    makes the three-channel image only for the JPEG frames it publishes.
 
     A static scene (camera and marker poses exactly as in the last rendered frame) is not rendered again
     for `static_refresh_s`: the frame keeps the last image (the same array, so the tool head's detector and
@@ -108,7 +111,7 @@ class SimCamera(Camera):
                 or not 0 <= w.stamp_ns - self._rendered_ns < self.refresh_ns):
             to_cam = g.inv(g.unflat(w.robot.camera_pose_world))
             views = [MarkerView(mk.id, mk.size_mm, to_cam @ g.unflat(mk.pose_world)) for mk in w.markers]
-            self._image = self.renderer.render(views, w.stamp_ns * 1e-9)
+            self._image = self.renderer.render_gray(views, w.stamp_ns * 1e-9)
             self._scene, self._rendered_ns = scene, w.stamp_ns
             self.renders += 1
         image = self._image
