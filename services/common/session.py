@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 from pathlib import Path
 
 import msgspec
@@ -14,6 +15,21 @@ from . import tls
 log = logging.getLogger(__name__)
 
 MAX_LEASE_MS = 1000
+
+# Zenoh's runtime threads (ZENOH_RUNTIME, read once, when a process opens its first session). Its default is
+# five runtimes of their own (app, acc, tx, rx with two workers, net), and a link accepted on `acc` is
+# polled by acc's thread, which then wakes rx's: a hop per sample. Here acceptance, timers and the API's
+# futures run on the receive runtime (its two workers: one blocked, e.g. on the GIL in a callback, leaves the
+# other routing), and the transmit runtime stays apart (a receive blocked on a full transmit queue must never
+# wait for its own thread). Measured in the stack (docs/performance.md): the router 9.8 -> 7.2 % of a core
+# running, 4.2 -> 3.2 % idle; 3 threads fewer per process. An operator's own ZENOH_RUNTIME is kept.
+RUNTIME_ENV = "ZENOH_RUNTIME"
+RUNTIME = "(acc: (handover: rx), net: (handover: rx), app: (handover: rx))"
+
+
+def use_runtime() -> None:
+    """This process's Zenoh runtime threads: RUNTIME, unless ZENOH_RUNTIME says otherwise (before any session)."""
+    os.environ.setdefault(RUNTIME_ENV, RUNTIME)
 
 
 class BusConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
@@ -51,6 +67,7 @@ def zenoh_config(path: str | Path, connect: list[str] | None = None, listen: lis
     Secure (the default): every endpoint is tls/ and the session presents `role`'s certificate (mutual TLS).
     Insecure (`insecure=True` or SWAB_INSECURE=1): the file's tls/ endpoints become tcp/, loudly logged.
     """
+    use_runtime()  # every session and the embedded router come through here, before zenoh.open
     p = Path(path)
     if not p.is_file():
         raise BusError(f"zenoh config {p} does not exist")

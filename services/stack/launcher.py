@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import zenoh
 
@@ -22,6 +24,8 @@ from .config import Backend, RouterMode, StackConfig, service_config_path
 from .supervise import RestartPolicy, Supervisor
 
 log = logging.getLogger(__name__)
+
+TOKEN_CHANNEL = 1024  # token changes waiting for the reader: far above the stack's few dozen at start-up
 
 
 class StackError(RuntimeError):
@@ -58,25 +62,38 @@ class Stack:
         self.cv = threading.Condition()
         self.stopping = False
         self.supervisor: Supervisor | None = None
-        self._token_sub: object | None = None
-        self._task_sub: object | None = None
-        self.task_state: TaskState | None = None
+        self._token_sub: zenoh.Subscriber | None = None
+        self._task_sub: zenoh.Subscriber | None = None
+        self._task_state: TaskState | None = None
         self.audit: RouterAudit | None = None
 
-    def _on_token(self, sample: zenoh.Sample) -> None:
-        name = str(sample.key_expr).rsplit("/", 1)[-1]
-        with self.cv:
-            if sample.kind == zenoh.SampleKind.PUT:
-                self.alive.add(name)
-            else:
-                self.alive.discard(name)
-            self.cv.notify_all()
+    # The operator session's subscriptions hand their samples to channels, never to a Python callback: in
+    # this process Zenoh's receive thread is the router's (real-time, shared by every session here), and a
+    # callback would make it wait for the GIL, stalling all routing meanwhile.
+    def _watch_tokens(self, handler: Any) -> None:
+        """The token channel's reader (its own thread): token changes into `alive`, waking the condition."""
+        while True:
+            try:
+                sample = handler.recv()  # releases the GIL while it waits
+            except Exception:  # zenoh's ZError once the subscriber is undeclared: the channel is closed
+                return
+            name = str(sample.key_expr).rsplit("/", 1)[-1]
+            with self.cv:
+                if sample.kind == zenoh.SampleKind.PUT:
+                    self.alive.add(name)
+                else:
+                    self.alive.discard(name)
+                self.cv.notify_all()
 
-    def _on_task(self, sample: zenoh.Sample) -> None:
-        try:
-            self.task_state = decode(sample.payload.to_bytes(), TaskState)
-        except CodecError:
-            return
+    @property
+    def task_state(self) -> TaskState | None:
+        """The runner's latest state, decoded when asked (the status line, once a second), not per sample."""
+        sub = self._task_sub
+        sample = sub.try_recv() if sub is not None else None
+        if sample is not None:
+            with contextlib.suppress(CodecError):  # a bad sample keeps the last good state
+                self._task_state = decode(sample.payload.to_bytes(), TaskState)
+        return self._task_state
 
     def start(self) -> None:
         self.log_dir.mkdir(parents=True, exist_ok=True)
@@ -103,8 +120,11 @@ class Stack:
         except BusError as exc:
             raise StackError(f"cannot reach the {self.router_mode} router at {self.endpoint}: {exc}") from exc
         self._token_sub = self.session.liveliness().declare_subscriber(
-            self.keys.alive("*"), self._on_token, history=True)
-        self._task_sub = self.session.declare_subscriber(self.keys.task_state, self._on_task)
+            self.keys.alive("*"), zenoh.handlers.FifoChannel(TOKEN_CHANNEL), history=True)
+        threading.Thread(target=self._watch_tokens, args=(self._token_sub.handler,), name="tokens",
+                         daemon=True).start()
+        # Only the latest state matters to the status line: a one-slot ring, read when the line is made.
+        self._task_sub = self.session.declare_subscriber(self.keys.task_state, zenoh.handlers.RingChannel(1))
         for name in self.names:
             self.spawn(name)
         self._wait_all()
@@ -182,7 +202,7 @@ class Stack:
             codes[name] = self.procs[name].stop(self.cfg.stack.stop_timeout_s)
         for sub in (self._token_sub, self._task_sub):
             if sub is not None:
-                sub.undeclare()  # type: ignore[attr-defined]
+                sub.undeclare()  # closes its channel: the token reader ends
         self._token_sub = self._task_sub = None
         if self.session is not None:
             self.session.close()
