@@ -42,6 +42,9 @@ class MarkerRenderer:
         self.params = params
         self.K = np.array([[intr.fx_px, 0, intr.cx_px], [0, intr.fy_px, intr.cy_px], [0, 0, 1]], dtype=np.float64)
         self.dist = np.asarray(intr.dist, dtype=np.float64)
+        # Without distortion a projection is two multiplications: cv2.projectPoints costs more than that.
+        self._pinhole = not np.any(self.dist)
+        self._f, self._c = np.array([intr.fx_px, intr.fy_px]), np.array([intr.cx_px, intr.cy_px])
         self._dict = dictionary(dictionary_name)
         self._bits = int(self._dict.markerSize) + 2  # data bits plus the black border, in modules
         self._tex: dict[int, list[npt.NDArray[np.float32]]] = {}
@@ -87,9 +90,11 @@ class MarkerRenderer:
             q = QUIET_MODULES * MODULE_PX
             img = cv2.copyMakeBorder(img, q, q, q, q, cv2.BORDER_CONSTANT, value=255)
             base = (BLACK + (WHITE - BLACK) * (img.astype(np.float32) / 255.0)).astype(np.float32)
-            levels = [base]
-            while levels[-1].shape[0] > 2 * (self._bits + 2 * QUIET_MODULES):
-                levels.append(np.asarray(cv2.pyrDown(levels[-1]), dtype=np.float32))
+            grey = [base]
+            while grey[-1].shape[0] > 2 * (self._bits + 2 * QUIET_MODULES):
+                grey.append(np.asarray(cv2.pyrDown(grey[-1]), dtype=np.float32))
+            # Albedo and plate coverage as two channels of one texture: one warp gives both.
+            levels = [np.ascontiguousarray(np.dstack([t, np.ones_like(t)])) for t in grey]
             self._tex[marker_id] = levels
         k = int(np.clip(math.floor(math.log2(max(MODULE_PX / max(module_px, 1e-6), 1.0))), 0, len(levels) - 1))
         return levels[k]
@@ -149,8 +154,11 @@ class MarkerRenderer:
         pc = corners @ T[:3, :3].T + T[:3, 3]
         if np.any(pc[:, 2] <= NEAR_MM):
             return None
-        uv, _ = cv2.projectPoints(pc, np.zeros(3), np.zeros(3), self.K, self.dist)
-        dst = np.asarray(uv.reshape(4, 2), dtype=np.float64)
+        if self._pinhole:
+            dst = pc[:, :2] / pc[:, 2:] * self._f + self._c
+        else:
+            uv, _ = cv2.projectPoints(pc, np.zeros(3), np.zeros(3), self.K, self.dist)
+            dst = np.asarray(uv.reshape(4, 2), dtype=np.float64)
         h, w = self._background.shape
         x0, y0 = np.floor(dst.min(axis=0)).astype(int) - 1
         x1, y1 = np.ceil(dst.max(axis=0)).astype(int) + 2
@@ -172,14 +180,12 @@ class MarkerRenderer:
         src = np.array([[-0.5, -0.5], [n - 0.5, -0.5], [n - 0.5, n - 0.5], [-0.5, n - 0.5]], dtype=np.float32)
         H = cv2.getPerspectiveTransform(src, (pl.corners - [x0, y0]).astype(np.float32))
         size = (x1 - x0, y1 - y0)
+        # Albedo and coverage of each pixel by the marker plate (antialiased edges against the background).
         warped = cv2.warpPerspective(tex, H, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                                      borderValue=0)
-        # Coverage of each pixel by the marker plate, for antialiased edges against the background.
-        alpha = cv2.warpPerspective(np.ones_like(tex), H, size, flags=cv2.INTER_LINEAR,
-                                    borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         roi = patch[y0 - oy:y1 - oy, x0 - ox:x1 - ox]
-        roi *= 1.0 - alpha
-        roi += warped
+        roi *= 1.0 - warped[..., 1]
+        roi += warped[..., 0]
 
 
 Rect = tuple[int, int, int, int]  # x0, y0, x1, y1: pixel columns x0..x1-1, rows y0..y1-1

@@ -19,11 +19,10 @@ from services.common.clock import WallClock, make_clock
 from services.common.config import resolve
 from services.common.inbox import Inbox
 from services.common.keys import Keys
-from services.common.messages import CodecError, Sequencer, decode, encode
+from services.common.messages import Sequencer, encode
 from services.common.rate import RateTimer
-from services.common.runtime import ThrottledLog, stop_on_signals
+from services.common.runtime import stop_on_signals
 from services.common.safety import ALIVE, SafetyInputs
-from services.interfaces.kinematics import KinematicsState
 from services.interfaces.toolhead import Detection, Detections, FrameHeader
 from services.robot_model.robot import load_model
 
@@ -33,6 +32,7 @@ from .detector import FiducialDetector, to_base
 from .health import Health
 from .link import DeviceLink
 from .suction import SuctionLoop
+from .tips import TipBuffer
 from .tracker import Tracker
 
 log = logging.getLogger(__name__)
@@ -46,29 +46,6 @@ STATUS_CHECK_S = 0.05
 
 def _flat(T: np.ndarray) -> list[float]:
     return [float(v) for v in np.asarray(T).reshape(-1)]
-
-
-class TipBuffer:
-    """Recent tip poses by stamp, so each frame is paired with the tip pose of its own moment."""
-
-    def __init__(self, n: int = 256) -> None:
-        self._buf: collections.deque[tuple[int, np.ndarray]] = collections.deque(maxlen=n)
-        self._lock = threading.Lock()
-
-    def add(self, stamp_ns: int, tip: np.ndarray) -> None:
-        with self._lock:
-            self._buf.append((stamp_ns, tip))
-
-    def nearest(self, stamp_ns: int, max_skew_ns: int) -> tuple[int, np.ndarray] | None:
-        with self._lock:
-            if not self._buf:
-                return None
-            best = min(self._buf, key=lambda e: abs(e[0] - stamp_ns))
-        return best if abs(best[0] - stamp_ns) <= max_skew_ns else None
-
-    def latest_stamp(self) -> int | None:
-        with self._lock:
-            return self._buf[-1][0] if self._buf else None
 
 
 class CameraLoop:
@@ -196,26 +173,24 @@ class VisionService:
                  detector: FiducialDetector, camera_on_tip: np.ndarray) -> None:
         self.p = cfg.vision
         self.node = node
-        self.tips = TipBuffer()
+        # Stamps are compared with the local clock only when it is the wall clock: a simulated clock is
+        # driven by whoever owns it, and nothing drives this service's.
+        window_ns = int(self.p.stamp_window_s * 1e9) if isinstance(node.clock, WallClock) else None
+        self.tips = TipBuffer(node.clock, window_ns, self.p.stamp_window_s)
         self.health = Health(self.p.camera_name, type(camera).__name__, type(sensor).__name__,
                              self.p.frame_timeout_s, self.p.reading_timeout_s)
         self.safety = SafetyInputs(node, self.p.deadman_s, log)
         self.camera_loop = CameraLoop(self.p, node, camera, detector, camera_on_tip, self.tips, self.health)
         self.suction = SuctionLoop(self.p, node, sensor, self.health, self.safety)
         self._status_seq = Sequencer()
-        # Stamps are compared with the local clock only when it is the wall clock: a simulated clock is
-        # driven by whoever owns it, and nothing drives this service's.
-        self._window_ns = int(self.p.stamp_window_s * 1e9) if isinstance(node.clock, WallClock) else None
-        self._bad_kin = ThrottledLog(log, "kinematics state rejected")
-        self._late_kin = ThrottledLog(log, "kinematics state outside the stamp window rejected")
-        self.inbox = Inbox(node, {"kin": self._on_kinematics, ALIVE: self.safety.on_token, "suction": self._on_suction,
-                                  "clear": self._on_clear}, log)
+        self.inbox = Inbox(node, {ALIVE: self.safety.on_token, "suction": self._on_suction, "clear": self._on_clear},
+                           log)
 
     def declare(self) -> None:
         k = self.node.keys
         # E-stop and heartbeats raw (services/common/safety.py): the sensor loop takes the e-stop flag.
         self.safety.declare()
-        self.node.subscribe(k.kinematics_state, "kin")
+        self.node.on_sample(k.kinematics_state, self.tips.on_sample)  # raw: decoded by the camera thread
         self.node.queryable(k.tool_suction_cmd, "suction")
         self.node.queryable(k.safety_clear, "clear")  # the operator's clear of the suction's e-stop latch
 
@@ -264,20 +239,6 @@ class VisionService:
             self.suction.clears.put_nowait(query)
         except queue.Full:
             self.suction.clear_intake.refuse(query, None, "busy", "too many clears queued; nothing was cleared")
-
-    def _on_kinematics(self, sample: zenoh.Sample) -> None:
-        try:
-            ks = decode(sample.payload.to_bytes(), KinematicsState)
-        except CodecError as exc:
-            self._bad_kin(exc)
-            return
-        if self._window_ns is not None:
-            skew = ks.stamp_ns - self.node.clock.now_ns()
-            if abs(skew) > self._window_ns:
-                self._late_kin(f"stamp {skew * 1e-9:+.3f} s from the local clock "
-                               f"(window +-{self.p.stamp_window_s} s)")
-                return
-        self.tips.add(ks.stamp_ns, np.reshape(ks.tip_pose, (4, 4)))
 
 
 def main(cfg: VisionConfig, config_path: str = "configs/vision.toml") -> None:
