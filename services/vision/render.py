@@ -19,6 +19,7 @@ MODULE_PX = 16  # texture resolution of the finest mip level, pixels per marker 
 QUIET_MODULES = 1  # white border around the black square, in modules (detectors need it)
 NEAR_MM = 15.0
 BLACK, WHITE, TABLE = 0.06, 0.88, 0.45  # albedos
+FIXED = 64  # fixed-point steps per grey level of the full-frame sums (int16: up to 511 grey levels)
 
 
 @dataclass(frozen=True)
@@ -67,18 +68,21 @@ class MarkerRenderer:
         # background of a frame is gain * (BV + cos(ang) * BVX + sin(ang) * BVY).
         sharp = self._background
         blurred = cv2.GaussianBlur(sharp, (0, 0), params.blur_sigma_px) if params.blur_sigma_px > 0 else sharp
-        self._bv, self._bvx, self._bvy = (np.asarray(blurred * t, dtype=np.float32)
+        # The full-frame sums are in 1/FIXED grey levels as int16 (a frame's passes move half the memory
+        # of float32 and cost 2.5x less; the rounding is under 1/100 of a grey level).
+        self._bv, self._bvx, self._bvy = (np.asarray(np.rint(blurred * t * FIXED), dtype=np.int16)
                                           for t in (self._v255, self._vx255, self._vy255))
         # Context a marker patch needs around it for its blur to equal the full frame's (kernel radius).
         self._pad = math.ceil(4.0 * params.blur_sigma_px) + 1
-        self._lit = np.empty((h, w), dtype=np.float32)
-        self._zeros = np.zeros((h, w), dtype=np.float32)
+        self._lit = np.empty((h, w), dtype=np.int16)
+        self._zeros = np.zeros((h, w), dtype=np.int16)
         # Sensor noise: a window at a random offset into a bank twice the frame's size, drawn once. Each
         # frame's noise is i.i.d. Gaussian per pixel and a pixel's noise changes from frame to frame; drawing
         # a fresh field every frame cost a quarter of the render.
-        self._noise_bank = np.empty(2 * h * w, dtype=np.float32)
+        bank = np.zeros(2 * h * w, dtype=np.float32)
         if params.noise_sigma > 0:
-            cv2.randn(self._noise_bank, np.float64(0.0), np.float64(params.noise_sigma))  # type: ignore[call-overload]
+            cv2.randn(bank, np.float64(0.0), np.float64(params.noise_sigma))  # type: ignore[call-overload]
+        self._noise_bank = np.asarray(np.rint(bank * FIXED), dtype=np.int16)
 
     # --- textures -------------------------------------------------------------------------------
     def _texture(self, marker_id: int, module_px: float) -> npt.NDArray[np.float32]:
@@ -134,14 +138,15 @@ class MarkerRenderer:
                 patch = cv2.GaussianBlur(patch, (0, 0), p.blur_sigma_px)
             light = cv2.addWeighted(self._vx255[y0:y1, x0:x1], gc, self._vy255[y0:y1, x0:x1], gs, 0.0)
             cv2.scaleAdd(self._v255[y0:y1, x0:x1], gain, light, dst=light)
-            cv2.multiply(patch[y0 - Y0:y1 - Y0, x0 - X0:x1 - X0], light, dst=lit[y0:y1, x0:x1])
+            lit[y0:y1, x0:x1] = cv2.multiply(patch[y0 - Y0:y1 - Y0, x0 - X0:x1 - X0], light, scale=FIXED,
+                                             dtype=cv2.CV_16S)
         if p.noise_sigma > 0:
             k = int(self._rng.integers(0, h * w))
             noise = self._noise_bank[k:k + h * w].reshape(h, w)
         else:
             noise = self._zeros
         # Saturated to 0..255; the -0.5 makes the rounding conversion truncate, as np.clip + astype did.
-        return np.asarray(cv2.addWeighted(lit, 1.0, noise, 1.0, -0.5, dtype=cv2.CV_8U), dtype=np.uint8)
+        return np.asarray(cv2.addWeighted(lit, 1.0 / FIXED, noise, 1.0 / FIXED, -0.5, dtype=cv2.CV_8U), dtype=np.uint8)
 
     def _place(self, mk: MarkerView) -> Placement | None:
         """Where a marker lands in the frame (its bounding rectangle, corners and mip level), or None."""
