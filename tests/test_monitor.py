@@ -301,27 +301,27 @@ def test_log_sample_for_replay_and_bad_input(tmp_path):
 
 
 def test_a_body_at_rest_is_drawn_once(tmp_path):
-    """Kinematics states with the angles last drawn redraw the body only at body_rest_hz (2 Hz; the view keeps
+    """Kinematics states with the angles last drawn redraw the body only at body_rest_hz (0.5 Hz; the view keeps
     the latest); the tip and tool frames are still logged per state."""
     path = tmp_path / "rest.rrd"
     rec = rr.RecordingStream("cruciswab-test", recording_id="rest")
     rec.set_sinks(rr.FileSink(str(path)))
     t0 = 1_700_000_000_000_000_000
     still = kin_state(3, t0)
-    for i in range(30):  # 1.2 s at 25 Hz
+    for i in range(63):  # 2.5 s at 25 Hz
         st = KinematicsState(**{f: getattr(still, f) for f in still.__struct_fields__})
         st.stamp_ns, st.seq = t0 + i * 40_000_000, i
         assert log_sample(rec, "kinematics/state", encode(st), st.stamp_ns)
-    assert log_sample(rec, "kinematics/state", encode(kin_state(4, t0 + 30 * 40_000_000)), t0)
+    assert log_sample(rec, "kinematics/state", encode(kin_state(4, t0 + 63 * 40_000_000)), t0)
     rec.flush()
     rec.disconnect()
     rows = rrd_rows(path)
-    assert rows["world/robot/sheets"] == 3 + 1  # at rest at 0, 0.52 and 1.04 s (2 Hz), then the one that moved
-    assert rows["world/robot/tip"] == 31
+    assert rows["world/robot/sheets"] == 2 + 1  # at rest at 0 and 2.0 s (0.5 Hz), then the one that moved
+    assert rows["world/robot/tip"] == 64
 
 
 def test_a_stream_at_rest_is_logged_at_rest_hz_and_a_change_at_once(start_service, session, keys, tmp_path):
-    """Motor states that differ only in stamp and seq are logged at rest_hz (2 Hz by their stamps); the first
+    """Motor states that differ only in stamp and seq are logged at rest_hz (1 Hz by their stamps); the first
     one that differs is logged at once, and so is every task event."""
     start_service("monitor", every_sample(tmp_path), extra=["--save", str(tmp_path / "rest.rrd"), "--no-serve",
                                                             "--no-spawn"])
@@ -329,10 +329,10 @@ def test_a_stream_at_rest_is_logged_at_rest_hz_and_a_change_at_once(start_servic
     put(session, keys.motors_state, encode(motor_state(2, stamp0 - 10**9)))
     wait_logged(session, {"motors/state": 1})  # the subscription is live: no state of the burst is lost
     still = motor_state(3, stamp0)
-    for i in range(100):  # 0.99 s of states 10 ms apart: logged at 0 and 0.5 s
+    for i in range(200):  # 1.99 s of states 10 ms apart: logged at 0 and 1.0 s
         put(session, keys.motors_state, encode(msgspec.structs.replace(still, stamp_ns=stamp0 + i * 10_000_000,
                                                                        seq=i)))
-    put(session, keys.motors_state, encode(motor_state(4, stamp0 + 100 * 10_000_000)))  # it moved
+    put(session, keys.motors_state, encode(motor_state(4, stamp0 + 200 * 10_000_000)))  # it moved
     wait_logged(session, {"motors/state": 1 + 2 + 1})
     put(session, keys.task_events, encode(TaskEvent(stamp_ns=stamp0, seq=0, kind=TaskEventKind.NOTE, reason="x")))
     st = wait_logged(session, {"task/events": 1})  # queued behind every motor state: all of them handled

@@ -26,7 +26,7 @@ class BodyParams(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     connector_radius_mm: BodyMm = 21.0  # paper sec. 2: "a radius of 21 mm"
     segments_per_section: Annotated[int, msgspec.Meta(ge=1, le=64)] = 8
     body_max_hz: Annotated[float, msgspec.Meta(gt=0.0, le=1000.0)] = 15.0  # the tip frames keep the full rate
-    body_rest_hz: Annotated[float, msgspec.Meta(gt=0.0, le=1000.0)] = 2.0  # a body at rest (same angles)
+    body_rest_hz: Annotated[float, msgspec.Meta(gt=0.0, le=1000.0)] = 0.5  # a body at rest (same angles)
     # The cup and the swab, as configs/station.toml [cup] radius_mm and [swab] (lengths come from robot.toml).
     cup_radius_mm: BodyMm = 5.0
     swab_shaft_diameter_mm: BodyMm = 2.5
@@ -39,9 +39,15 @@ THINNABLE = frozenset({"motors/state", "kinematics/state", "sim/world", "base/st
                        "tool/suction/state", "tool/detections"})
 # Their default ceilings (Hz): what a person watching can follow (the sources run at 30-100 Hz). Each logged
 # sample costs the monitor 1-8 ms of rerun encoding, so these set its CPU; the recorder keeps every sample.
-DEFAULT_RATES = {"motors/state": 10.0, "kinematics/state": 20.0, "sim/world": 5.0, "base/state": 10.0,
-                 "tool/force": 15.0, "tool/suction/state": 10.0, "tool/detections": 5.0}
+DEFAULT_RATES = {"motors/state": 5.0, "kinematics/state": 20.0, "sim/world": 5.0, "base/state": 5.0,
+                 "tool/force": 10.0, "tool/suction/state": 5.0, "tool/detections": 5.0}
 RateHz = Annotated[float, msgspec.Meta(gt=0.0, le=10_000.0)]
+# Readings that carry sensor noise are never equal from sample to sample, so they would never be "at rest":
+# per stream and field, a change up to this much from the value last logged still counts as rest (about
+# 5 sigma of the sensors' noise, configs/vision.toml noise_n 0.01 N and noise_kpa 0.1 kPa; the task's
+# force and seal thresholds are 10-100 times larger). Any larger change is logged at once.
+DEFAULT_REST_TOLERANCE = {"tool/force": {"force_n": 0.05}, "tool/suction/state": {"pressure_kpa": 0.5}}
+Tolerance = Annotated[float, msgspec.Meta(ge=0.0, le=1_000.0)]
 
 
 class MonitorParams(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
@@ -59,7 +65,7 @@ class MonitorParams(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     grpc_port: Port = 9877
     web_port: Port = 9090
     web_viewer: bool = True  # with `serve`: also host the web viewer over HTTP
-    server_memory_limit: str = "512MiB"  # the gRPC server drops the oldest data beyond this
+    server_memory_limit: str = "64MiB"  # the gRPC server drops the oldest data beyond this (its memory)
     viewer_executable: str = ""  # "" = the `rerun` that ships with rerun-sdk
     # Inputs.
     station: str = "configs/station.toml"  # static scene; a missing file only skips the station
@@ -73,11 +79,19 @@ class MonitorParams(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     max_rate_hz: Annotated[float, msgspec.Meta(ge=0.0, le=10_000.0)] = 100.0
     # A state stream at rest (the sample equal to the last one logged but for its stamps and counters) is
     # logged at most this often (0 = every sample); any change is logged at once.
-    rest_hz: Annotated[float, msgspec.Meta(ge=0.0, le=10_000.0)] = 2.0
+    rest_hz: Annotated[float, msgspec.Meta(ge=0.0, le=10_000.0)] = 1.0
+    # Per stream (THINNABLE keys) and numeric field: a change this small from the value last logged is still
+    # rest (sensor noise). {} = exact equality only.
+    rest_tolerance: dict[str, dict[str, Tolerance]] = msgspec.field(
+        default_factory=lambda: {k: dict(v) for k, v in DEFAULT_REST_TOLERANCE.items()})
     # Per-stream ceilings (key suffix -> Hz), applied by Zenoh on the monitor's own session (downsampling on
     # ingress, by receive time) before a sample reaches Python: a thinned sample costs no callback, no copy
     # and no decode. Only THINNABLE keys; {} = none (every sample reaches the stamp check above).
     rates: dict[str, RateHz] = msgspec.field(default_factory=lambda: dict(DEFAULT_RATES))
+    # Zenoh shared memory on the monitor's own session. Off: the router copies what it forwards into the
+    # socket instead, so the monitor maps none of the publishers' 16 MiB pools (each one's touched pages
+    # counted in its memory); it consumes a few MB/s, where the copy costs nothing that shows.
+    shared_memory: bool = False
     # Bounded backlog: a monitor that falls behind drops new samples (counted) instead of lagging further.
     inbox_size: Annotated[int, msgspec.Meta(ge=10, le=1_000_000)] = 2000
     drain_timeout_s: Annotated[float, msgspec.Meta(ge=0.0, le=60.0)] = 2.0
@@ -106,7 +120,38 @@ def load_config(path: str) -> MonitorConfig:
     if bad:
         raise ValueError(f"config {path}: monitor.rates may thin only the periodic state streams "
                          f"{sorted(THINNABLE)}, not {bad}")
+    check_tolerance(path, cfg.monitor.rest_tolerance)
     return cfg
+
+
+def check_tolerance(path: str, tolerance: dict[str, dict[str, float]]) -> None:
+    """Only periodic state streams, and only their numeric fields, may have a rest tolerance."""
+    from services.interfaces import topics  # the registry: here only, the config module stays light
+
+    for suffix, fields in tolerance.items():
+        if suffix not in THINNABLE:
+            raise ValueError(f"config {path}: monitor.rest_tolerance is for the periodic state streams "
+                             f"{sorted(THINNABLE)}, not {suffix!r}")
+        typ = topics.BY_SUFFIX[suffix].type
+        assert typ is not None  # every THINNABLE stream is a typed message
+        numeric = {f.name for f in msgspec.structs.fields(typ) if _base(f.type) in (float, int)}
+        bad = sorted(set(fields) - numeric)
+        if bad:
+            raise ValueError(f"config {path}: monitor.rest_tolerance.{suffix!r}: no numeric field {bad} "
+                             f"(has {sorted(numeric)})")
+
+
+def _base(t: object) -> object:
+    """The plain type of an Annotated[...] field (bool and enums are not numeric here)."""
+    return getattr(t, "__origin__", t)
+
+
+def session_settings(p: MonitorParams, prefix: str) -> dict[str, str]:
+    """The monitor's own Zenoh session settings: the ingress thinning, and shared memory on or off."""
+    out = downsampling(prefix, p.rates)
+    if not p.shared_memory:
+        out["transport/shared_memory/enabled"] = "false"
+    return out
 
 
 def downsampling(prefix: str, rates: dict[str, float]) -> dict[str, str]:

@@ -22,7 +22,7 @@ from services.interfaces import topics
 from services.interfaces.monitor import MonitorStats
 
 from .body import load_view
-from .config import THINNABLE, MonitorConfig, downsampling
+from .config import THINNABLE, MonitorConfig, session_settings
 from .handlers import HANDLERS, MonitorLogger
 from .layout import blueprint, static_scene
 from .sinks import Sinks
@@ -42,10 +42,10 @@ IDLE_WAIT_S = 0.5  # the loop's longest sleep with nothing queued (it wakes at o
 _VOLATILE = frozenset({"seq", "rate_hz", "overruns"})
 
 
-def rest_content(msg: msgspec.Struct) -> tuple[Any, ...]:
-    """A sample's content but for its stamps and counters: equal for two samples of a stream at rest."""
+def rest_content(msg: msgspec.Struct, tolerated: Any = ()) -> tuple[Any, ...]:
+    """A sample's content but for its stamps, counters and `tolerated` fields: equal for two samples at rest."""
     return tuple(getattr(msg, f) for f in msg.__struct_fields__
-                 if f not in _VOLATILE and not f.endswith(("_ns", "_seq")))
+                 if f not in _VOLATILE and f not in tolerated and not f.endswith(("_ns", "_seq")))
 
 
 def frame_stamp(header: bytes | None, default_ns: int) -> int:
@@ -98,8 +98,11 @@ class MonitorService:
         self._period_ns = int(1e9 / self.p.max_rate_hz) if self.p.max_rate_hz > 0 else 0
         self._last_stamp: dict[str, int] = {}
         self._rest_ns = int(1e9 / self.p.rest_hz) if self.p.rest_hz > 0 else 0
-        self._rest: dict[str, tuple[tuple[Any, ...], int]] = {}  # per stream: content and stamp last logged
-        self.rested = 0  # samples of a stream at rest not logged (rest_hz)
+        # per stream: content, tolerated values and stamp last logged
+        self._rest: dict[str, tuple[tuple[Any, ...], tuple[float, ...], int]] = {}
+        self._tolerance = self.p.rest_tolerance
+        self.rested = 0  # samples of a stream at rest not logged (rest_hz), camera frames included
+        self._last_jpeg: tuple[bytes, int] | None = None  # the frame last logged and its stamp
         self._stats_q: Any = None
 
     def declare(self) -> None:
@@ -208,12 +211,16 @@ class MonitorService:
         self.logger.log_sample(tag, payload, time.time_ns())
 
     def _at_rest(self, tag: str, msg: Any) -> bool:
-        """The same content as the sample last logged, less than 1 / rest_hz after it (by source stamp)."""
-        content = rest_content(msg)
+        """The same content as the sample last logged (each tolerated field within its tolerance of the value
+        logged), less than 1 / rest_hz after it (by source stamp)."""
+        tol = self._tolerance.get(tag, {})
+        content = rest_content(msg, tol)
+        values = tuple(float(getattr(msg, f)) for f in tol)
         last = self._rest.get(tag)
-        if last is not None and last[0] == content and 0 <= msg.stamp_ns - last[1] < self._rest_ns:
+        if (last is not None and last[0] == content and 0 <= msg.stamp_ns - last[2] < self._rest_ns
+                and all(abs(v - w) <= t for v, w, t in zip(values, last[1], tol.values(), strict=True))):
             return True
-        self._rest[tag] = (content, msg.stamp_ns)
+        self._rest[tag] = (content, values, msg.stamp_ns)
         return False
 
     def _camera(self, force: bool = False) -> None:
@@ -228,7 +235,16 @@ class MonitorService:
         self.skipped_camera += len(frames) - 1
         self._last_camera = now
         payload, header, recv_ns = frames[-1]
-        self.logger.log_sample(CAMERA, payload, frame_stamp(header, recv_ns))
+        stamp = frame_stamp(header, recv_ns)
+        # A still scene's frames are one JPEG under new stamps (the tool head reuses it): the view already
+        # shows it, so it is logged again only at rest_hz, like any stream at rest; a new image at once.
+        last = self._last_jpeg
+        if (not force and self._rest_ns and last is not None and last[0] == payload
+                and 0 <= stamp - last[1] < self._rest_ns):
+            self.rested += 1
+            return
+        self._last_jpeg = (payload, stamp)
+        self.logger.log_sample(CAMERA, payload, stamp)
 
     def stats(self) -> MonitorStats:
         lg = self.logger
@@ -268,7 +284,7 @@ def main(cfg: MonitorConfig, config_path: str) -> None:
     sinks = Sinks(p, blueprint())
     try:
         static_scene(sinks.rec, p.station or None, view)
-        node = Node(SERVICE, cfg.bus, inbox_size=p.inbox_size, settings=downsampling(cfg.bus.prefix, p.rates))
+        node = Node(SERVICE, cfg.bus, inbox_size=p.inbox_size, settings=session_settings(p, cfg.bus.prefix))
         svc = MonitorService(cfg, node, sinks)
         try:
             svc.declare()
