@@ -64,6 +64,7 @@ class CameraLoop:
         self._image: Any = None
         self._obs: list[Any] = []
         self._full = False  # whether the last image was searched in full
+        self._dets: tuple[Any, Any, list[Detection]] = (None, None, [])  # observations, tip pose -> detections
         self.tracker = Tracker(detector, p.detector.full_frame_every)
         self._jpeg: tuple[Any, bytes | None] = (None, None)
         # Counts, logged at the end: frames taken as images, run through the detector, encoded as JPEG.
@@ -135,15 +136,19 @@ class CameraLoop:
             return
         self.health.set_kinematics(None)
         tip_stamp, T_tip = tip
-        dets = [
-            Detection(
-                object_id=o.object_id, marker_id=o.marker_id,
-                pose_base=_flat(to_base(T_tip, self.camera_on_tip, o.T_cam_marker)), pose_camera=_flat(o.T_cam_marker),
-                reprojection_error_px=min(o.reprojection_error_px, 10_000.0),
-                range_mm=float(np.linalg.norm(o.T_cam_marker[:3, 3])),
-            )
-            for o in obs
-        ]
+        # The same observations from the same tip pose (a still scene, an arm at rest) give the same
+        # detections: only the message's stamps and sequence numbers are new.
+        if self._dets[0] is not obs or not np.array_equal(self._dets[1], T_tip):
+            self._dets = (obs, T_tip, [
+                Detection(
+                    object_id=o.object_id, marker_id=o.marker_id,
+                    pose_base=_flat(to_base(T_tip, self.camera_on_tip, o.T_cam_marker)),
+                    pose_camera=_flat(o.T_cam_marker), reprojection_error_px=min(o.reprojection_error_px, 10_000.0),
+                    range_mm=float(np.linalg.norm(o.T_cam_marker[:3, 3])),
+                )
+                for o in obs
+            ])
+        dets = self._dets[2]
         self._det_pub.put(encode(Detections(
             stamp_ns=stamp_ns, seq=self._det_seq.next(), frame_stamp_ns=stamp_ns, frame_seq=frame_seq,
             tip_stamp_ns=tip_stamp, camera=self.p.camera_name, detections=dets,
