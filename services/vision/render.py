@@ -14,6 +14,7 @@ from .config import Intrinsics, RenderParams
 
 FloatArray = npt.NDArray[np.float64]
 Image = npt.NDArray[np.uint8]
+Texture = tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]  # albedo, coverage (ones)
 
 MODULE_PX = 16  # texture resolution of the finest mip level, pixels per marker module
 QUIET_MODULES = 1  # white border around the black square, in modules (detectors need it)
@@ -48,7 +49,7 @@ class MarkerRenderer:
         self._f, self._c = np.array([intr.fx_px, intr.fy_px]), np.array([intr.cx_px, intr.cy_px])
         self._dict = dictionary(dictionary_name)
         self._bits = int(self._dict.markerSize) + 2  # data bits plus the black border, in modules
-        self._tex: dict[int, list[npt.NDArray[np.float32]]] = {}
+        self._tex: dict[int, list[Texture]] = {}
         self._rng = np.random.default_rng(params.seed)
         w, h = intr.width_px, intr.height_px
         # A table-like background: low-frequency albedo texture, fixed for the camera's lifetime.
@@ -85,7 +86,7 @@ class MarkerRenderer:
         self._noise_bank = np.asarray(np.rint(bank * FIXED), dtype=np.int16)
 
     # --- textures -------------------------------------------------------------------------------
-    def _texture(self, marker_id: int, module_px: float) -> npt.NDArray[np.float32]:
+    def _texture(self, marker_id: int, module_px: float) -> Texture:
         """The marker with its quiet zone, at the mip level just finer than the projected size."""
         levels = self._tex.get(marker_id)
         if levels is None:
@@ -97,8 +98,9 @@ class MarkerRenderer:
             grey = [base]
             while grey[-1].shape[0] > 2 * (self._bits + 2 * QUIET_MODULES):
                 grey.append(np.asarray(cv2.pyrDown(grey[-1]), dtype=np.float32))
-            # Albedo and plate coverage as two channels of one texture: one warp gives both.
-            levels = [np.ascontiguousarray(np.dstack([t, np.ones_like(t)])) for t in grey]
+            # Albedo and plate coverage (all ones) per level: two one-channel warps cost a seventh of one
+            # two-channel warp (OpenCV vectorises the one-channel float case only).
+            levels = [(t, np.ones_like(t)) for t in grey]
             self._tex[marker_id] = levels
         k = int(np.clip(math.floor(math.log2(max(MODULE_PX / max(module_px, 1e-6), 1.0))), 0, len(levels) - 1))
         return levels[k]
@@ -180,17 +182,17 @@ class MarkerRenderer:
         if x1 <= x0 or y1 <= y0:
             return
         tex = pl.tex
-        n = tex.shape[0]
+        n = tex[0].shape[0]
         # Texel centres are at integers, so the texture's outer edges are at -0.5 and n - 0.5.
         src = np.array([[-0.5, -0.5], [n - 0.5, -0.5], [n - 0.5, n - 0.5], [-0.5, n - 0.5]], dtype=np.float32)
         H = cv2.getPerspectiveTransform(src, (pl.corners - [x0, y0]).astype(np.float32))
         size = (x1 - x0, y1 - y0)
         # Albedo and coverage of each pixel by the marker plate (antialiased edges against the background).
-        warped = cv2.warpPerspective(tex, H, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                                     borderValue=0)
+        warped, alpha = (cv2.warpPerspective(t, H, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                                             borderValue=0) for t in tex)
         roi = patch[y0 - oy:y1 - oy, x0 - ox:x1 - ox]
-        roi *= 1.0 - warped[..., 1]
-        roi += warped[..., 0]
+        roi *= 1.0 - alpha
+        roi += warped
 
 
 Rect = tuple[int, int, int, int]  # x0, y0, x1, y1: pixel columns x0..x1-1, rows y0..y1-1
@@ -200,7 +202,7 @@ Rect = tuple[int, int, int, int]  # x0, y0, x1, y1: pixel columns x0..x1-1, rows
 class Placement:
     rect: Rect
     corners: FloatArray  # (4,2) the plate's projected corners, pixels
-    tex: npt.NDArray[np.float32]
+    tex: Texture
 
 
 def pad(r: Rect, by: int, w: int, h: int) -> Rect:
