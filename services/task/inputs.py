@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from typing import Any
 
 import zenoh
@@ -14,14 +15,16 @@ from services.common.runtime import ThrottledLog
 from services.interfaces import topics
 
 from .window import StampWindow
-from .world import World
+from .world import KinAngles, World
 
 log = logging.getLogger(__name__)
 
 
 def SUBSCRIPTIONS(k: Keys) -> list[tuple[str, str]]:
-    """(key, inbox tag) of every input: the streams below and the e-stop."""
-    return [(f"{k.prefix}/{suffix}", tag) for tag, (suffix, _, _) in STREAMS.items()] + [(k.safety_estop, "estop")]
+    """(key, inbox tag) of every input subscribed for the runner's whole life: the streams below but the
+    on-demand ones, and the e-stop."""
+    return [(f"{k.prefix}/{suffix}", tag) for tag, (suffix, _, _) in STREAMS.items()
+            if tag not in ON_DEMAND] + [(k.safety_estop, "estop")]
 
 
 def declare(node: Any) -> None:
@@ -47,6 +50,62 @@ STREAMS: dict[str, tuple[str, str | None, str | None]] = {
     "detections": ("tool/detections", None, None),
 }
 TYPES: dict[str, Any] = {tag: topics.BY_SUFFIX[suffix].type for tag, (suffix, _, _) in STREAMS.items()}
+# What the World keeps of an input, where that is less than the decoded message (validated whole either way).
+KEEP: dict[str, Callable[[Any], Any]] = {"kin_state": KinAngles.of}
+# Inputs subscribed only while a step needs them (OnDemand): the tool head detects only while someone
+# subscribes to tool/detections, and each detection costs the runner a Zenoh hop, a wake-up and a decode.
+ON_DEMAND: frozenset[str] = frozenset({"detections"})
+
+# (key, inbox tag) -> a function that undeclares the subscription: how OnDemand subscribes (tests replace it).
+Subscribe = Callable[[str, str], Callable[[], None]]
+
+
+def zenoh_subscribe(node: Any) -> Subscribe:
+    """Subscriptions on the node's session whose callbacks only enqueue, as Node.subscribe's do."""
+    def subscribe(key: str, tag: str) -> Callable[[], None]:
+        sub = node.session.declare_subscriber(key, lambda s: node._enqueue(tag, s))
+        return sub.undeclare
+    return subscribe
+
+
+class OnDemand:
+    """One input subscribed only while `want(True)`: declared at the first want, undeclared at the first
+    unwant (and at close). Samples already in the inbox are still decoded as usual."""
+
+    def __init__(self, subscribe: Subscribe, key: str, tag: str) -> None:
+        self._subscribe, self.key, self.tag = subscribe, key, tag
+        self._undeclare: Callable[[], None] | None = None
+        self.declared = 0  # how many times it was subscribed (tests, logs)
+
+    @property
+    def active(self) -> bool:
+        return self._undeclare is not None
+
+    def want(self, on: bool) -> None:
+        if on and self._undeclare is None:
+            self._undeclare = self._subscribe(self.key, self.tag)
+            self.declared += 1
+            log.debug("subscribed to %s", self.key)
+        elif not on and self._undeclare is not None:
+            undeclare, self._undeclare = self._undeclare, None
+            try:
+                undeclare()
+            except Exception as exc:  # a closed session at shutdown: nothing left to undeclare
+                log.debug("undeclaring %s failed: %s", self.key, exc)
+            log.debug("unsubscribed from %s", self.key)
+
+    def close(self) -> None:
+        self.want(False)
+
+
+def detections_feed(node: Any, subscribe: Subscribe | None = None) -> OnDemand:
+    """tool/detections, wanted while a step that locates runs (steps.DETECTING), from the step's start: well
+    before the mark its locate starts from (after arriving at the station), so the locate sees every frame
+    stamped after that mark, as with a permanent subscription. A node without a session (in-process tests)
+    has its inputs delivered by the test itself."""
+    if subscribe is None:
+        subscribe = zenoh_subscribe(node) if hasattr(node, "session") else lambda _k, _t: lambda: None
+    return OnDemand(subscribe, node.keys.tool_detections, "detections")
 
 
 def _frame_stamp(fd: Any) -> int:
@@ -89,6 +148,8 @@ class Inputs:
         if not self.window.accept(msg.stamp_ns, tag):
             return False
         w.stamp(msg.stamp_ns)
+        if (keep := KEEP.get(tag)) is not None:
+            msg = keep(msg)
         if latest is not None:
             setattr(w, latest, msg)
         if hist is not None:

@@ -28,7 +28,7 @@ from .config import TaskParams
 from .context import RunContext, Services
 from .engine import StepEngine
 from .heartbeat import HeartbeatThread, Liveness
-from .inputs import Inputs, declare
+from .inputs import Inputs, declare, detections_feed
 from .inventory import Inventory
 from .ledger import Ledger
 from .machine import ACTIVE, SEQUENCE, STEPPING, Procedure, build_machine
@@ -37,6 +37,7 @@ from .outbox import Outbox, Transport, zenoh_transport
 from .procedure import ProcedureConfig
 from .records import Records
 from .status import StatusPublisher, status_snapshot
+from .steps import DETECTING
 from .stops import Stopper
 from .supervisor import Cause, Supervisor, step_failure, withdraw_refusal
 from .window import StampWindow
@@ -69,11 +70,11 @@ class Runner:
         clock = node.clock if isinstance(node.clock, SimClock) else SimClock()
         self.world = World(clock=clock, history_s=self.cfg.history_s)
         self.inputs = Inputs(self.world, self.window)
+        self.detections = detections_feed(node)  # wanted while a step that locates runs (steps.DETECTING)
         self.proc = Procedure()
         self.machine = build_machine(self.proc, after_state_change=self._after_change)
         self.status = StatusPublisher(self.keys, node.publish, node.seq, self.world.now_ns, lambda: self.ctx.run_id)
-        tr = transport or zenoh_transport(node.session)
-        self._req_n = 0
+        tr, self._req_n = transport or zenoh_transport(node.session), 0
         # A bounded record of (state, command) of the motion commands sent: a test hook, never read here.
         self.motion_log: deque[tuple[S, str]] = deque(maxlen=4096)
         self.outbox = Outbox(tr, node._enqueue, self.status.note, lambda: self.state, monotonic,
@@ -95,10 +96,7 @@ class Runner:
         self.liveness = Liveness(monotonic)
         self.last_error: str | None = None
         self.cause: Cause | None = None
-        self.run_start_ns = 0
-        self._runs = 0
-        self._trigger_reason = ""
-        self._last_state = S.IDLE
+        self.run_start_ns, self._runs, self._trigger_reason, self._last_state = 0, 0, "", S.IDLE
         self._auto_withdrawals, self._next_state_s = 0, 0.0
         self.heartbeat: HeartbeatThread | None = None
         self.rearmed: str | None = None  # why the operator re-armed: the next preflight clears the latches
@@ -140,6 +138,7 @@ class Runner:
         finally:
             hb.close()
             self.shutdown("the task runner stopped")
+            self.detections.close()
 
     def dispatch(self, tag: str, item: Any) -> None:
         try:
@@ -226,6 +225,7 @@ class Runner:
         st, prev = self.state, self._last_state
         self.status.dirty = True
         self.records.transition(self.ctx.run_id, st, prev, self._trigger_reason, self.last_error, self.world.now_ns())
+        self.detections.want(st in DETECTING)  # declared before the transition is announced
         # The ledger is written before the transition is announced: whoever sees the event sees the row.
         self.status.note(TaskEventKind.TRANSITION, source=prev, dest=st, reason=self._trigger_reason)
         log.info("%s -> %s (%s)", prev.value, st.value, self._trigger_reason)

@@ -21,6 +21,21 @@ def _stamp_of(x: Any) -> int:
     return int(x.stamp_ns)
 
 
+@dataclass(frozen=True, slots=True)
+class KinAngles:
+    """What the runner keeps of a kinematics state (validated whole on arrival): the steps read only its
+    angles and stamp (moves.arm_at_rest, preflight). A decoded state is ~8 kB (its backbone points), this
+    ~0.3 kB: at 100 Hz, held since a step's mark, that is most of the histories' memory."""
+
+    stamp_ns: int
+    seq: int
+    alpha_rad: list[float]
+
+    @classmethod
+    def of(cls, m: KinematicsState) -> KinAngles:
+        return cls(m.stamp_ns, m.seq, m.alpha_rad)
+
+
 class History:
     """Inputs of one kind in arrival order, newest last, each with its arrival number (bounded).
 
@@ -112,7 +127,7 @@ class World:
     history_s: float = HISTORY_S
     hold_ns: int | None = None  # the running run's mark (the runner sets it; None between runs)
     motors: MotorState | None = None
-    kin: KinematicsState | None = None
+    kin: KinAngles | None = None
     base: BaseState | None = None
     detections: dict[str, History] = field(default_factory=dict)  # object id -> recent (frame, detection)
     suction: Any = None

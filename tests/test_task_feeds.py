@@ -1,0 +1,120 @@
+"""What the runner takes in, and at what cost: tool/detections subscribed only while a step locates, the
+kinematics states kept as their angles; decisions unchanged by either."""
+
+from __future__ import annotations
+
+import queue
+import threading
+from pathlib import Path
+from typing import Any
+
+import msgspec
+import zenoh
+
+from services.common.bus import Inbound
+from services.common.keys import Keys
+from services.interfaces.task import TaskStateName as S
+from services.task.config import TaskParams
+from services.task.inputs import ON_DEMAND, SUBSCRIPTIONS, OnDemand, zenoh_subscribe
+from services.task.steps import DETECTING
+from services.task.world import KinAngles
+
+from .task_station import make, start, transitions
+
+
+def _run(tmp_path: Path, gate: bool) -> tuple[list[str], list[tuple[str, bytes]], list[tuple[str, S]], Any]:
+    """A whole run on the fake station; with `gate`, detections reach the runner only while it subscribes."""
+    r, st = make(tmp_path, cfg=TaskParams(clock="sim"))
+    calls: list[tuple[str, S]] = []
+
+    def subscribe(key: str, tag: str) -> Any:
+        assert (key, tag) == (r.keys.tool_detections, "detections")
+        calls.append(("on", r.state))
+        return lambda: calls.append(("off", r.state))
+
+    r.detections = OnDemand(subscribe, r.keys.tool_detections, "detections")  # records what the runner wants
+    if gate:
+        deliver = st.deliver
+        st.deliver = lambda tag, item: None if tag == "detections" and not r.detections.active \
+            else deliver(tag, item)  # type: ignore[method-assign]
+    start(r, st)
+    assert st.run(lambda: r.state in (S.DONE, S.FAULT, S.IDLE), 200) and r.state == S.DONE, r.last_error
+    return transitions(st), [(q.key, q.payload) for q in st.tr.sent], calls, r
+
+
+def test_detections_are_subscribed_only_while_a_step_locates(tmp_path: Path):
+    """The subscription is on from the start of each locating step to its end, and off otherwise (also after
+    the run); a run whose detections arrive only while subscribed sends exactly the same commands and queries,
+    with the same stamps, as one that receives them all the time: every locate is inside a locating step."""
+    free = _run(tmp_path / "free", gate=False)
+    gated = _run(tmp_path / "gated", gate=True)
+    assert gated[0] == free[0] and gated[0][-1] == "done"
+    assert len(gated[1]) == len(free[1]) > 20 and gated[1] == free[1]
+    assert gated[2] == [("on", S.PICK_SWAB), ("off", S.SAMPLE), ("on", S.INTO_TUBE), ("off", S.BREAK_OFF)]
+    assert not gated[3].detections.active
+    assert {S.PICK_SWAB, S.GO_TO_PATIENT, S.INTO_TUBE} == DETECTING
+
+
+def test_detections_are_not_among_the_permanent_subscriptions():
+    k = Keys("swab")
+    tags = [t for _, t in SUBSCRIPTIONS(k)]
+    assert "detections" in ON_DEMAND and "detections" not in tags
+    assert {"motors_state", "kin_state", "base_state", "suction", "force", "tool_status", "motors_events",
+            "base_events", "estop"} == set(tags)
+
+
+def test_kinematics_states_are_kept_as_their_angles(tmp_path: Path):
+    """The World keeps a kinematics state's stamp, seq and angles (all the steps read), not its backbone."""
+    r = _run(tmp_path, gate=False)[3]
+    w = r.world
+    assert isinstance(w.kin, KinAngles) and len(w.kin_hist) > 0
+    assert all(isinstance(x, KinAngles) and len(x.alpha_rad) == 4 for x in w.kin_hist)
+
+
+class _Node:
+    def __init__(self, session: zenoh.Session) -> None:
+        self.session = session
+        self.inbox: queue.Queue[Inbound] = queue.Queue(100)
+
+    def _enqueue(self, tag: str, item: Any) -> None:
+        self.inbox.put_nowait(Inbound(tag, item))
+
+
+def test_on_demand_subscribes_and_unsubscribes_on_the_bus(endpoint: str, session: zenoh.Session):
+    """Over Zenoh: a publisher of tool/detections sees a subscriber exactly while the runner wants one (the
+    tool head detects only then); the samples reach the inbox with their tag."""
+    from services.common.bus import BusConfig, open_session
+
+    node = _Node(session)
+    key = Keys("swab").tool_detections
+    feed = OnDemand(zenoh_subscribe(node), key, "detections")
+    other = open_session(BusConfig(connect=[endpoint]))
+    pub = other.declare_publisher(key)
+    status: list[bool] = []
+    cv = threading.Condition()
+
+    def on_match(m: Any) -> None:
+        with cv:
+            status.append(bool(getattr(m, "matching", m)))
+            cv.notify_all()
+
+    listener = pub.declare_matching_listener(on_match)
+    try:
+        feed.want(True)
+        feed.want(True)  # idempotent: one subscription
+        with cv:
+            assert cv.wait_for(lambda: status and status[-1], 5.0)
+        payload = msgspec.json.encode({"x": 1})
+        pub.put(payload)
+        got = node.inbox.get(timeout=5.0)
+        assert got.tag == "detections" and got.item.payload.to_bytes() == payload
+        feed.want(False)
+        with cv:
+            assert cv.wait_for(lambda: status and not status[-1], 5.0)
+        assert feed.declared == 1 and not feed.active
+        feed.close()  # nothing left to undeclare
+    finally:
+        feed.close()
+        listener.undeclare()
+        pub.undeclare()
+        other.close()
