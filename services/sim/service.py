@@ -10,27 +10,28 @@ import logging
 import queue
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 import msgspec
 import zenoh
 
-from services.common.bus import Node
+from services.common.bus import Inbound, Node
 from services.common.clock import make_clock
 from services.common.config import resolve
 from services.common.encoding import exact_only
 from services.common.keys import Keys
 from services.common.messages import CodecError, decode, peek_id
-from services.common.rate import RateTimer
 from services.common.runtime import ThrottledLog, stop_on_signals
 from services.interfaces.motors import MotorState
 from services.interfaces.sim import PneumaticsReply, PneumaticsRequest
-from services.interfaces.sim_stage import SimStageRequest
+from services.interfaces.sim_stage import SimStageCmd, SimStageRequest
 from services.robot_model.robot import load_model
 from services.station.station import load_station
 
 from .config import SimConfig
 from .link import StageLink
+from .pacing import PhysicsPacer
 from .snapshot import RestThinning
 from .stage import StageError
 from .world import World
@@ -40,6 +41,10 @@ log = logging.getLogger(__name__)
 SERVICE = "sim"
 # Physics never integrates more than this per step, even after a stall (the world just runs slow).
 MAX_DT_S = 0.02
+# The simulator's own Zenoh session without shared memory: sim/world (3-5 kB, just over Zenoh's 3 kB threshold)
+# went through a 16 MB pool that a run touched whole (+16 MB resident here and in its readers, +9 MB of
+# allocator state), for no gain at this size and rate; the payloads and the delivery are the same.
+SESSION_SETTINGS = {"transport/shared_memory/enabled": "false"}
 
 
 class SimService:
@@ -47,6 +52,11 @@ class SimService:
 
     The link has its own thread so that the platform's once-per-cycle exchange is answered at once instead
     of waiting up to a physics period in the inbox; both threads touch the world under one lock.
+
+    A still world (a fixed point of the physics, unchanged since the last snapshot given to the thinning) is
+    not stepped 100 times a second: the physics thread sleeps until the next step that sends something
+    (PhysicsPacer.rest); every input wakes it (motor state, pneumatics, a stage command), and one that changes
+    anything has its step at the next grid deadline, as when every step runs.
     """
 
     def __init__(self, cfg: SimConfig, node: Node, world: World) -> None:
@@ -62,13 +72,31 @@ class SimService:
         self._bad_state = ThrottledLog(log, "motor state rejected, robot shape unchanged")
         self.published = 0  # sim/world samples sent
         self.thinning = RestThinning(cfg.sim.rate_hz, cfg.sim.publish_hz, cfg.sim.rest_publish_hz, cfg.sim.rest_after_s)
+        self.wake = threading.Event()  # an input arrived (the physics thread may be at rest)
+        self._tool_qbl: Any = None
+        self._link_rev = 0  # stage commands handled (under the lock): the stage may have changed
+        self._seen = (-1, -1)  # (world.changes, _link_rev) of the last snapshot given to the thinning
+        self.pacer: PhysicsPacer | None = None
 
     def declare(self) -> None:
-        self.node.subscribe(self.keys.motors_state, "motor_state")
-        self.node.queryable(self.keys.sim_tool_cmd, "tool")
+        self.node.on_sample(self.keys.motors_state, self._arrived("motor_state"))
+        self._tool_qbl = self.node.session.declare_queryable(
+            self.keys.sim_tool_cmd, exact_only(self.keys.sim_tool_cmd, self._arrived("tool")))
         # Not through the inbox: the callback only notes the arrival and enqueues, into the link thread's queue.
         self._link_qbl = self.node.session.declare_queryable(self.keys.sim_stage_cmd,
                                                               exact_only(self.keys.sim_stage_cmd, self._on_link))
+
+    def _arrived(self, tag: str) -> Callable[[Any], None]:
+        """A callback that only enqueues into the node's inbox (as Node.subscribe's) and wakes the physics thread."""
+        inbox, wake, node = self.node.inbox, self.wake, self.node
+
+        def put(item: Any) -> None:
+            try:
+                inbox.put_nowait(Inbound(tag, item))
+            except queue.Full:
+                node.dropped += 1  # never block a Zenoh thread (as Node's own callbacks)
+            wake.set()
+        return put
 
     def _on_link(self, q: zenoh.Query) -> None:
         # A real controller hears its host when the bytes arrive, not when its firmware gets to them: the
@@ -77,19 +105,21 @@ class SimService:
         self._link_q.put(q)
 
     def undeclare(self) -> None:
-        if self._link_qbl is not None:
-            try:
-                self._link_qbl.undeclare()
-            except Exception as exc:
-                log.debug("undeclare failed: %s", exc)
-            self._link_qbl = None
+        for name in ("_link_qbl", "_tool_qbl"):
+            qbl = getattr(self, name)
+            if qbl is not None:
+                try:
+                    qbl.undeclare()
+                except Exception as exc:
+                    log.debug("undeclare failed: %s", exc)
+                setattr(self, name, None)
 
     def run(self, stop: threading.Event) -> None:
-        timer = RateTimer(self.cfg.rate_hz, stop)
+        pacer = self.pacer = PhysicsPacer(self.cfg.rate_hz, stop, self.wake)
         every = self.thinning.every
         last = time.monotonic()
         k = 0
-        while timer.wait():
+        while pacer.wait():
             self._drain()
             now = time.monotonic()
             dt, last = min(now - last, MAX_DT_S), now
@@ -99,12 +129,15 @@ class SimService:
                 if stopped is not None:
                     events.append(stopped)
                     self.world.events = [*self.world.events, stopped][-32:]
+                    self.world.changes += 1
                 snap = None
                 if k % every == 0:
                     snap = self.world.snapshot(self.node.clock.now_ns(), 0)
+                    seen = (self.world.changes, self._link_rev)
             for ev in events:
                 log.info("world: %s", ev)
             if snap is not None:
+                self._seen = seen
                 due = self.thinning.due(k, snap)
                 if due is not None:
                     snap.seq = self.node.seq(self.keys.sim_world)
@@ -115,6 +148,18 @@ class SimService:
                         self.node.publish(self.keys.sim_world, snap)
                     self.published += 1
             k += 1
+            passed = pacer.rest(self.thinning.idle_steps(k), self._still)
+            if passed:
+                k += passed
+                last = max(last, pacer.deadline())  # the steps passed over count as done: dt stays one period
+
+    def _still(self) -> bool:
+        """Whether the steps ahead would change nothing and send nothing: inputs taken in first, then the world at
+        a fixed point, unchanged (no step run, no input applied, no stage command) since the last snapshot the
+        thinning saw, which is then what each of them would give again (but for stamps)."""
+        self._drain()
+        with self.lock:
+            return (self.world.changes, self._link_rev) == self._seen and self.world.at_fixed_point()
 
     def run_link(self, stop: threading.Event) -> None:
         while not stop.is_set():
@@ -148,9 +193,14 @@ class SimService:
         try:
             with self.lock:
                 rep = self.link.handle(req, self.node.clock.now_ns(), seq)
+                if req.cmd is not SimStageCmd.STATUS:
+                    self._link_rev += 1
         except StageError as exc:
             self.node.reply_error(query, req.id, exc.code, str(exc))
             return
+        finally:
+            if req.cmd is not SimStageCmd.STATUS:
+                self.wake.set()  # the stage may move: the physics thread runs every step again
         self.node.reply(query, rep)
 
     def _drain(self) -> None:
@@ -186,7 +236,7 @@ def main(cfg: SimConfig, config_path: str = "configs/sim.toml") -> None:
                   seal_failures=cfg.sim.seal_failures)
     stop = threading.Event()
     stop_on_signals(stop)
-    node = Node(SERVICE, cfg.bus, make_clock(cfg.sim.clock))
+    node = Node(SERVICE, cfg.bus, make_clock(cfg.sim.clock), settings=SESSION_SETTINGS)
     svc: SimService | None = None
     link: threading.Thread | None = None
     try:

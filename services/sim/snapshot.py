@@ -64,6 +64,16 @@ class RestThinning:
         self._told: WorldState | None = None  # the last truth checked and sent
         self._changed_at = 0  # the step of the last change of the truth (or of a contact, a moving stage)
 
+    def quiet(self, k: int) -> bool:
+        """Whether step k is past rest_after_s of an unchanged truth: only the rest publish steps send."""
+        return k - self._changed_at >= self.quiet_steps
+
+    def idle_steps(self, k: int) -> int:
+        """For a world that stays as the last snapshot given to `due` showed it: how many steps from step k on
+        send nothing (those before the next publish step, or once quiet, the next rest publish step)."""
+        period = self.rest_every if self.quiet(k) else self.every
+        return -(-k // period) * period - k
+
     def due(self, k: int, snap: WorldState) -> bool | None:
         """For the snapshot of step k: None (not sent), False (send, a new truth: checked), True (send, the
         same truth as the last one checked)."""
@@ -71,7 +81,7 @@ class RestThinning:
         # Anything touching keeps the full rate even while still: the force is a safety input.
         if not same or snap.tool.contact is not None or snap.tool.force_n != 0.0 or snap.base.moving:
             self._changed_at = k
-        if k - self._changed_at >= self.quiet_steps and k % self.rest_every != 0:
+        if self.quiet(k) and k % self.rest_every != 0:
             return None
         if not same:
             self._told = snap

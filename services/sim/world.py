@@ -97,6 +97,9 @@ class World:
         self._seal: tuple[tuple[object, ...], Swab | None, dict[str, float]] | None = None
         self.snap_cache: dict[str, tuple[Any, Any]] = {}  # snapshot.py's parts, by their inputs
         self._fixed: tuple[object, ...] | None = None  # the state a step last left unchanged (step skips it)
+        # Counts what may have changed the world: every step run (not skipped at a fixed point), every applied
+        # input. Equal counts and a fixed point: the world is exactly as it was (the service's rest).
+        self.changes = 0
 
     # --- inputs ---------------------------------------------------------------------------------
     def set_cables(self, cable_mm: npt.ArrayLike, stamp_ns: int = 0, seq: int = 0) -> None:
@@ -110,12 +113,14 @@ class World:
         self.alpha_model = m.cable_fk(self.model, L, tol_mm=2.0).alpha
         self.cables, self.alpha_true, self.tip_base = L, a_true, tip
         self.motor_stamp_ns, self.motor_seq = stamp_ns, seq
+        self.changes += 1
 
     def set_pneumatics(self, pump_on: bool, vent_open: bool) -> None:
         if self.pump_on and not pump_on and self._leaking_attempt:
             self.seal_failures_left -= 1
             self._leaking_attempt = False
         self.pump_on, self.vent_open = pump_on, vent_open
+        self.changes += 1
 
     # --- poses ----------------------------------------------------------------------------------
     def poses(self) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -163,9 +168,14 @@ class World:
         if before is not None and before == self._fixed:
             return []  # a fixed point of the physics: this step would change nothing either
         ev = self._step(dt)
+        self.changes += 1
         after = self._still_state() if not ev else None
         self._fixed = after if after is not None and after == before else None
         return ev
+
+    def at_fixed_point(self) -> bool:
+        """Whether the next step would be skipped: it would change nothing, whatever its dt."""
+        return self._fixed is not None and self._still_state() == self._fixed
 
     def _still_state(self) -> tuple[object, ...] | None:
         """Everything a step reads and writes, for a world where nothing can depend on dt (the stage at rest,
