@@ -22,8 +22,10 @@ def snapshot(w: World, stamp_ns: int, seq: int) -> WorldState:
     convention) objects as then: a world at rest is mostly published, not recomputed."""
     base, tip_w, _ = w.poses()
     cache = w.snap_cache
-    rkey = (w.tip_base.tobytes(), base.tobytes(), w.alpha_model.tobytes(), w.alpha_true.tobytes())
-    robot = _cached(cache, "robot", rkey, lambda: _robot(w, tip_w))
+    shape = (w.tip_base.tobytes(), w.alpha_model.tobytes())
+    # The model's tip depends on the shape alone, not on where the stage carries it (it moves most of a run).
+    error = _cached(cache, "model error", shape, lambda: _model_tip_error(w))
+    robot = _cached(cache, "robot", (*shape, base.tobytes(), w.alpha_true.tobytes()), lambda: _robot(w, tip_w, error))
     st = w.stage
     bkey = (base.tobytes(), st.name, st.moving, np.asarray(st.pos, dtype=np.float64).tobytes())
     base_truth = _cached(cache, "base", bkey, lambda: BaseTruth(
@@ -37,7 +39,7 @@ def snapshot(w: World, stamp_ns: int, seq: int) -> WorldState:
         base=base_truth,
         tool=ToolTruth(pump_on=w.pump_on, vent_open=w.vent_open, pressure_kpa=float(w.pressure),
                        sealed=w.sealed, holding=None if held is None else held.id,
-                       force_n=float(np.clip(w.force, -1000.0, 1000.0)), contact=w.contact),
+                       force_n=min(max(float(w.force), -1000.0), 1000.0), contact=w.contact),
         swabs=[_cached(cache, f"swab {s.id}", _swab_key(s), lambda s=s: swab_truth(s)) for s in w.swabs],
         markers=markers, collisions=w.collisions, last_collision=w.last_collision, events=list(w.events),
     )
@@ -96,14 +98,17 @@ def _cached(cache: dict[str, tuple[Any, Any]], name: str, key: Any, make: Any) -
     return hit[1]
 
 
-def _robot(w: World, tip_w: np.ndarray) -> RobotTruth:
-    model_tip = m.fk(w.model, w.alpha_model)
+def _model_tip_error(w: World) -> float:
+    return float(np.linalg.norm(w.tip_base[:3, 3] - m.fk(w.model, w.alpha_model)[:3, 3]))
+
+
+def _robot(w: World, tip_w: np.ndarray, model_tip_error_mm: float) -> RobotTruth:
     return RobotTruth(
         motor_stamp_ns=w.motor_stamp_ns, motor_seq=w.motor_seq,
         alpha_model_rad=[float(a) for a in w.alpha_model], alpha_true_rad=[float(a) for a in w.alpha_true],
         tip_pose_base=g.flat(w.tip_base), tip_pose_world=g.flat(tip_w),
         camera_pose_world=g.flat(tip_w @ w.model.camera),
-        model_tip_error_mm=float(np.linalg.norm(w.tip_base[:3, 3] - model_tip[:3, 3])),
+        model_tip_error_mm=model_tip_error_mm,
     )
 
 

@@ -14,6 +14,8 @@ from services.robot_model.robot import N_CABLES, N_SECTIONS, RobotModel
 from services.station import geometry as g
 from services.station.geometry import FloatArray
 
+from .cables import CableFk
+
 # Gravity in the robot base frame: base y points down (configs/station.toml, [stage]).
 GRAVITY_BASE = np.array([0.0, 1.0, 0.0])
 # Backbone samples per section whose centroid the sag acts on.
@@ -44,6 +46,7 @@ class TrueRobot:
         self.model = model
         self.err = err
         self._pre = np.asarray(err.pretension_mm, dtype=np.float64)
+        self.cable_fk = CableFk(model)  # m.cable_fk's angles, bit for bit, at a tenth of its cost
 
     def true_alpha(self, cable_mm: npt.ArrayLike) -> FloatArray:
         """Angles the real sheets take: cable FK of the pretension-shifted lengths, scaled by the gain.
@@ -52,7 +55,7 @@ class TrueRobot:
         """
         L = np.asarray(cable_mm, dtype=np.float64) + self._pre
         # The offsets make each pair disagree slightly by design, hence the looser consistency check.
-        a = m.cable_fk(self.model, L, tol_mm=2.0).alpha * (1.0 + self.err.bend_gain)
+        a = self.cable_fk.alpha(L, tol_mm=2.0) * (1.0 + self.err.bend_gain)
         return np.asarray(np.clip(a, -self.model.limit, self.model.limit))
 
     def sag(self, alpha: FloatArray) -> FloatArray:

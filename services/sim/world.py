@@ -110,7 +110,7 @@ class World:
             self.motor_stamp_ns, self.motor_seq = stamp_ns, seq
             return
         a_true, tip = self.robot.tip_from_cables(L)
-        self.alpha_model = m.cable_fk(self.model, L, tol_mm=2.0).alpha
+        self.alpha_model = self.robot.cable_fk.alpha(L, tol_mm=2.0)
         self.cables, self.alpha_true, self.tip_base = L, a_true, tip
         self.motor_stamp_ns, self.motor_seq = stamp_ns, seq
         self.changes += 1
