@@ -43,6 +43,9 @@ class MotorBackend(ABC):
     def __init__(self, axes: list[Axis]) -> None:
         self.axes = axes
         self._last: list[int] | None = None  # the last applied target, None after any re-sync
+        # (segment duration, each axis's steps-per-segment bound, its soft limits): the duration is the
+        # control period in every cycle, so the bounds are computed once, not per axis per cycle.
+        self._bounds: tuple[float, list[tuple[int, int, int]]] | None = None
         self.clamped = 0  # commands that had to be clamped: a planning bug upstream if ever non-zero
 
     # --- life cycle -------------------------------------------------------------------------------
@@ -87,12 +90,18 @@ class MotorBackend(ABC):
     def send_command(self, target_steps: Sequence[int], duration_s: float, position: Sequence[int]) -> list[int]:
         """Clamp to limits and per-segment travel, send, and return the applied targets."""
         ref = self._last if self._last is not None else list(position)
+        if self._bounds is None or self._bounds[0] != duration_s:
+            self._bounds = (duration_s, [(math.ceil(ax.vmax * duration_s * 1.05) + 1, ax.min_steps, ax.max_steps)
+                                         for ax in self.axes])
+        bounds = self._bounds[1]
         applied: list[int] = []
-        for ax, want, last in zip(self.axes, target_steps, ref, strict=True):
-            reach = math.ceil(ax.vmax * duration_s * 1.05) + 1
-            t = min(max(int(want), ax.min_steps, last - reach), ax.max_steps, last + reach)
+        clamped = False
+        for (reach, lo, hi), want, last in zip(bounds, target_steps, ref, strict=True):
+            w = int(want)
+            t = min(max(w, lo, last - reach), hi, last + reach)
+            clamped = clamped or t != w
             applied.append(t)
-        if applied != [int(w) for w in target_steps]:
+        if clamped:
             self.clamped += 1
         self._send(applied, duration_s)
         self._last = applied
