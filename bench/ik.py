@@ -165,7 +165,21 @@ def main(argv: list[str] | None = None) -> int:
     rows.append(run("unreachable: rejected with the nearest point", list(range(len(U))), unreach,
                     rejected_by_bound=bound_hits, kinds={k: kinds.count(k) for k in set(kinds)}))  # fmt: skip
     rows.append(run("  of which proven by the bound", by_bound, unreach))
-    rows.append(run("  of which not (tries, then the nearest point)", rest, unreach))
+    proofs = [0, 0]
+    real_proof = ik._proven_out
+
+    def counting(*a: Any) -> Any:
+        r = real_proof(*a)
+        proofs[0] += 1
+        proofs[1] += bool(r[0])
+        return r
+
+    ik._proven_out = counting  # type: ignore[assignment]
+    try:
+        rows.append(run("  of which not (tries, the cell bound, the nearest point)", rest, unreach))
+    finally:
+        ik._proven_out = real_proof  # type: ignore[assignment]
+    rows[-1].update(cell_bound_asked=proofs[0], cell_bound_proved=proofs[1])
     ub = list(range(min(len(U), nb // 4 or 1)))
     rows.append(run(f"OLD unreachable ({BASELINE})", ub, lambda k: unreach(k, old)))
     rows.append(run("scipy least_squares on the unreachable", ub,
@@ -212,12 +226,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{r['name']:<{w}}  {r['n']:>5}  {r['median_ms']:>8.3f}  {r['p90_ms']:>8.3f}  {r['p99_ms']:>8.3f}  "
               f"{r['max_ms']:>8.3f}  {r['success_pct']:>6.1f}  {r['max_pos_err_mm']:.2e} mm")  # fmt: skip
     print(f"(ms) seed tables built in {build_s:.3f} s; margin {tab.margin_mm:.1f} mm; "
-          f"{bound_hits}/{len(U)} unreachable rejected by the bound before any iteration")
+          f"{bound_hits}/{len(U)} unreachable rejected by the bound before any iteration; of the other "
+          f"{len(rest)}, the cell bound (ikbound) proved {proofs[1]} (asked {proofs[0]} times)")
     print(f"new solve_ik median: {ratios['vs_scipy_median']:.1f}x faster than plain scipy, "
           f"{ratios['vs_old_median']:.1f}x faster than the old solver (same targets, same run)")
     for name, wk in work.items():
         print(f"{name}: {wk['median']:.0f} / {wk['p99']:.0f} / {wk['max']:.0f} pose+Jacobian evaluations per call "
-              f"(median / p99 / max), each {t_pj:.1f} us here")
+              f"(median / p99 / max), each {t_pj:.1f} us here (not counting the cell bound's vectorised ones)")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     meta = {"python": platform.python_version(), "numpy": np.__version__, "machine": platform.machine(),

@@ -7,17 +7,18 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-from scipy.optimize import least_squares
 
+from services.robot_model import ikbound, seed
 from services.robot_model import iksolve as sv
 from services.robot_model import model as m
-from services.robot_model import seed
 from services.robot_model.fastkin import Chain, Vec3, pose_jacobian, position
+from services.robot_model.ikcheck import MAX_TARGET_MM as MAX_TARGET_MM  # re-exported
+from services.robot_model.ikcheck import bounded as _bounded
+from services.robot_model.ikcheck import check_direction as _check_direction
+from services.robot_model.ikcheck import check_target as _check_target
 from services.robot_model.iklinalg import angle
 from services.robot_model.robot import N_SECTIONS, FloatArray, RobotModel
 
-# No physical target is a kilometre away; beyond this a target is a caller's bug (and would overflow).
-MAX_TARGET_MM = 1e6
 POS_SEEDS = 24  # nearest samples considered for a position target (each distinct one is tried in turn)
 POSE_SEEDS = 6  # nearest grid samples (position and direction) tried for a pose target
 BOUNDED_STARTS = 8  # seeds given to the bounded last resort after a near miss
@@ -28,7 +29,13 @@ KAPPA_MM_PER_RAD = 10.0  # seed order: task distance plus this times the joint d
 SOLVED_MM = 1e-10  # a start that gets this close ends the search
 DISTINCT_RAD = 0.2  # seeds closer than this (max norm) to a tried start or its end are skipped
 DIRECT_WALK_ITERS = 12  # steps for the first start's combined converge-and-walk
+DIRECT_FAR_AFTER = 4  # ... which gives up when still over iksolve.FAR_MM off after this many
 WALK_LEFT_RAD = 1e-6  # a walk toward alpha0 whose curve gradient is still above this goes on
+# The cell bound (ikbound) is asked for a proof when the first start's LM fails: most reachable targets are
+# solved by then and never pay for it; an unreachable one it proves skips the remaining starts. When no
+# sample is within this of the target it is asked before any start (under 1 % of reachable targets).
+PROVE_FIRST_MM = 8.0
+PROVE_AFTER = 1  # failed distinct starts before the cell bound is asked
 
 
 @dataclass(frozen=True)
@@ -40,34 +47,6 @@ class IkResult:
     reachable: bool
     tool_point: FloatArray  # (3,) tool point alpha reaches: the nearest reachable one if not reachable
     reason: str  # "ok" or why the target is not reachable
-
-
-def _check_vec3(v: npt.ArrayLike, name: str) -> FloatArray:
-    a = np.asarray(v, dtype=np.float64)
-    if a.shape != (3,):
-        raise ValueError(f"{name} must have shape (3,), got {a.shape}")
-    if not np.isfinite(a).all():
-        raise ValueError(f"{name} is not finite: {a.tolist()}")
-    return a
-
-
-def _check_target(v: npt.ArrayLike) -> FloatArray:
-    t = _check_vec3(v, "target")
-    big = float(np.abs(t).max())
-    if big > MAX_TARGET_MM:
-        raise ValueError(f"target {t.tolist()} mm is beyond +/-{MAX_TARGET_MM:g} mm on an axis: not a physical target")
-    return t
-
-
-def _check_direction(direction: npt.ArrayLike | None) -> FloatArray | None:
-    if direction is None:
-        return None
-    u = _check_vec3(direction, "direction")
-    big = float(np.abs(u).max())
-    if big < 1e-9:
-        raise ValueError("direction must be a nonzero vector (the tool z axis to approach along)")
-    u = u / big  # scaled first so that huge components cannot overflow the norm
-    return u / float(np.linalg.norm(u))
 
 
 def _dist(p: Vec3, t: Vec3) -> float:
@@ -95,10 +74,29 @@ def _outside(tab: seed.SeedTable, t: FloatArray, pos_tol: float) -> bool:
     return _beyond(tab, t, float(tab.tree.query(t)[0]), pos_tol)
 
 
+def _proven_out(tab: seed.SeedTable, t: FloatArray, pos_tol: float,
+                stalled: Vec3 | FloatArray) -> tuple[bool, list[float] | None]:  # fmt: skip
+    """The finer bound (ikbound): every grid cell that could reach within pos_tol of t, refined until none
+    can. stalled: where a solve ended (or the nearest sample); t minus it is about the outward normal.
+    Returns (proven, a closer seed when the search found one)."""
+    near = np.asarray(tab.tree.query_ball_point(t, tab.cells.radius_mm + pos_tol), dtype=np.int64)
+    v = t - np.asarray(stalled)
+    nv = float(np.linalg.norm(v))
+    u = v / nv if nv > 0 else None
+    proven, best = ikbound.unreachable(tab.cells, tab.chain, tab.alpha, tab.points, near, t, pos_tol, u, nv)
+    return proven, None if best is None else best.tolist()
+
+
 def _local(ch: Chain, start: list[float], t: Vec3) -> tuple[list[float], Vec3, float]:
     """Projected LM (quadratic even when the solution has a joint on its limit); when it stalls short on a
     limit, the interior variant, which steers joints off their limits instead of pinning them there."""
-    x, p, pe = sv.lm_position(ch, start, t, stall_abort=True)
+    return _interior(ch, start, t, sv.lm_position(ch, start, t, stall_abort=True))
+
+
+def _interior(ch: Chain, start: list[float], t: Vec3,
+              proj: tuple[list[float], Vec3, float]) -> tuple[list[float], Vec3, float]:  # fmt: skip
+    """The interior LM from start when the projected one (its result proj) stalled pinned on a limit."""
+    x, p, pe = proj
     # The interior variant only helps where the projected one got pinned on a limit.
     if pe > SOLVED_MM and any(abs(v) >= lo for v, lo in zip(x, ch.lim, strict=True)):
         xi, pi, pei = sv.lm_position(ch, start, t, stall_abort=True, interior=True)
@@ -111,23 +109,6 @@ def _swap(e: tuple[list[float], Vec3, float]) -> tuple[float, list[float], Vec3]
     return e[2], e[0], e[1]
 
 
-def _bounded(ch: Chain, start: list[float], t: Vec3) -> tuple[float, list[float], Vec3]:
-    """scipy's bounded trust-region least squares on the position residual, from `start`."""
-    def fun(a: FloatArray) -> FloatArray:
-        return np.subtract(position(ch, a.tolist()), t)
-
-    def jac(a: FloatArray) -> FloatArray:
-        return np.array(pose_jacobian(ch, a.tolist())[2]).T
-
-    lim = np.asarray(ch.lim)
-    x0 = np.clip(start, -lim, lim)
-    sol = least_squares(fun, x0, jac=jac, bounds=(-lim, lim), method="trf", xtol=1e-15, ftol=1e-15, gtol=1e-15,
-                        max_nfev=100)
-    x = [float(v) for v in np.clip(sol.x, -lim, lim)]
-    p = position(ch, x)
-    return _dist(p, t), x, p
-
-
 def _position(tab: seed.SeedTable, t: FloatArray, a0: FloatArray, pos_tol: float,
               slide: bool) -> tuple[list[float], Vec3, float]:  # fmt: skip
     """Angles, tool point and distance of the best position solution (the nearest point if none)."""
@@ -135,13 +116,20 @@ def _position(tab: seed.SeedTable, t: FloatArray, a0: FloatArray, pos_tol: float
     dist, idx = tab.tree.query(t, k=POS_SEEDS)
     outside = _beyond(tab, t, float(dist[0]), pos_tol)
     ends: list[tuple[float, list[float], Vec3]] = []
+    asked = not outside and float(dist[0]) > PROVE_FIRST_MM
+    extra: list[float] | None = None
+    if asked:
+        outside, extra = _proven_out(tab, t, pos_tol, tab.points[idx[0]])
     if not outside:
         starts = _starts(tab, idx, dist, a0, tt)
+        if extra is not None:
+            starts.insert(1, extra)
         if slide:
             # Converge and walk toward alpha0 at once (the walk's steps also correct the position);
             # the separate LM below only runs when this start does not make it.
             goal = a0.tolist()
-            xs, ps, _, pes = sv.along(ch, starts[0], tt, goal=goal, iters=DIRECT_WALK_ITERS)
+            xs, ps, _, pes = sv.along(ch, starts[0], tt, goal=goal, iters=DIRECT_WALK_ITERS,
+                                      far_after=DIRECT_FAR_AFTER)  # fmt: skip
             if pes <= SOLVED_MM:
                 if sv.walk_left(ch, xs, goal) > WALK_LEFT_RAD:  # the step budget ran out mid-walk
                     xw, pw, _, pew = sv.along(ch, xs, tt, goal=goal)
@@ -154,7 +142,16 @@ def _position(tab: seed.SeedTable, t: FloatArray, a0: FloatArray, pos_tol: float
             # local minimum: skip it, so the budget goes to other branches of the solution set.
             if any(max(abs(a - b) for a, b in zip(start, q, strict=True)) < DISTINCT_RAD for q in seen):
                 continue
-            x, p, pe = _local(ch, start, tt)
+            x, p, pe = sv.lm_position(ch, start, tt, stall_abort=True)
+            if not asked and pe > pos_tol and len(ends) + 1 >= PROVE_AFTER:
+                asked = True  # once
+                outside, extra = _proven_out(tab, t, pos_tol, p)
+                if outside:  # no start can reach it: straight to the nearest point from this end
+                    ends.append((pe, x, p))
+                    break
+                if extra is not None:
+                    starts.insert(starts.index(start) + 1, extra)  # closer than where this one stalled
+            x, p, pe = _interior(ch, start, tt, (x, p, pe))
             ends.append((pe, x, p))
             seen += [start, x]
             if pe <= SOLVED_MM:

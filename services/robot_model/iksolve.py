@@ -24,6 +24,13 @@ STALLS = 2
 STALL_MM = 1e-3
 # along(): a walk ends when its curve gradient (goal) or step (direction) is below this (rad).
 WALK_DONE_RAD = 1e-8
+# along(far_after=k): still this far off after k steps, the start is not converging.
+FAR_MM = 1.0
+# nearest(): converged when the projected gradient of |p - t|^2 / 2 is below this times (1 + distance) (mm^2/rad):
+# the angles are then within about 1e-10 rad of the local minimum, the distance within far less than 1e-9 mm.
+NEAREST_GTOL = 1e-7
+# nearest(): after a step shorter than this the second-derivative term of the Hessian is kept (4 Jacobians less).
+REUSE_HESSIAN_RAD = 0.05
 # Interior steps: starts this far inside the limits; a joint's step shrinks within this of the limit.
 INTERIOR_INSET_RAD = 0.02
 INTERIOR_SCALE_RAD = 0.2
@@ -168,9 +175,13 @@ def _lambda_range(x: Vec, d0: Vec, n: Vec, lim: tuple[float, ...]) -> tuple[floa
 
 
 def along(
-    ch: Chain, a: Vec, t: Vec3, goal: Vec | None = None, u: Vec3 | None = None, iters: int = 30
+    ch: Chain, a: Vec, t: Vec3, goal: Vec | None = None, u: Vec3 | None = None, iters: int = 30,
+    far_after: int = 0,
 ) -> tuple[Vec, Vec3, Vec3, float]:
     """Newton steps that keep p(a) = t while moving along the redundancy toward goal or the direction u.
+
+    far_after > 0: give up when the position is still more than FAR_MM off after that many steps (a
+    start that has not converged by then is headed for a limit or a local minimum; LM takes over).
 
     Each step is d = d0 + lam n: d0 the minimum-norm position correction, n the null vector of the
     position Jacobian, lam minimising |a + d - goal|^2 (exact) or |z + Jz d - u|^2 (Gauss-Newton).
@@ -183,6 +194,8 @@ def along(
     s_prev = g_prev = s_acc = 0.0
     for k in range(iters):
         r = sub(p, t)
+        if far_after and k >= far_after and dot(r, r) > FAR_MM * FAR_MM:
+            break
         n = null_vector(J)
         d0 = min_norm(J, list(range(N_SECTIONS)), r, 0.0)
         if n is None or d0 is None:
@@ -254,13 +267,19 @@ def nearest(ch: Chain, a: Vec, t: Vec3, iters: int = 30, h: float = 1e-6) -> tup
     r = sub(p, t)
     cost = dot(r, r)
     mu = 1e-9
+    D: dict[int, list[Vec3]] = {}
+    free_was: list[int] = []
+    moved = math.inf
     for _ in range(iters):
         g = [dot(J[j], r) for j in range(N_SECTIONS)]
         free = [j for j in range(N_SECTIONS) if not ((x[j] >= lim[j] and g[j] < 0) or (x[j] <= -lim[j] and g[j] > 0))]
-        if not free or max(abs(g[j]) for j in free) <= 1e-12 * (1.0 + math.sqrt(cost)) * 100.0:
+        if not free or max(abs(g[j]) for j in free) <= NEAREST_GTOL * (1.0 + math.sqrt(cost)):
             break
-        D: dict[int, list[Vec3]] = {}
-        for j in free:
+        if free == free_was and moved < REUSE_HESSIAN_RAD:
+            free = free_was  # close to the last point: its second derivatives serve (a chord step, still fast)
+        else:
+            D = {}
+        for j in free if not D else ():
             xh = list(x)
             xh[j] += h if x[j] + h <= lim[j] else -h
             Jh = pose_jacobian(ch, xh)[2]
@@ -283,13 +302,16 @@ def nearest(ch: Chain, a: Vec, t: Vec3, iters: int = 30, h: float = 1e-6) -> tup
         pn, _, Jn, _ = pose_jacobian(ch, xn)
         rn = sub(pn, t)
         cn = dot(rn, rn)
+        free_was = free
         if cn <= cost:
-            done = cost - cn <= 1e-15 * cost or max(abs(xn[j] - x[j]) for j in range(N_SECTIONS)) < 1e-13
+            moved = max(abs(xn[j] - x[j]) for j in range(N_SECTIONS))
+            done = cost - cn <= 1e-15 * cost or moved < 1e-13
             x, p, J, r, cost = xn, pn, Jn, rn, cn
             mu = max(mu * 0.1, 1e-12)
             if done:
                 break
         else:
+            moved = 0.0  # still at x: its second derivatives stand
             mu *= 10.0
             if mu > 1e8:
                 break

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-from services.robot_model import fastkin
+from services.robot_model import fastkin, ikbound
 from services.robot_model.robot import N_SECTIONS, FloatArray, RobotModel
 
 log = logging.getLogger(__name__)
@@ -37,6 +37,7 @@ class SeedTable:
     margin_mm: float  # every reachable tool point lies within this of some grid point
     reach_mm: float  # every reachable tool point lies within this of the base origin
     chain: fastkin.Chain
+    cells: ikbound.Cells  # the grid's per-node Jacobians for the finer proven bound (ikbound.unreachable)
     build_s: float
     _pose: list[cKDTree] = field(default_factory=list)
 
@@ -105,7 +106,8 @@ def build(model: RobotModel, swab_held: bool, total: int = GRID_TOTAL) -> SeedTa
     margin = float(rho @ half) * (1.0 + 1e-9)
     table = SeedTable(
         alpha=alpha, points=points, axes=axes, tree=cKDTree(points), margin_mm=margin,
-        reach_mm=reach_bound(model, swab_held) * (1.0 + 1e-12), chain=ch, build_s=time.perf_counter() - t0,
+        reach_mm=reach_bound(model, swab_held) * (1.0 + 1e-12), chain=ch,
+        cells=ikbound.cells(ch, grid, half), build_s=time.perf_counter() - t0,
     )  # fmt: skip
     log.info("IK seed table: %d configurations, margin %.1f mm, built in %.3f s", len(alpha), margin, table.build_s)
     return table
