@@ -118,3 +118,30 @@ def test_on_demand_subscribes_and_unsubscribes_on_the_bus(endpoint: str, session
         listener.undeclare()
         pub.undeclare()
         other.close()
+
+
+def test_heartbeats_are_put_as_the_node_would_encode_them():
+    """The heartbeat skips only the outgoing round-trip check: the bytes put are those `encode` makes (and
+    decode back to the same heartbeat); a node without raw publishing keeps its own publish."""
+    from services.common.messages import decode, encode
+    from services.interfaces.safety import Heartbeat
+    from services.task.heartbeat import raw_publish
+
+    from .task_fakes import FakeNode
+
+    class RawNode(FakeNode):
+        def __init__(self) -> None:
+            super().__init__()
+            self.raw: list[tuple[str, bytes]] = []
+
+        def publish_raw(self, key: str, payload: bytes) -> None:
+            self.raw.append((key, payload))
+
+    node = RawNode()
+    hb = Heartbeat(stamp_ns=1_765_800_000_123_456_789, seq=41, client="task")
+    raw_publish(node)(node.keys.safety_heartbeat, hb)
+    assert node.raw == [(node.keys.safety_heartbeat, encode(hb))]
+    assert decode(node.raw[0][1], Heartbeat) == hb
+    plain = FakeNode()
+    raw_publish(plain)(plain.keys.safety_heartbeat, hb)
+    assert plain.published == [(plain.keys.safety_heartbeat, hb)]

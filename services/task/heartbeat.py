@@ -12,6 +12,9 @@ import logging
 import threading
 import time
 from collections.abc import Callable
+from typing import Any
+
+import msgspec
 
 from services.common.keys import Keys
 from services.common.rate import RateTimer
@@ -20,6 +23,21 @@ from services.interfaces.safety import Heartbeat
 log = logging.getLogger(__name__)
 
 CLIENT = "task"
+
+
+def raw_publish(node: Any) -> Callable[[str, Heartbeat], None]:
+    """`node.publish` for heartbeats, without its outgoing round-trip check (a decode of every message sent,
+    50 times a second here): a heartbeat is valid by construction (this host's time.time_ns(), a sequence
+    count, a constant client name), so it is encoded and put on the node's publisher as it is. A node
+    without raw publishing (in-process tests) keeps its own publish."""
+    put = getattr(node, "publish_raw", None)
+    if put is None:
+        return node.publish
+    enc = msgspec.json.Encoder()
+
+    def publish(key: str, msg: Heartbeat) -> None:
+        put(key, enc.encode(msg))
+    return publish
 
 
 class Liveness:
@@ -46,6 +64,7 @@ class HeartbeatThread:
         self.silent = False
         self.ticked = threading.Condition()  # notified after every period, beat or not (tests wait on it)
         self._thread: threading.Thread | None = None
+        self._key = keys.safety_heartbeat
 
     def beat_once(self) -> bool:
         """One period: beat if the dispatcher turned recently. Returns whether it beat."""
@@ -58,7 +77,7 @@ class HeartbeatThread:
         if self.silent:
             log.warning("dispatcher turning again: heartbeat resumed")
             self.silent = False
-        k = self.keys.safety_heartbeat
+        k = self._key
         self._publish(k, Heartbeat(stamp_ns=time.time_ns(), seq=self._seq(k), client=CLIENT))
         self.beats += 1
         return True

@@ -27,7 +27,7 @@ from . import commands, interrupted
 from .config import TaskParams
 from .context import RunContext, Services
 from .engine import StepEngine
-from .heartbeat import HeartbeatThread, Liveness
+from .heartbeat import HeartbeatThread, Liveness, raw_publish
 from .inputs import Inputs, declare, detections_feed
 from .inventory import Inventory
 from .ledger import Ledger
@@ -119,7 +119,7 @@ class Runner:
         declare(self.node)
 
     def run(self, stop: threading.Event) -> None:
-        self.heartbeat = hb = HeartbeatThread(self.keys, self.node.publish, self.node.seq, self.liveness,
+        self.heartbeat = hb = HeartbeatThread(self.keys, raw_publish(self.node), self.node.seq, self.liveness,
                                               self.cfg.heartbeat_s, self.cfg.stall_s)
         hb.beat_once()  # declares the publisher on this thread, before the heartbeat thread uses it
         hb.start()
