@@ -19,7 +19,7 @@ def swab_contacts(w: World, s: Swab, dt: float, c: Contacts, ev: list[str]) -> N
     """Throat contact, tube insertion, tube bottom and break-off for the held, unbroken swab."""
     tip, z = s.tip(), s.pose[:3, 2]
     p = w.st.cfg.patient
-    P0, n = w.st.target()
+    P0, n = w.target
     d = tip - P0
     pen = -float(d @ n)
     lateral = float(np.linalg.norm(d + pen * n))

@@ -9,7 +9,6 @@ import numpy as np
 
 from services.interfaces.sim import BaseTruth, MarkerPose, RobotTruth, SwabTruth, ToolTruth, WorldState
 from services.robot_model import model as m
-from services.station import geometry as g
 
 if TYPE_CHECKING:
     from .world import Swab, World
@@ -29,10 +28,10 @@ def snapshot(w: World, stamp_ns: int, seq: int) -> WorldState:
     st = w.stage
     bkey = (base.tobytes(), st.name, st.moving, np.asarray(st.pos, dtype=np.float64).tobytes())
     base_truth = _cached(cache, "base", bkey, lambda: BaseTruth(
-        station=st.name, pose_world=g.flat(base), offset_mm=[float(v) for v in st.offset()], moving=st.moving))
+        station=st.name, pose_world=_flat(base), offset_mm=st.offset().tolist(), moving=st.moving))
     mkey = tuple((mk.id, mk.object, mk.size_mm, mk.pose.tobytes()) for mk in w.st.markers)
     markers = _cached(cache, "markers", mkey, lambda: [
-        MarkerPose(id=mk.id, object=mk.object, size_mm=mk.size_mm, pose_world=g.flat(mk.pose)) for mk in w.st.markers])
+        MarkerPose(id=mk.id, object=mk.object, size_mm=mk.size_mm, pose_world=_flat(mk.pose)) for mk in w.st.markers])
     held = w.held()
     return WorldState(
         stamp_ns=stamp_ns, seq=seq, robot=_replace(robot, motor_stamp_ns=w.motor_stamp_ns, motor_seq=w.motor_seq),
@@ -90,6 +89,11 @@ class RestThinning:
         return same
 
 
+def _flat(T: Any) -> list[float]:
+    """g.flat (the same floats): a float64 array's own list."""
+    return list(np.asarray(T, dtype=np.float64).reshape(-1).tolist())
+
+
 def _cached(cache: dict[str, tuple[Any, Any]], name: str, key: Any, make: Any) -> Any:
     hit = cache.get(name)
     if hit is None or hit[0] != key:
@@ -106,8 +110,8 @@ def _robot(w: World, tip_w: np.ndarray, model_tip_error_mm: float) -> RobotTruth
     return RobotTruth(
         motor_stamp_ns=w.motor_stamp_ns, motor_seq=w.motor_seq,
         alpha_model_rad=[float(a) for a in w.alpha_model], alpha_true_rad=[float(a) for a in w.alpha_true],
-        tip_pose_base=g.flat(w.tip_base), tip_pose_world=g.flat(tip_w),
-        camera_pose_world=g.flat(tip_w @ w.model.camera),
+        tip_pose_base=_flat(w.tip_base), tip_pose_world=_flat(tip_w),
+        camera_pose_world=_flat(tip_w @ w.model.camera),
         model_tip_error_mm=model_tip_error_mm,
     )
 
@@ -119,7 +123,7 @@ def _swab_key(s: Swab) -> tuple[Any, ...]:
 
 def swab_truth(s: Swab) -> SwabTruth:
     return SwabTruth(
-        id=s.id, status=s.status, pose_world=g.flat(s.pose), length_mm=s.length, broken=s.broken,
+        id=s.id, status=s.status, pose_world=_flat(s.pose), length_mm=s.length, broken=s.broken,
         head=s.head, tube=s.head.tube if s.head is not None else s.tube, insertion_mm=s.insertion,
         bend_deg=s.bend_deg, sampled=s.sampled, sample_contact_s=min(s.contact_s, 86_400.0),
         peak_force_n=float(min(s.peak_force, 1000.0)),

@@ -93,6 +93,7 @@ class World:
         self._cup_offset = self.robot.tool_offset(0.0)
         self._to_patient = g.inv(station.patient)
         self._to_rack = g.inv(station.rack)
+        self.target = station.target()  # the throat's target point and normal (a fixed station)
         self._poses: tuple[tuple[bytes, float, bytes], FloatArray, FloatArray, FloatArray] | None = None
         self._seal: tuple[tuple[object, ...], Swab | None, dict[str, float]] | None = None
         self.snap_cache: dict[str, tuple[Any, Any]] = {}  # snapshot.py's parts, by their inputs
@@ -232,7 +233,8 @@ class World:
             self.last_collision = kind
             ev.append(f"collision: {kind}")
         self._colliding = c.collisions
-        self.events = (self.events + ev)[-32:]
+        if ev:
+            self.events = (self.events + ev)[-32:]
         return ev
 
     def _pressure_target(self) -> tuple[float, float]:
