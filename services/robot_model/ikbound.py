@@ -22,6 +22,7 @@ GIVE_UP_FRAC = 0.5  # a cell center this much closer than where the solver stall
 # Slack for the float32 Jacobians stored per node (relative 6e-8 of at most 410 mm/rad: < 3e-5 mm) and rounding.
 SLACK_MM = 1e-3
 _SIGNS = np.array(np.meshgrid(*[[-1.0, 1.0]] * SPLIT, indexing="ij")).reshape(SPLIT, -1).T  # (2^SPLIT, SPLIT)
+_BLOCK = 4096  # rows per block when building the cells
 _MAXIDX = np.maximum.outer(np.arange(N_SECTIONS), np.arange(N_SECTIONS))
 
 
@@ -100,19 +101,27 @@ def pose_jacobians(ch: Chain, A: FloatArray) -> tuple[FloatArray, FloatArray]:
 
 
 def cells(ch: Chain, grid: FloatArray, half: FloatArray) -> Cells:
-    """The per-node data of the grid (the first rows of a seed table); about 3 MB for 55k nodes."""
-    _, J = pose_jacobians(ch, grid)
+    """The per-node data of the grid (the first rows of a seed table); about 2.9 MB for 55k nodes.
+
+    Built in blocks: whole-grid temporaries (tens of MB) would stay in the process's heap after use.
+    """
     rho, L = second_bounds(np.array(ch.S), np.array(ch.d), ch.tool_mm)
     lim = np.array(ch.lim)
-    lo, hi = _halves(grid, lim, half)
-    m = np.maximum(-lo, hi)
-    # Per cell, the isotropic version of _lower's bound, |p - p(c)| <= sum |J_i| m_i + |R|, or the mean
-    # value theorem's sum rho_i m_i (the seed table's margin) when that is smaller.
-    cols = np.sqrt(np.einsum("nij,nij->ni", J, J))
-    reach = np.minimum(np.einsum("ni,ni->n", cols, m) + 0.5 * np.einsum("ni,ij,nj->n", m, L, m), m @ rho)
-    reach = reach * (1.0 + 1e-6) + SLACK_MM
-    return Cells(n=len(grid), half=np.asarray(half, dtype=np.float64), lim=lim, jac=J.astype(np.float32),
-                 reach=reach.astype(np.float32), radius_mm=float(reach.max()) * (1.0 + 1e-6), L=L)  # fmt: skip
+    jac = np.empty((len(grid), N_SECTIONS, 3), dtype=np.float32)
+    reach = np.empty(len(grid), dtype=np.float32)
+    for k in range(0, len(grid), _BLOCK):
+        rows = grid[k : k + _BLOCK]
+        _, J = pose_jacobians(ch, rows)
+        lo, hi = _halves(rows, lim, half)
+        m = np.maximum(-lo, hi)
+        # Per cell, the isotropic version of _lower's bound, |p - p(c)| <= sum |J_i| m_i + |R|, or the mean
+        # value theorem's sum rho_i m_i (the seed table's margin) when that is smaller.
+        cols = np.sqrt(np.einsum("nij,nij->ni", J, J))
+        r = np.minimum(np.einsum("ni,ni->n", cols, m) + 0.5 * np.einsum("ni,ij,nj->n", m, L, m), m @ rho)
+        jac[k : k + _BLOCK] = J
+        reach[k : k + _BLOCK] = r * (1.0 + 1e-6) + SLACK_MM
+    return Cells(n=len(grid), half=np.asarray(half, dtype=np.float64), lim=lim, jac=jac, reach=reach,
+                 radius_mm=float(reach.max()) * (1.0 + 1e-6), L=L)  # fmt: skip
 
 
 def _halves(a: FloatArray, lim: FloatArray, half: FloatArray) -> tuple[FloatArray, FloatArray]:
