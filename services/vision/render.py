@@ -57,14 +57,15 @@ class MarkerRenderer:
         noise = np.asarray(cv2.resize(cv2.GaussianBlur(coarse, (0, 0), 2.0), (w, h), interpolation=cv2.INTER_CUBIC),
                            dtype=np.float32)
         self._background = np.clip(TABLE + 0.08 * noise / max(1e-6, float(noise.std())), 0.05, 0.95).astype(np.float32)
+        # Coordinates and vignetting only to make the light terms: not kept (2.4 MB a 640x480 frame each).
         yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
-        self._xx, self._yy = (xx - w / 2) / w, (yy - h / 2) / h
-        r2 = self._xx**2 + self._yy**2
-        self._vignette = (1.0 - 0.35 * r2).astype(np.float32)
+        xx, yy = (xx - w / 2) / w, (yy - h / 2) / h
+        vignette = (1.0 - 0.35 * (xx**2 + yy**2)).astype(np.float32)
         # The light field is gain * (V + cos(ang) * VX + sin(ang) * VY), grey levels: its three terms once.
-        self._v255 = (255.0 * self._vignette).astype(np.float32)
-        self._vx255 = (255.0 * params.gradient * self._vignette * self._xx).astype(np.float32)
-        self._vy255 = (255.0 * params.gradient * self._vignette * self._yy).astype(np.float32)
+        self._v255 = (255.0 * vignette).astype(np.float32)
+        self._vx255 = (255.0 * params.gradient * vignette * xx).astype(np.float32)
+        self._vy255 = (255.0 * params.gradient * vignette * yy).astype(np.float32)
+        del xx, yy, vignette
         # The blurred background under each light term: blur and light commute on smooth fields, so the lit
         # background of a frame is gain * (BV + cos(ang) * BVX + sin(ang) * BVY).
         sharp = self._background
@@ -76,14 +77,14 @@ class MarkerRenderer:
         # Context a marker patch needs around it for its blur to equal the full frame's (kernel radius).
         self._pad = math.ceil(4.0 * params.blur_sigma_px) + 1
         self._lit = np.empty((h, w), dtype=np.int16)
-        self._zeros = np.zeros((h, w), dtype=np.int16)
         # Sensor noise: a window at a random offset into a bank twice the frame's size, drawn once. Each
         # frame's noise is i.i.d. Gaussian per pixel and a pixel's noise changes from frame to frame; drawing
         # a fresh field every frame cost a quarter of the render.
-        bank = np.zeros(2 * h * w, dtype=np.float32)
+        bank = np.zeros(2 * h * w if params.noise_sigma > 0 else 1, dtype=np.float32)
         if params.noise_sigma > 0:
-            cv2.randn(bank, np.float64(0.0), np.float64(params.noise_sigma))  # type: ignore[call-overload]
-        self._noise_bank = np.asarray(np.rint(bank * FIXED), dtype=np.int16)
+            cv2.randn(bank, np.float64(0.0), np.float64(params.noise_sigma * FIXED))  # type: ignore[call-overload]
+        self._noise_bank = np.asarray(np.rint(bank, out=bank), dtype=np.int16)
+        del bank
 
     # --- textures -------------------------------------------------------------------------------
     def _texture(self, marker_id: int, module_px: float) -> Texture:
@@ -142,13 +143,14 @@ class MarkerRenderer:
             cv2.scaleAdd(self._v255[y0:y1, x0:x1], gain, light, dst=light)
             lit[y0:y1, x0:x1] = cv2.multiply(patch[y0 - Y0:y1 - Y0, x0 - X0:x1 - X0], light, scale=FIXED,
                                              dtype=cv2.CV_16S)
+        # Saturated to 0..255; the -0.5 makes the rounding conversion truncate, as np.clip + astype did.
         if p.noise_sigma > 0:
             k = int(self._rng.integers(0, h * w))
             noise = self._noise_bank[k:k + h * w].reshape(h, w)
+            out = cv2.addWeighted(lit, 1.0 / FIXED, noise, 1.0 / FIXED, -0.5, dtype=cv2.CV_8U)
         else:
-            noise = self._zeros
-        # Saturated to 0..255; the -0.5 makes the rounding conversion truncate, as np.clip + astype did.
-        return np.asarray(cv2.addWeighted(lit, 1.0 / FIXED, noise, 1.0 / FIXED, -0.5, dtype=cv2.CV_8U), dtype=np.uint8)
+            out = cv2.addWeighted(lit, 1.0 / FIXED, lit, 0.0, -0.5, dtype=cv2.CV_8U)
+        return np.asarray(out, dtype=np.uint8)
 
     def _place(self, mk: MarkerView) -> Placement | None:
         """Where a marker lands in the frame (its bounding rectangle, corners and mip level), or None."""
