@@ -24,6 +24,7 @@ from services.interfaces.motors import (
     Stop,
     Trajectory,
 )
+from services.motors import report
 from services.motors.backends.sim import SimBackend
 from services.motors.config import FaultSpec, SimBackendConfig, axes, load_config
 from services.motors.controller import Controller
@@ -371,3 +372,53 @@ def test_a_stop_mid_trajectory_keeps_the_direction_never_reverses_and_is_within_
     amax = np.array([a.amax for a in r.axes])
     assert (acc <= amax * 1.05 + 2 / 0.01**2).all()  # two steps of rounding
     assert r.events(EventKind.DONE)[-1].reason is DoneReason.STOPPED
+
+
+def test_raw_cadence_inputs_match_the_states_they_stand_for():
+    """The service decides a state's cadence on the controller's raw values (report.raw_in_motion, raw_key)
+    without building the state: over homing, moves, a stop, a deadman stop, an e-stop and its clear, they
+    say what in_motion and rest_key of the built state say (a rest key change is always a raw key change,
+    an unchanged raw key always an unchanged rest key)."""
+    r = Rig()
+    seen: list[tuple[bool, tuple, bool, tuple]] = []
+
+    def cycles(n: int) -> None:
+        for _ in range(n):
+            st = r.ctl.cycle(r.n, r.n)
+            r.n += 1
+            seen.append((report.raw_in_motion(r.ctl), report.raw_key(r.ctl), report.in_motion(st),
+                         report.rest_key(st)))
+
+    r.cmd(Enable(id="e", **B))
+    r.cmd(Home(id="h", **B))
+    cycles(300)
+    r.cmd(Move(id="m", target_mm=_target([0.0, 0.0, 0.0, 1.2]), **B))
+    cycles(20)
+    r.cmd(Stop(id="s", **B))
+    cycles(60)
+    dm = Deadman(0.05)
+    dm.token("t", True)
+    dm.beat("t")
+    r.cmd(Move(id="m2", target_mm=HOME, **B))
+    cycles(10)
+    r.ctl.deadman(dm, r.n)  # silent client: a deadman stop
+    cycles(10)
+    for _ in range(20):
+        r.ctl.deadman(dm, r.n)
+        cycles(1)
+    r.ctl.estop(123, "test")
+    cycles(5)
+    r.ctl.clear_latch()
+    cycles(5)
+    assert any(s[0] for s in seen) and not all(s[0] for s in seen)
+    for (raw_m, raw_k, m, k), (_, prev_raw, _, prev_k) in zip(seen[1:], seen[:-1], strict=True):
+        assert raw_m == m
+        if k != prev_k:
+            assert raw_k != prev_raw
+        if raw_k == prev_raw:
+            assert k == prev_k
+    # The raw key changes on its own only where a re-sync forgets the previous setpoint (homed, e-stop, clear:
+    # the following error reads 0 either way): one extra state published, never a missing one.
+    changes = sum(a[1] != b[1] for a, b in zip(seen[1:], seen[:-1], strict=True))
+    rest_changes = sum(a[3] != b[3] for a, b in zip(seen[1:], seen[:-1], strict=True))
+    assert rest_changes <= changes <= rest_changes + 3

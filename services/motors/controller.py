@@ -278,6 +278,11 @@ class Controller:
     # --- the cycle --------------------------------------------------------------------------------
     def cycle(self, stamp_ns: int, seq: int, overruns: int = 0) -> MotorState:
         """Advance the active motion one period, command the backend, read it back, check, report."""
+        self.advance()
+        return self.state(stamp_ns, seq, overruns)
+
+    def advance(self) -> None:
+        """One period of `cycle` without its report (the service builds the state only when it is due)."""
         m = self.motion
         if m is not None and m.sent_final and self.status is MotorStatus.MOVING:
             self.hold = tuple(m.target_steps)
@@ -303,7 +308,6 @@ class Controller:
             self.status = MotorStatus.IDLE
             self._resync_hold(r.position_steps)
             self._event(EventKind.HOMED, hm)
-        return self.state(stamp_ns, seq, overruns)
 
     def _next_target(self) -> list[int]:
         m = self.motion

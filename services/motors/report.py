@@ -37,6 +37,26 @@ def motor_state(ctl: Controller, stamp_ns: int, seq: int, overruns: int) -> Moto
     )
 
 
+def raw_in_motion(ctl: Controller) -> bool:
+    """`in_motion` of the state the controller would report now, without building it."""
+    return ctl.status in (MotorStatus.MOVING, MotorStatus.HOMING) or ctl.decelerating or any(
+        v != 0.0 for v in ctl.reading.velocity_steps_s)
+
+
+def raw_key(ctl: Controller) -> tuple[object, ...]:
+    """What `rest_key` of the state reported now is made of, without building it: every reading is a function
+    of these, so an equal raw key means an equal rest key (a change here that `rest_key` would not see only
+    publishes one more state)."""
+    r = ctl.reading
+    m = ctl.motion
+    target = m.target_steps if m is not None and ctl.status is MotorStatus.MOVING else ctl.hold
+    return (ctl.status, r.homed, r.enabled, ctl.fault, ctl.estop_ns, m.cmd_id if m is not None else None,
+            m.client if m is not None else None, ctl.decelerating, m is None or ctl.client_heard_ns is None,
+            tuple(r.position_steps), tuple(r.velocity_steps_s), tuple(target),
+            None if ctl.prev_setpoint is None else tuple(ctl.prev_setpoint),
+            None if ctl.setpoint is None else tuple(ctl.setpoint), tuple(ctl.target_rounding))
+
+
 def in_motion(st: MotorState) -> bool:
     """Moving, homing or stopping: every such state is published (the control rate)."""
     return st.status in (MotorStatus.MOVING, MotorStatus.HOMING) or st.decelerating or any(

@@ -24,7 +24,7 @@ from .config import MotorsConfig, axes
 from .controller import MOTION_CMDS, Controller
 from .intake import Intake, Job, settle
 from .planning import Replan
-from .report import in_motion, measured, rest_key
+from .report import measured, raw_in_motion, raw_key
 
 log = logging.getLogger(__name__)
 
@@ -94,18 +94,20 @@ class MotorsService:
                 ctl.estop(*estop)
             self._take_commands(applied)
             ctl.deadman(self.deadman, stamp)
-            state = ctl.cycle(stamp, 0, overruns)  # its seq once it is published
+            ctl.advance()
         except Exception as exc:  # a backend bug or I/O error must stop the motors, not the loop
             log.exception("control cycle failed")
             ctl.set_fault(f"control cycle failed: {type(exc).__name__}: {exc}")
-            state = ctl.state(stamp, 0, overruns)
         if ctl.halts != halts:  # e-stop, fault or deadman: nothing that arrived so far may start
             self.cut_before = self.intake.arrived + 1
         # A cycle that applied a command or a clear, or emitted an event, is always published: its replies
-        # name this state (state_seq, measured_ns).
-        if self.cadence.due(bool(applied or clears or ctl.events) or in_motion(state), rest_key(state)):
-            state.seq = self.node.seq(self.keys.motors_state)
-            self.node.publish(self.keys.motors_state, state)
+        # name this state (state_seq, measured_ns). The cadence decides on the controller's raw values, so a
+        # state is built only when it is published (at rest 9 cycles in 10 build none).
+        if not self.cadence.due(bool(applied or clears or ctl.events) or raw_in_motion(ctl), raw_key(ctl)):
+            return  # nothing applied, cleared or emitted: nothing to answer either
+        state = ctl.state(stamp, 0, overruns)  # its seq once it is published
+        state.seq = self.node.seq(self.keys.motors_state)
+        self.node.publish(self.keys.motors_state, state)
         # Acknowledged after the cycle that applied them, with what it measured (MotorReply).
         for job, rep in applied:
             rep.received_ns = job.received_ns
