@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 import msgspec
+import pytest
 import zenoh
 
 from services.common.bus import Inbound
@@ -145,3 +146,54 @@ def test_heartbeats_are_put_as_the_node_would_encode_them():
     plain = FakeNode()
     raw_publish(plain)(plain.keys.safety_heartbeat, hb)
     assert plain.published == [(plain.keys.safety_heartbeat, hb)]
+
+
+def test_rest_inbox_keeps_one_fifo_and_wakes_only_for_waking_items():
+    """A lazy item (a periodic state between runs) does not wake a blocked get, which takes it at its timeout
+    (the dispatcher's next turn); a waking item wakes it at once and comes after every item put before it."""
+    import time
+
+    from services.task.restinbox import RestInbox
+
+    q = RestInbox(4, lazy=lambda tag: tag == "state")
+    t0 = time.monotonic()
+    with pytest.raises(queue.Empty):
+        q.get(timeout=0.2)  # a blocked get ends at its timeout, or when a waking put releases the wake-up
+    assert time.monotonic() - t0 >= 0.19
+    q.put_nowait(Inbound("state", 1))
+    assert q._wake.locked()  # a lazy put leaves no wake-up: a blocked get would sleep on to its timeout
+    assert q.get(timeout=0.2).item == 1  # what is queued is taken at once
+    got: list[Any] = []
+    ready = threading.Event()
+
+    def taker() -> None:
+        ready.set()
+        got.extend([q.get(timeout=30.0), q.get(timeout=30.0)])
+
+    th = threading.Thread(target=taker)
+    th.start()
+    assert ready.wait(5.0)
+    t1 = time.monotonic()
+    q.put_nowait(Inbound("state", 2))
+    q.put_nowait(Inbound("cmd", 3))  # wakes the taker, which finds the state first
+    th.join(10.0)
+    assert [g.item for g in got] == [2, 3] and time.monotonic() - t1 < 10.0
+    for i in range(4):
+        q.put_nowait(Inbound("cmd", i))
+    with pytest.raises(queue.Full):
+        q.put_nowait(Inbound("cmd", 4))
+    assert q.full() and q.qsize() == 4
+    assert [q.get_nowait().item for _ in range(4)] == [0, 1, 2, 3] and q.empty()
+    with pytest.raises(queue.Empty):
+        q.get_nowait()
+    with pytest.raises(queue.Empty):
+        q.get(timeout=0.01)  # the stale wake-up of the last waking put: one early turn, then empty
+
+
+def test_only_periodic_states_may_wait_for_the_next_turn():
+    """The lazy tags are the state streams; events, e-stops, liveliness, commands and replies always wake."""
+    from services.task.inputs import PERIODIC, STREAMS
+
+    assert {t for t, (_, latest, _) in STREAMS.items() if latest is not None} | {"detections"} == PERIODIC
+    assert not {"estop", "alive", "cmd", "reply", "reply_end", "stop_reply", "stop_end", "motors_events",
+                "base_events"} & PERIODIC

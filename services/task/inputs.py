@@ -52,6 +52,9 @@ STREAMS: dict[str, tuple[str, str | None, str | None]] = {
 TYPES: dict[str, Any] = {tag: topics.BY_SUFFIX[suffix].type for tag, (suffix, _, _) in STREAMS.items()}
 # What the World keeps of an input, where that is less than the decoded message (validated whole either way).
 KEEP: dict[str, Callable[[Any], Any]] = {"kin_state": KinAngles.of}
+# The periodic states (no events): between runs they need not wake the dispatcher (restinbox.RestInbox).
+PERIODIC: frozenset[str] = frozenset({"motors_state", "kin_state", "base_state", "suction", "force", "tool_status",
+                                      "detections"})
 # Inputs subscribed only while a step needs them (OnDemand): the tool head detects only while someone
 # subscribes to tool/detections, and each detection costs the runner a Zenoh hop, a wake-up and a decode.
 ON_DEMAND: frozenset[str] = frozenset({"detections"})

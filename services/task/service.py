@@ -14,7 +14,10 @@ from services.common.pseudonym import key_path, load_or_create
 from services.common.runtime import stop_on_signals
 
 from .config import TaskConfig, load_procedure
+from .inputs import PERIODIC
 from .ledger import Ledger
+from .machine import STEPPING
+from .restinbox import RestInbox
 from .runner import Runner
 from .steps import make_step
 
@@ -38,9 +41,13 @@ def main(cfg: TaskConfig, config_path: str = "configs/task.toml") -> None:
     stop_on_signals(stop)
     # The runner's clock is the newest stamp it has received: decisions replay exactly.
     node = Node(SERVICE, cfg.bus, SimClock())
+    node.inbox = inbox = RestInbox(node.inbox.maxsize)  # before anything is declared: nothing is in the old one
     try:
         runner = Runner(node, ledger, params, make_step, cfg=cfg.task, recording_path=cfg.task.recording,
                         connected=lambda: bool(list(node.session.info.routers_zid())), pseudonym=pseudonym)
+        # While a step runs every input wakes the dispatcher (supervision, waits); between runs a periodic
+        # state waits for the next turn or the next waking item (RestInbox).
+        inbox.lazy = lambda tag: tag in PERIODIC and runner.state not in STEPPING
         runner.declare()
         node.announce()
         log.info("task runner up (procedure %s, ledger %s)", params.name, cfg.task.ledger)
