@@ -34,10 +34,14 @@ def swab_contacts(w: World, s: Swab, dt: float, c: Contacts, ev: list[str]) -> N
     rk = w.st.cfg.rack
     up = w.st.rack[:3, 2]
     s.tube, s.insertion, s.bend_deg = None, 0.0, 0.0
-    for name, rim in w.st.tube_rims.items():
+    zu = float(z @ up)
+    # A swab not pointing down enters no tube; one pointing down only a tube whose rim is above its tip: the
+    # 16 depths at once pick those (a margin far above rounding), each then computed as before, in order.
+    near = np.flatnonzero((w.rims - tip) @ up > -1e-6) if zu < -1e-6 else ()
+    for i in near:
+        name, rim = w.rim_items[i]
         depth = float((rim - tip) @ up)
-        zu = float(z @ up)
-        if depth <= 0 or zu >= -1e-6:
+        if depth <= 0:
             continue
         sc = float((rim - s.pose[:3, 3]) @ up) / zu  # distance along the swab to the rim plane
         cross = s.pose[:3, 3] + sc * z

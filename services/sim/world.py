@@ -94,6 +94,8 @@ class World:
         self._to_patient = g.inv(station.patient)
         self._to_rack = g.inv(station.rack)
         self.target = station.target()  # the throat's target point and normal (a fixed station)
+        self.rim_items = list(station.tube_rims.items())
+        self.rims = np.array([rim for _, rim in self.rim_items], dtype=np.float64).reshape(-1, 3)
         self._poses: tuple[tuple[bytes, float, bytes], FloatArray, FloatArray, FloatArray] | None = None
         self._seal: tuple[tuple[object, ...], Swab | None, dict[str, float]] | None = None
         self.snap_cache: dict[str, tuple[Any, Any]] = {}  # snapshot.py's parts, by their inputs
