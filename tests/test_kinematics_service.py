@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -214,3 +215,27 @@ def test_repeated_motor_states_reuse_the_state_and_unwatched_ones_are_caught_up(
     finally:
         sub.undeclare()
         pub.undeclare()
+
+
+def test_trim_hands_freed_heap_pages_back():
+    """services/common/memory.trim (what the service calls after answering queries): on glibc, the pages of
+    freed MB-sized temporaries that stayed in the heap are returned, so the resident size falls back."""
+    from services.common import memory
+
+    def private_dirty_kb() -> int:
+        for line in Path("/proc/self/smaps_rollup").read_text().splitlines():
+            if line.startswith("Private_Dirty:"):
+                return int(line.split()[1])
+        raise AssertionError("no Private_Dirty in smaps_rollup")
+
+    if not memory.trim():
+        pytest.skip("no malloc_trim in this C library")
+    # Arrays below the mmap threshold, freed under one still alive above them: the heap cannot shrink by
+    # itself (only from its top), so their pages stay resident until trimmed.
+    temporaries = [np.ones(8_000) for _ in range(4_000)]  # ~256 MB in 64 kB blocks
+    pinned = np.ones(8_000)
+    del temporaries
+    before = private_dirty_kb()
+    assert memory.trim()
+    assert private_dirty_kb() < before - 100_000, (before, private_dirty_kb())
+    del pinned

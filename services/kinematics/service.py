@@ -11,6 +11,7 @@ import msgspec
 import numpy as np
 import zenoh
 
+from services.common import memory
 from services.common.bus import BusConfig, Node, RequestFailed, matching
 from services.common.clock import make_clock
 from services.common.config import resolve
@@ -83,6 +84,7 @@ class KinematicsService:
         return self._alpha_est
 
     def run(self, stop: threading.Event) -> None:
+        served = False  # a query was answered since the last trim
         while not stop.is_set():
             try:
                 item = self.node.inbox.get(timeout=0.1)
@@ -92,10 +94,18 @@ class KinematicsService:
                 self.on_motor_state(item.item)
             elif item.tag == "fk":
                 self.node.serve(item.item, FkRequest, self.fk)
+                served = True
             elif item.tag == "ik":
                 self.node.serve(item.item, IkRequest, self.ik)
+                served = True
             elif item.tag == "plan":
                 self.node.serve(item.item, PlanRequest, self.plan)
+                served = True
+            if served and self.node.inbox.empty():
+                # IK, plans and backbones leave MB-sized numpy temporaries in the heap (kinematics grew
+                # 8-14 MB over a run): handed back once the replies are out and nothing waits.
+                memory.trim()
+                served = False
 
     # --- queries --------------------------------------------------------------------------------
     def _stamp(self) -> tuple[int, int]:
