@@ -5,6 +5,7 @@ from __future__ import annotations
 import collections
 import re
 import socket
+import threading
 import time
 import tomllib
 from pathlib import Path
@@ -19,6 +20,7 @@ import tomli_w
 import zenoh
 from rerun.chunk import RrdReader
 
+from services.common.bus import matching
 from services.common.messages import decode, encode
 from services.interfaces.kinematics import IkRequest, KinematicsState
 from services.interfaces.monitor import MonitorStats
@@ -109,6 +111,16 @@ def wait_logged(session: zenoh.Session, want: dict[str, int], timeout: float = 1
         assert time.monotonic() < deadline, f"monitor logged {st.samples}, want {want}"
 
 
+def wait_matching(pub: zenoh.Publisher, timeout: float = 10.0) -> None:
+    """Until a subscriber matches `pub` (the monitor's, through the router): a condition, not a sleep."""
+    ev = threading.Event()
+    listener = pub.declare_matching_listener(lambda st: ev.set() if st.matching else None)
+    try:
+        assert matching(pub) or ev.wait(timeout), f"no subscriber on {pub.key_expr}"
+    finally:
+        listener.undeclare()
+
+
 def rrd_rows(path: Path) -> dict[str, int]:
     rows: collections.Counter[str] = collections.Counter()
     for chunk in RrdReader(path).stream().to_chunks():
@@ -156,13 +168,26 @@ def test_monitor_records_everything_to_rrd(start_service, session, keys, tmp_pat
                                                               pump_on=True, vent_open=False)))
     det = Detection(object_id="swab_holder", marker_id=0, pose_base=np.eye(4).reshape(-1).tolist(),
                     pose_camera=np.eye(4).reshape(-1).tolist(), reprojection_error_px=0.3, range_mm=100.0)
-    put(session, keys.tool_detections, encode(Detections(stamp_ns=t0, seq=0, frame_stamp_ns=t0, frame_seq=7,
-                                                         tip_stamp_ns=t0, camera="sim", detections=[det])))
+    dets = encode(Detections(stamp_ns=t0, seq=0, frame_stamp_ns=t0, frame_seq=7, tip_stamp_ns=t0, camera="sim",
+                             detections=[det]))
+    # The overlays come from the viewers' copy: the monitor does not subscribe to the full-rate stream, so
+    # the tool head detects at the camera rate only for the task runner (services/vision/service.py).
+    view_pub = session.declare_publisher(keys.tool_detections_view, congestion_control=zenoh.CongestionControl.BLOCK)
+    full_pub = session.declare_publisher(keys.tool_detections, congestion_control=zenoh.CongestionControl.BLOCK)
+    try:
+        wait_matching(view_pub)
+        assert not matching(full_pub)
+        full_pub.put(dets)  # nobody subscribed: never logged
+        view_pub.put(dets)
+    finally:
+        view_pub.undeclare()
+        full_pub.undeclare()
 
     st = wait_logged(session, {"motors/state": N, "kinematics/state": N, "task/state": len(TASK_STATES),
                                "task/events": len(events), "tool/camera/frame": 1, "tool/force": 1,
-                               "tool/suction/state": 1, "tool/detections": 1})
+                               "tool/suction/state": 1, "tool/detections/view": 1})
     assert st.dropped_inbox == 0 and st.save == str(out) and st.invalid == {"tool/force": 1}
+    assert "tool/detections" not in st.samples
     assert sp.stop() == 0, sp.output()
     log_text = sp.output()
     assert re.search(r"monitor: stopped: logged \d+ samples", log_text), log_text
@@ -271,6 +296,11 @@ def test_rates_refuse_a_stream_that_is_not_periodic_state(tmp_path):
     path.write_text(tomli_w.dumps(data))
     with pytest.raises(ValueError, match=r"not \['task/events'\]"):
         load_config(str(path))
+    # Nor the full-rate detections: the monitor takes their viewers' copy (tool/detections/view), never them.
+    data["monitor"]["rates"] = {"tool/detections": 5.0}
+    path.write_text(tomli_w.dumps(data))
+    with pytest.raises(ValueError, match=r"not \['tool/detections'\]"):
+        load_config(str(path))
 
 
 def test_log_sample_for_replay_and_bad_input(tmp_path):
@@ -283,6 +313,7 @@ def test_log_sample_for_replay_and_bad_input(tmp_path):
         stamp = t0 + i * 100_000_000  # 10 Hz: under the body's 15 Hz, every state is drawn
         assert log_sample(rec, "kinematics/state", encode(kin_state(i, stamp)), stamp)
     assert not log_sample(rec, "no/such/key", b"{}", t0)
+    assert not log_sample(rec, "tool/detections/view", b"{}", t0)  # repeats tool/detections: logged from it
     assert not log_sample(rec, "motors/state", b'{"stamp_ns": -1}', t0)
     station = tmp_path / "station.toml"
     station.write_text(STATION)  # not the simulator's schema: shown as generic objects

@@ -85,6 +85,11 @@ class Keys:
         return self._k("tool/detections")
 
     @property
+    def tool_detections_view(self) -> str:
+        """The viewers' copy of the detections (at most [vision] view_hz), never a control input."""
+        return self._k("tool/detections/view")
+
+    @property
     def tool_camera_frame(self) -> str:
         return self._k("tool/camera/frame")
 

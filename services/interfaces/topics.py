@@ -112,7 +112,11 @@ TOPICS: tuple[Topic, ...] = (
           doc="every control cycle's (50 Hz) while moving, stopping or changing; 10 Hz at rest"),
     Topic("base/events", plat.BaseEvent, S, "platform", ("task",)),
     # tool head
-    Topic("tool/detections", th.Detections, S, "vision", ("task", "monitor"), rate_hz=30.0),
+    Topic("tool/detections", th.Detections, S, "vision", ("task",), rate_hz=30.0,
+          doc="every processed frame's, made only while subscribed (the task runner, while a step locates)"),
+    Topic("tool/detections/view", th.Detections, S, "vision", ("monitor",), delivery=D, rate_hz=5.0,
+          doc="the viewers' copy: the same messages at most [vision] view_hz, made only while subscribed; "
+              "never a safety or control input"),
     Topic("tool/camera/frame", None, S, "vision", ("monitor", "recorder"), delivery=D, rate_hz=30.0,
           encoding="jpeg", header=th.FrameHeader, doc="JPEG payload, FrameHeader JSON in the attachment"),
     Topic("tool/suction/cmd", th.SuctionCommand, Q, "vision", ("task",), reply=th.SuctionReply),

@@ -35,12 +35,14 @@ class BodyParams(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
 
 
 # The periodic state streams: the only ones the monitor thins (events, task and tool status never are).
+# Detections come as their viewers' copy, tool/detections/view, already at [vision] view_hz at the source:
+# the full-rate tool/detections (the task runner's) is not subscribed at all.
 THINNABLE = frozenset({"motors/state", "kinematics/state", "sim/world", "base/state", "tool/force",
-                       "tool/suction/state", "tool/detections"})
+                       "tool/suction/state", "tool/detections/view"})
 # Their default ceilings (Hz): what a person watching can follow (the sources run at 30-100 Hz). Each logged
 # sample costs the monitor 1-8 ms of rerun encoding, so these set its CPU; the recorder keeps every sample.
 DEFAULT_RATES = {"motors/state": 5.0, "kinematics/state": 20.0, "sim/world": 5.0, "base/state": 5.0,
-                 "tool/force": 10.0, "tool/suction/state": 5.0, "tool/detections": 5.0}
+                 "tool/force": 10.0, "tool/suction/state": 5.0}
 RateHz = Annotated[float, msgspec.Meta(gt=0.0, le=10_000.0)]
 # Readings that carry sensor noise are never equal from sample to sample, so they would never be "at rest":
 # per stream and field, a change up to this much from the value last logged still counts as rest (about

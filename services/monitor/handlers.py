@@ -218,13 +218,22 @@ HANDLERS: dict[str, Handler] = {
     "task/state": task_state,
     "task/events": task_events,
     "tool/camera/frame": camera_frame,
-    "tool/detections": detections,
+    "tool/detections/view": detections,
+    "tool/detections": detections,  # recordings only (REPLAY_ONLY): a recorder may keep the full stream
     "tool/suction/state": suction_state,
     "tool/force": tool_force,
     "tool/status": tool_status,
     "sim/world": sim_world,
     "base/state": base_state,
 }
+
+# Keys logged from a recording (`swab replay --to-rerun`) but never subscribed by the live monitor: the
+# full-rate detections are the task runner's; the live monitor takes the viewers' copy, which the tool head
+# then makes at only view_hz (subscribing to tool/detections would make it detect at the camera rate).
+REPLAY_ONLY = frozenset({"tool/detections"})
+# And the other way round: a recording's view copy repeats messages of its tool/detections (the same bytes),
+# so the replay converter logs only the full stream.
+LIVE_ONLY = frozenset({"tool/detections/view"})
 
 _base_poses: weakref.WeakKeyDictionary[rr.RecordingStream, list[float]] = weakref.WeakKeyDictionary()
 
@@ -247,6 +256,8 @@ _loggers: weakref.WeakKeyDictionary[rr.RecordingStream, MonitorLogger] = weakref
 
 def log_sample(rec: rr.RecordingStream, key_suffix: str, payload: bytes, stamp_ns: int) -> bool:
     """Log one recorded sample into `rec` with the live monitor's layout (for the replay converter)."""
+    if key_suffix in LIVE_ONLY:
+        return False
     lg = _loggers.get(rec)
     if lg is None:
         lg = _loggers[rec] = MonitorLogger(rec)

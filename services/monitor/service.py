@@ -23,7 +23,7 @@ from services.interfaces.monitor import MonitorStats
 
 from .body import load_view
 from .config import THINNABLE, MonitorConfig, session_settings
-from .handlers import HANDLERS, MonitorLogger
+from .handlers import HANDLERS, REPLAY_ONLY, MonitorLogger
 from .layout import blueprint, static_scene
 from .sinks import Sinks
 
@@ -107,6 +107,8 @@ class MonitorService:
 
     def declare(self) -> None:
         for suffix in HANDLERS:
+            if suffix in REPLAY_ONLY:
+                continue
             key = f"{self.node.keys.prefix}/{suffix}"
             if suffix == CAMERA:
                 self.node.on_sample(key, self._on_camera)

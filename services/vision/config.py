@@ -105,6 +105,9 @@ class VisionParams(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     markers: Annotated[list[MarkerConfig], msgspec.Meta(min_length=1, max_length=64)]
     camera_rate_hz: Rate = 30.0  # camera loop: frames are taken and processed at up to this rate
     frame_publish_hz: Rate = 5.0  # JPEG frames on tool/camera/frame
+    # tool/detections/view (the viewers' copy, never a control input): at most this often; with only it
+    # subscribed, frames are taken and detected only this often too (the camera rate is for tool/detections).
+    view_hz: Rate = 5.0
     jpeg_quality: Annotated[int, msgspec.Meta(ge=10, le=100)] = 80
     frame_timeout_s: Seconds = 1.0  # no frame for this long: camera fault
     tip_max_skew_s: Seconds = 0.25  # kinematics state must be this close to the frame's stamp

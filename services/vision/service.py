@@ -59,7 +59,11 @@ class CameraLoop:
         self._det_seq, self._frame_seq = Sequencer(), Sequencer()
         self._frame_pub: Any = None
         self._det_pub: Any = None
-        self._next_jpeg = 0.0
+        self._view_pub: Any = None
+        # The last slot (of 1 / rate, counted from the loop's start) a JPEG frame / a view copy went out in:
+        # both on one grid, so at equal rates a frame read for one serves the other (one render, not two).
+        self._jpeg_slot = self._view_slot = -1
+        self._t0 = 0.0
         # The last image and what was made of it: a still scene's camera hands the same array again.
         self._image: Any = None
         self._obs: list[Any] = []
@@ -78,6 +82,8 @@ class CameraLoop:
             k.tool_camera_frame, **publisher_options(k.tool_camera_frame, k.prefix))
         self._det_pub = self.node.session.declare_publisher(
             k.tool_detections, **publisher_options(k.tool_detections, k.prefix))
+        self._view_pub = self.node.session.declare_publisher(
+            k.tool_detections_view, **publisher_options(k.tool_detections_view, k.prefix))
         link = DeviceLink("camera", "frame", self.camera.connect, self.camera.disconnect, (CameraError,),
                           self.health.set_camera, self.p.frame_timeout_s)
         times: collections.deque[float] = collections.deque(maxlen=30)
@@ -88,15 +94,21 @@ class CameraLoop:
             fps = (len(times) - 1) / (times[-1] - times[0]) if len(times) > 1 and times[-1] > times[0] else 0.0
             self.health.camera_ok(fps)
 
+        self._t0 = time.monotonic()
         try:
             while timer.wait():
                 now = time.monotonic()
-                # Only what someone subscribes to is made: detections at the camera rate, JPEG frames at
-                # frame_publish_hz. With neither wanted the camera is still read (its health and its
-                # silence fault stay live) but nothing is rendered, detected or encoded.
+                # Only what someone subscribes to is made: detections at the camera rate (tool/detections,
+                # the task runner while it locates), their viewers' copy at view_hz (tool/detections/view,
+                # the monitor: with only it wanted a frame is taken and detected only view_hz times a
+                # second), JPEG frames at frame_publish_hz. With nothing wanted the camera is still read (its
+                # health and its silence fault stay live) but nothing is rendered, detected or encoded.
                 want_det = matching(self._det_pub)
-                want_jpeg = now >= self._next_jpeg and matching(self._frame_pub)
-                if not (want_det or want_jpeg):
+                view_slot = self._slot(now, self.p.view_hz)
+                want_view = view_slot != self._view_slot and matching(self._view_pub)
+                jpeg_slot = self._slot(now, self.p.frame_publish_hz)
+                want_jpeg = jpeg_slot != self._jpeg_slot and matching(self._frame_pub)
+                if not (want_det or want_view or want_jpeg):
                     if link.poll(now, lambda: True if self.camera.keep_alive() else None):
                         alive(now)
                     continue
@@ -105,21 +117,29 @@ class CameraLoop:
                     continue
                 alive(now)
                 self.taken += 1
-                if want_det:
-                    self._process(frame.image, frame.stamp_ns, frame.seq)
+                if want_view:
+                    self._view_slot = view_slot
+                if want_det or want_view:
+                    self._process(frame.image, frame.stamp_ns, frame.seq, want_det, want_view)
                 if want_jpeg:
-                    self._next_jpeg = now + 1.0 / self.p.frame_publish_hz
+                    self._jpeg_slot = jpeg_slot
                     self._publish_jpeg(frame.image, frame.stamp_ns, frame.seq)
         finally:
             link.close()
             self._frame_pub.undeclare()
             self._det_pub.undeclare()
+            self._view_pub.undeclare()
             renders = getattr(self.camera, "renders", None)
             log.info("camera loop: %d frames taken, %s rendered, %d detected (%d searched in full, %d in windows), "
                      "%d JPEG encoded", self.taken, "-" if renders is None else renders, self.detected,
                      self.tracker.full, self.tracker.windowed, self.encoded)
 
-    def _process(self, image: np.ndarray, stamp_ns: int, frame_seq: int) -> None:
+    def _slot(self, now: float, hz: float) -> int:
+        # A quarter camera period of slack: a tick a little early for its slot still counts in it.
+        return int((now - self._t0 + 0.25 / self.p.camera_rate_hz) * hz)
+
+    def _process(self, image: np.ndarray, stamp_ns: int, frame_seq: int, full: bool = True,
+                 view: bool = False) -> None:
         # A new image is searched where the tracker expects its markers; the same image again (a still
         # scene) once more in full, so what a window missed is found in the next frame, then reused.
         if image is not self._image or not self._full:
@@ -149,10 +169,15 @@ class CameraLoop:
                 for o in obs
             ])
         dets = self._dets[2]
-        self._det_pub.put(encode(Detections(
+        # One message, the same bytes on both keys: the view's seq skips the full stream's frames it omits.
+        data = encode(Detections(
             stamp_ns=stamp_ns, seq=self._det_seq.next(), frame_stamp_ns=stamp_ns, frame_seq=frame_seq,
             tip_stamp_ns=tip_stamp, camera=self.p.camera_name, detections=dets,
-        )))
+        ))
+        if full:
+            self._det_pub.put(data)
+        if view:
+            self._view_pub.put(data)
 
     def _publish_jpeg(self, image: np.ndarray, stamp_ns: int, frame_seq: int) -> None:
         if self._jpeg[0] is not image:
