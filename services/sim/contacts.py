@@ -15,9 +15,18 @@ if TYPE_CHECKING:
     from .world import Contacts, Swab, World
 
 
-def swab_contacts(w: World, s: Swab, dt: float, c: Contacts, ev: list[str]) -> None:
-    """Throat contact, tube insertion, tube bottom and break-off for the held, unbroken swab."""
-    tip, z = s.tip(), s.pose[:3, 2]
+def angle(u: FloatArray, v: FloatArray) -> float:
+    """g.angle_between(u, v) for float64 3-vectors, the same floats: np.cross's products and differences
+    written out (np.cross's call cost more than the rest), the norm and the dot product still numpy's."""
+    u0, u1, u2 = u.tolist()
+    v0, v1, v2 = v.tolist()
+    n = np.array([u1 * v2 - u2 * v1, u2 * v0 - u0 * v2, u0 * v1 - u1 * v0])
+    return float(math.atan2(float(np.linalg.norm(n)), float(u @ v)))
+
+
+def swab_contacts(w: World, s: Swab, tip: FloatArray, dt: float, c: Contacts, ev: list[str]) -> None:
+    """Throat contact, tube insertion, tube bottom and break-off for the held, unbroken swab (`tip`: s.tip())."""
+    z = s.pose[:3, 2]
     p = w.st.cfg.patient
     P0, n = w.target
     d = tip - P0
@@ -48,7 +57,7 @@ def swab_contacts(w: World, s: Swab, dt: float, c: Contacts, ev: list[str]) -> N
         if not (0.0 <= sc <= s.length) or np.linalg.norm(cross - rim) > rk.inner_radius_mm + 0.5:
             continue
         s.tube, s.insertion = name, s.length - sc
-        s.bend_deg = math.degrees(g.angle_between(z, -up))
+        s.bend_deg = math.degrees(angle(z, -up))
         free = w.tube_free_depth(name, s)  # a used tube is blocked by what is already in it
         if depth > free:
             c.force["tube_bottom"] = rk.bottom_stiffness_n_per_mm * (depth - free) * -zu
@@ -58,7 +67,7 @@ def swab_contacts(w: World, s: Swab, dt: float, c: Contacts, ev: list[str]) -> N
             ev.append(break_off(w, s, name))
         return
     local = g.apply(w._to_rack, tip)
-    half = np.asarray(rk.size_mm) / 2
+    half = w.rack_half
     if abs(local[0]) <= half[0] and abs(local[1]) <= half[1] and local[2] < rk.rim_height_mm:
         c.collisions.add("tube_rack")
 
@@ -73,16 +82,17 @@ def break_off(w: World, s: Swab, tube: str) -> str:
     s.broken, s.insertion = True, 0.0
     return f"{s.id} broke at the rim of {tube} ({s.bend_deg:.1f} deg)"
 
-def mouth(w: World, cup: FloatArray, held: Swab | None, c: Contacts) -> None:
-    """Collisions with the bite block, the oral cavity and the face (ground truth for evaluation)."""
+def mouth(w: World, cup: FloatArray, held: Swab | None, tip: FloatArray | None, c: Contacts) -> None:
+    """Collisions with the bite block, the oral cavity and the face (ground truth for evaluation); `tip`: the
+    held swab's tip (held.tip())."""
     p = w.st.cfg.patient
     to_local = w._to_patient
     cl = g.apply(to_local, cup[:3, 3])
     if cl[0] > -1.0 and abs(cl[1]) < p.flange_mm[0] and abs(cl[2]) < p.flange_mm[1]:
         c.collisions.add("robot_face")
-    if held is None:
+    if held is None or tip is None:
         return
-    h, t = g.apply(to_local, held.pose[:3, 3]), g.apply(to_local, held.tip())
+    h, t = g.apply(to_local, held.pose[:3, 3]), g.apply(to_local, tip)
     r = w.st.cfg.swab.head_diameter_mm / 2
     if h[0] < 0.0 < t[0]:
         f = -h[0] / (t[0] - h[0])

@@ -47,6 +47,9 @@ class TrueRobot:
         self.err = err
         self._pre = np.asarray(err.pretension_mm, dtype=np.float64)
         self.cable_fk = CableFk(model)  # m.cable_fk's angles, bit for bit, at a tenth of its cost
+        # centroid's sample fractions and their arc lengths, (t * S) as its expression multiplied them, once.
+        self._t = np.arange(1, SAG_SAMPLES + 1) / SAG_SAMPLES
+        self._tS = self._t[None, :] * model.S[:, None]
 
     def true_alpha(self, cable_mm: npt.ArrayLike) -> FloatArray:
         """Angles the real sheets take: cable FK of the pretension-shifted lengths, scaled by the gain.
@@ -77,10 +80,9 @@ class TrueRobot:
         mdl = self.model
         a = np.asarray(alpha, dtype=np.float64)
         frames = m.section_frames(mdl, a) if frames is None else frames
-        t = np.arange(1, SAG_SAMPLES + 1) / SAG_SAMPLES
-        phi = t[None, :] * a[:, None]
-        su = (t[None, :] * mdl.S[:, None] * m.g1(phi)).sum(axis=1)  # in-plane offsets of each section's samples
-        sw = (t[None, :] * mdl.S[:, None] * m.g2(phi)).sum(axis=1)
+        phi = self._t[None, :] * a[:, None]
+        su = (self._tS * m.g1(phi)).sum(axis=1)  # in-plane offsets of each section's samples
+        sw = (self._tS * m.g2(phi)).sum(axis=1)
         total = np.zeros(3)
         base = np.eye(4)
         for i in range(N_SECTIONS):

@@ -20,7 +20,7 @@ from services.station import geometry as g
 from services.station.geometry import FloatArray
 from services.station.station import Station
 
-from .contacts import mouth, swab_contacts
+from .contacts import angle, mouth, swab_contacts
 from .snapshot import snapshot
 from .stage import BaseStage, StageParams
 from .truth import ModelError, TrueRobot
@@ -95,6 +95,7 @@ class World:
         self._to_rack = g.inv(station.rack)
         self.target = station.target()  # the throat's target point and normal (a fixed station)
         self.rim_items = list(station.tube_rims.items())
+        self.rack_half = np.asarray(station.cfg.rack.size_mm) / 2
         self.rims = np.array([rim for _, rim in self.rim_items], dtype=np.float64).reshape(-1, 3)
         self._poses: tuple[tuple[bytes, float, bytes], FloatArray, FloatArray, FloatArray] | None = None
         self._seal: tuple[tuple[object, ...], Swab | None, dict[str, float]] | None = None
@@ -223,9 +224,13 @@ class World:
         elif held is not None and self.pressure > self.st.cfg.cup.release_kpa:
             ev.append(self._release(held))
             held = None
-        if held is not None and not held.broken:
-            swab_contacts(self, held, dt, c, ev)
-        mouth(self, cup, held, c)
+        # The held swab's tip once per step (both contact checks read it), again only after a break shortened it.
+        tip = held.tip() if held is not None else None
+        if held is not None and tip is not None and not held.broken:
+            swab_contacts(self, held, tip, dt, c, ev)
+            if held.broken:
+                tip = held.tip()
+        mouth(self, cup, held, tip, c)
         self.force = float(sum(c.force.values()))
         self.contact = max(c.force, key=lambda k: c.force[k]) if c.force else None
         if held is not None:
@@ -283,7 +288,7 @@ class World:
                 c.force["handle"] = c.force.get("handle", 0.0) + cfg.stiffness_n_per_mm * axial
             # The angle only for a cup close enough to seal (it was computed for every swab at every step).
             if lateral <= cfg.seal_lateral_mm and axial >= -cfg.seal_gap_mm \
-                    and math.degrees(g.angle_between(cup[:3, 2], z)) <= cfg.seal_angle_deg:
+                    and math.degrees(angle(cup[:3, 2], z)) <= cfg.seal_angle_deg:
                 found = s
         return found
 
