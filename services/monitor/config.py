@@ -102,6 +102,9 @@ class MonitorParams(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     # Rerun's chunk batcher: rows are sent in chunks at most this often (the live view lags by up to this).
     batch_tick_s: Annotated[float, msgspec.Meta(ge=0.001, le=60.0)] = 0.5
     batch_max_bytes: Annotated[int, msgspec.Meta(ge=1024, le=1 << 30)] = 8 << 20
+    # The plots' rows are held and sent as one chunk per entity this often (rr.send_columns: one native
+    # call instead of one per sample); a plot shows its latest value at most this much later.
+    plot_flush_s: Annotated[float, msgspec.Meta(ge=0.01, le=10.0)] = 0.5
     # After closing, rewrite the .rrd with merged chunks (`rerun rrd optimize`): an 80 s run goes from
     # ~1900 chunks to ~50 and half the size, in about 0.5 s. A failure keeps the file as written.
     compact_on_close: bool = True

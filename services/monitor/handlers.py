@@ -21,6 +21,7 @@ from services.interfaces import topics
 
 from .body import RobotView, load_view, log_body, swab_geometry, swab_held
 from .decode import pose4
+from .plots import PlotBuffer
 from .tool_handlers import (
     base_state,
     camera_frame,
@@ -42,10 +43,14 @@ class MonitorLogger:
     """Logs decoded samples to one RecordingStream and counts every row it logs, per entity path.
 
     The same object serves the live monitor and the replay converter, so both produce the same layout.
+    The live monitor batches the plots (`batch_plots`: sent by `flush_plots`, one chunk per entity); the
+    replay converter logs each row at once, stamped with the recorded receive time it sets as `log_time`.
     """
 
-    def __init__(self, rec: rr.RecordingStream, view: RobotView | None = None) -> None:
+    def __init__(self, rec: rr.RecordingStream, view: RobotView | None = None, batch_plots: bool = False) -> None:
         self.rec = rec
+        self.plots = PlotBuffer(rec) if batch_plots else None
+        self._source_ns = 0  # the `source` time last set
         self.view = view if view is not None else _views.get(rec) or load_view()
         self.rows: Counter[str] = Counter()  # entity path -> rows logged
         self.samples: Counter[str] = Counter()  # key suffix -> samples logged
@@ -68,7 +73,8 @@ class MonitorLogger:
     # --- helpers used by the handlers ---------------------------------------------------------
     def time(self, stamp_ns: int) -> None:
         """The `source` timeline: the message's own stamp (Rerun adds its `log_time` by itself)."""
-        self.rec.set_time("source", timestamp=np.datetime64(int(stamp_ns), "ns"))  # exact: no float seconds
+        self._source_ns = int(stamp_ns)
+        self.rec.set_time("source", timestamp=np.datetime64(self._source_ns, "ns"))  # exact: no float seconds
         if not self._base_logged:
             # The robot base in the world, until the simulator (if any) reports where it really is.
             self._base_logged = True
@@ -93,7 +99,19 @@ class MonitorLogger:
         if isinstance(value, bool):
             value = float(value)
         if isinstance(value, int | float) and math.isfinite(value):
-            self.log(path, rr.Scalars(float(value)))
+            self.plot(path, float(value))
+
+    def plot(self, path: str, value: float | list[float]) -> None:
+        """One plot row (a float or one value per series) at the current `source` time."""
+        if self.plots is not None and value != []:
+            self.plots.add(path, self._source_ns, value)
+            self.rows[path] += 1
+        else:
+            self.log(path, rr.Scalars(value))
+
+    def flush_plots(self) -> None:
+        if self.plots is not None:
+            self.plots.flush()
 
     # --- entry point ----------------------------------------------------------------------------
     def log_sample(self, key_suffix: str, payload: bytes, stamp_ns: int, decoded: Any = None) -> bool:
@@ -141,14 +159,14 @@ def kinematics_state(lg: MonitorLogger, st: kin.KinematicsState, stamp_ns: int) 
     lg.log("world/robot/tool", _transform(st.tool_pose))
     lg._tool_has_swab = swab_held(v.model, pose4(st.tip_pose), pose4(st.tool_pose))
     lg.update_swab()
-    lg.log("plots/alpha_deg", rr.Scalars([math.degrees(a) for a in st.alpha_rad]))
+    lg.plot("plots/alpha_deg", [math.degrees(a) for a in st.alpha_rad])
 
 
 def motors_state(lg: MonitorLogger, st: mot.MotorState, stamp_ns: int) -> None:
     lg.time(st.stamp_ns)
     # One entity per quantity with eight series (named c1..c8 by the static SeriesLines): 2 log calls, not 16.
-    lg.log("plots/cable_mm", rr.Scalars([m.cable_mm for m in st.motors]))
-    lg.log("plots/following_error_mm", rr.Scalars([m.following_error_mm for m in st.motors]))
+    lg.plot("plots/cable_mm", [m.cable_mm for m in st.motors])
+    lg.plot("plots/following_error_mm", [m.following_error_mm for m in st.motors])
     status = str(st.status)
     if status != lg._motor_status:
         lg.log("motors/status", rr.StateChange(state=status))

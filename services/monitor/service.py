@@ -87,7 +87,9 @@ class MonitorService:
         self.p = cfg.monitor
         self.node = node
         self.sinks = sinks
-        self.logger = MonitorLogger(sinks.rec)  # drawn with the view static_scene registered for sinks.rec
+        # drawn with the view static_scene registered for sinks.rec; plots sent every plot_flush_s
+        self.logger = MonitorLogger(sinks.rec, batch_plots=True)
+        self._last_flush = time.monotonic()
         self.camera: collections.deque[tuple[bytes, bytes | None, int]] = collections.deque(maxlen=self.p.camera_queue)
         self.queries: collections.deque[zenoh.Query] = collections.deque(maxlen=100)
         self.dropped_camera = 0
@@ -151,6 +153,7 @@ class MonitorService:
             if item is not None and item.tag != WAKE:
                 self._handle(item.tag, item.item)
             self._camera()
+            self._flush_plots()
             if time.monotonic() >= next_stats:
                 next_stats += self.p.stats_period_s
                 log.info("monitor: %s", self._summary())
@@ -160,7 +163,15 @@ class MonitorService:
         until = min(next_stats, now + IDLE_WAIT_S)
         if self.camera:
             until = min(until, self._last_camera + 1.0 / self.p.camera_max_hz)
+        if self.logger.plots is not None and self.logger.plots.pending:
+            until = min(until, self._last_flush + self.p.plot_flush_s)
         return max(0.0, until - now)
+
+    def _flush_plots(self, force: bool = False) -> None:
+        now = time.monotonic()
+        if force or now - self._last_flush >= self.p.plot_flush_s:
+            self.logger.flush_plots()
+            self._last_flush = now
 
     def drain(self) -> None:
         """After the subscribers are gone: log what is still queued, within `drain_timeout_s`."""
@@ -177,6 +188,7 @@ class MonitorService:
             log.warning("monitor: %d queued samples not logged (shutdown drain took over %.1f s)",
                         self.discarded, self.p.drain_timeout_s)
         self._camera(force=True)
+        self._flush_plots(force=True)
 
     def _answer(self) -> None:
         while self.queries:

@@ -79,7 +79,7 @@ def tool_status(lg: MonitorLogger, msg: th.ToolStatus, stamp_ns: int) -> None:
 
 def base_state(lg: MonitorLogger, msg: plat.BaseState, stamp_ns: int) -> None:
     lg.time(msg.stamp_ns)
-    lg.log("plots/base/offset_mm", rr.Scalars(msg.offset_mm))
+    lg.plot("plots/base/offset_mm", [float(v) for v in msg.offset_mm])
     status = str(msg.status)
     if status != lg._base_status:
         lg.log("base/status", rr.StateChange(state=status))
