@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import sqlite3
+import time
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -46,6 +48,7 @@ def test_two_runs_in_a_row_end_to_end(stack, tmp_path: Path):
     """The whole procedure twice on one stack: the second run takes the next swab (slot 1) and tube (t2)."""
     st, session, watch = stack
     keys = Keys("swab")
+    t_start = time.monotonic()
     start_run(session, keys)
     watch.wait(lambda: watch.reached(S.DONE) or watch.reached(S.FAULT) or watch.reached(S.IDLE), 240, "the run to end")
     assert watch.transitions() == NOMINAL, (watch.transitions(), watch.last_error())
@@ -58,6 +61,7 @@ def test_two_runs_in_a_row_end_to_end(stack, tmp_path: Path):
     assert watch.transitions()[n:] == NOMINAL, (watch.transitions()[n:], watch.last_error())
     assert _ledger(tmp_path) == [("S1", "t1", "success", None, "home"), ("S2", "t2", "success", None, "home")]
     # The monitor's recording of the run, read back (it is flushed when the monitor stops).
+    runs_s = time.monotonic() - t_start
     assert st.procs["monitor"].stop() == 0
     from rerun.chunk import RrdReader
 
@@ -66,11 +70,28 @@ def test_two_runs_in_a_row_end_to_end(stack, tmp_path: Path):
         rows[str(chunk.entity_path).lstrip("/")] = rows.get(str(chunk.entity_path).lstrip("/"), 0) + chunk.num_rows
     # The body (sheets, connectors) is redrawn at most 15 Hz (configs/monitor.toml), while the arm moves: a few
     # seconds per run now that its survey moves overlap the transfers; the rest at its stream's rate,
-    # as thinned by configs/monitor.toml (motors 10 Hz, kinematics 20 Hz, a stream at rest 2 Hz: 181 body, 191
-    # cable and 270 tool rows seen for the two runs).
+    # as thinned by configs/monitor.toml (kinematics 20 Hz: 130 body and 240 tool rows seen for the two runs).
+    # The plots of the motors, force and suction: at least one row per 1 / rest_hz at rest (within the
+    # rest tolerance of the sensor noise), more while they change, never above the stream's ceilings (the
+    # monitor's ingress rate and max_rate_hz; motors' idle_state_hz at rest), so over the two runs at least
+    # half (a loaded machine, the first seconds) of the slowest of those rates times their duration (with
+    # rest_hz 1 and motors, force, suction thinned to 5-10 Hz: 105 cable, 63 force, 56 suction rows seen).
+    from services.monitor.config import load_config
+
+    mon = load_config(str(tmp_path / "configs" / "monitor.toml")).monitor
+    idle_hz = tomllib.loads((tmp_path / "configs" / "motors.toml").read_text())["motors"]["idle_state_hz"]
+
+    def floor(stream: str, *ceilings: float) -> int:
+        hz = min(r for r in (mon.rest_hz, mon.rates.get(stream, 0.0), mon.max_rate_hz, *ceilings) if r > 0)
+        return int(0.5 * hz * runs_s)
+
+    motor_rows, force_rows, suction_rows = (floor("motors/state", idle_hz), floor("tool/force"),
+                                            floor("tool/suction/state"))
+    assert min(motor_rows, force_rows, suction_rows) >= 10, (runs_s, motor_rows, force_rows, suction_rows)
     for entity, least in {"world/robot/sheets": 100, "world/robot/connectors": 100, "world/robot/tool": 150,
-                          "plots/cable_mm": 120, "plots/following_error_mm": 120, "plots/force/tip_n": 300,
-                          "plots/suction/pressure_kpa": 300, "world/robot/tip/camera/image": 50,
+                          "plots/cable_mm": motor_rows, "plots/following_error_mm": motor_rows,
+                          "plots/force/tip_n": force_rows, "plots/suction/pressure_kpa": suction_rows,
+                          "world/robot/tip/camera/image": 50,
                           "world/robot/tip/camera/detections": 20, "world/robot/fiducials": 20,
                           "task/state": 10, "task/events": 50, "world/station/holder": 1,
                           "world/station/rack/tubes": 1, "world/station/patient": 1}.items():
