@@ -72,7 +72,9 @@ def attackers(secure: SecureStack) -> dict[str, zenoh.Session]:
 
 @pytest.fixture(scope="module")
 def watch(secure: SecureStack) -> Iterator[tuple[Watch, Observer]]:
-    s = secure.client("monitor")
+    # An observer identity (read-only on every sample): the monitor role may no longer subscribe to the task
+    # runner's tool/detections (it takes the viewers' copy), and the observer checks forged detections too.
+    s = secure.client("operator")
     w, o = Watch(s, KEYS), Observer(s)
     try:
         yield w, o
