@@ -15,7 +15,7 @@ import logging
 from collections.abc import Callable
 from typing import Any
 
-from .ops import Op, Query, Step, StepFailed, Until, Wait
+from .ops import Op, Query, Step, StepFailed, Until, Wait, feeds_of
 from .world import World
 
 log = logging.getLogger(__name__)
@@ -24,7 +24,8 @@ log = logging.getLogger(__name__)
 class StepEngine:
     def __init__(self, world: World, mark: Callable[[], int], send: Callable[[Query], None],
                  on_done: Callable[[], None], on_failed: Callable[[StepFailed], None],
-                 on_bug: Callable[[BaseException], None]) -> None:
+                 on_bug: Callable[[BaseException], None],
+                 on_feeds: Callable[[frozenset[str]], None] = lambda _f: None) -> None:
         self.world = world
         self._mark = mark
         self._send = send
@@ -33,6 +34,10 @@ class StepEngine:
         self.op: Op | None = None
         self._held: list[Query] = []  # motion queries held by a pause
         self._sent: list[Query] = []  # the queries of a `Wait` sent and not answered yet (by identity)
+        # The on-demand inputs the current operation reads (`Until.feeds`), told to `on_feeds` whenever that
+        # changes: after every resumption (so a wait followed at once by another keeps its subscription) and
+        # at every cancel (a transition, a failure, a stop, an e-stop, a fault, a bug: always released).
+        self._on_feeds, self.feeds = on_feeds, frozenset[str]()
 
     def start(self, make: Callable[[], Step]) -> None:
         self.cancel()
@@ -47,9 +52,22 @@ class StepEngine:
     def cancel(self) -> None:
         """Forget the running step (its queries' replies are then ignored)."""
         self.gen, self.op, self._held, self._sent = None, None, [], []
+        self._sync_feeds()
+
+    def _sync_feeds(self) -> None:
+        feeds = feeds_of(self.op) if self.gen is not None else frozenset[str]()
+        if feeds != self.feeds:
+            self.feeds = feeds
+            self._on_feeds(feeds)
 
     def resume(self, value: Any, exc: BaseException | None) -> None:
         """Send `value` (or throw `exc`) into the step, then run it until it blocks on an operation."""
+        try:
+            self._resume(value, exc)
+        finally:
+            self._sync_feeds()
+
+    def _resume(self, value: Any, exc: BaseException | None) -> None:
         gen = self.gen
         while gen is not None and gen is self.gen:
             try:

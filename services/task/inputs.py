@@ -73,21 +73,34 @@ def zenoh_subscribe(node: Any) -> Subscribe:
 
 class OnDemand:
     """One input subscribed only while `want(True)`: declared at the first want, undeclared at the first
-    unwant (and at close). Samples already in the inbox are still decoded as usual."""
+    unwant (and at close). Samples already in the inbox are still decoded as usual.
 
-    def __init__(self, subscribe: Subscribe, key: str, tag: str) -> None:
-        self._subscribe, self.key, self.tag = subscribe, key, tag
+    Each declaration puts a fence (`FENCE`, with its generation) in the inbox behind everything queued so
+    far; once the runner takes it, the first detections frame taken after it sets `World.feeds_from[tag]`
+    (its frame stamp; `Runner.handle`, `Inputs.on_sample`). Whatever was queued before the subscription
+    existed (and whatever a permanent subscription would have queued by then) is taken before the fence,
+    and from that first frame on every frame of the tool head's one reliable publisher follows in order, so
+    a wait that counts from it sees the same frames however long the input was unsubscribed."""
+
+    def __init__(self, subscribe: Subscribe, key: str, tag: str,
+                 fence: Callable[[str, Any], None] = lambda _t, _i: None) -> None:
+        self._subscribe, self.key, self.tag, self._fence = subscribe, key, tag, fence
         self._undeclare: Callable[[], None] | None = None
-        self.declared = 0  # how many times it was subscribed (tests, logs)
+        self.declared = 0  # how many times it was subscribed: the generation of the current one (tests, logs)
 
     @property
     def active(self) -> bool:
         return self._undeclare is not None
 
+    def current(self, item: Any) -> bool:
+        """Whether a fence taken from the inbox is that of the subscription declared now."""
+        return self.active and item == (self.tag, self.declared)
+
     def want(self, on: bool) -> None:
         if on and self._undeclare is None:
             self._undeclare = self._subscribe(self.key, self.tag)
             self.declared += 1
+            self._fence(FENCE, (self.tag, self.declared))
             log.debug("subscribed to %s", self.key)
         elif not on and self._undeclare is not None:
             undeclare, self._undeclare = self._undeclare, None
@@ -101,14 +114,18 @@ class OnDemand:
         self.want(False)
 
 
+FENCE = "feed_fence"  # the inbox tag of OnDemand's fences (never a Zenoh input)
+
+
 def detections_feed(node: Any, subscribe: Subscribe | None = None) -> OnDemand:
-    """tool/detections, wanted while a step that locates runs (steps.DETECTING), from the step's start: well
-    before the mark its locate starts from (after arriving at the station), so the locate sees every frame
-    stamped after that mark, as with a permanent subscription. A node without a session (in-process tests)
-    has its inputs delivered by the test itself."""
+    """tool/detections, wanted while a locate waits for a fresh detection (moves.locate: its waits carry
+    `feeds={"detections"}`), from before its window starts (the fence) to its end. The tool head detects at
+    the camera rate only while the key has a subscriber, and starts at its next frame once Zenoh's matching
+    tells it; the locate counts frames from the fence, and every frame after that reaches it. A node
+    without a session (in-process tests) has its inputs delivered by the test itself."""
     if subscribe is None:
         subscribe = zenoh_subscribe(node) if hasattr(node, "session") else lambda _k, _t: lambda: None
-    return OnDemand(subscribe, node.keys.tool_detections, "detections")
+    return OnDemand(subscribe, node.keys.tool_detections, "detections", node._enqueue)
 
 
 def _frame_stamp(fd: Any) -> int:
@@ -158,6 +175,8 @@ class Inputs:
         if hist is not None:
             getattr(w, hist).append(msg)
         if tag == "detections":
+            if w.feeds_from.get(tag) == 0:  # the first frame behind the subscription's fence
+                w.feeds_from[tag] = int(msg.frame_stamp_ns)
             for d in msg.detections:
                 dh = w.detections.get(d.object_id)
                 if dh is None:

@@ -192,27 +192,42 @@ def _arm_still(s: mm.MotorState) -> bool:
         abs(m.velocity_mm_s) < 1e-6 for m in s.motors)
 
 
+DETECTIONS = frozenset({"detections"})  # the on-demand feed a locate reads (inputs.ON_DEMAND)
+
+
 def locate(r: RunContext, object_id: str) -> Step:
-    """The first good detection of `object_id` in a frame taken after the mark (base frame, 4x4)."""
+    """The first good detection of `object_id` in a frame taken after the mark (base frame, 4x4).
+
+    tool/detections is subscribed only while these waits run (`feeds`; the engine releases it when they end,
+    however they end). Frames count from the subscription's first frame (inputs.OnDemand) when that is
+    after the mark: the tool head detects at the camera rate only once Zenoh's matching shows it a subscriber, and
+    whatever came before the subscription's first frame would not have been there had it started only now."""
     p = r.params.locate
+    since, fence = r.mark, None
     for attempt in range(p.retries + 1):
-        since = r.mark
         until = since + int(p.max_age_s * 1e9)
-
-        scan = Scan(since, until, lambda fd: fd[0].frame_stamp_ns,
-                    lambda fd: fd[1].reprojection_error_px <= p.max_reprojection_px)
-
-        def fresh(w: Any, scan: Scan = scan) -> tuple[Any, Any] | None:
-            return scan(w.detections.get(object_id))
-
         try:
-            frame, det = yield Until(fresh, r.params.timeouts.locate_s, f"a fresh detection of {object_id}")
+            if fence is None:  # both waits time out `locate_s` after the mark, as one wait did
+                fence = yield Until(lambda w: w.feeds_from.get("detections") or None, r.params.timeouts.locate_s,
+                                    "a detections frame", feeds=DETECTIONS)
+                since = max(since, fence)
+                until = since + int(p.max_age_s * 1e9)
+
+            scan = Scan(since, until, lambda fd: fd[0].frame_stamp_ns,
+                        lambda fd: fd[1].reprojection_error_px <= p.max_reprojection_px)
+
+            def fresh(w: Any, scan: Scan = scan) -> tuple[Any, Any] | None:
+                return scan(w.detections.get(object_id))
+
+            frame, det = yield Until(fresh, r.params.timeouts.locate_s, f"a fresh detection of {object_id}",
+                                     feeds=DETECTIONS)
             mark(r, frame.frame_stamp_ns)
             return np.reshape(det.pose_base, (4, 4))
         except StepFailed as f:
             if attempt == p.retries:
                 raise StepFailed("not_located", f"{object_id} not detected ({f.message})") from f
             mark(r, until)
+            since = r.mark
             r.note(f"re-locating {object_id} (attempt {attempt + 2})")
     raise AssertionError("unreachable")
 

@@ -46,6 +46,8 @@ class Until:
     timeout_s: float
     what: str
     started_ns: int | None = field(default=None)
+    # The on-demand inputs (inputs.ON_DEMAND tags) this wait reads: subscribed exactly while it waits.
+    feeds: frozenset[str] = field(default=frozenset())
 
 
 @dataclass(eq=False)
@@ -55,6 +57,15 @@ class Wait:
     often it is yielded again; `all_of` builds on it. Identity, not equality, names an op."""
 
     ops: list[Query | Until]
+
+
+def feeds_of(op: Op | None) -> frozenset[str]:
+    """The on-demand inputs an operation waits on (a `Wait`: those of its conditions)."""
+    if isinstance(op, Until):
+        return op.feeds
+    if isinstance(op, Wait):
+        return frozenset().union(*(o.feeds for o in op.ops if isinstance(o, Until)))
+    return frozenset()
 
 
 Op = Query | Until | Wait

@@ -28,7 +28,7 @@ from .config import TaskParams
 from .context import RunContext, Services
 from .engine import StepEngine
 from .heartbeat import HeartbeatThread, Liveness, raw_publish
-from .inputs import Inputs, declare, detections_feed
+from .inputs import FENCE, Inputs, declare, detections_feed
 from .inventory import Inventory
 from .ledger import Ledger
 from .machine import ACTIVE, SEQUENCE, STEPPING, Procedure, build_machine
@@ -37,7 +37,6 @@ from .outbox import Outbox, Transport, zenoh_transport
 from .procedure import ProcedureConfig
 from .records import Records
 from .status import StatusPublisher, status_snapshot
-from .steps import DETECTING
 from .stops import Stopper
 from .supervisor import Cause, Supervisor, step_failure, withdraw_refusal
 from .window import StampWindow
@@ -70,7 +69,7 @@ class Runner:
         clock = node.clock if isinstance(node.clock, SimClock) else SimClock()
         self.world = World(clock=clock, history_s=self.cfg.history_s)
         self.inputs = Inputs(self.world, self.window)
-        self.detections = detections_feed(node)  # wanted while a step that locates runs (steps.DETECTING)
+        self.detections = detections_feed(node)  # wanted while a locate waits (an Until with feeds)
         self.proc = Procedure()
         self.machine = build_machine(self.proc, after_state_change=self._after_change)
         self.status = StatusPublisher(self.keys, node.publish, node.seq, self.world.now_ns, lambda: self.ctx.run_id)
@@ -92,7 +91,7 @@ class Runner:
             record_mouth=lambda m: self.records.mouth(self.ctx.run_id, interrupted.mouth_json(m), self.world.now_ns()))
         self.ctx = RunContext(self.services)
         self.engine = StepEngine(self.world, lambda: self.ctx.mark, self.outbox.send, self._step_done,
-                                 self._step_failed, self._step_bug)
+                                 self._step_failed, self._step_bug, self._feeds)
         self.liveness = Liveness(monotonic)
         self.last_error: str | None = None
         self.cause: Cause | None = None
@@ -152,20 +151,25 @@ class Runner:
         if tag == "cmd":
             self.node.serve(item, TaskCommand, self.command)  # type: ignore[arg-type]
             return
-        if tag == "reply":
-            got = self.outbox.on_reply(*item)
-            if got is not None:
-                self.engine.deliver(*got)
-        elif tag == "reply_end":
-            got = self.outbox.on_end(item)
-            if got is not None:
-                self.engine.deliver(*got)
+        if tag in ("reply", "reply_end"):
+            # The reply's event goes out after the step it resumes has acted: a subscription a locate declares
+            # then precedes it on the wire, so whoever reacts to the event (a lockstep replay) reaches it.
+            self.status.hold()
+            try:
+                got = self.outbox.on_reply(*item) if tag == "reply" else self.outbox.on_end(item)
+                if got is not None:
+                    self.engine.deliver(*got)
+            finally:
+                self.status.flush()
         elif tag == "stop_reply":
             self.stops.on_reply(*item)
         elif tag == "stop_end":
             self.stops.on_end(*item)
         elif tag == "alive":
             self.inputs.on_alive(item)
+        elif tag == FENCE:
+            if self.detections.current(item):  # a fence of an earlier subscription counts for nothing
+                self.world.feeds_from[self.detections.tag] = 0  # armed: the next frame taken sets it
         else:  # the histories keep every input since the running run's mark (it only moves forward in a run)
             self.world.hold_ns = self.ctx.mark if self.state in STEPPING else None
             if not self.inputs.on_sample(tag, item):
@@ -225,7 +229,6 @@ class Runner:
         st, prev = self.state, self._last_state
         self.status.dirty = True
         self.records.transition(self.ctx.run_id, st, prev, self._trigger_reason, self.last_error, self.world.now_ns())
-        self.detections.want(st in DETECTING)  # declared before the transition is announced
         # The ledger is written before the transition is announced: whoever sees the event sees the row.
         self.status.note(TaskEventKind.TRANSITION, source=prev, dest=st, reason=self._trigger_reason)
         log.info("%s -> %s (%s)", prev.value, st.value, self._trigger_reason)
@@ -270,6 +273,13 @@ class Runner:
         log.error("step %s failed: %s", self.state.value, f)
         cause, dest, self.last_error = step_failure(self.state, f, self.last_error)
         self.fail(cause, dest, self.ctx.mark)  # the step's own mark is current
+
+    def _feeds(self, feeds: frozenset[str]) -> None:
+        """The engine's current wait reads these on-demand inputs: subscribe exactly those (moves.locate)."""
+        on = self.detections.tag in feeds
+        if not on:
+            self.world.feeds_from.pop(self.detections.tag, None)
+        self.detections.want(on)
 
     def _step_bug(self, exc: BaseException) -> None:
         self.fail(Cause("bug", f"internal error in step {self.state.value}: {exc!r}"))

@@ -24,13 +24,26 @@ class StatusPublisher:
                  run_id: Callable[[], str | None]) -> None:
         self.keys, self._publish, self._seq, self._now, self._run_id = keys, publish, seq, now_ns, run_id
         self.dirty = True
+        self._held: list[TaskEvent] | None = None  # events held while a reply resumes the step (`hold`)
+
+    def hold(self) -> None:
+        """Hold the events noted from now until `flush`, in order (stamped and numbered when noted)."""
+        self._held = []
+
+    def flush(self) -> None:
+        held, self._held = self._held or [], None
+        for ev in held:
+            self._publish(self.keys.task_events, ev)
 
     def note(self, kind: TaskEventKind, dest: S | None = None, trigger: str = "", reason: str = "",
              key: str = "", request: str = "", reply: str = "", source: S | None = None) -> None:
         ev = TaskEvent(stamp_ns=self._now(), seq=self._seq(self.keys.task_events), kind=kind, run_id=self._run_id(),
                        source=source, dest=dest, trigger=trigger[:1024], reason=reason[:1024], key=key[:1024],
                        request=request, reply=reply)
-        self._publish(self.keys.task_events, ev)
+        if self._held is not None:
+            self._held.append(ev)
+        else:
+            self._publish(self.keys.task_events, ev)
 
     def publish_state(self, state: TaskState) -> None:
         self.dirty = False

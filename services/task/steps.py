@@ -260,12 +260,6 @@ STEPS = {
 }
 
 
-# The steps that locate an object (mv.locate): the runner subscribes to tool/detections only while one of
-# them runs (Runner.detecting), from the step's start; a step added here or a locate added to another step
-# must be listed. (Issue 15's continuous tracking while approaching will widen this.)
-DETECTING: frozenset[S] = frozenset({S.PICK_SWAB, S.GO_TO_PATIENT, S.INTO_TUBE})
-
-
 def make_step(r: RunContext, state: S) -> Step:
     return STEPS[state](r)
 

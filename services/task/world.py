@@ -130,6 +130,9 @@ class World:
     kin: KinAngles | None = None
     base: BaseState | None = None
     detections: dict[str, History] = field(default_factory=dict)  # object id -> recent (frame, detection)
+    # On-demand input tag -> the first stamp its current subscription's waits count from: the frame stamp
+    # of the first sample taken behind the subscription's fence (0: fence taken, no sample yet; inputs.OnDemand).
+    feeds_from: dict[str, int] = field(default_factory=dict)
     suction: Any = None
     force: Any = None
     tool_status: Any = None
