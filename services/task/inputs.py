@@ -110,6 +110,18 @@ class OnDemand:
                 log.debug("undeclaring %s failed: %s", self.key, exc)
             log.debug("unsubscribed from %s", self.key)
 
+    def follow(self, feeds: frozenset[str], world: World) -> None:
+        """Subscribed exactly while the step engine's current wait reads this input (`Until.feeds`)."""
+        on = self.tag in feeds
+        if not on:
+            world.feeds_from.pop(self.tag, None)
+        self.want(on)
+
+    def fenced(self, item: Any, world: World) -> None:
+        """The fence taken from the inbox: the next frame taken sets `feeds_from` (0 until then)."""
+        if self.current(item):  # a fence of an earlier subscription counts for nothing
+            world.feeds_from[self.tag] = 0
+
     def close(self) -> None:
         self.want(False)
 

@@ -69,7 +69,7 @@ class Runner:
         clock = node.clock if isinstance(node.clock, SimClock) else SimClock()
         self.world = World(clock=clock, history_s=self.cfg.history_s)
         self.inputs = Inputs(self.world, self.window)
-        self.detections = detections_feed(node)  # wanted while a locate waits (an Until with feeds)
+        self.detections = detections_feed(node)  # wanted while a locate waits (Until.feeds)
         self.proc = Procedure()
         self.machine = build_machine(self.proc, after_state_change=self._after_change)
         self.status = StatusPublisher(self.keys, node.publish, node.seq, self.world.now_ns, lambda: self.ctx.run_id)
@@ -91,7 +91,7 @@ class Runner:
             record_mouth=lambda m: self.records.mouth(self.ctx.run_id, interrupted.mouth_json(m), self.world.now_ns()))
         self.ctx = RunContext(self.services)
         self.engine = StepEngine(self.world, lambda: self.ctx.mark, self.outbox.send, self._step_done,
-                                 self._step_failed, self._step_bug, self._feeds)
+                                 self._step_failed, self._step_bug, lambda f: self.detections.follow(f, self.world))
         self.liveness = Liveness(monotonic)
         self.last_error: str | None = None
         self.cause: Cause | None = None
@@ -152,9 +152,7 @@ class Runner:
             self.node.serve(item, TaskCommand, self.command)  # type: ignore[arg-type]
             return
         if tag in ("reply", "reply_end"):
-            # The reply's event goes out after the step it resumes has acted: a subscription a locate declares
-            # then precedes it on the wire, so whoever reacts to the event (a lockstep replay) reaches it.
-            self.status.hold()
+            self.status.hold()  # its event after the step acted: a locate's new subscription precedes it
             try:
                 got = self.outbox.on_reply(*item) if tag == "reply" else self.outbox.on_end(item)
                 if got is not None:
@@ -168,8 +166,7 @@ class Runner:
         elif tag == "alive":
             self.inputs.on_alive(item)
         elif tag == FENCE:
-            if self.detections.current(item):  # a fence of an earlier subscription counts for nothing
-                self.world.feeds_from[self.detections.tag] = 0  # armed: the next frame taken sets it
+            self.detections.fenced(item, self.world)
         else:  # the histories keep every input since the running run's mark (it only moves forward in a run)
             self.world.hold_ns = self.ctx.mark if self.state in STEPPING else None
             if not self.inputs.on_sample(tag, item):
@@ -273,13 +270,6 @@ class Runner:
         log.error("step %s failed: %s", self.state.value, f)
         cause, dest, self.last_error = step_failure(self.state, f, self.last_error)
         self.fail(cause, dest, self.ctx.mark)  # the step's own mark is current
-
-    def _feeds(self, feeds: frozenset[str]) -> None:
-        """The engine's current wait reads these on-demand inputs: subscribe exactly those (moves.locate)."""
-        on = self.detections.tag in feeds
-        if not on:
-            self.world.feeds_from.pop(self.detections.tag, None)
-        self.detections.want(on)
 
     def _step_bug(self, exc: BaseException) -> None:
         self.fail(Cause("bug", f"internal error in step {self.state.value}: {exc!r}"))
