@@ -45,6 +45,8 @@ MAX_DT_S = 0.02
 # went through a 16 MB pool that a run touched whole (+16 MB resident here and in its readers, +9 MB of
 # allocator state), for no gain at this size and rate; the payloads and the delivery are the same.
 SESSION_SETTINGS = {"transport/shared_memory/enabled": "false"}
+# Link queries Zenoh holds for the link thread: the platform has one in flight at a time (it waits for each reply).
+LINK_QUEUE = 64
 
 
 class SimService:
@@ -67,7 +69,6 @@ class SimService:
         self.lock = threading.Lock()
         self.link = StageLink(world.stage, cfg.sim.stage.link_timeout_s, node.clock.now_ns(),
                               cycle_s=1.0 / cfg.sim.rate_hz)
-        self._link_q: queue.SimpleQueue[zenoh.Query] = queue.SimpleQueue()
         self._link_qbl: Any = None
         self._bad_state = ThrottledLog(log, "motor state rejected, robot shape unchanged")
         self.published = 0  # sim/world samples sent
@@ -82,9 +83,10 @@ class SimService:
         self.node.on_sample(self.keys.motors_state, self._arrived("motor_state"))
         self._tool_qbl = self.node.session.declare_queryable(
             self.keys.sim_tool_cmd, exact_only(self.keys.sim_tool_cmd, self._arrived("tool")))
-        # Not through the inbox: the callback only notes the arrival and enqueues, into the link thread's queue.
+        # Not through the inbox, nor through a Python callback: Zenoh queues the link's queries in its own channel
+        # and the link thread takes them from it (one thread hop, not two, 50 times a second while moving).
         self._link_qbl = self.node.session.declare_queryable(self.keys.sim_stage_cmd,
-                                                              exact_only(self.keys.sim_stage_cmd, self._on_link))
+                                                              zenoh.handlers.FifoChannel(LINK_QUEUE))
 
     def _arrived(self, tag: str) -> Callable[[Any], None]:
         """A callback that only enqueues into the node's inbox (as Node.subscribe's) and wakes the physics thread."""
@@ -98,21 +100,22 @@ class SimService:
             wake.set()
         return put
 
-    def _on_link(self, q: zenoh.Query) -> None:
-        # A real controller hears its host when the bytes arrive, not when its firmware gets to them: the
-        # link timeout measures the host's silence, not this process's scheduling (docs/timing.md).
-        self.link.heard(time.monotonic())
-        self._link_q.put(q)
+    def close_link(self) -> None:
+        """Undeclare the link's queryable: its channel closes, and the link thread ends once it is empty."""
+        self._undeclare("_link_qbl")
 
     def undeclare(self) -> None:
         for name in ("_link_qbl", "_tool_qbl"):
-            qbl = getattr(self, name)
-            if qbl is not None:
-                try:
-                    qbl.undeclare()
-                except Exception as exc:
-                    log.debug("undeclare failed: %s", exc)
-                setattr(self, name, None)
+            self._undeclare(name)
+
+    def _undeclare(self, name: str) -> None:
+        qbl = getattr(self, name)
+        if qbl is not None:
+            try:
+                qbl.undeclare()
+            except Exception as exc:
+                log.debug("undeclare failed: %s", exc)
+            setattr(self, name, None)
 
     def run(self, stop: threading.Event) -> None:
         pacer = self.pacer = PhysicsPacer(self.cfg.rate_hz, stop, self.wake)
@@ -162,25 +165,30 @@ class SimService:
             return (self.world.changes, self._link_rev) == self._seen and self.world.at_fixed_point()
 
     def run_link(self, stop: threading.Event) -> None:
-        while not stop.is_set():
+        """Serve the link's queries until its queryable is undeclared (close_link); once `stop` is set, each
+        one still queued gets a shutdown error (nobody waits on a link request once the simulator is gone)."""
+        channel = self._link_qbl.handler
+        key = self.keys.sim_stage_cmd
+        while True:
             try:
-                q = self._link_q.get(timeout=0.1)
-            except queue.Empty:
-                continue
+                q = channel.recv()  # blocks without the GIL until a query arrives or the channel closes
+            except zenoh.ZError:
+                return  # closed and empty: the queryable was undeclared
             try:
+                if str(q.key_expr) != key:
+                    continue  # a wildcard query carries no request (encoding.exact_only): dropped unanswered
+                # A real controller hears its host when the bytes arrive, not when its firmware gets to them:
+                # the link timeout measures the host's silence, not this process's scheduling (docs/timing.md).
+                # This thread waits in recv, so it takes a query up when it arrives, as the callback did.
+                self.link.heard(time.monotonic())
+                if stop.is_set():
+                    self.node.reply_error(q, None, "shutdown", "simulator stopping")
+                    continue
                 self._link_query(q)
             except Exception:  # a bug must cost one request, never the link
                 log.exception("stage link request failed")
             finally:
                 q.drop()
-        # Nobody waits on a link request once the simulator is gone.
-        while True:
-            try:
-                q = self._link_q.get_nowait()
-            except queue.Empty:
-                return
-            self.node.reply_error(q, None, "shutdown", "simulator stopping")
-            q.drop()
 
     def _link_query(self, query: zenoh.Query) -> None:
         payload = query.payload.to_bytes() if query.payload is not None else b""
@@ -250,6 +258,8 @@ def main(cfg: SimConfig, config_path: str = "configs/sim.toml") -> None:
         svc.run(stop)
     finally:
         stop.set()
+        if svc is not None:
+            svc.close_link()  # ends the link thread (its channel closes)
         if link is not None:
             link.join(timeout=2.0)
         if svc is not None:
