@@ -51,3 +51,24 @@ def test_centroid_is_the_expression_it_replaces_bit_for_bit():
         if i % 7 == 0:
             a[rng.integers(0, 4)] = 0.0
         assert robot.centroid(a).tobytes() == _centroid_as_written(robot, a).tobytes(), i
+
+
+def test_section_frames_bit_for_bit_and_refusals_as_the_model():
+    import pytest
+
+    from services.sim.frames import SectionFrames
+
+    frames, rng = SectionFrames(MODEL), np.random.default_rng(21)
+    for i in range(6000):
+        a = rng.uniform(-1.0, 1.0, 4) * MODEL.limit * (1.0 if i % 2 else 0.1)
+        if i % 5 == 0:
+            a[rng.integers(0, 4)] = 0.0  # a straight section: np.sinc's 0/0 stand-in
+        if i % 13 == 0:
+            a[rng.integers(0, 4)] = -0.0
+        got, ref = frames(a), m.section_frames(MODEL, a)
+        assert [f.tobytes() for f in got] == [f.tobytes() for f in ref], i
+    for bad in ([np.nan, 0, 0, 0], [0, 0, 0, 10.0], [0.0] * 3):
+        with pytest.raises(ValueError) as want:
+            m.section_frames(MODEL, bad)
+        with pytest.raises(ValueError, match=str(want.value)[:30].replace("(", r"\(").replace(")", r"\)")):
+            frames(bad)

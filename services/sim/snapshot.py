@@ -8,7 +8,6 @@ import msgspec
 import numpy as np
 
 from services.interfaces.sim import BaseTruth, MarkerPose, RobotTruth, SwabTruth, ToolTruth, WorldState
-from services.robot_model import model as m
 
 if TYPE_CHECKING:
     from .world import Swab, World
@@ -103,7 +102,8 @@ def _cached(cache: dict[str, tuple[Any, Any]], name: str, key: Any, make: Any) -
 
 
 def _model_tip_error(w: World) -> float:
-    return float(np.linalg.norm(w.tip_base[:3, 3] - m.fk(w.model, w.alpha_model)[:3, 3]))
+    # m.fk's tip: the last of the section frames (bit for bit, sim/frames.py).
+    return float(np.linalg.norm(w.tip_base[:3, 3] - w.robot.frames(w.alpha_model)[-1][:3, 3]))
 
 
 def _robot(w: World, tip_w: np.ndarray, model_tip_error_mm: float) -> RobotTruth:

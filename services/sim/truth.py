@@ -15,6 +15,7 @@ from services.station import geometry as g
 from services.station.geometry import FloatArray
 
 from .cables import CableFk
+from .frames import SectionFrames
 
 # Gravity in the robot base frame: base y points down (configs/station.toml, [stage]).
 GRAVITY_BASE = np.array([0.0, 1.0, 0.0])
@@ -47,6 +48,7 @@ class TrueRobot:
         self.err = err
         self._pre = np.asarray(err.pretension_mm, dtype=np.float64)
         self.cable_fk = CableFk(model)  # m.cable_fk's angles, bit for bit, at a tenth of its cost
+        self.frames = SectionFrames(model)  # m.section_frames, bit for bit
         # centroid's sample fractions and their arc lengths, (t * S) as its expression multiplied them, once.
         self._t = np.arange(1, SAG_SAMPLES + 1) / SAG_SAMPLES
         self._tS = self._t[None, :] * model.S[:, None]
@@ -63,7 +65,7 @@ class TrueRobot:
 
     def sag(self, alpha: FloatArray) -> FloatArray:
         """Rotation (3x3) about the base from gravity acting on the backbone's centroid."""
-        return self._sag(alpha, m.section_frames(self.model, alpha))
+        return self._sag(alpha, self.frames(alpha))
 
     def _sag(self, alpha: FloatArray, frames: list[FloatArray]) -> FloatArray:
         if self.err.sag_rad_per_m == 0.0:
@@ -79,7 +81,7 @@ class TrueRobot:
         summed per section in closed form: the polyline itself cost 0.3 ms per motor state in motion."""
         mdl = self.model
         a = np.asarray(alpha, dtype=np.float64)
-        frames = m.section_frames(mdl, a) if frames is None else frames
+        frames = self.frames(a) if frames is None else frames
         phi = self._t[None, :] * a[:, None]
         su = (self._tS * m.g1(phi)).sum(axis=1)  # in-plane offsets of each section's samples
         sw = (self._tS * m.g2(phi)).sum(axis=1)
@@ -94,7 +96,7 @@ class TrueRobot:
 
     def tip(self, alpha_true: FloatArray) -> FloatArray:
         """True tip pose in the base frame for the true angles."""
-        frames = m.section_frames(self.model, alpha_true)
+        frames = self.frames(alpha_true)
         T = frames[-1]
         R = self._sag(alpha_true, frames)
         out = np.eye(4)
