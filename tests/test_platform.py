@@ -96,6 +96,7 @@ class Client:
         self.session, self.keys, self.name = session, keys, name
         self.token = session.liveliness().declare_token(keys.alive(name))
         self.last_beat_ns = 0
+        self.beats: list[int] = []  # every heartbeat's stamp: a starved beat thread is a real silence
         self.n = 0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._beat, daemon=True)
@@ -110,6 +111,7 @@ class Client:
                 stamp = time.time_ns()
                 pub.put(encode(Heartbeat(stamp_ns=stamp, seq=seq, client=self.name)))
                 self.last_beat_ns = stamp
+                self.beats.append(stamp)
                 seq += 1
         finally:
             pub.undeclare()
@@ -333,10 +335,14 @@ def test_deadman_stops_the_stage_when_the_heartbeat_stops(start_service, session
             c(BaseCmd.MOVE, delta_mm=[0.0, 0.0, 100.0], speed_mm_s=20.0, wait=True)))
         mover.start()
         w.wait(BaseState, lambda s: s.moving, after=k)
-        w.wait(BaseState, lambda s: s.velocity_mm_s[2] > 19.99, after=k)  # at speed
-        last = c.silence()
-        began = w.wait(BaseState, lambda s: s.velocity_mm_s[2] < 19.99 and s.stamp_ns > last, after=k)
-        stopped = w.wait(BaseState, lambda s: not s.moving and s.stamp_ns > last, after=k)
+        fast = w.wait(BaseState, lambda s: s.velocity_mm_s[2] > 19.99, after=k)  # at speed
+        c.silence()
+        began = w.wait(BaseState, lambda s: s.velocity_mm_s[2] < 19.99 and s.stamp_ns > fast.stamp_ns, after=k)
+        stopped = w.wait(BaseState, lambda s: not s.moving and s.stamp_ns > began.stamp_ns, after=k)
+        # The silence the deadman saw began at the last beat sent before the stage slowed: normally the one
+        # silence() ended, but on a starved machine this test's own beat thread can stall for longer than the
+        # deadman first -- a real silence, which the stage must (and does) answer the same way.
+        last = max(b for b in c.beats if b < began.stamp_ns)
         t_began, dt = (began.stamp_ns - last) / 1e9, (stopped.stamp_ns - last) / 1e9
         print(f"last heartbeat -> stage decelerating: {t_began * 1e3:.1f} ms (deadman {DEADMAN_S * 1e3:.0f} ms), "
               f"at rest: {dt * 1e3:.1f} ms (the stop ramp from 20 mm/s: {STOP_20_S * 1e3:.0f} ms)")
