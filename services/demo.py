@@ -19,7 +19,7 @@ from services.common.keys import Keys
 from services.common.pki import PkiError
 from services.console.follow import follow, outcome
 from services.console.progress import RunDisplay
-from services.interfaces.task import Start, TaskReply, TaskStateName
+from services.interfaces.task import Refill, Start, TaskReply, TaskStateName
 from services.record.recorder import Recorder
 from services.stack.config import load_stack
 from services.stack.launcher import Stack, StackError
@@ -90,8 +90,16 @@ def main(argv: list[str] | None = None) -> int:
             raise
         try:
             with Recorder(rec_session, mcap, prefix=cfg.bus.prefix):
+                # The simulator starts every stack with a stocked station (a full holder, free tubes), while the
+                # ledger remembers the slots and tubes earlier demos used: tell the runner the station was
+                # reloaded, as an operator does (`swab refill`), so the inventory matches the simulated world.
+                rf = request(session, keys.task_cmd, Refill(id=f"demo-{dir_id}-refill", stamp_ns=time.time_ns(),
+                                                            seq=0), TaskReply)
+                if not rf.accepted:
+                    print(f"demo: refill rejected: {rf.reason}", file=sys.stderr)
+                    return 1
                 sample = args.sample or f"demo-{dir_id}"
-                rep = request(session, keys.task_cmd, Start(id=f"demo-{dir_id}", stamp_ns=time.time_ns(), seq=0,
+                rep = request(session, keys.task_cmd, Start(id=f"demo-{dir_id}", stamp_ns=time.time_ns(), seq=1,
                                                             sample_id=sample, patient_id=args.patient), TaskReply)
                 if not rep.accepted:
                     print(f"demo: start rejected: {rep.reason}", file=sys.stderr)
