@@ -90,6 +90,11 @@ class Keys:
         return self._k("tool/detections/view")
 
     @property
+    def tool_track(self) -> str:
+        """The tool head's filtered, latency-compensated pose per tracked object ([vision.tracking])."""
+        return self._k("tool/track")
+
+    @property
     def tool_camera_frame(self) -> str:
         return self._k("tool/camera/frame")
 

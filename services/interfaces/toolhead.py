@@ -53,6 +53,35 @@ class Detections(Message, kw_only=True):
     detections: Annotated[list[Detection], msgspec.Meta(max_length=64)]
 
 
+MmPerS = Annotated[float, msgspec.Meta(ge=-10_000.0, le=10_000.0)]
+StdMm = Annotated[float, msgspec.Meta(ge=0.0, le=10_000.0)]
+
+
+class TrackState(StrEnum):
+    TRACKING = "tracking"  # updated from this frame's detection
+    COASTING = "coasting"  # no accepted detection in the latest frame(s): predicted from the last one
+    LOST = "lost"  # none for [vision.tracking] lost_after_s: the last filtered pose, not to be acted on
+
+
+class Track(Message, kw_only=True):
+    """`<prefix>/tool/track`: one object's filtered pose, one message per tracked object per processed frame.
+
+    `stamp_ns` is the publish time: `pose_base` and `velocity_mm_s` are predicted from the last accepted
+    exposure (`measured_stamp_ns`) to it, so the camera-to-publish latency is accounted for (at most
+    [vision.tracking] max_predict_s of extrapolation). `seq` counts the messages on the key (all objects).
+    """
+
+    object_id: Name
+    frame_stamp_ns: StampNs  # exposure of the frame this message follows
+    measured_stamp_ns: StampNs  # exposure of the last detection the filter accepted
+    state: TrackState
+    pose_base: Pose  # row-major 4x4 in the robot base frame, mm
+    velocity_mm_s: Annotated[list[MmPerS], msgspec.Meta(min_length=3, max_length=3)]
+    position_std_mm: StdMm  # one axis' standard deviation of the predicted position
+    age_s: Seconds  # stamp_ns - measured_stamp_ns
+    tracked_s: Seconds  # how long this track has been measured (a restart or re-acquisition starts at 0)
+
+
 class FrameHeader(Message, kw_only=True):
     """Zenoh attachment of each JPEG sample on `<prefix>/tool/camera/frame` (the payload is the JPEG)."""
 

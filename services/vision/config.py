@@ -73,6 +73,24 @@ class DetectorConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     full_frame_every: Annotated[int, msgspec.Meta(ge=1, le=300)] = 6
 
 
+class TrackingParams(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """Continuous tracking (tracking.py, docs/toolhead.md "Continuous tracking"): tool/track."""
+
+    enabled: bool = False  # off: tool/track is never published (no extra detection while only it is wanted)
+    position_std_mm: Annotated[float, msgspec.Meta(gt=0.0, le=100.0)] = 0.3  # a detection's position noise
+    # White-acceleration spectral density of the constant-velocity model (mm^2/s^3): how fast the filter
+    # trusts a new motion over its prediction (docs/toolhead.md: derived from the head motion's spectrum).
+    accel_psd_mm2_s3: Annotated[float, msgspec.Meta(gt=0.0, le=1e7)] = 200.0
+    initial_velocity_std_mm_s: Annotated[float, msgspec.Meta(gt=0.0, le=10_000.0)] = 20.0
+    orientation_tau_s: Seconds = 0.1  # first-order low-pass on the orientation
+    lost_after_s: Seconds = 0.5  # no accepted detection for this long: lost
+    max_predict_s: Seconds = 0.2  # the furthest a pose is extrapolated past its last detection
+    gate_sigma: Annotated[float, msgspec.Meta(gt=0.0, le=100.0)] = 4.0  # position gate, std per axis
+    gate_min_mm: Annotated[float, msgspec.Meta(ge=0.0, le=1000.0)] = 4.0  # a residual under this always passes
+    gate_rotation_deg: Annotated[float, msgspec.Meta(gt=0.0, le=180.0)] = 20.0
+    reacquire_frames: Annotated[int, msgspec.Meta(ge=1, le=100)] = 3  # consistent rejections: restart there
+
+
 class SimSensorConfig(msgspec.Struct, tag="sim", tag_field="type", forbid_unknown_fields=True, kw_only=True):
     """Drives the simulator's pneumatics (`sim/tool/cmd`) and reads pressure and force from `sim/world`."""
 
@@ -102,6 +120,7 @@ class VisionParams(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     camera: CameraConfig = msgspec.field(default_factory=SimCameraConfig)
     intrinsics: Intrinsics = msgspec.field(default_factory=Intrinsics)
     detector: DetectorConfig = msgspec.field(default_factory=DetectorConfig)
+    tracking: TrackingParams = msgspec.field(default_factory=TrackingParams)
     markers: Annotated[list[MarkerConfig], msgspec.Meta(min_length=1, max_length=64)]
     camera_rate_hz: Rate = 30.0  # camera loop: frames are taken and processed at up to this rate
     frame_publish_hz: Rate = 5.0  # JPEG frames on tool/camera/frame

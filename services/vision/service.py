@@ -34,6 +34,7 @@ from .link import DeviceLink
 from .suction import SuctionLoop
 from .tips import TipBuffer
 from .tracker import Tracker
+from .tracking import TrackFeed
 
 log = logging.getLogger(__name__)
 
@@ -60,6 +61,7 @@ class CameraLoop:
         self._frame_pub: Any = None
         self._det_pub: Any = None
         self._view_pub: Any = None
+        self.track: TrackFeed | None = None  # tool/track ([vision.tracking] enabled), made while subscribed
         # The last slot (of 1 / rate, counted from the loop's start) a JPEG frame / a view copy went out in:
         # both on one grid, so at equal rates a frame read for one serves the other (one render, not two).
         self._jpeg_slot = self._view_slot = -1
@@ -84,6 +86,9 @@ class CameraLoop:
             k.tool_detections, **publisher_options(k.tool_detections, k.prefix))
         self._view_pub = self.node.session.declare_publisher(
             k.tool_detections_view, **publisher_options(k.tool_detections_view, k.prefix))
+        if self.p.tracking.enabled:
+            self.track = TrackFeed(self.p.tracking, self.node.session.declare_publisher(
+                k.tool_track, **publisher_options(k.tool_track, k.prefix)), self.node.clock.now_ns)
         link = DeviceLink("camera", "frame", self.camera.connect, self.camera.disconnect, (CameraError,),
                           self.health.set_camera, self.p.frame_timeout_s)
         times: collections.deque[float] = collections.deque(maxlen=30)
@@ -104,11 +109,13 @@ class CameraLoop:
                 # second), JPEG frames at frame_publish_hz. With nothing wanted the camera is still read (its
                 # health and its silence fault stay live) but nothing is rendered, detected or encoded.
                 want_det = matching(self._det_pub)
+                # tool/track needs every frame's detections (the filter's rate is the camera's).
+                want_track = self.track is not None and matching(self.track.publisher)
                 view_slot = self._slot(now, self.p.view_hz)
                 want_view = view_slot != self._view_slot and matching(self._view_pub)
                 jpeg_slot = self._slot(now, self.p.frame_publish_hz)
                 want_jpeg = jpeg_slot != self._jpeg_slot and matching(self._frame_pub)
-                if not (want_det or want_view or want_jpeg):
+                if not (want_det or want_view or want_jpeg or want_track):
                     if link.poll(now, lambda: True if self.camera.keep_alive() else None):
                         alive(now)
                     continue
@@ -119,8 +126,8 @@ class CameraLoop:
                 self.taken += 1
                 if want_view:
                     self._view_slot = view_slot
-                if want_det or want_view:
-                    self._process(frame.image, frame.stamp_ns, frame.seq, want_det, want_view)
+                if want_det or want_view or want_track:
+                    self._process(frame.image, frame.stamp_ns, frame.seq, want_det, want_view, want_track)
                 if want_jpeg:
                     self._jpeg_slot = jpeg_slot
                     self._publish_jpeg(frame.image, frame.stamp_ns, frame.seq)
@@ -129,6 +136,11 @@ class CameraLoop:
             self._frame_pub.undeclare()
             self._det_pub.undeclare()
             self._view_pub.undeclare()
+            if self.track is not None:
+                self.track.publisher.undeclare()
+                t = self.track.tracker
+                log.info("tracking: %d tracks published, %d detections accepted, %d gated, %d restarts",
+                         self.track.published, t.accepted, t.gated, t.restarts)
             renders = getattr(self.camera, "renders", None)
             log.info("camera loop: %d frames taken, %s rendered, %d detected (%d searched in full, %d in windows), "
                      "%d JPEG encoded", self.taken, "-" if renders is None else renders, self.detected,
@@ -139,7 +151,7 @@ class CameraLoop:
         return int((now - self._t0 + 0.25 / self.p.camera_rate_hz) * hz)
 
     def _process(self, image: np.ndarray, stamp_ns: int, frame_seq: int, full: bool = True,
-                 view: bool = False) -> None:
+                 view: bool = False, track: bool = False) -> None:
         # A new image is searched where the tracker expects its markers; the same image again (a still
         # scene) once more in full, so what a window missed is found in the next frame, then reused.
         if image is not self._image or not self._full:
@@ -153,6 +165,8 @@ class CameraLoop:
             why = "none received" if latest is None else f"latest is {(stamp_ns - latest) * 1e-9:+.2f} s from the frame"
             self.health.set_kinematics(f"kinematics: no tip pose within {self.p.tip_max_skew_s} s of the frame "
                                        f"({why}); detections withheld")
+            if track and self.track is not None:
+                self.track.frame(stamp_ns, None)  # no base-frame pose this frame: every track misses it
             return
         self.health.set_kinematics(None)
         tip_stamp, T_tip = tip
@@ -178,6 +192,8 @@ class CameraLoop:
             self._det_pub.put(data)
         if view:
             self._view_pub.put(data)
+        if track and self.track is not None:
+            self.track.frame(stamp_ns, dets)
 
     def _publish_jpeg(self, image: np.ndarray, stamp_ns: int, frame_seq: int) -> None:
         if self._jpeg[0] is not image:
