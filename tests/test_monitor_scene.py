@@ -65,7 +65,7 @@ def world(seq: int, events: list[str], swab_z: float = 0.0) -> WorldState:
         tool=ToolTruth(pump_on=False, vent_open=False, pressure_kpa=0.0, sealed=False, holding=None, force_n=0.0,
                        contact=None),
         swabs=[swab], markers=[MarkerPose(id=0, object="swab_holder", size_mm=24.0, pose_world=EYE)],
-        collisions=0, events=events,
+        collisions=0, last_collision=None, events=events,
     )
 
 

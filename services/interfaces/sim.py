@@ -51,7 +51,7 @@ class BaseTruth(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     moving: bool
 
 
-class ToolTruth(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+class ToolTruth(msgspec.Struct, forbid_unknown_fields=True, kw_only=True, omit_defaults=True):
     pump_on: bool
     vent_open: bool
     pressure_kpa: PressureKpa  # gauge: 0 ambient, negative vacuum
@@ -59,6 +59,9 @@ class ToolTruth(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     holding: Name | None  # swab held by suction
     force_n: ForceN  # along the tool axis, positive when the tool is pushed back (compression)
     contact: Name | None  # what the force comes from
+    # The load cell's output (bias, bandwidth, sample rate: [sim.force_sensor]); the tool head's sim backend adds
+    # its noise. None (left out of the message, as before it existed): no sensor model, the true force is read.
+    sensor_force_n: ForceN | None = None
 
 
 class SwabStatus(StrEnum):
@@ -100,8 +103,26 @@ class MarkerPose(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     pose_world: Pose  # marker frame: z out of the face, x right and y up in the marker image
 
 
-class WorldState(Message, kw_only=True):
-    """`<prefix>/sim/world`: everything the simulator knows, published at `publish_hz`."""
+class PatientTruth(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """The moving patient ([sim.patient.motion]) and the pharyngeal wall's contact ([sim.patient.wall])."""
+
+    t_s: Seconds  # the motion's time: the world's since the simulator started
+    pose_world: Pose  # the patient frame (bite block front face centre, x into the mouth)
+    offset_mm: Vec3Mm  # from the station's nominal pose, world axes
+    velocity_mm_s: Annotated[list[Annotated[float, msgspec.Meta(ge=-1000.0, le=1000.0)]],
+                             msgspec.Meta(min_length=3, max_length=3)]
+    target_mm: Vec3Mm  # the throat target point, world
+    penetration_mm: Mm  # of the held swab's tip into the wall (negative: clear; 0 with no swab held)
+    wall_normal_n: ForceN  # the wall's push along its normal
+    wall_friction_n: ForceN  # the friction's magnitude on the tip
+
+
+class WorldState(Message, kw_only=True, omit_defaults=True):
+    """`<prefix>/sim/world`: everything the simulator knows, published at `publish_hz`.
+
+    Only `patient` has a default (None: a still patient, left out of the message, which is then byte for byte
+    what it was before the field existed).
+    """
 
     robot: RobotTruth
     base: BaseTruth
@@ -109,8 +130,9 @@ class WorldState(Message, kw_only=True):
     swabs: Annotated[list[SwabTruth], msgspec.Meta(max_length=64)]
     markers: Annotated[list[MarkerPose], msgspec.Meta(max_length=64)]
     collisions: Count
-    last_collision: ShortText | None = None
-    events: Annotated[list[ShortText], msgspec.Meta(max_length=32)] = msgspec.field(default_factory=list)
+    last_collision: ShortText | None
+    events: Annotated[list[ShortText], msgspec.Meta(max_length=32)]
+    patient: PatientTruth | None = None
 
 
 # --- the simulated pneumatics: `<prefix>/sim/tool/cmd` (driven by the vision `sim` sensor backend) ---
@@ -127,6 +149,6 @@ class PneumaticsReply(Reply, kw_only=True):
 # The base stage is a device of its own (services/platform); the simulator plays its controller on the link
 # of services/interfaces/sim_stage.py.
 __all__ = [
-    "BaseTruth", "HeadPiece", "MarkerPose", "Mm",
+    "BaseTruth", "HeadPiece", "MarkerPose", "Mm", "PatientTruth",
     "PneumaticsReply", "PneumaticsRequest", "RobotTruth", "SwabStatus", "SwabTruth", "ToolTruth", "WorldState",
 ]

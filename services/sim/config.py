@@ -9,6 +9,8 @@ import msgspec
 from services.common.bus import BusConfig
 from services.common.config import load_toml
 
+from .loadcell import LoadCellParams
+from .patient import PatientParams
 from .stage import StageParams
 from .truth import ModelError
 
@@ -28,6 +30,9 @@ class SimParams(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     seal_failures: Annotated[int, msgspec.Meta(ge=0, le=1000)] = 0
     model_error: ModelError = msgspec.field(default_factory=ModelError)
     stage: StageParams = msgspec.field(default_factory=StageParams)
+    # The moving patient and the compliant wall (docs/sim.md); off by default: a still patient, the spring wall.
+    patient: PatientParams = msgspec.field(default_factory=PatientParams)
+    force_sensor: LoadCellParams = msgspec.field(default_factory=LoadCellParams)
 
 
 class SimConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -32,14 +33,25 @@ def swab_contacts(w: World, s: Swab, tip: FloatArray, dt: float, c: Contacts, ev
     d = tip - P0
     pen = -float(d @ n)
     lateral = float(np.linalg.norm(d + pen * n))
-    if pen > 0 and lateral <= p.surface_radius_mm and pen < 50.0:
+    on_wall = lateral <= p.surface_radius_mm and pen < 50.0
+    if w.wall is not None:
+        # The compliant wall (docs/sim.md): it follows the tip everywhere, so the rate at first touch is real.
+        wc = w.wall.contact(tip, z, P0, n, dt)
+        if not on_wall:  # beside the wall's surface (or through it): no contact, the rates still followed
+            wc = replace(wc, normal_n=0.0, friction_n=np.zeros(3), axial_n=0.0)
+        w.wall_contact, fn = wc, wc.normal_n
+        if fn > 0.0:
+            c.force["throat"] = wc.axial_n
+    elif pen > 0 and on_wall:
         fn = p.stiffness_n_per_mm * pen
         c.force["throat"] = fn * max(0.0, -float(n @ z))
-        if lateral <= p.target_radius_mm and fn >= p.sample_force_n:
-            s.contact_s += dt
-            if not s.sampled and s.contact_s >= p.sample_time_s:
-                s.sampled = True
-                ev.append(f"{s.id} sampled")
+    else:
+        fn = 0.0
+    if pen > 0 and on_wall and lateral <= p.target_radius_mm and fn >= p.sample_force_n:
+        s.contact_s += dt
+        if not s.sampled and s.contact_s >= p.sample_time_s:
+            s.sampled = True
+            ev.append(f"{s.id} sampled")
     rk = w.st.cfg.rack
     up = w.st.rack[:3, 2]
     s.tube, s.insertion, s.bend_deg = None, 0.0, 0.0

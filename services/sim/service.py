@@ -241,7 +241,7 @@ def main(cfg: SimConfig, config_path: str = "configs/sim.toml") -> None:
     model = load_model(resolve(config_path, cfg.sim.robot))
     station = load_station(resolve(config_path, cfg.sim.station))
     world = World(station, model, cfg.sim.model_error, cfg.sim.stage, cfg.sim.start_station,
-                  seal_failures=cfg.sim.seal_failures)
+                  seal_failures=cfg.sim.seal_failures, patient=cfg.sim.patient, force_sensor=cfg.sim.force_sensor)
     stop = threading.Event()
     stop_on_signals(stop)
     node = Node(SERVICE, cfg.bus, make_clock(cfg.sim.clock), settings=SESSION_SETTINGS)

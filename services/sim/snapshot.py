@@ -7,7 +7,15 @@ from typing import TYPE_CHECKING, Any
 import msgspec
 import numpy as np
 
-from services.interfaces.sim import BaseTruth, MarkerPose, RobotTruth, SwabTruth, ToolTruth, WorldState
+from services.interfaces.sim import (
+    BaseTruth,
+    MarkerPose,
+    PatientTruth,
+    RobotTruth,
+    SwabTruth,
+    ToolTruth,
+    WorldState,
+)
 
 if TYPE_CHECKING:
     from .world import Swab, World
@@ -28,19 +36,40 @@ def snapshot(w: World, stamp_ns: int, seq: int) -> WorldState:
     bkey = (base.tobytes(), st.name, st.moving, np.asarray(st.pos, dtype=np.float64).tobytes())
     base_truth = _cached(cache, "base", bkey, lambda: BaseTruth(
         station=st.name, pose_world=_flat(base), offset_mm=st.offset().tolist(), moving=st.moving))
-    mkey = tuple((mk.id, mk.object, mk.size_mm, mk.pose.tobytes()) for mk in w.st.markers)
+    mkey = tuple((mk.id, mk.object, mk.size_mm, mk.pose.tobytes()) for mk in w.markers)
     markers = _cached(cache, "markers", mkey, lambda: [
-        MarkerPose(id=mk.id, object=mk.object, size_mm=mk.size_mm, pose_world=_flat(mk.pose)) for mk in w.st.markers])
+        MarkerPose(id=mk.id, object=mk.object, size_mm=mk.size_mm, pose_world=_flat(mk.pose)) for mk in w.markers])
     held = w.held()
     return WorldState(
         stamp_ns=stamp_ns, seq=seq, robot=_replace(robot, motor_stamp_ns=w.motor_stamp_ns, motor_seq=w.motor_seq),
         base=base_truth,
         tool=ToolTruth(pump_on=w.pump_on, vent_open=w.vent_open, pressure_kpa=float(w.pressure),
                        sealed=w.sealed, holding=None if held is None else held.id,
-                       force_n=min(max(float(w.force), -1000.0), 1000.0), contact=w.contact),
+                       force_n=_force(w.force), contact=w.contact,
+                       sensor_force_n=None if w.load_cell is None else _force(w.load_cell.reading)),
         swabs=[_cached(cache, f"swab {s.id}", _swab_key(s), lambda s=s: swab_truth(s)) for s in w.swabs],
         markers=markers, collisions=w.collisions, last_collision=w.last_collision, events=list(w.events),
+        patient=patient_truth(w),
     )
+
+
+def patient_truth(w: World) -> PatientTruth | None:
+    """The moving patient and the wall's contact; None for a still patient against the spring wall."""
+    pt = w.patient
+    if pt.motion is None and w.wall is None:
+        return None
+    wc = w.wall_contact
+    return PatientTruth(
+        t_s=min(pt.t_s, 86_400.0), pose_world=_flat(pt.pose), offset_mm=pt.offset.tolist(),
+        velocity_mm_s=np.clip(pt.velocity, -1000.0, 1000.0).tolist(), target_mm=pt.target[0].tolist(),
+        penetration_mm=0.0 if wc is None else min(max(wc.penetration_mm, -10_000.0), 10_000.0),
+        wall_normal_n=0.0 if wc is None else _force(wc.normal_n),
+        wall_friction_n=0.0 if wc is None else _force(float(np.linalg.norm(wc.friction_n))),
+    )
+
+
+def _force(f: float) -> float:
+    return min(max(float(f), -1000.0), 1000.0)
 
 
 def same_truth(a: WorldState, b: WorldState) -> bool:

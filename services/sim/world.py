@@ -21,9 +21,12 @@ from services.station.geometry import FloatArray
 from services.station.station import Station
 
 from .contacts import angle, mouth, swab_contacts
+from .loadcell import LoadCell, LoadCellParams
+from .patient import MovingPatient, PatientMotion, PatientParams
 from .snapshot import snapshot
 from .stage import BaseStage, StageParams
 from .truth import ModelError, TrueRobot
+from .wall import Wall, WallContact
 
 # A released swab whose head is at least this deep in a tube stays in it.
 STAYS_IN_TUBE_MM = 20.0
@@ -63,7 +66,7 @@ class World:
 
     def __init__(
         self, station: Station, model: RobotModel, error: ModelError, stage: StageParams, start: str,
-        seal_failures: int = 0,
+        seal_failures: int = 0, patient: PatientParams | None = None, force_sensor: LoadCellParams | None = None,
     ) -> None:
         self.st = station
         self.model = model
@@ -93,7 +96,16 @@ class World:
         self._cup_offset = self.robot.tool_offset(0.0)
         self._to_patient = g.inv(station.patient)
         self._to_rack = g.inv(station.rack)
-        self.target = station.target()  # the throat's target point and normal (a fixed station)
+        self.target = station.target()  # the throat's target point and normal (moved with a moving patient)
+        # The moving patient, the compliant wall and the load cell (docs/sim.md), each None when off; t_s is the
+        # world's time (the sum of the steps' dt), the one the head motion is a function of.
+        pp = patient or PatientParams()
+        self.t_s = 0.0
+        self.patient = MovingPatient(station, PatientMotion(pp.motion) if pp.motion.enabled else None)
+        self.markers = station.markers  # the fiducials where they are now (the patient's moves with the head)
+        self.wall = Wall(pp.wall, station.cfg.patient.stiffness_n_per_mm) if pp.wall.enabled else None
+        self.wall_contact: WallContact | None = None
+        self.load_cell = LoadCell(force_sensor) if force_sensor is not None and force_sensor.enabled else None
         self.rim_items = list(station.tube_rims.items())
         self.rack_half = np.asarray(station.cfg.rack.size_mm) / 2
         self.rims = np.array([rim for _, rim in self.rim_items], dtype=np.float64).reshape(-1, 3)
@@ -189,7 +201,8 @@ class World:
         from the same state changes nothing too, whatever its dt.
         """
         if self.stage.moving or any(s.status is SwabStatus.HELD for s in self.swabs) \
-                or self.pressure != self._pressure_target()[0]:
+                or self.pressure != self._pressure_target()[0] or self.patient.motion is not None \
+                or self.load_cell is not None:
             return None
         st = self.stage
         return (self.tip_base.tobytes(), float(st.yaw), np.asarray(st.pos, dtype=np.float64).tobytes(),
@@ -199,6 +212,11 @@ class World:
 
     def _step(self, dt: float) -> list[str]:
         ev: list[str] = []
+        self.t_s += dt
+        if self.patient.motion is not None:
+            self.patient.at(self.t_s)
+            self._to_patient, self.target, self.markers = g.inv(self.patient.pose), self.patient.target, \
+                self.patient.markers
         if self.stage.step(dt):
             ev.append(f"stage arrived at {self.stage.name} offset {self.stage.offset().round(2).tolist()}")
         cup = self.poses()[2]
@@ -230,11 +248,16 @@ class World:
             swab_contacts(self, held, tip, dt, c, ev)
             if held.broken:
                 tip = held.tip()
+        elif self.wall is not None:
+            self.wall.forget()  # no tip to follow: the next contact starts without a rate
+            self.wall_contact = None
         mouth(self, cup, held, tip, c)
         self.force = float(sum(c.force.values()))
         self.contact = max(c.force, key=lambda k: c.force[k]) if c.force else None
         if held is not None:
             held.peak_force = max(held.peak_force, self.force)
+        if self.load_cell is not None:
+            self.load_cell.step(self.t_s, dt, self.force)
         for kind in sorted(c.collisions - self._colliding):
             self.collisions += 1
             self.last_collision = kind
