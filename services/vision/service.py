@@ -183,15 +183,16 @@ class CameraLoop:
                 for o in obs
             ])
         dets = self._dets[2]
-        # One message, the same bytes on both keys: the view's seq skips the full stream's frames it omits.
-        data = encode(Detections(
-            stamp_ns=stamp_ns, seq=self._det_seq.next(), frame_stamp_ns=stamp_ns, frame_seq=frame_seq,
-            tip_stamp_ns=tip_stamp, camera=self.p.camera_name, detections=dets,
-        ))
-        if full:
-            self._det_pub.put(data)
-        if view:
-            self._view_pub.put(data)
+        if full or view:  # (with only tool/track wanted, no Detections message is made)
+            # One message, the same bytes on both keys: the view's seq skips the full stream's frames it omits.
+            data = encode(Detections(
+                stamp_ns=stamp_ns, seq=self._det_seq.next(), frame_stamp_ns=stamp_ns, frame_seq=frame_seq,
+                tip_stamp_ns=tip_stamp, camera=self.p.camera_name, detections=dets,
+            ))
+            if full:
+                self._det_pub.put(data)
+            if view:
+                self._view_pub.put(data)
         if track and self.track is not None:
             self.track.frame(stamp_ns, dets)
 
