@@ -6,6 +6,8 @@ from typing import Annotated
 
 import msgspec
 
+from .forcectl import ForceControl
+
 Pos = Annotated[float, msgspec.Meta(gt=0.0, le=1_000.0)]
 NonNeg = Annotated[float, msgspec.Meta(ge=0.0, le=1_000.0)]
 Coord = Annotated[float, msgspec.Meta(ge=-1_000.0, le=1_000.0)]
@@ -105,8 +107,11 @@ class Sample(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     dwell_s: NonNeg = 1.2  # contact time per stroke inside the window, from the stroke's start
     # The withdrawal after a fault or an abort with the swab in the mouth: slow, along the measured axis.
     withdraw_speed_mm_s: Pos = 5.0
+    # The force regulator's setpoint, gains and limits (services/task/forcectl.py; not used by the steps yet).
+    force_control: ForceControl = msgspec.field(default_factory=ForceControl)
 
     def __post_init__(self) -> None:
+        self.force_control.check_window(self.force_min_n, self.force_max_n, self.force_limit_n)
         _within("sample.contact_mm", self.contact_mm, "approach_mm + nominal_depth_mm",
                 self.approach_mm + self.nominal_depth_mm)
 
