@@ -1,4 +1,5 @@
-"""Contacts of the held swab (throat, tube, break-off) and of the cup with the patient's mouth (World.step)."""
+"""Contacts of the held swab (throat, tube, break-off), of the cup with the patient's mouth, and a swab's release
+(World.step)."""
 
 from __future__ import annotations
 
@@ -8,9 +9,12 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from services.interfaces.sim import HeadPiece
+from services.interfaces.sim import HeadPiece, SwabStatus
 from services.station import geometry as g
 from services.station.geometry import FloatArray
+
+# A released swab whose head is at least this deep in a tube stays in it.
+STAYS_IN_TUBE_MM = 20.0
 
 if TYPE_CHECKING:
     from .world import Contacts, Swab, World
@@ -117,3 +121,34 @@ def mouth(w: World, cup: FloatArray, held: Swab | None, tip: FloatArray | None, 
         abs(t[1]) > p.cavity_mm[0] / 2 - r or abs(t[2]) > p.cavity_mm[1] / 2 - r
     ):
         c.collisions.add("oral_cavity")
+
+
+def release(w: World, s: Swab) -> str:
+    """The held swab let go: into its tube (deep enough), back into its sleeve, or dropped (World.step)."""
+    s.grip = None
+    if s.broken:
+        s.status = SwabStatus.DROPPED
+        return f"released broken {s.id}"
+    if s.tube is not None and s.insertion >= STAYS_IN_TUBE_MM:
+        # It slides down until the head rests on the tube bottom, the handle sticking out.
+        rim, up = w.st.tube_rims[s.tube], w.st.rack[:3, 2]
+        R = g.frame_from_normal_up(-up, w.st.rack[:3, 1])
+        free = w.tube_free_depth(s.tube, s)
+        s.pose = g.transform(R, rim + up * (s.length - free))
+        s.status, s.insertion, s.bend_deg = SwabStatus.IN_TUBE, free, 0.0
+        return f"released {s.id} into tube {s.tube}"
+    if _near_slot(w, s):
+        s.pose, s.status = w.st.slots[s.slot].copy(), SwabStatus.IN_HOLDER
+        return f"released {s.id} back into the holder"
+    s.status, s.tube = SwabStatus.DROPPED, None
+    return f"dropped {s.id}"
+
+
+def _near_slot(w: World, s: Swab) -> bool:
+    """The head is still inside its own sleeve (lifted less than the sleeve depth, not moved aside)."""
+    slot = w.st.slots[s.slot]
+    z = slot[:3, 2]
+    d = s.tip() - g.apply(slot, [0.0, 0.0, s.length])
+    lift = -float(d @ z)
+    lateral = float(np.linalg.norm(d + lift * z))
+    return lateral < 3.0 and lift < w.st.cfg.holder.sleeve_depth_mm

@@ -20,7 +20,7 @@ from services.station import geometry as g
 from services.station.geometry import FloatArray
 from services.station.station import Station
 
-from .contacts import angle, mouth, swab_contacts
+from .contacts import angle, mouth, release, swab_contacts
 from .loadcell import LoadCell, LoadCellParams
 from .patient import MovingPatient, PatientMotion, PatientParams
 from .snapshot import snapshot
@@ -28,8 +28,6 @@ from .stage import BaseStage, StageParams
 from .truth import ModelError, TrueRobot
 from .wall import Wall, WallContact
 
-# A released swab whose head is at least this deep in a tube stays in it.
-STAYS_IN_TUBE_MM = 20.0
 # A pressure this close to where it tends is there (the board's noise is 0.1 kPa, its resolution coarser).
 SETTLED_KPA = 1e-6
 
@@ -240,7 +238,7 @@ class World:
             held = candidate
             ev.append(f"picked up {held.id}")
         elif held is not None and self.pressure > self.st.cfg.cup.release_kpa:
-            ev.append(self._release(held))
+            ev.append(release(self, held))
             held = None
         # The held swab's tip once per step (both contact checks read it), again only after a break shortened it.
         tip = held.tip() if held is not None else None
@@ -314,34 +312,6 @@ class World:
                     and math.degrees(angle(cup[:3, 2], z)) <= cfg.seal_angle_deg:
                 found = s
         return found
-
-    def _release(self, s: Swab) -> str:
-        s.grip = None
-        if s.broken:
-            s.status = SwabStatus.DROPPED
-            return f"released broken {s.id}"
-        if s.tube is not None and s.insertion >= STAYS_IN_TUBE_MM:
-            # It slides down until the head rests on the tube bottom, the handle sticking out.
-            rim, up = self.st.tube_rims[s.tube], self.st.rack[:3, 2]
-            R = g.frame_from_normal_up(-up, self.st.rack[:3, 1])
-            free = self.tube_free_depth(s.tube, s)
-            s.pose = g.transform(R, rim + up * (s.length - free))
-            s.status, s.insertion, s.bend_deg = SwabStatus.IN_TUBE, free, 0.0
-            return f"released {s.id} into tube {s.tube}"
-        if self._near_slot(s):
-            s.pose, s.status = self.st.slots[s.slot].copy(), SwabStatus.IN_HOLDER
-            return f"released {s.id} back into the holder"
-        s.status, s.tube = SwabStatus.DROPPED, None
-        return f"dropped {s.id}"
-
-    def _near_slot(self, s: Swab) -> bool:
-        """The head is still inside its own sleeve (lifted less than the sleeve depth, not moved aside)."""
-        slot = self.st.slots[s.slot]
-        z = slot[:3, 2]
-        d = s.tip() - g.apply(slot, [0.0, 0.0, s.length])
-        lift = -float(d @ z)
-        lateral = float(np.linalg.norm(d + lift * z))
-        return lateral < 3.0 and lift < self.st.cfg.holder.sleeve_depth_mm
 
     # --- output ---------------------------------------------------------------------------------
     def snapshot(self, stamp_ns: int, seq: int) -> WorldState:
