@@ -1,5 +1,5 @@
 """tool/track on the simulator's moving patient (sim + kinematics + vision over Zenoh): the bite block's track
-follows the true marker, 5 mm at 0.3 Hz on every axis, with the camera-to-publish latency predicted away."""
+follows the true marker, 5 mm at 0.3 Hz on every axis, and through flinches of 5 mm, never gated."""
 
 from __future__ import annotations
 
@@ -48,7 +48,18 @@ class Truth:
         return p0 + (p1 - p0) * (stamp_ns - s0) / (s1 - s0)
 
 
-def test_bite_block_track_follows_the_moving_patient(start_service, session, keys, tmp_path):
+# (name, the motion's settings, seconds of tracks, mean / p95 error bounds, mm). Seed 2's flinches start 5.0 and
+# 10.5 s after the simulator does (services/sim/patient.PatientMotion.jerk): 4-5 mm over 0.25 s, 35 mm/s at peak.
+CASES = [
+    ("sway", {"jerks_per_min = 1.0": "jerks_per_min = 0.0"}, 5.0, 0.8, 1.5),
+    ("flinches", {"seed = 0": "seed = 2", "jerk_mm = 3.0": "jerk_mm = 5.0",
+                  "jerks_per_min = 1.0": "jerks_per_min = 10.0"}, 12.0, 0.8, 1.6),
+]
+
+
+@pytest.mark.parametrize(("name", "settings", "seconds", "mean_mm", "p95_mm"), CASES, ids=[c[0] for c in CASES])
+def test_bite_block_track_follows_the_moving_patient(start_service, session, keys, tmp_path, name, settings, seconds,
+                                                     mean_mm, p95_mm):
     sim = tmp_path / "sim.toml"
     text = (ROOT / "configs/sim.toml").read_text().replace('start_station = "home"', 'start_station = "patient"')
     motion = text.index("[sim.patient.motion]")
@@ -56,7 +67,7 @@ def test_bite_block_track_follows_the_moving_patient(start_service, session, key
     for old, new in (("enabled = false", "enabled = true"),
                      ("amplitude_mm = [3.0, 3.0, 3.0]", "amplitude_mm = [5.0, 5.0, 5.0]"),
                      ("frequency_hz = [0.1, 0.5]", "frequency_hz = [0.3, 0.3]"), ("drift_mm = 1.5", "drift_mm = 0.0"),
-                     ("jerks_per_min = 1.0", "jerks_per_min = 0.0")):
+                     *settings.items()):
         assert old in tail, old  # configs/sim.toml [sim.patient.motion] as this test knows it
         tail = tail.replace(old, new, 1)
     sim.write_text(head + tail)
@@ -67,15 +78,15 @@ def test_bite_block_track_follows_the_moving_patient(start_service, session, key
     try:
         start_service("sim", sim)
         start_service("kinematics")
-        start_service("vision", vision)
+        tool = start_service("vision", vision)
         tracks = Tracks(session, keys.tool_track)
         try:
-            def enough() -> bool:  # 5 s of tracks after the first second: 1.5 periods of the sway
+            def enough() -> bool:  # `seconds` of tracks after the first second (5 s: 1.5 periods of the sway)
                 got = [t for _, t in tracks.items if t.object_id == "patient"]
-                return len(got) > 30 and got[-1].stamp_ns - got[30].stamp_ns > 5e9
+                return len(got) > 30 and got[-1].stamp_ns - got[30].stamp_ns > seconds * 1e9
 
             with tracks.cv:
-                assert tracks.cv.wait_for(enough, timeout=60.0), f"{len(tracks.items)} tracks"
+                assert tracks.cv.wait_for(enough, timeout=seconds + 55.0), f"{len(tracks.items)} tracks"
                 items = [t for _, t in tracks.items]
         finally:
             tracks.sub.undeclare()
@@ -91,7 +102,12 @@ def test_bite_block_track_follows_the_moving_patient(start_service, session, key
         # what tracking must get right is the motion. Errors after removing that mean offset, 3-D, mm.
         bias = (est - now).mean(axis=0)
         err = np.linalg.norm(est - now - bias, axis=1)
-        assert err.mean() <= 0.8 and np.percentile(err, 95) <= 1.5, (err.mean(), np.percentile(err, 95), bias)
+        assert err.mean() <= mean_mm and np.percentile(err, 95) <= p95_mm, (err.mean(), np.percentile(err, 95), bias)
+        speed = np.linalg.norm(np.diff(now, axis=0), axis=1) / np.diff([r[2].stamp_ns * 1e-9 for r in rows])
+        if name == "flinches":  # a flinch happened while tracked, and it never tripped the gate
+            assert speed.max() > 25.0, speed.max()
+        assert tool.stop() == 0
+        assert ", 0 gated, 0 restarts" in tool.output(), tool.output()[-2000:]
         # (Where the marker was at the exposure is only ~0.2 mm from where it is at the publish time here: ~25 ms
         # at <= 9.4 mm/s. The latency compensation is proven with a longer latency in test_vision_tracking.py.)
         assert np.all(np.array([r[2].stamp_ns - r[2].measured_stamp_ns for r in rows]) >= 0)
