@@ -146,7 +146,9 @@ class SimToolSensor(ToolSensor):
         t = w.tool
         self._last = ToolReading(
             pressure_kpa=float(t.pressure_kpa + self.cfg.noise_kpa * self._rng.standard_normal()),
-            force_n=float(t.force_n + self.cfg.noise_n * self._rng.standard_normal()),
+            # The simulator's load cell (bias, bandwidth, sample rate) when it models one, else the true force.
+            force_n=float((t.force_n if t.sensor_force_n is None else t.sensor_force_n)
+                          + self.cfg.noise_n * self._rng.standard_normal()),
             pump_on=t.pump_on, vent_open=t.vent_open, stamp_ns=w.stamp_ns,
         )
         return self._last
