@@ -53,7 +53,8 @@ class Wall:
 class Rig:
     """The plant around the regulator: the stage takes each command one cycle later and follows it with a
     first-order lag; the force sensor samples at 50 Hz with noise and reaches the controller `latency_s` late
-    (stamped at its measurement); the tracker gives the mouth velocity `track_lag_s` late with noise."""
+    (stamped at its measurement); the tracker ("ideal") gives the mouth velocity `track_lag_s` late with
+    white noise every other cycle: what the regulator needs from the track (docs/task-machine.md)."""
 
     wall: Wall
     noise_n: float = 0.03
@@ -61,6 +62,13 @@ class Rig:
     stage_tau_s: float = 0.01
     track_lag_s: float = 0.01
     track_noise_mm_s: float = 0.5
+    # tracker = "ab": the tip camera's track instead (docs/toolhead.md): 30 Hz exposures of the wall position
+    # with camera_noise_mm, a steady-state alpha-beta filter (0.53, 0.20), published camera_latency_s after the
+    # exposure, predicted to then; the controller takes the newest published velocity.
+    tracker: str = "ideal"
+    camera_noise_mm: float = 0.3
+    camera_latency_s: float = 0.025
+    ab_gains: tuple[float, float] = (0.53, 0.20)
     seed: int = 0
     duration_s: float = 20.0
     step_at_s: float | None = None  # a force step while in contact, to test the limit
@@ -79,6 +87,9 @@ class Rig:
         pending: list[float] = []
         readings: list[Reading] = []
         track_v = 0.0
+        ab = [self.wall.pos(0.0), 0.0, -1.0]  # alpha-beta state: position, velocity, last exposure (s)
+        published: list[tuple[float, float]] = []  # (publish time, velocity)
+        next_frame = 0.0
         rows: dict[str, list[float]] = {k: [] for k in ("t", "f", "cmd", "tip", "wall", "dec")}
         n = round(self.duration_s * rate)
         for k in range(n):
@@ -91,7 +102,18 @@ class Rig:
             readings.append(Reading(t_ns, f_true + float(rng.normal(0.0, self.noise_n))))
             delivered = [r for r in readings if r.stamp_ns <= t_ns - round(self.latency_s * NS) + 1]
             reading = delivered[-1] if delivered else Reading(t0 - NS // 100, 0.0)
-            if k % 2 == 0 or k < 1:  # the camera's 30 Hz, roughly: a new estimate every other cycle
+            if self.tracker == "ab":
+                while next_frame <= t:
+                    z = self.wall.pos(next_frame) + float(rng.normal(0.0, self.camera_noise_mm))
+                    h = next_frame - ab[2] if ab[2] >= 0 else 1 / 30
+                    pred = ab[0] + ab[1] * h
+                    ab = [pred + self.ab_gains[0] * (z - pred), ab[1] + self.ab_gains[1] / h * (z - pred), next_frame]
+                    published.append((next_frame + self.camera_latency_s, ab[1]))
+                    next_frame += 1 / 30
+                seen = [v for tp, v in published if tp <= t]
+                track_v = seen[-1] if seen else 0.0
+                del published[:-3]
+            elif k % 2 == 0 or k < 1:  # the camera's 30 Hz, roughly: a new estimate every other cycle
                 track_v = self.wall.vel(t - self.track_lag_s) + float(rng.normal(0.0, self.track_noise_mm_s))
             cmd: Command = reg.step(t_ns, reading, track_v)
             pending.append(cmd.depth_mm)
@@ -146,6 +168,18 @@ def test_holds_the_setpoint_on_a_moving_wall(stiffness: float, noise_n: float, l
         v = np.diff(out["cmd"]) * cfg.rate_hz
         assert np.abs(v).max() <= cfg.max_speed_mm_s + 1e-9
         assert np.abs(np.diff(v)).max() * cfg.rate_hz <= cfg.max_accel_mm_s2 + 1e-6
+
+
+@pytest.mark.parametrize("noise_n,latency_s", [(0.02, 0.02), (0.05, 0.04)])
+def test_the_tip_cameras_track_holds_a_soft_wall(noise_n: float, latency_s: float) -> None:
+    """Fed forward from a model of today's tool/track (30 Hz, 0.3 mm detections, alpha-beta 0.53/0.20,
+    25 ms to publish: ~4 mm/s velocity noise) a 0.3 N/mm wall is held to the targets. (A stiffer one is not:
+    docs/task-machine.md "Force regulation" gives the numbers and what the track must become.)"""
+    cfg = ForceControl()
+    for seed, phase in ((1, 0.0), (2, 2.0)):
+        wall = Wall(stiffness_n_per_mm=0.3, phase_rad=phase, jerks=MOVING)
+        s = stats(Rig(wall, noise_n=noise_n, latency_s=latency_s, seed=seed, tracker="ab").run(cfg))
+        assert s["regulated_s"] > 15.0 and s["in_window"] >= 0.95 and s["rms"] <= 0.2 and s["peak"] < 2.0, s
 
 
 def test_the_feedforward_is_what_follows_the_mouth() -> None:

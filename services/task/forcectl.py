@@ -110,9 +110,10 @@ class ForceRegulator:
 
     Velocity form: v = ff * v_mouth + Ki (F* - F^) + Kp d(F* - F^)/dt, with F^ the latest reading advanced by
     the stiffness times the relative travel commanded since the stage made it (a Smith predictor on the
-    command history), Ki = bandwidth / design stiffness. The depth is the integrator: clamping it to the travel
-    range and the speed and acceleration limits is the anti-windup. The force limit is checked on every
-    reading before anything else.
+    command history), Ki = bandwidth / stiffness (fitted on the climb to the setpoint, at most the design
+    value), Kp = proportional_s * Ki, v_mouth the tracked mouth velocity extrapolated by the actuator delay.
+    The depth is the integrator: clamping it to the travel range and the speed and acceleration limits is the
+    anti-windup. The force limit is checked on every reading (and on F^) before anything else.
     """
 
     def __init__(self, cfg: ForceControl, force_limit_n: float, start_ns: int, depth_mm: float = 0.0) -> None:
@@ -264,8 +265,13 @@ class ForceRegulator:
             sxx = sum((x - xm) ** 2 for x, _ in self._fit)
             if sxx > 0.0:
                 slope = sum((x - xm) * (f - fm) for x, f in self._fit) / sxx
+                # The upper 2-sigma bound, not the slope: a stiffness taken too low makes the gains too high
+                # (unstable), one taken too high only slows the loop; a climb the moving wall disturbed
+                # (force and depth not on one line) stays near the design value.
+                resid = sum((f - fm - slope * (x - xm)) ** 2 for x, f in self._fit)
+                se = math.sqrt(resid / (n - 2) / sxx)
                 self.stiffness_n_per_mm = max(self.cfg.min_stiffness_n_per_mm,
-                                              min(self.cfg.design_stiffness_n_per_mm, slope))
+                                              min(self.cfg.design_stiffness_n_per_mm, slope + 2.0 * se))
         if reading.force_n >= self.cfg.setpoint_n:
             self._fit = None  # the climb is over: the estimate stays
 
