@@ -20,13 +20,14 @@ from services.station import geometry as g
 from services.station.geometry import FloatArray
 from services.station.station import Station
 
-from .contacts import angle, mouth, swab_contacts
+from .contacts import angle, mouth, release, swab_contacts
+from .loadcell import LoadCell, LoadCellParams
+from .patient import MovingPatient, PatientMotion, PatientParams
 from .snapshot import snapshot
 from .stage import BaseStage, StageParams
 from .truth import ModelError, TrueRobot
+from .wall import Wall, WallContact
 
-# A released swab whose head is at least this deep in a tube stays in it.
-STAYS_IN_TUBE_MM = 20.0
 # A pressure this close to where it tends is there (the board's noise is 0.1 kPa, its resolution coarser).
 SETTLED_KPA = 1e-6
 
@@ -63,7 +64,7 @@ class World:
 
     def __init__(
         self, station: Station, model: RobotModel, error: ModelError, stage: StageParams, start: str,
-        seal_failures: int = 0,
+        seal_failures: int = 0, patient: PatientParams | None = None, force_sensor: LoadCellParams | None = None,
     ) -> None:
         self.st = station
         self.model = model
@@ -93,7 +94,16 @@ class World:
         self._cup_offset = self.robot.tool_offset(0.0)
         self._to_patient = g.inv(station.patient)
         self._to_rack = g.inv(station.rack)
-        self.target = station.target()  # the throat's target point and normal (a fixed station)
+        self.target = station.target()  # the throat's target point and normal (moved with a moving patient)
+        # The moving patient, the compliant wall and the load cell (docs/sim.md), each None when off; t_s is the
+        # world's time (the sum of the steps' dt), the one the head motion is a function of.
+        pp = patient or PatientParams()
+        self.t_s = 0.0
+        self.patient = MovingPatient(station, PatientMotion(pp.motion) if pp.motion.enabled else None)
+        self.markers = station.markers  # the fiducials where they are now (the patient's moves with the head)
+        self.wall = Wall(pp.wall, station.cfg.patient.stiffness_n_per_mm) if pp.wall.enabled else None
+        self.wall_contact: WallContact | None = None
+        self.load_cell = LoadCell(force_sensor) if force_sensor is not None and force_sensor.enabled else None
         self.rim_items = list(station.tube_rims.items())
         self.rack_half = np.asarray(station.cfg.rack.size_mm) / 2
         self.rims = np.array([rim for _, rim in self.rim_items], dtype=np.float64).reshape(-1, 3)
@@ -189,7 +199,8 @@ class World:
         from the same state changes nothing too, whatever its dt.
         """
         if self.stage.moving or any(s.status is SwabStatus.HELD for s in self.swabs) \
-                or self.pressure != self._pressure_target()[0]:
+                or self.pressure != self._pressure_target()[0] or self.patient.motion is not None \
+                or self.load_cell is not None:
             return None
         st = self.stage
         return (self.tip_base.tobytes(), float(st.yaw), np.asarray(st.pos, dtype=np.float64).tobytes(),
@@ -199,6 +210,11 @@ class World:
 
     def _step(self, dt: float) -> list[str]:
         ev: list[str] = []
+        self.t_s += dt
+        if self.patient.motion is not None:
+            self.patient.at(self.t_s)
+            self._to_patient, self.target, self.markers = g.inv(self.patient.pose), self.patient.target, \
+                self.patient.markers
         if self.stage.step(dt):
             ev.append(f"stage arrived at {self.stage.name} offset {self.stage.offset().round(2).tolist()}")
         cup = self.poses()[2]
@@ -222,7 +238,7 @@ class World:
             held = candidate
             ev.append(f"picked up {held.id}")
         elif held is not None and self.pressure > self.st.cfg.cup.release_kpa:
-            ev.append(self._release(held))
+            ev.append(release(self, held))
             held = None
         # The held swab's tip once per step (both contact checks read it), again only after a break shortened it.
         tip = held.tip() if held is not None else None
@@ -230,11 +246,16 @@ class World:
             swab_contacts(self, held, tip, dt, c, ev)
             if held.broken:
                 tip = held.tip()
+        elif self.wall is not None:
+            self.wall.forget()  # no tip to follow: the next contact starts without a rate
+            self.wall_contact = None
         mouth(self, cup, held, tip, c)
         self.force = float(sum(c.force.values()))
         self.contact = max(c.force, key=lambda k: c.force[k]) if c.force else None
         if held is not None:
             held.peak_force = max(held.peak_force, self.force)
+        if self.load_cell is not None:
+            self.load_cell.step(self.t_s, dt, self.force)
         for kind in sorted(c.collisions - self._colliding):
             self.collisions += 1
             self.last_collision = kind
@@ -291,34 +312,6 @@ class World:
                     and math.degrees(angle(cup[:3, 2], z)) <= cfg.seal_angle_deg:
                 found = s
         return found
-
-    def _release(self, s: Swab) -> str:
-        s.grip = None
-        if s.broken:
-            s.status = SwabStatus.DROPPED
-            return f"released broken {s.id}"
-        if s.tube is not None and s.insertion >= STAYS_IN_TUBE_MM:
-            # It slides down until the head rests on the tube bottom, the handle sticking out.
-            rim, up = self.st.tube_rims[s.tube], self.st.rack[:3, 2]
-            R = g.frame_from_normal_up(-up, self.st.rack[:3, 1])
-            free = self.tube_free_depth(s.tube, s)
-            s.pose = g.transform(R, rim + up * (s.length - free))
-            s.status, s.insertion, s.bend_deg = SwabStatus.IN_TUBE, free, 0.0
-            return f"released {s.id} into tube {s.tube}"
-        if self._near_slot(s):
-            s.pose, s.status = self.st.slots[s.slot].copy(), SwabStatus.IN_HOLDER
-            return f"released {s.id} back into the holder"
-        s.status, s.tube = SwabStatus.DROPPED, None
-        return f"dropped {s.id}"
-
-    def _near_slot(self, s: Swab) -> bool:
-        """The head is still inside its own sleeve (lifted less than the sleeve depth, not moved aside)."""
-        slot = self.st.slots[s.slot]
-        z = slot[:3, 2]
-        d = s.tip() - g.apply(slot, [0.0, 0.0, s.length])
-        lift = -float(d @ z)
-        lateral = float(np.linalg.norm(d + lift * z))
-        return lateral < 3.0 and lift < self.st.cfg.holder.sleeve_depth_mm
 
     # --- output ---------------------------------------------------------------------------------
     def snapshot(self, stamp_ns: int, seq: int) -> WorldState:
