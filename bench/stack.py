@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import itertools
 import json
 import os
 import shutil
@@ -185,9 +186,13 @@ def child(root: Path, out: Path, idle_s: float, settle_s: float, run: bool, run_
     states: list[str] = []
     cv = threading.Condition()
 
+    seen: list[tuple[float, str]] = []  # (monotonic time, state) at each change: where a slow run's time went
+
     def on_state(s: Any) -> None:
         with cv:
             states.append(decode(s.payload.to_bytes(), TaskState).state.value)
+            if not seen or seen[-1][1] != states[-1]:
+                seen.append((time.monotonic(), states[-1]))
             cv.notify_all()
 
     sub = session.declare_subscriber(Keys("swab").task_state, on_state)
@@ -200,6 +205,7 @@ def child(root: Path, out: Path, idle_s: float, settle_s: float, run: bool, run_
         result["idle"] = sampler.window(never, idle_s)
         if run:
             keys = Keys("swab")
+            t_start = time.monotonic()
             rep = request(session, keys.task_cmd, Start(id=f"b-{uuid.uuid4().hex[:8]}", stamp_ns=time.time_ns(),
                                                         seq=0, sample_id="B1", patient_id="P1"), TaskReply)
             assert rep.accepted, rep.reason
@@ -216,6 +222,9 @@ def child(root: Path, out: Path, idle_s: float, settle_s: float, run: bool, run_
             threading.Thread(target=watch, daemon=True).start()
             result["running"] = sampler.window(ended, run_timeout_s)
             result["running"]["outcome"] = states[-1] if states else "?"
+            with cv:
+                run = [(t, st) for t, st in seen if t >= t_start]
+            result["running"]["steps_s"] = {st: round(t2 - t1, 2) for (t1, st), (t2, _) in itertools.pairwise(run)}
     finally:
         sub.undeclare()
         session.close()
@@ -286,6 +295,8 @@ def table(res: dict[str, Any]) -> str:
             work = sum(s["cpu_pct"] for s in r["services"].values()) * r["wall_s"] / 100
             line += (f"; run {r['wall_s']:.1f} s, outcome {r['outcome']}, {work:.0f} core-seconds for the run, "
                      f"PSS at its end {sum(s['pss_mb'] for s in r['services'].values()):.0f} MB")
+            if r.get("steps_s"):  # the base tree's runs are measured the same way
+                line += "\n  steps (s): " + " ".join(f"{k} {v:.1f}" for k, v in r["steps_s"].items())
         lines.append(line)
     lines.append(f"\ntargets (issue 14): idle <= {TARGET_IDLE_PCT:.0f} %, running <= {TARGET_RUN_PCT:.0f} % of a core, "
                  f"memory <= {TARGET_MB:.0f} MB")
