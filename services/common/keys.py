@@ -138,6 +138,11 @@ class Keys:
         return self._k("base/events")
 
     @property
+    def base_servo(self) -> str:
+        """Setpoints of a running servo motion (BaseServo), task -> platform."""
+        return self._k("base/servo")
+
+    @property
     def sim_stage_cmd(self) -> str:
         """The simulated stage controller's link, polled by the platform's `sim` backend every cycle."""
         return self._k("sim/stage/cmd")

@@ -33,6 +33,12 @@ class BaseCmd(StrEnum):
     # stop; a segment's speed is never exceeded inside it (docs/platform.md "Paths"). Replied and ended as
     # a move: `arrived` at the last segment's end. Serial controllers refuse it (`unsupported`).
     PATH = "path"
+    # Follow per-cycle setpoints on `<prefix>/base/servo` (BaseServo, from the same client, naming this
+    # request's id) until `stop`, the e-stop, a fault or a deadman: the client's heartbeat, or no setpoint
+    # for [platform] servo_timeout_s (then the stage's quick stop). Replied `accepted` at once; the
+    # setpoints stay within `travel_mm` of where the servo started and within `speed_mm_s` (both capped by
+    # the config); base/state reports the setpoint applied after those limits (docs/platform.md "Servo").
+    SERVO = "servo"
     STOP = "stop"  # controlled stop, then hold; replied once applied, with the measured state
     STATUS = "status"
 
@@ -91,6 +97,8 @@ class BaseRequest(Request, kw_only=True):
     delta_mm: Vec3Mm | None = None  # move, in the current robot base frame
     speed_mm_s: SpeedMmS | None = None  # move; default from the config
     segments: Segments | None = None  # path: 1..16 segments, each at least 0.001 mm long
+    # servo: every setpoint is held within this box (half-width per axis, mm) around the start offset
+    travel_mm: Annotated[float, msgspec.Meta(gt=0.0, le=100.0)] | None = None
     wait: bool = False  # goto/move/path: reply only once the motion has ended (result arrived or stopped)
 
 
@@ -130,6 +138,25 @@ class BaseState(Message, kw_only=True):
     connected: bool = True  # the backend reaches its controller
     rate_hz: Annotated[float, msgspec.Meta(gt=0.0, le=10_000.0)] = 50.0
     overruns: Count = 0
+    # While a servo motion runs: the setpoint the controller got this cycle, after the travel box and the
+    # speed limit (what the stage really follows), the `seq` of the BaseServo it came from, and whether
+    # a limit changed it.
+    servo_target_mm: Vec3Mm | None = None
+    servo_seq: Count | None = None
+    servo_limited: bool = False
+
+
+class BaseServo(Message, kw_only=True):
+    """`<prefix>/base/servo`: one setpoint of a running `servo` motion, latest wins (one per client cycle).
+
+    It counts only while the servo motion `cmd_id` of `client` runs (otherwise it is dropped and counted);
+    `target_mm` is the stage offset from the station's nominal pose (the same frame as `offset_mm`),
+    `velocity_mm_s` the client's feed-forward velocity at that target."""
+
+    cmd_id: RequestId
+    client: Name
+    target_mm: Vec3Mm
+    velocity_mm_s: Velocity3 = msgspec.field(default_factory=lambda: [0.0, 0.0, 0.0])
 
 
 class BaseEvent(Message, kw_only=True):

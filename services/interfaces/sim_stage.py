@@ -21,6 +21,7 @@ class SimStageCmd(StrEnum):
     GOTO = "goto"
     MOVE = "move"
     PATH = "path"  # blended relative segments (services/interfaces/platform.py BaseCmd.PATH)
+    SERVO = "servo"  # follow `target_mm` (and `velocity_mm_s`) within `speed_mm_s`, until stop/estop/timeout
     STOP = "stop"  # stop and hold, not latched
     ESTOP = "estop"  # stop and hold, latched until `clear`
     CLEAR = "clear"  # clear the e-stop latch and the fault
@@ -32,6 +33,8 @@ class SimStageRequest(Request, kw_only=True):
     delta_mm: Vec3Mm | None = None  # move, along the current robot base axes
     speed_mm_s: SpeedMmS | None = None  # move; default: the stage's move speed
     segments: Segments | None = None  # path, along the current robot base axes
+    target_mm: Vec3Mm | None = None  # servo: the offset to follow (station frame, as offset_mm)
+    velocity_mm_s: Velocity3 | None = None  # servo: feed-forward velocity at the target
 
 
 class SimStageReply(Reply, kw_only=True):

@@ -111,6 +111,9 @@ TOPICS: tuple[Topic, ...] = (
     Topic("base/state", plat.BaseState, S, "platform", ("task", "monitor"), delivery=D, rate_hz=50.0,
           doc="every control cycle's (50 Hz) while moving, stopping or changing; 10 Hz at rest"),
     Topic("base/events", plat.BaseEvent, S, "platform", ("task",)),
+    Topic("base/servo", plat.BaseServo, S, "task", ("platform",), delivery=D, rate_hz=50.0,
+          doc="setpoints of a running servo motion (the force-regulated sampling), latest wins; no setpoint "
+              "for servo_timeout_s stops the stage"),
     # tool head
     Topic("tool/detections", th.Detections, S, "vision", ("task",), rate_hz=30.0,
           doc="every processed frame's, made only while subscribed (the task runner, while a step locates)"),
