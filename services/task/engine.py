@@ -15,7 +15,7 @@ import logging
 from collections.abc import Callable
 from typing import Any
 
-from .ops import Op, Query, Step, StepFailed, Until, Wait, feeds_of
+from .ops import Op, Publish, Query, Step, StepFailed, Until, Wait, feeds_of
 from .world import World
 
 log = logging.getLogger(__name__)
@@ -25,7 +25,8 @@ class StepEngine:
     def __init__(self, world: World, mark: Callable[[], int], send: Callable[[Query], None],
                  on_done: Callable[[], None], on_failed: Callable[[StepFailed], None],
                  on_bug: Callable[[BaseException], None],
-                 on_feeds: Callable[[frozenset[str]], None] = lambda _f: None) -> None:
+                 on_feeds: Callable[[frozenset[str]], None] = lambda _f: None,
+                 publish: Callable[[Publish], None] | None = None) -> None:
         self.world = world
         self._mark = mark
         self._send = send
@@ -38,6 +39,7 @@ class StepEngine:
         # changes: after every resumption (so a wait followed at once by another keeps its subscription) and
         # at every cancel (a transition, a failure, a stop, an e-stop, a fault, a bug: always released).
         self._on_feeds, self.feeds = on_feeds, frozenset[str]()
+        self._publish = publish
 
     def start(self, make: Callable[[], Step]) -> None:
         self.cancel()
@@ -84,6 +86,16 @@ class StepEngine:
                 self._bug(e)
                 return
             value, exc = None, None
+            if isinstance(op, Publish):
+                # A sample: sent now (or dropped while paused), and the step goes on at once.
+                if self._publish is None:
+                    self._bug(RuntimeError(f"a step published on {op.key} but the engine has no publisher"))
+                    return
+                if not (op.motion and self.world.paused):
+                    ok, _ = self._guard(self._publish, op)
+                    if not ok:
+                        return
+                continue
             self.op = op
             if isinstance(op, Query):
                 self._send_or_hold(op)

@@ -51,6 +51,18 @@ class Until:
 
 
 @dataclass(eq=False)
+class Publish:
+    """Put `msg` on the stream `key` now (a servo setpoint) and resume at once: nothing answers a sample.
+
+    A motion publish is dropped, not held, while the run is paused (a held setpoint would be stale when
+    released); the stream's consumer stops on its own when the setpoints stop (its deadman)."""
+
+    key: str
+    msg: msgspec.Struct
+    motion: bool = True
+
+
+@dataclass(eq=False)
 class Wait:
     """Resume when the first of `ops` completes, with `(op, value, exc)`: a reply, a met condition, or the
     failure (`StepFailed`, never thrown here) of one of them. The engine sends each query once, however
@@ -68,7 +80,7 @@ def feeds_of(op: Op | None) -> frozenset[str]:
     return frozenset()
 
 
-Op = Query | Until | Wait
+Op = Query | Until | Wait | Publish
 Step = Generator[Op, Any, Any]
 
 

@@ -15,7 +15,7 @@ from services.interfaces.task import TaskEventKind
 from services.interfaces.task import TaskStateName as S
 
 from .machine import MOTION_ALLOWED
-from .ops import Query, StepFailed
+from .ops import Publish, Query, StepFailed
 
 log = logging.getLogger(__name__)
 
@@ -68,6 +68,12 @@ class Outbox:
         enq = self._enqueue
         self.transport(q.key, payload, lambda r: enq("reply", (rid, r)), lambda: enq("reply_end", rid), q.timeout_s)
         self._note(TaskEventKind.COMMAND, key=q.key, trigger=type(q.msg).__name__, request=payload.decode())
+
+    def publish(self, op: Publish, put: Callable[[str, Any], None]) -> None:
+        """A step's sample (a servo setpoint): only in a state that may move, like a motion query."""
+        if op.motion and self._state() not in MOTION_ALLOWED:
+            raise AssertionError(f"motion setpoint on {op.key} in state {self._state().value}")
+        put(op.key, op.msg)
 
     def clear(self) -> None:
         self.pending.clear()

@@ -91,7 +91,8 @@ class Runner:
             record_mouth=lambda m: self.records.mouth(self.ctx.run_id, interrupted.mouth_json(m), self.world.now_ns()))
         self.ctx = RunContext(self.services)
         self.engine = StepEngine(self.world, lambda: self.ctx.mark, self.outbox.send, self._step_done,
-                                 self._step_failed, self._step_bug, lambda f: self.detections.follow(f, self.world))
+                                 self._step_failed, self._step_bug, lambda f: self.detections.follow(f, self.world),
+                                 lambda op: self.outbox.publish(op, node.publish))
         self.liveness = Liveness(monotonic)
         self.last_error: str | None = None
         self.cause: Cause | None = None
