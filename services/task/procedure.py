@@ -7,6 +7,7 @@ from typing import Annotated
 import msgspec
 
 from .forcectl import ForceControl
+from .mouthmotion import MouthTracking
 
 Pos = Annotated[float, msgspec.Meta(gt=0.0, le=1_000.0)]
 NonNeg = Annotated[float, msgspec.Meta(ge=0.0, le=1_000.0)]
@@ -109,6 +110,8 @@ class Sample(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     withdraw_speed_mm_s: Pos = 5.0
     # The force regulator's setpoint, gains and limits (services/task/forcectl.py; not used by the steps yet).
     force_control: ForceControl = msgspec.field(default_factory=ForceControl)
+    # The mouth's position and velocity from tool/track (services/task/mouthmotion.py).
+    tracking: MouthTracking = msgspec.field(default_factory=MouthTracking)
 
     def __post_init__(self) -> None:
         self.force_control.check_window(self.force_min_n, self.force_max_n, self.force_limit_n)
