@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Literal
 
 import msgspec
 
@@ -87,6 +87,28 @@ class Pick(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
         _within("pick.sleeve_mm", self.sleeve_mm, "lift_mm", self.lift_mm)
 
 
+class ServoLoop(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """`[sample.servo]`: the regulated sampling's loop around the regulator (services/task/contact.py)."""
+
+    # The fast guarded insertion (base_speed_mm_s) ends this short of the nominal wall; the regulator seeks on.
+    seek_mm: NonNeg = 8.0
+    # The stage's servo: every setpoint within this box (half-width per axis) around where the servo starts.
+    travel_mm: Annotated[float, msgspec.Meta(gt=0.0, le=100.0)] = 40.0
+    # The lateral setpoint (the mouth's lateral motion plus the stroke) moves at most this fast.
+    lateral_speed_mm_s: Pos = 25.0
+    # A cycle at force stamp t uses the tracks published by t - track_margin_s (their delivery's bound): which
+    # tracks a cycle sees then depends on stamps, not on arrival order (a replay feeds the same ones).
+    track_margin_s: Annotated[float, msgspec.Meta(ge=0.0, le=0.5)] = 0.03
+    # Without a usable track (lost, or none fresh): hold the lateral setpoint, keep regulating the force, at
+    # most this long; then retract and abort.
+    track_hold_s: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] = 1.0
+    # After the strokes: back off this far from the first contact, relative to the tracked mouth, before the
+    # stage stops (more than the head's axial sway, so the wall cannot reach the stopped swab).
+    standoff_mm: Pos = 15.0
+    # The whole loop (seek, strokes, back-off) within this of the message clock, else abort.
+    timeout_s: TimeoutS = 30.0
+
+
 class Sample(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     station: str = "patient"
     survey_alpha_deg: Alpha4 = msgspec.field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0])
@@ -108,10 +130,14 @@ class Sample(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     dwell_s: NonNeg = 1.2  # contact time per stroke inside the window, from the stroke's start
     # The withdrawal after a fault or an abort with the swab in the mouth: slow, along the measured axis.
     withdraw_speed_mm_s: Pos = 5.0
-    # The force regulator's setpoint, gains and limits (services/task/forcectl.py; not used by the steps yet).
+    # The force regulator's setpoint, gains and limits (services/task/forcectl.py; mode "regulated").
     force_control: ForceControl = msgspec.field(default_factory=ForceControl)
     # The mouth's position and velocity from tool/track (services/task/mouthmotion.py).
     tracking: MouthTracking = msgspec.field(default_factory=MouthTracking)
+    # "guarded": the guarded insertion and open-loop strokes (recordings before issue 15 replay with it);
+    # "regulated": the force loop on the stage's servo, following the tracked mouth (services/task/contact.py).
+    mode: Literal["guarded", "regulated"] = "guarded"
+    servo: ServoLoop = msgspec.field(default_factory=ServoLoop)
 
     def __post_init__(self) -> None:
         self.force_control.check_window(self.force_min_n, self.force_max_n, self.force_limit_n)
