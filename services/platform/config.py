@@ -65,6 +65,11 @@ class PlatformParams(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     max_move_speed_mm_s: Speed = 100.0
     max_motion_s: Annotated[float, msgspec.Meta(ge=1.0, le=3_600.0)] = 300.0  # longer moves are refused
     stop_timeout_s: Annotated[float, msgspec.Meta(ge=0.05, le=10.0)] = 1.0  # to rest after a stop, else fault
+    # Servo (docs/platform.md "Servo"): a running servo stops (quick stop, reason deadman) when its newest
+    # setpoint on base/servo is older than this; its speed cap and travel box may not exceed these.
+    servo_timeout_s: Annotated[float, msgspec.Meta(ge=0.02, le=5.0)] = 0.1
+    servo_max_speed_mm_s: Speed = 50.0
+    servo_max_travel_mm: Annotated[float, msgspec.Meta(gt=0.0, le=100.0)] = 30.0
 
 
 class PlatformConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
@@ -82,6 +87,12 @@ def check(cfg: PlatformConfig, path: str = "") -> None:
     if p.move_speed_mm_s > p.max_move_speed_mm_s:
         raise ConfigError(f"{where}platform.move_speed_mm_s {p.move_speed_mm_s} > max_move_speed_mm_s "
                           f"{p.max_move_speed_mm_s}")
+    if p.servo_max_speed_mm_s > p.max_move_speed_mm_s:
+        raise ConfigError(f"{where}platform.servo_max_speed_mm_s {p.servo_max_speed_mm_s} > max_move_speed_mm_s "
+                          f"{p.max_move_speed_mm_s}")
+    if p.servo_timeout_s < 2.0 / p.rate_hz:
+        raise ConfigError(f"{where}platform.servo_timeout_s {p.servo_timeout_s} is under two control cycles "
+                          f"({2.0 / p.rate_hz:.3f} s)")
     b = cfg.backend
     if isinstance(b, SerialBackendConfig):
         names = [s.name for s in b.stations]

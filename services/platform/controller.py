@@ -23,15 +23,16 @@ from services.interfaces.platform import (
     DoneReason,
 )
 
-from .backends import Refused, StageBackend, StageReading, Stop
+from .backends import Refused, StageBackend, StageCommand, StageReading, Stop
 from .config import PlatformParams
 from .requests import motion_command
+from .servo import ServoRun, SetpointSorter, servo_limits
 
 log = logging.getLogger(__name__)
 LATCHED = (BaseStatus.FAULT, BaseStatus.ESTOP)
 # Reasons that end a motion at once; the others (stop, deadman, disable) end it when the stage is at rest.
 AT_ONCE = (DoneReason.ESTOP, DoneReason.FAULT)
-MOTION = (BaseCmd.GOTO, BaseCmd.MOVE, BaseCmd.PATH)
+MOTION = (BaseCmd.GOTO, BaseCmd.MOVE, BaseCmd.PATH, BaseCmd.SERVO)
 UNTIL_CLEARED = "held until the operator's clear (safety/clear: `swab rearm`)"
 
 
@@ -77,6 +78,9 @@ class Controller:
         self.parked: list[Parked] = []
         self.out: list[tuple[Any, BaseReply]] = []
         self.events: list[BaseEvent] = []
+        self.servo: ServoRun | None = None  # the running servo motion's setpoints and limits (servo.py)
+        self.sorter = SetpointSorter()
+        self._servo_sent = False  # this cycle's exchange already carried the servo's setpoint
 
     # --- requests -------------------------------------------------------------------------------
     def apply(self, req: BaseRequest, token: Any) -> None:
@@ -129,11 +133,22 @@ class Controller:
             raise RequestFailed("busy", "the stage is still moving (stopping): wait for rest")
         if req.client is None:
             raise RequestFailed("no_client", f"{req.cmd.value} needs the commanding client's name (`client`)")
-        command = motion_command(req, self.p)
+        run = None
+        if req.cmd is BaseCmd.SERVO:
+            if req.wait:
+                raise RequestFailed("bad_request", "servo runs until stopped: it cannot be waited for (wait=false)")
+            speed, travel = servo_limits(req, self.p)
+            o = self.reading.offset_mm
+            run = ServoRun(req.id, req.client, (o[0], o[1], o[2]), speed, travel, self.p.servo_timeout_s,
+                           1.0 / self.p.rate_hz, self._now())
+            command: StageCommand = run.command(self._now())  # hold where it is until the first setpoint
+        else:
+            command = motion_command(req, self.p)
         try:
             duration = self.backend.send_command(command)
         except Refused as exc:
             raise RequestFailed(exc.code, str(exc)) from None
+        self.servo, self._servo_sent = run, run is not None
         self.motion = m = Motion(req.id, req.cmd, req.client, duration)
         self.status = BaseStatus.MOVING
         if req.wait:
@@ -208,6 +223,27 @@ class Controller:
             log.warning("deadman: %s %s stops: %s", m.cmd.value, m.cmd_id, why)
             self._halt(DoneReason.DEADMAN, why)
 
+    def servo_cycle(self, setpoints: list[tuple[float, bytes]]) -> None:
+        """Take the setpoints received since the last cycle, then drive a running servo: its setpoint deadman
+        (no setpoint for servo_timeout_s: quick stop) or this cycle's limited setpoint, sent as the exchange."""
+        m, run = self.motion, self.servo
+        running = run if m is not None and m.cmd is BaseCmd.SERVO and m.reason is None else None
+        self.sorter.sort(setpoints, running)
+        sent, self._servo_sent = self._servo_sent, False
+        if running is None or sent:
+            return
+        now = self._now()
+        silent = running.silence(now)
+        if silent is not None:
+            why = f"no setpoint on base/servo for {silent:.3f} s (servo_timeout_s {self.p.servo_timeout_s})"
+            log.warning("servo %s stops: %s", running.cmd_id, why)
+            self._halt(DoneReason.DEADMAN, why)
+            return
+        try:
+            self.backend.send_command(running.command(now))
+        except Refused as exc:  # the controller refused a setpoint inside our limits: stop, and say why
+            self.set_fault(f"the stage controller refused the servo setpoint: {exc.code}: {exc}")
+
     # --- the cycle ------------------------------------------------------------------------------
     def cycle(self) -> None:
         """Read the backend, end the motion when it is over, check, and answer what waited for this read."""
@@ -239,6 +275,9 @@ class Controller:
     def _end(self, m: Motion) -> None:
         reason = m.reason or DoneReason.COMPLETED
         self.motion = None
+        if m.cmd is BaseCmd.SERVO and self.servo is not None:
+            m.detail = f"{m.detail}; servo: {self.servo.summary()}".lstrip("; ")
+            self.servo = None
         if self.status is BaseStatus.MOVING:
             self.status = BaseStatus.IDLE if self.enabled else BaseStatus.DISABLED
         result: BaseResult = "arrived" if reason is DoneReason.COMPLETED else "stopped"
@@ -269,11 +308,15 @@ class Controller:
     def state(self, stamp_ns: int, seq: int, rate_hz: float, overruns: int) -> BaseState:
         r = self.reading
         m = self.motion
+        run = self.servo if m is not None and m.cmd is BaseCmd.SERVO else None
         return BaseState(
             stamp_ns=stamp_ns, seq=seq, status=self.status, station=r.station, offset_mm=_round(r.offset_mm),
             velocity_mm_s=_round(r.velocity_mm_s), moving=r.moving, active_cmd_id=m.cmd_id if m else None,
             active_client=m.client if m else None, fault=self.fault, estop_ns=self.estop_ns,
             backend=self.backend_name, connected=r.connected, rate_hz=rate_hz, overruns=overruns,
+            servo_target_mm=None if run is None else _round(list(run.applied)),
+            servo_seq=None if run is None or run.setpoint is None else run.setpoint.seq,
+            servo_limited=run is not None and run.limited,
         )
 
 

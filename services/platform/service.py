@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import queue
 import threading
+import time
 
 import msgspec
 import zenoh
@@ -24,6 +25,7 @@ from .backends import BackendContext, StageBackend, Stop, backend_type, create_b
 from .clearing import Applied, Clears
 from .config import PlatformConfig
 from .controller import MOTION, Controller
+from .servo import SetpointIntake
 
 log = logging.getLogger(__name__)
 
@@ -60,6 +62,7 @@ class PlatformService:
         self.ctl = Controller(cfg.platform, backend, node.clock, backend_type(cfg.backend))
         self.handoff: queue.SimpleQueue[tuple[zenoh.Query, BaseRequest]] = queue.SimpleQueue()
         self.clears = Clears(node, self.ctl)  # the operator's clear (safety/clear)
+        self.setpoints = SetpointIntake(time.monotonic)  # base/servo, taken by the control thread
         self._rejected = ThrottledLog(log, "base request rejected")
         p = cfg.platform
         self.cadence = StateCadence(p.idle_state_hz, 1.0 / p.idle_rate_hz, REST_TAIL_S)
@@ -68,6 +71,8 @@ class PlatformService:
     def declare(self) -> None:
         # E-stop and heartbeats raw (services/common/safety.py), then the commands and the operator's clear.
         self.safety.declare()
+        # Servo setpoints raw too: the callback only records them; the control cycle decodes and checks.
+        self.node.on_sample(self.keys.base_servo, self.setpoints.on_sample)
         self.node.queryable(self.keys.base_cmd, "cmd")
         self.node.queryable(self.keys.safety_clear, "clear")
 
@@ -156,6 +161,7 @@ class PlatformService:
                     log.exception("applying %s %s failed", req.cmd.value, req.id)
                     self.reply_error(query, req.id, "internal", f"{type(exc).__name__}: {exc}")
             ctl.watch(self.deadman.check)
+            ctl.servo_cycle(self.setpoints.take())
             ctl.cycle()
         except Exception as exc:  # a backend bug or I/O error must stop the stage, not the loop
             log.exception("control cycle failed")

@@ -47,12 +47,21 @@ class StageLink:
         self.requests += 1
         duration = 0.0
         cmd = req.cmd
-        if cmd in (SimStageCmd.GOTO, SimStageCmd.MOVE, SimStageCmd.PATH):
+        if cmd in (SimStageCmd.GOTO, SimStageCmd.MOVE, SimStageCmd.PATH, SimStageCmd.SERVO):
             if self.estop:
                 raise StageError("estop", "the stage controller's e-stop is latched: send clear first")
             if self.fault is not None:
                 raise StageError("fault", f"the stage controller has a latched fault ({self.fault}): clear first")
-            if cmd is SimStageCmd.GOTO:
+            if cmd is SimStageCmd.SERVO:
+                if req.target_mm is None or req.speed_mm_s is None or (req.station, req.delta_mm, req.segments) \
+                        != (None, None, None):
+                    raise StageError("bad_request", "servo needs target_mm and speed_mm_s (velocity_mm_s "
+                                     "optional), no station, delta_mm or segments")
+                starting = not self.stage.servoing
+                self.stage.servo(req.target_mm, req.velocity_mm_s or [0.0, 0.0, 0.0], req.speed_mm_s)
+                if starting:
+                    log.info("stage: servo mode at %.0f mm/s", req.speed_mm_s)
+            elif cmd is SimStageCmd.GOTO:
                 if req.station is None:
                     raise StageError("bad_request", "goto needs station")
                 duration = self.stage.goto(req.station)

@@ -16,6 +16,7 @@ from services.station.geometry import FloatArray
 from services.station.station import Station
 
 from .stage_motion import Limits, Profile, plan_goto, plan_path, plan_stop
+from .stage_servo import ServoFollower
 
 Speed = Annotated[float, msgspec.Meta(gt=0.0, le=500.0)]
 
@@ -38,6 +39,11 @@ class StageParams(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     # The controller side of the deadman: with no request from its host (the platform service) for this
     # long while moving, the stage stops by itself and latches a `link timeout` fault.
     link_timeout_s: Annotated[float, msgspec.Meta(ge=0.02, le=10.0)] = 0.1
+    # Servo mode (stage_servo.py): between two setpoints the target moves on along its velocity this long
+    # (the host sends one per 20 ms cycle), then holds.
+    servo_extrapolate_s: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.05
+    # ... and each physics step plans to meet the target where it will be this much later (stage_servo.py).
+    servo_lookahead_s: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.04
 
     def limits(self) -> Limits:
         return Limits(self.accel_mm_s2, self.jerk_mm_s3, math.radians(self.yaw_rate_deg_s),
@@ -55,7 +61,8 @@ class StageError(ValueError):
 class BaseStage:
     """Stage pose as position (world, mm) and yaw (rad), driven along time-optimal, jerk-limited profiles
     (Ruckig, stage_motion.py): goto and move rest to rest, a path through its straight-on junctions
-    without stopping, a stop decelerating within the limits; `halt` (the e-stop) within one physics step."""
+    without stopping, a stop decelerating within the limits; `halt` (the e-stop) within one physics step.
+    `servo` follows streamed setpoints (stage_servo.py) until a stop: it is `moving` all that time."""
 
     def __init__(self, station: Station, params: StageParams, start: str) -> None:
         self.station = station
@@ -67,6 +74,7 @@ class BaseStage:
         self.pos, self.yaw = self._nominal(start)
         self._vel = np.zeros(4)  # x, y, z (world mm/s), yaw (rad/s)
         self._profile: Profile | None = None
+        self._servo: ServoFollower | None = None
         self._t = 0.0
         self._stopping = False
 
@@ -76,7 +84,11 @@ class BaseStage:
 
     @property
     def moving(self) -> bool:
-        return self._profile is not None
+        return self._profile is not None or self._servo is not None
+
+    @property
+    def servoing(self) -> bool:
+        return self._servo is not None
 
     @property
     def stopping(self) -> bool:
@@ -159,6 +171,32 @@ class BaseStage:
             raise StageError("out_of_range", f"no stage profile for this motion: {exc}") from None
         return self._start(profile)
 
+    def servo(self, target_mm: npt.ArrayLike, velocity_mm_s: npt.ArrayLike, speed_mm_s: float) -> None:
+        """Follow this setpoint (offset and velocity along the current station's robot base axes) from now on;
+        the first one starts the servo mode (from rest), every later one replaces the target."""
+        if self._servo is None:
+            self._busy()
+        t = np.asarray(target_mm, dtype=np.float64)
+        v = np.asarray(velocity_mm_s, dtype=np.float64)
+        if t.shape != (3,) or v.shape != (3,) or not (np.all(np.isfinite(t)) and np.all(np.isfinite(v))
+                                                      and math.isfinite(speed_mm_s)) or speed_mm_s <= 0.0:
+            raise StageError("bad_request", "servo: target_mm and velocity_mm_s must be 3 finite numbers, the speed "
+                             "positive")
+        if speed_mm_s > self.params.max_move_speed_mm_s:
+            raise StageError("out_of_range", f"servo: speed {speed_mm_s} mm/s above max_move_speed_mm_s "
+                             f"{self.params.max_move_speed_mm_s}")
+        travel = np.asarray(self.station.cfg.stage.travel_mm)
+        if np.any(np.abs(t) > travel + 1e-9):
+            raise StageError("out_of_range", f"servo target {t.round(3).tolist()} mm from station {self.name!r} is "
+                             f"beyond the travel +/-{travel.tolist()} mm")
+        nominal = self.station.station_base(self.name)
+        R = nominal[:3, :3]
+        if self._servo is None:
+            self._servo = ServoFollower(self.pos, self.params.accel_mm_s2, self.params.jerk_mm_s3,
+                                        self.params.servo_extrapolate_s, self.params.servo_lookahead_s)
+            self._t = 0.0
+        self._servo.set_target(nominal[:3, 3] + R @ t, R @ v, speed_mm_s)
+
     def velocity(self) -> FloatArray:
         """Velocity (mm/s) along the current station's robot base axes; zero at rest."""
         nominal = self.station.station_base(self.name)
@@ -173,9 +211,13 @@ class BaseStage:
 
     def stop(self) -> float:
         """Controlled stop (category 2): decelerate within the limits, then hold; returns its duration (s)."""
-        if self._profile is None or self._stopping:
+        if self._servo is not None:
+            v, a = np.append(self._servo.vel, 0.0), np.append(self._servo.acc, 0.0)
+            self._servo = None
+        elif self._profile is None or self._stopping:
             return 0.0 if self._profile is None else self._profile.duration - self._t
-        _, v, a = self._profile.at(self._t)
+        else:
+            _, v, a = self._profile.at(self._t)
         try:
             profile = plan_stop(self._q(), v, a, self.lim)
         except ValueError:  # no stop profile (not expected): a stop must never fail, so stop at once
@@ -187,6 +229,7 @@ class BaseStage:
     def halt(self) -> None:
         """Stop at once and hold (the e-stop: the drive's maximum deceleration, within one physics step)."""
         self._profile = None
+        self._servo = None
         self._stopping = False
         self._vel = np.zeros(4)
 
@@ -194,6 +237,8 @@ class BaseStage:
         return np.append(self.pos, self.yaw)
 
     def _busy(self) -> None:
+        if self._servo is not None:
+            raise StageError("busy", f"the stage is servoing (station {self.name!r}); send stop first")
         if self._profile is not None:
             what = "stopping" if self._stopping else "moving"
             raise StageError("busy", f"the stage is {what} (station {self.name!r}); send stop first")
@@ -206,6 +251,10 @@ class BaseStage:
 
     def step(self, dt: float) -> bool:
         """Advance by dt seconds; True on the step the stage arrives (the end of a motion, not of a stop)."""
+        if self._servo is not None:
+            self._servo.step(dt)
+            self.pos, self._vel = self._servo.pos.copy(), np.append(self._servo.vel, 0.0)
+            return False
         prof = self._profile
         if prof is None:
             return False

@@ -46,11 +46,21 @@ class Path:
 
 
 @dataclass(frozen=True)
+class Servo:
+    """One cycle's setpoint of a servo motion (the first starts it): offset from the station's nominal pose
+    and feed-forward velocity along the robot base axes, and the speed cap."""
+
+    target_mm: tuple[float, float, float]
+    velocity_mm_s: tuple[float, float, float]
+    speed_mm_s: float
+
+
+@dataclass(frozen=True)
 class Stop:
     pass
 
 
-StageCommand = Goto | Move | Path | Stop
+StageCommand = Goto | Move | Path | Servo | Stop
 
 
 @dataclass
@@ -78,11 +88,13 @@ class BackendContext:
 class StageBackend(ABC):
     """The stage's motion controller. Every method is called from the control thread only.
 
-    `send_command` starts (goto, move, path) or stops a motion and returns the started motion's duration; a
-    refusal raises `Refused`. After any command, `read_state` returns that command's reply (no second
+    `send_command` starts (goto, move, path, servo) or stops a motion and returns the started motion's duration
+    (0 for a servo, which runs until stopped; each later `Servo` replaces its setpoint); a refusal raises
+    `Refused`. After any command, `read_state` returns that command's reply (no second
     exchange); otherwise it polls, which is the controller's keepalive: the controller stops by itself
     when the host falls silent while moving (its side of the deadman). A backend whose controller cannot
-    blend a path refuses it (`Refused("unsupported", ...)`) rather than run it as something else. A lost
+    blend a path, or has no streaming setpoint mode for a servo, refuses it (`Refused("unsupported", ...)`)
+    rather than run it as something else. A lost
     link, a controller restart or a controller fault show as `fault` and stay latched until `clear_fault`
     (then the stage holds).
     """

@@ -10,7 +10,7 @@ from services.common.seriallink import ExchangeFailed, OnSerialLink, SerialLink
 from services.platform import protocol as sp
 from services.platform.config import SerialBackendConfig
 
-from . import Goto, Move, Path, Refused, StageBackend, StageCommand, StageReading, Stop
+from . import Goto, Move, Path, Refused, Servo, StageBackend, StageCommand, StageReading, Stop
 
 log = logging.getLogger(__name__)
 
@@ -136,6 +136,12 @@ class SerialStageBackend(OnSerialLink, StageBackend):
             # different motion than asked for, so it is refused (docs/platform.md "Paths").
             raise Refused("unsupported", "the serial stage controller cannot blend a path (docs/motor-protocol.md "
                           "'Stage controller' has no such command): send the segments as consecutive moves")
+        if isinstance(cmd, Servo):
+            # The line protocol has no streaming setpoint mode: a GOTO per cycle replaces the motion with a
+            # fresh rest-to-rest profile, with no velocity feed-forward and no documented interpolation, which
+            # is not a servo (docs/platform.md "Servo").
+            raise Refused("unsupported", "the serial stage controller has no servo (streamed setpoint) mode "
+                          "(docs/motor-protocol.md 'Stage controller'): run the sampling guarded (moves)")
         assert isinstance(cmd, Move)
         target = [p + d for p, d in zip(self._position(), cmd.delta_mm, strict=True)]
         self._check_target(target, self.station, f"move {list(cmd.delta_mm)}")

@@ -11,7 +11,7 @@ from services.interfaces.platform import BaseSegment
 from services.interfaces.sim_stage import SimStageCmd, SimStageReply, SimStageRequest
 from services.platform.config import SimBackendConfig
 
-from . import BackendContext, Goto, Move, Path, Refused, StageBackend, StageCommand, StageReading, Stop
+from . import BackendContext, Goto, Move, Path, Refused, Servo, StageBackend, StageCommand, StageReading, Stop
 
 log = logging.getLogger(__name__)
 
@@ -142,6 +142,9 @@ class SimStageBackend(StageBackend):
             if isinstance(cmd, Path):
                 segs = [BaseSegment(delta_mm=list(d), speed_mm_s=v) for d, v in cmd.segments]
                 return self._exchange(SimStageCmd.PATH, segments=segs).duration_s
+            if isinstance(cmd, Servo):
+                return self._exchange(SimStageCmd.SERVO, target_mm=list(cmd.target_mm),
+                                      velocity_mm_s=list(cmd.velocity_mm_s), speed_mm_s=cmd.speed_mm_s).duration_s
             assert isinstance(cmd, Stop)
             self._exchange(SimStageCmd.STOP)
         except LinkFailed as exc:

@@ -1,0 +1,192 @@
+"""The stage's servo motion: setpoint intake (Zenoh callback), checks, the per-cycle limits and the setpoint deadman."""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import zenoh
+
+from services.common.bus import RequestFailed
+from services.common.messages import CodecError, decode
+from services.common.runtime import ThrottledLog
+from services.interfaces.platform import BaseRequest, BaseServo
+
+from .backends import Servo
+from .config import PlatformParams
+
+log = logging.getLogger(__name__)
+
+MAX_SETPOINT_BYTES = 1_024  # a BaseServo is ~200 bytes
+QUEUE = 64  # samples held between two control cycles (one or two arrive per cycle at 50 Hz)
+Vec = tuple[float, float, float]
+
+
+class SetpointIntake:
+    """`<prefix>/base/servo` samples: the Zenoh callback only records (receive time, bytes); the control thread
+    decodes and checks them (`take`). A deque's append and popleft are atomic: no lock on the hot path."""
+
+    def __init__(self, monotonic: Callable[[], float]) -> None:
+        self._now = monotonic
+        self._q: deque[tuple[float, bytes]] = deque(maxlen=QUEUE)
+        self.received = 0
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        self.received += 1
+        self._q.append((self._now(), sample.payload.to_bytes()[:MAX_SETPOINT_BYTES + 1]))
+
+    def take(self) -> list[tuple[float, bytes]]:
+        items = []
+        while self._q:
+            items.append(self._q.popleft())
+        return items
+
+
+def servo_limits(req: BaseRequest, p: PlatformParams) -> tuple[float, float]:
+    """(speed cap mm/s, travel box half-width mm) of a servo request, checked; raises RequestFailed."""
+    if (req.station, req.delta_mm, req.segments) != (None, None, None):
+        raise RequestFailed("bad_request", "servo takes `speed_mm_s` and `travel_mm` only (no station, delta_mm, "
+                            "segments); the setpoints come on base/servo")
+    speed = p.servo_max_speed_mm_s if req.speed_mm_s is None else req.speed_mm_s
+    travel = p.servo_max_travel_mm if req.travel_mm is None else req.travel_mm
+    if speed > p.servo_max_speed_mm_s:
+        raise RequestFailed("out_of_range", f"servo: speed {speed} mm/s above servo_max_speed_mm_s "
+                            f"{p.servo_max_speed_mm_s}")
+    if travel > p.servo_max_travel_mm:
+        raise RequestFailed("out_of_range", f"servo: travel {travel} mm above servo_max_travel_mm "
+                            f"{p.servo_max_travel_mm}")
+    return speed, travel
+
+
+@dataclass
+class ServoRun:
+    """One running servo motion: its limits, the newest setpoint, what was applied, the setpoint deadman."""
+
+    cmd_id: str
+    client: str
+    start_mm: Vec
+    speed_mm_s: float
+    travel_mm: float
+    timeout_s: float
+    cycle_s: float  # the control period: extrapolation and the deadman's stall correction
+    started: float  # monotonic
+    applied: Vec = (0.0, 0.0, 0.0)
+    setpoint: BaseServo | None = None
+    rx: float = 0.0  # monotonic receive time of `setpoint` (the start, before the first)
+    last_cycle: float | None = None
+    limited: bool = False
+    silent_s: float = 0.0
+    used: int = 0  # setpoints taken
+    dropped: dict[str, int] = field(default_factory=dict)
+    max_gap_s: float = 0.0  # between two setpoints' arrivals
+
+    def __post_init__(self) -> None:
+        self.applied = self.start_mm
+        self.rx = self.started
+
+    # --- setpoints ------------------------------------------------------------------------------
+    def offer(self, rx: float, sp: BaseServo) -> str | None:
+        """Take a decoded setpoint, or return why it is dropped (the newest of this run's wins)."""
+        if sp.client != self.client:
+            return f"client {sp.client!r}, servo {self.cmd_id} belongs to {self.client!r}"
+        if sp.cmd_id != self.cmd_id:
+            return f"cmd_id {sp.cmd_id!r}, the running servo is {self.cmd_id!r}"
+        if not all(math.isfinite(v) for v in (*sp.target_mm, *sp.velocity_mm_s)):
+            return "non-finite target or velocity"
+        if self.setpoint is not None and (sp.seq, rx) <= (self.setpoint.seq, self.rx):
+            return f"seq {sp.seq} not newer than {self.setpoint.seq}"
+        if self.setpoint is not None:
+            self.max_gap_s = max(self.max_gap_s, rx - self.rx)
+        self.setpoint, self.rx = sp, rx
+        self.used += 1
+        return None
+
+    def drop(self, why: str) -> None:
+        key = why.split(" ", 1)[0]
+        self.dropped[key] = self.dropped.get(key, 0) + 1
+
+    # --- the cycle ------------------------------------------------------------------------------
+    def silence(self, now: float) -> float | None:
+        """The setpoint deadman: None while fresh enough, else the silence (s). Counted only while this
+        loop runs, as services/common/deadman.Deadman does: a gap between two cycles longer than two
+        periods (the whole process stalled, it could not have heard a setpoint either) counts two periods."""
+        cap = 2.0 * self.cycle_s
+        age = now - self.rx
+        gap = cap if self.last_cycle is None else now - self.last_cycle
+        self.silent_s = age if age < gap else self.silent_s + min(gap, cap)
+        self.silent_s = min(self.silent_s, age)
+        return self.silent_s if self.silent_s > self.timeout_s else None
+
+    def command(self, now: float) -> Servo:
+        """This cycle's backend setpoint: the newest setpoint moved on along its velocity since it arrived
+        (at most two cycles), inside the travel box, its step from the last one within speed x dt, its
+        velocity within the speed; `limited` when a limit changed it."""
+        dt = self.cycle_s if self.last_cycle is None else min(max(now - self.last_cycle, 0.0), 2.0 * self.cycle_s)
+        self.last_cycle = now
+        limited = False
+        if self.setpoint is None:
+            want, vel = self.start_mm, (0.0, 0.0, 0.0)
+        else:
+            ahead = min(max(now - self.rx, 0.0), 2.0 * self.cycle_s)
+            v = self.setpoint.velocity_mm_s
+            vel = (float(v[0]), float(v[1]), float(v[2]))
+            t = self.setpoint.target_mm
+            want = (t[0] + vel[0] * ahead, t[1] + vel[1] * ahead, t[2] + vel[2] * ahead)
+        lo = [s - self.travel_mm for s in self.start_mm]
+        hi = [s + self.travel_mm for s in self.start_mm]
+        boxed = [min(max(w, a), b) for w, a, b in zip(want, lo, hi, strict=True)]
+        if boxed != list(want):
+            limited = True
+            # No feed-forward out of the box on an axis held at its wall.
+            vel = tuple(0.0 if (x <= a and u < 0) or (x >= b and u > 0) else u
+                        for x, a, b, u in zip(boxed, lo, hi, vel, strict=True))  # type: ignore[assignment]
+        step = [b - p for b, p in zip(boxed, self.applied, strict=True)]
+        dist = math.hypot(*step)
+        max_step = self.speed_mm_s * dt
+        if dist > max_step + 1e-9:
+            limited = True
+            k = max_step / dist
+            boxed = [p + s * k for p, s in zip(self.applied, step, strict=True)]
+            # The target then moves at the cap toward the setpoint: that is its velocity.
+            vel = tuple(s * k / dt for s in step) if dt > 0 else (0.0, 0.0, 0.0)  # type: ignore[assignment]
+        speed = math.hypot(*vel)
+        if speed > self.speed_mm_s:
+            limited = True
+            vel = tuple(u * self.speed_mm_s / speed for u in vel)  # type: ignore[assignment]
+        self.applied = (boxed[0], boxed[1], boxed[2])
+        self.limited = limited
+        return Servo(self.applied, (vel[0], vel[1], vel[2]), self.speed_mm_s)
+
+    def summary(self) -> str:
+        dropped = ", ".join(f"{n} {k}" for k, n in sorted(self.dropped.items())) or "none"
+        return (f"{self.used} setpoints, largest gap {self.max_gap_s * 1e3:.0f} ms, dropped: {dropped}")
+
+
+class SetpointSorter:
+    """Decodes the intake's samples on the control thread and hands each to the running servo (or drops it,
+    counted and warned at most once a second)."""
+
+    def __init__(self) -> None:
+        self.dropped = 0
+        self._warn = ThrottledLog(log, "servo setpoint dropped", level=logging.WARNING)
+
+    def sort(self, items: list[tuple[float, bytes]], run: ServoRun | None) -> None:
+        for rx, payload in items:
+            why: str | None
+            if len(payload) > MAX_SETPOINT_BYTES:
+                why = f"oversize sample ({len(payload)} bytes)"
+            else:
+                try:
+                    sp = decode(payload, BaseServo)
+                except CodecError as exc:
+                    why = f"undecodable: {exc}"
+                else:
+                    why = "no servo running" if run is None else run.offer(rx, sp)
+            if why is not None:
+                self.dropped += 1
+                if run is not None:
+                    run.drop(why)
+                self._warn(why)
