@@ -246,7 +246,7 @@ def test_only_periodic_states_may_wait_for_the_next_turn():
     """The lazy tags are the state streams; events, e-stops, liveliness, commands and replies always wake."""
     from services.task.inputs import PERIODIC, STREAMS
 
-    assert {t for t, (_, latest, _) in STREAMS.items() if latest is not None} | {"detections"} == PERIODIC
+    assert {t for t, (_, latest, _) in STREAMS.items() if latest is not None} | {"detections", "track"} == PERIODIC
     assert not {"estop", "alive", "cmd", "reply", "reply_end", "stop_reply", "stop_end", "motors_events",
                 "base_events"} & PERIODIC
 

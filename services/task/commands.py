@@ -24,6 +24,7 @@ from services.interfaces.task import (
 )
 from services.interfaces.task import TaskStateName as S
 
+from .context import RunContext
 from .machine import ACTIVE
 from .supervisor import Cause, devices_ready
 
@@ -172,13 +173,35 @@ def _start(rn: Runner, cmd: Start) -> tuple[bool, str]:
     rn.window.accept(cmd.stamp_ns, "start")
     rn.world.stamp(cmd.stamp_ns)
     try:
-        rn.begin_run(cmd, slot, tube)
+        begin_run(rn, cmd, slot, tube)
     except Exception as exc:  # sqlite3.IntegrityError and friends: no run without a ledger row
         return False, f"ledger: {exc}"
     # No patient in the reason: task/state carries the ref, and a replay (whose start has the redacted id and
     # whose key is another) gives the same reason.
     rn.fire("start", f"start {cmd.procedure} sample {cmd.sample_id} (slot {slot}, tube {tube})")
     return True, ""
+
+
+def begin_run(rn: Runner, cmd: Start, slot: int, tube: str) -> None:
+    """A fresh context for an accepted start, and its ledger row."""
+    rn._runs += 1
+    run_id = f"{cmd.sample_id}-{rn.world.now_ns()}-{rn._runs}"
+    while rn.ledger.get(run_id) is not None:  # a restarted runner counts from 1 again
+        rn._runs += 1
+        run_id = f"{cmd.sample_id}-{rn.world.now_ns()}-{rn._runs}"
+    ref = rn.pseudonym.ref(cmd.patient_id)
+    rn.records.begin(run_id, cmd, ref, slot, rn.world.now_ns())
+    log.info("run %s: sample %s, patient %s", run_id, cmd.sample_id, ref)
+    rn.ctx = RunContext(rn.services, run_id=run_id, sample_id=cmd.sample_id, patient_ref=ref,
+                        slot=slot, tube=tube, mark=cmd.stamp_ns, rearmed=rn.rearmed)
+    rn.rearmed = None
+    rn.last_error, rn.cause = None, None
+    rn.run_start_ns = rn.world.now_ns()
+    rn.world.paused = False
+    rn.world.estop = None
+    rn._auto_withdrawals = 0
+    rn.stops.reset()
+    rn.supervisor.reset()
 
 
 def _withdraw(rn: Runner, why: str, stamp_ns: int) -> tuple[bool, str]:

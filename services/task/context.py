@@ -63,6 +63,7 @@ class Services:
     consume_slot: Callable[[int, str], None]
     consume_tube: Callable[[str], None]
     record_mouth: Callable[[Mouth], None] = lambda _m: None
+    seq: Callable[[str], int] = lambda _k: 0  # the node's per-key sequence of what the runner publishes
 
 
 @dataclass
@@ -87,6 +88,9 @@ class RunContext:
     base_station: str | None = None
     base_stamp_ns: int = 0  # of the reply the offset came from
     mouth: Mouth | None = None
+    # The bite block's marker where go_to_patient located it, in the station frame (base-frame position plus
+    # the stage offset then): the force loop follows the mouth's displacement from it (contact.py).
+    mouth_seen_mm: np.ndarray | None = None
     entered: bool = False  # the insertion has begun and no withdrawal has ended it
     rim: tuple[np.ndarray, np.ndarray] = (np.zeros(3), np.array([0.0, 0.0, 1.0]))
     rim_offset: np.ndarray = field(default_factory=lambda: np.zeros(3))

@@ -48,16 +48,21 @@ STREAMS: dict[str, tuple[str, str | None, str | None]] = {
     "motors_events": ("motors/events", None, "motor_events"),
     "base_events": ("base/events", None, "base_events"),
     "detections": ("tool/detections", None, None),
+    "track": ("tool/track", None, "track_hist"),
 }
 TYPES: dict[str, Any] = {tag: topics.BY_SUFFIX[suffix].type for tag, (suffix, _, _) in STREAMS.items()}
 # What the World keeps of an input, where that is less than the decoded message (validated whole either way).
 KEEP: dict[str, Callable[[Any], Any]] = {"kin_state": KinAngles.of}
 # The periodic states (no events): between runs they need not wake the dispatcher (restinbox.RestInbox).
 PERIODIC: frozenset[str] = frozenset({"motors_state", "kin_state", "base_state", "suction", "force", "tool_status",
-                                      "detections"})
+                                      "detections", "track"})
 # Inputs subscribed only while a step needs them (OnDemand): the tool head detects only while someone
-# subscribes to tool/detections, and each detection costs the runner a Zenoh hop, a wake-up and a decode.
-ON_DEMAND: frozenset[str] = frozenset({"detections"})
+# subscribes to tool/detections or tool/track, and each sample costs the runner a Zenoh hop, a wake-up and a
+# decode. tool/track: while the force loop runs (services/task/contact.py).
+ON_DEMAND: frozenset[str] = frozenset({"detections", "track"})
+# The stamp an on-demand input's first sample behind its fence sets in `World.feeds_from`.
+FEED_STAMP: dict[str, Callable[[Any], int]] = {"detections": lambda m: int(m.frame_stamp_ns),
+                                               "track": lambda m: int(m.stamp_ns)}
 
 # (key, inbox tag) -> a function that undeclares the subscription: how OnDemand subscribes (tests replace it).
 Subscribe = Callable[[str, str], Callable[[], None]]
@@ -129,6 +134,14 @@ class OnDemand:
 FENCE = "feed_fence"  # the inbox tag of OnDemand's fences (never a Zenoh input)
 
 
+def track_feed(node: Any, subscribe: Subscribe | None = None) -> OnDemand:
+    """tool/track, wanted while the force loop's waits run (contact.py: `feeds={"track"}`), from the
+    sampling's insertion to its back-off: the tool head tracks only while the key has a subscriber."""
+    if subscribe is None:
+        subscribe = zenoh_subscribe(node) if hasattr(node, "session") else lambda _k, _t: lambda: None
+    return OnDemand(subscribe, node.keys.tool_track, "track", node._enqueue)
+
+
 def detections_feed(node: Any, subscribe: Subscribe | None = None) -> OnDemand:
     """tool/detections, wanted while a locate waits for a fresh detection (moves.locate: its waits carry
     `feeds={"detections"}`), from before its window starts (the fence) to its end. The tool head detects at
@@ -186,9 +199,9 @@ class Inputs:
             setattr(w, latest, msg)
         if hist is not None:
             getattr(w, hist).append(msg)
+        if w.feeds_from.get(tag) == 0:  # the first sample behind an on-demand subscription's fence
+            w.feeds_from[tag] = FEED_STAMP[tag](msg)
         if tag == "detections":
-            if w.feeds_from.get(tag) == 0:  # the first frame behind the subscription's fence
-                w.feeds_from[tag] = int(msg.frame_stamp_ns)
             for d in msg.detections:
                 dh = w.detections.get(d.object_id)
                 if dh is None:

@@ -20,7 +20,7 @@ from typing import Any
 from services.common.bus import Node
 from services.common.clock import SimClock
 from services.common.pseudonym import Pseudonymizer
-from services.interfaces.task import Start, TaskCommand, TaskEventKind, TaskReply
+from services.interfaces.task import TaskCommand, TaskEventKind, TaskReply
 from services.interfaces.task import TaskStateName as S
 
 from . import commands, interrupted
@@ -28,7 +28,7 @@ from .config import TaskParams
 from .context import RunContext, Services
 from .engine import StepEngine
 from .heartbeat import HeartbeatThread, Liveness, raw_publish
-from .inputs import FENCE, Inputs, declare, detections_feed
+from .inputs import FENCE, Inputs, declare, detections_feed, track_feed
 from .inventory import Inventory
 from .ledger import Ledger
 from .machine import ACTIVE, SEQUENCE, STEPPING, Procedure, build_machine
@@ -69,7 +69,8 @@ class Runner:
         clock = node.clock if isinstance(node.clock, SimClock) else SimClock()
         self.world = World(clock=clock, history_s=self.cfg.history_s)
         self.inputs = Inputs(self.world, self.window)
-        self.detections = detections_feed(node)  # wanted while a locate waits (Until.feeds)
+        # Wanted while a locate waits (Until.feeds), and tool/track while the force loop runs.
+        self.detections, self.track = detections_feed(node), track_feed(node)
         self.proc = Procedure()
         self.machine = build_machine(self.proc, after_state_change=self._after_change)
         self.status = StatusPublisher(self.keys, node.publish, node.seq, self.world.now_ns, lambda: self.ctx.run_id)
@@ -88,10 +89,11 @@ class Runner:
             params=params, keys=self.keys, world=self.world, window=self.window, next_id=self.next_id,
             note=self.note, stops_settled=self.stops.settled, stops_failed=self.stops.failed,
             stop_stamps=self.stops.ack_stamps, consume_slot=self._consume_slot, consume_tube=self._consume_tube,
-            record_mouth=lambda m: self.records.mouth(self.ctx.run_id, interrupted.mouth_json(m), self.world.now_ns()))
+            record_mouth=lambda m: self.records.mouth(self.ctx.run_id, interrupted.mouth_json(m), self.world.now_ns()),
+            seq=node.seq)
         self.ctx = RunContext(self.services)
         self.engine = StepEngine(self.world, lambda: self.ctx.mark, self.outbox.send, self._step_done,
-                                 self._step_failed, self._step_bug, lambda f: self.detections.follow(f, self.world),
+                                 self._step_failed, self._step_bug, self._follow,
                                  lambda op: self.outbox.publish(op, node.publish))
         self.liveness = Liveness(monotonic)
         self.last_error: str | None = None
@@ -113,6 +115,10 @@ class Runner:
     def note(self, text: str) -> None:
         log.info("%s", text)
         self.status.note(TaskEventKind.NOTE, reason=text)
+
+    def _follow(self, feeds: frozenset[str]) -> None:
+        self.detections.follow(feeds, self.world)
+        self.track.follow(feeds, self.world)
 
     # --- bus ----------------------------------------------------------------------------------------
     def declare(self) -> None:
@@ -139,6 +145,7 @@ class Runner:
             hb.close()
             self.shutdown("the task runner stopped")
             self.detections.close()
+            self.track.close()
 
     def dispatch(self, tag: str, item: Any) -> None:
         try:
@@ -168,6 +175,7 @@ class Runner:
             self.inputs.on_alive(item)
         elif tag == FENCE:
             self.detections.fenced(item, self.world)
+            self.track.fenced(item, self.world)
         else:  # the histories keep every input since the running run's mark (it only moves forward in a run)
             self.world.hold_ns = self.ctx.mark if self.state in STEPPING else None
             if not self.inputs.on_sample(tag, item):
@@ -188,27 +196,6 @@ class Runner:
     # --- commands -----------------------------------------------------------------------------------
     def command(self, cmd: TaskCommand) -> TaskReply:
         return commands.handle(self, cmd)
-
-    def begin_run(self, cmd: Start, slot: int, tube: str) -> None:
-        """A fresh context for an accepted start, and its ledger row."""
-        self._runs += 1
-        run_id = f"{cmd.sample_id}-{self.world.now_ns()}-{self._runs}"
-        while self.ledger.get(run_id) is not None:  # a restarted runner counts from 1 again
-            self._runs += 1
-            run_id = f"{cmd.sample_id}-{self.world.now_ns()}-{self._runs}"
-        ref = self.pseudonym.ref(cmd.patient_id)
-        self.records.begin(run_id, cmd, ref, slot, self.world.now_ns())
-        log.info("run %s: sample %s, patient %s", run_id, cmd.sample_id, ref)
-        self.ctx = RunContext(self.services, run_id=run_id, sample_id=cmd.sample_id, patient_ref=ref,
-                              slot=slot, tube=tube, mark=cmd.stamp_ns, rearmed=self.rearmed)
-        self.rearmed = None
-        self.last_error, self.cause = None, None
-        self.run_start_ns = self.world.now_ns()
-        self.world.paused = False
-        self.world.estop = None
-        self._auto_withdrawals = 0
-        self.stops.reset()
-        self.supervisor.reset()
 
     def _consume_slot(self, slot: int, state: str) -> None:
         self.records.used_slot(self.ctx.run_id, slot, state, self.world.now_ns())

@@ -12,6 +12,7 @@ from services.interfaces.platform import BaseStatus
 from services.interfaces.task import TaskStateName as S
 
 from . import moves as mv
+from .contact import sample_regulated
 from .context import Mouth, RunContext
 from .guarded import guarded_path
 from .ops import Step, StepFailed, Until, all_of
@@ -130,6 +131,7 @@ def go_to_patient(r: RunContext) -> Step:
     # to the survey pose's, where the station leaves the tip in front of the bite block (docs/station.md).
     yield from _arrive(r, sp.station, sp.survey_alpha_deg, swab_held=True)
     mouth = yield from mv.locate(r, sp.object_id)
+    r.mouth_seen_mm = mouth[:3, 3] + r.base_offset  # station frame: what the force loop follows it from
     entry = mv.at(mouth, sp.entry_mm)
     axis = -mouth[:3, 2]  # into the mouth
     yield from _check_axis(r, True, axis, "mouth")
@@ -148,9 +150,12 @@ def go_to_patient(r: RunContext) -> Step:
 
 
 def sample(r: RunContext) -> Step:
-    """Advance along the mouth axis until the tip force enters the window, then N strokes inside it."""
+    """Advance along the mouth axis until the tip force enters the window, then N strokes inside it: the
+    guarded insertion and open-loop strokes, or (mode "regulated") the force loop (contact.py)."""
     sp, m = r.params.sample, r.params.motion
     assert r.mouth is not None
+    if sp.mode == "regulated":
+        return (yield from sample_regulated(r))
     axis = r.mouth.axis
     r.entered = True  # from here on, any abort or fault first withdraws along the mouth axis
     # One guarded path from the approach point: at base_speed_mm_s to `contact_mm` short of the nominal wall,

@@ -70,6 +70,9 @@ def step_failure(st: S, f: StepFailed, error: str | None) -> tuple[Cause, S, str
     if f.code in DEVICE_CAUSES:
         # The arm or the stage latched an e-stop or a fault: that is the cause, whatever step saw it.
         return Cause(DEVICE_CAUSES[f.code], f"{st.value}: {f}"), S.FAULT, error or f"{st.value}: {f}"
+    if f.code == "over_force" and st in ACTIVE:
+        # The force loop's retract (contact.py): the over-force path, as the supervisor's own (withdraw, re-arm).
+        return Cause("over_force", f"{st.value}: {f.message}"), S.FAULT, error or f"{st.value}: {f}"
     if st == S.WITHDRAWING:
         return Cause("withdraw_failed", f"withdrawal failed, the swab may still be in the mouth: {f}"), S.FAULT, error
     if st == S.ABORTING:

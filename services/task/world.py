@@ -141,6 +141,7 @@ class World:
     base_hist: History = field(default_factory=_hist)
     suction_hist: History = field(default_factory=_hist)
     force_hist: History = field(default_factory=_hist)
+    track_hist: History = field(default_factory=_hist)  # tool/track, every object (on demand: the force loop)
     motor_events: deque[MotorEvent] = field(default_factory=_events)
     base_events: deque[BaseEvent] = field(default_factory=_events)
     alive: set[str] = field(default_factory=set)
@@ -148,7 +149,7 @@ class World:
     paused: bool = False
 
     def __post_init__(self) -> None:
-        for name in ("motors_hist", "kin_hist", "base_hist", "suction_hist", "force_hist"):
+        for name in ("motors_hist", "kin_hist", "base_hist", "suction_hist", "force_hist", "track_hist"):
             setattr(self, name, self.history())
 
     def history(self, maxlen: int = HISTORY, stamp: Callable[[Any], int] = _stamp_of) -> History:
