@@ -140,7 +140,7 @@ class Controller:
             speed, travel = servo_limits(req, self.p)
             o = self.reading.offset_mm
             run = ServoRun(req.id, req.client, (o[0], o[1], o[2]), speed, travel, self.p.servo_timeout_s,
-                           1.0 / self.p.rate_hz, self._now())
+                           1.0 / self.p.rate_hz, self.p.servo_wall_s, self._now())
             command: StageCommand = run.command(self._now())  # hold where it is until the first setpoint
         else:
             command = motion_command(req, self.p)

@@ -21,6 +21,7 @@ from .config import PlatformParams
 log = logging.getLogger(__name__)
 
 MAX_SETPOINT_BYTES = 1_024  # a BaseServo is ~200 bytes
+FINAL_MM = 0.005  # the last step onto a wall of the box is taken at once (an exponential approach never ends)
 QUEUE = 64  # samples held between two control cycles (one or two arrive per cycle at 50 Hz)
 Vec = tuple[float, float, float]
 
@@ -72,6 +73,7 @@ class ServoRun:
     travel_mm: float
     timeout_s: float
     cycle_s: float  # the control period: extrapolation and the deadman's stall correction
+    wall_s: float  # the approach to a wall of the box (command)
     started: float  # monotonic
     applied: Vec = (0.0, 0.0, 0.0)
     setpoint: BaseServo | None = None
@@ -123,41 +125,42 @@ class ServoRun:
     def command(self, now: float) -> Servo:
         """This cycle's backend setpoint: the newest setpoint moved on along its velocity since it arrived
         (at most two cycles), inside the travel box, its step from the last one within speed x dt, its
-        velocity within the speed; `limited` when a limit changed it."""
+        velocity within the speed, and slowed toward a wall of the box (`wall_s`); `limited` when a limit
+        changed it."""
         dt = self.cycle_s if self.last_cycle is None else min(max(now - self.last_cycle, 0.0), 2.0 * self.cycle_s)
         self.last_cycle = now
-        limited = False
-        if self.setpoint is None:
-            want, vel = self.start_mm, (0.0, 0.0, 0.0)
-        else:
+        vel = [0.0, 0.0, 0.0]
+        want = list(self.start_mm)
+        if self.setpoint is not None:
             ahead = min(max(now - self.rx, 0.0), 2.0 * self.cycle_s)
-            v = self.setpoint.velocity_mm_s
-            vel = (float(v[0]), float(v[1]), float(v[2]))
-            t = self.setpoint.target_mm
-            want = (t[0] + vel[0] * ahead, t[1] + vel[1] * ahead, t[2] + vel[2] * ahead)
-        lo = [s - self.travel_mm for s in self.start_mm]
-        hi = [s + self.travel_mm for s in self.start_mm]
-        boxed = [min(max(w, a), b) for w, a, b in zip(want, lo, hi, strict=True)]
-        if boxed != list(want):
-            limited = True
-            # No feed-forward out of the box on an axis held at its wall.
-            vel = tuple(0.0 if (x <= a and u < 0) or (x >= b and u > 0) else u
-                        for x, a, b, u in zip(boxed, lo, hi, vel, strict=True))  # type: ignore[assignment]
-        step = [b - p for b, p in zip(boxed, self.applied, strict=True)]
+            vel = [float(u) for u in self.setpoint.velocity_mm_s]
+            want = [x + u * ahead for x, u in zip(self.setpoint.target_mm, vel, strict=True)]
+        lo = [x - self.travel_mm for x in self.start_mm]
+        hi = [x + self.travel_mm for x in self.start_mm]
+        asked = (list(want), list(vel))
+        want = [min(max(x, a), b) for x, a, b in zip(want, lo, hi, strict=True)]
+        step = [x - p for x, p in zip(want, self.applied, strict=True)]
         dist = math.hypot(*step)
-        max_step = self.speed_mm_s * dt
-        if dist > max_step + 1e-9:
-            limited = True
-            k = max_step / dist
-            boxed = [p + s * k for p, s in zip(self.applied, step, strict=True)]
-            # The target then moves at the cap toward the setpoint: that is its velocity.
-            vel = tuple(s * k / dt for s in step) if dt > 0 else (0.0, 0.0, 0.0)  # type: ignore[assignment]
+        if dist > self.speed_mm_s * dt + 1e-9:
+            # The target moves at the cap toward the setpoint: that is its velocity too.
+            step = [d * self.speed_mm_s * dt / dist for d in step]
+            vel = [d / dt for d in step] if dt > 0.0 else [0.0, 0.0, 0.0]
+        for i in range(3):
+            # Toward a wall, the target slows to (distance left) / wall_s: a stage controller that moves its
+            # target on along the velocity for up to wall_s between setpoints never passes the wall.
+            room = hi[i] - self.applied[i] if step[i] > 0.0 else self.applied[i] - lo[i]
+            most = max(room * dt / self.wall_s, room if room <= FINAL_MM else 0.0)
+            step[i] = min(max(step[i], -most), most)
+            x = self.applied[i] + step[i]
+            room = hi[i] - x if vel[i] > 0.0 else x - lo[i]
+            vel[i] = math.copysign(min(abs(vel[i]), max(room, 0.0) / self.wall_s), vel[i])
         speed = math.hypot(*vel)
         if speed > self.speed_mm_s:
-            limited = True
-            vel = tuple(u * self.speed_mm_s / speed for u in vel)  # type: ignore[assignment]
-        self.applied = (boxed[0], boxed[1], boxed[2])
-        self.limited = limited
+            vel = [u * self.speed_mm_s / speed for u in vel]
+        applied = [p + d for p, d in zip(self.applied, step, strict=True)]
+        self.limited = any(abs(a - b) > 1e-9 for a, b in zip([*applied, *vel], [*asked[0], *asked[1]], strict=True)) \
+            if self.setpoint is not None else False
+        self.applied = (applied[0], applied[1], applied[2])
         return Servo(self.applied, (vel[0], vel[1], vel[2]), self.speed_mm_s)
 
     def summary(self) -> str:
