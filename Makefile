@@ -15,8 +15,10 @@ $(STAMP): pyproject.toml
 
 venv: $(STAMP)
 
+# The demo's patient moves (issue 15: +-5 mm at 0.3 Hz, drift, flinches; the wall and the load cell on), handed
+# to the simulator as overrides: configs/ stays a still patient. `--head-motion off` for the still one.
 demo: $(STAMP)
-	$(PY) -m services.demo
+	$(PY) -m services.demo --head-motion on
 
 test: $(STAMP)
 	$(VENV)/bin/ruff check services tests bench

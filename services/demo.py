@@ -28,6 +28,25 @@ from services.task.ledger import Ledger
 
 log = logging.getLogger("demo")
 
+# The patient `make demo` shows (issue 15): the simulator's moving head, +-5 mm at 0.3 Hz on every axis with the
+# default drift and flinches (docs/sim.md), the compliant pharyngeal wall and the load cell. Handed to the
+# simulator as --set overrides, so configs/ stays a still patient (recordings and replays of it keep passing).
+HEAD_MOTION = {
+    "sim.patient.motion.enabled": "true",
+    "sim.patient.motion.amplitude_mm": "[5.0, 5.0, 5.0]",
+    "sim.patient.motion.frequency_hz": "[0.3, 0.3]",
+    "sim.patient.wall.enabled": "true",
+    "sim.force_sensor.enabled": "true",
+}
+
+
+def sim_args(head_motion: bool, seed: int) -> list[str]:
+    """The simulator's extra arguments: the moving patient (seeded) or none (configs/ as they are)."""
+    if not head_motion:
+        return []
+    sets = {**HEAD_MOTION, "sim.patient.motion.seed": str(seed), "sim.force_sensor.seed": str(seed)}
+    return [a for k, v in sets.items() for a in ("--set", f"{k}={v}")]
+
 
 def _free_port() -> int:
     with socket.socket() as s:
@@ -45,6 +64,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--insecure", action="store_true",
                     help="plain TCP without authentication or access control (development only)")
     ap.add_argument("--serve", action="store_true", help="also serve the live Rerun stream on 127.0.0.1:9877")
+    ap.add_argument("--head-motion", choices=["on", "off"], default="on",
+                    help="the simulated patient moves (+-5 mm at 0.3 Hz, drift, flinches; default on) or holds still")
+    ap.add_argument("--motion-seed", type=int, default=0, help="the head motion's and load cell's seed (default 0)")
     args = ap.parse_args(argv)
     setup_logging("WARNING")
 
@@ -57,6 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     extra = {
         "monitor": ["--save", str(rrd), "--recording-id", dir_id, *(["--serve"] if args.serve else [])],
         "task": ["--set", f"task.ledger={ledger_path}", "--set", f"task.recording={mcap}"],
+        "sim": sim_args(args.head_motion == "on", args.motion_seed),
     }
     try:
         cfg = load_stack(args.config)
@@ -77,6 +100,9 @@ def main(argv: list[str] | None = None) -> int:
     final = None
     try:
         print(f"demo: starting {', '.join(stack.names)} on an embedded router at {endpoint} (output in {out}/) ...")
+        if args.head_motion == "on":
+            print(f"demo: the patient's head moves (+-5 mm at 0.3 Hz, seed {args.motion_seed}; "
+                  "--head-motion off: still)")
         stack.start()
         print(f"stack up in {time.monotonic() - t0:.1f} s; recording to {mcap}")
         bus = BusConfig(prefix=cfg.bus.prefix, connect=[endpoint], pki=cfg.bus.pki, insecure=cfg.bus.insecure)

@@ -219,5 +219,7 @@ def test_tracks_stay_encodable_whatever_the_input() -> None:
     assert decode(encode(t), Track) == t
 
 
-def test_tracking_is_off_by_default() -> None:
-    assert P.enabled is False and TrackingParams().enabled is False
+def test_tracking_is_on_in_the_config_and_off_in_the_schema() -> None:
+    # configs/vision.toml turns it on (issue 15: the force loop consumes it; made only while subscribed); a
+    # config without the table has none.
+    assert P.enabled is True and TrackingParams().enabled is False

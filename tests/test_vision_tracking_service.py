@@ -49,8 +49,8 @@ def _configs(tmp_path: Path, tracking: bool) -> tuple[Path, Path]:
                                                                    'start_station = "swab_holder"'))
     vision = tmp_path / "vision.toml"
     text = (ROOT / "configs/vision.toml").read_text()
-    assert text.count("enabled = false") == 1  # [vision.tracking]'s, the only one
-    vision.write_text(text.replace("enabled = false", f"enabled = {str(tracking).lower()}", 1))
+    assert text.count("enabled = true") == 1  # [vision.tracking]'s, the only one
+    vision.write_text(text.replace("enabled = true", f"enabled = {str(tracking).lower()}", 1))
     return sim, vision
 
 
