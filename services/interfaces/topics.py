@@ -120,9 +120,10 @@ TOPICS: tuple[Topic, ...] = (
     Topic("tool/detections/view", th.Detections, S, "vision", ("monitor",), delivery=D, rate_hz=5.0,
           doc="the viewers' copy: the same messages at most [vision] view_hz, made only while subscribed; "
               "never a safety or control input"),
-    Topic("tool/track", th.Track, S, "vision", ("task",), rate_hz=30.0,
+    Topic("tool/track", th.Track, S, "vision", ("task", "monitor"), rate_hz=30.0,
           doc="each tracked object's filtered pose predicted to the publish time, one per object per processed "
-              "frame, made only while subscribed and [vision.tracking] enabled"),
+              "frame, made only while subscribed and [vision.tracking] enabled (the monitor subscribes only "
+              "while the task samples)"),
     Topic("tool/camera/frame", None, S, "vision", ("monitor", "recorder"), delivery=D, rate_hz=30.0,
           encoding="jpeg", header=th.FrameHeader, doc="JPEG payload, FrameHeader JSON in the attachment"),
     Topic("tool/suction/cmd", th.SuctionCommand, Q, "vision", ("task",), reply=th.SuctionReply),

@@ -31,6 +31,7 @@ from .tool_handlers import (
     tool_force,
     tool_status,
 )
+from .track import TRACK, tool_track
 
 log = logging.getLogger(__name__)
 
@@ -69,6 +70,7 @@ class MonitorLogger:
         self._body_ns: int | None = None  # source stamp of the body last drawn
         self._body_alpha: list[float] | None = None  # and its angles
         self._base_logged = False
+        self._tracks: dict[str, tuple[str, int]] = {}  # tool/track: per object, the state and stamp last drawn
 
     # --- helpers used by the handlers ---------------------------------------------------------
     def time(self, stamp_ns: int) -> None:
@@ -243,6 +245,7 @@ HANDLERS: dict[str, Handler] = {
     "tool/status": tool_status,
     "sim/world": sim_world,
     "base/state": base_state,
+    "tool/track": tool_track,  # live: subscribed only while the task samples (ON_DEMAND, track.TrackFollower)
 }
 
 # Keys logged from a recording (`swab replay --to-rerun`) but never subscribed by the live monitor: the
@@ -252,6 +255,8 @@ REPLAY_ONLY = frozenset({"tool/detections"})
 # And the other way round: a recording's view copy repeats messages of its tool/detections (the same bytes),
 # so the replay converter logs only the full stream.
 LIVE_ONLY = frozenset({"tool/detections/view"})
+# Keys the live monitor subscribes to only while they are made for someone else anyway (track.TRACK_STATES).
+ON_DEMAND = frozenset({TRACK})
 
 _base_poses: weakref.WeakKeyDictionary[rr.RecordingStream, list[float]] = weakref.WeakKeyDictionary()
 

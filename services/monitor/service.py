@@ -23,9 +23,10 @@ from services.interfaces.monitor import MonitorStats
 
 from .body import load_view
 from .config import THINNABLE, MonitorConfig, session_settings
-from .handlers import HANDLERS, REPLAY_ONLY, MonitorLogger
+from .handlers import HANDLERS, ON_DEMAND, REPLAY_ONLY, MonitorLogger
 from .layout import blueprint, static_scene
 from .sinks import Sinks
+from .track import TrackFollower
 
 log = logging.getLogger(__name__)
 
@@ -106,10 +107,11 @@ class MonitorService:
         self.rested = 0  # samples of a stream at rest not logged (rest_hz), camera frames included
         self._last_jpeg: tuple[bytes, int] | None = None  # the frame last logged and its stamp
         self._stats_q: Any = None
+        self.tracks = TrackFollower(node)
 
     def declare(self) -> None:
         for suffix in HANDLERS:
-            if suffix in REPLAY_ONLY:
+            if suffix in REPLAY_ONLY or suffix in ON_DEMAND:
                 continue
             key = f"{self.node.keys.prefix}/{suffix}"
             if suffix == CAMERA:
@@ -119,6 +121,7 @@ class MonitorService:
         self._stats_q = self.node.session.declare_queryable(stats_key(self.node), self._on_query)
 
     def undeclare(self) -> None:
+        self.tracks.close()
         if self._stats_q is not None:
             self._stats_q.undeclare()
             self._stats_q = None
@@ -223,6 +226,8 @@ class MonitorService:
             self.logger.log_sample(tag, payload, time.time_ns(), msg)
             return
         self.logger.log_sample(tag, payload, time.time_ns())
+        if tag == "task/state":
+            self.tracks.on_task_state(payload)
 
     def _at_rest(self, tag: str, msg: Any) -> bool:
         """The same content as the sample last logged (each tolerated field within its tolerance of the value
