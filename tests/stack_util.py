@@ -42,10 +42,11 @@ FAST: dict[str, dict[str, Any]] = {
     # 0.1-0.22 s, mostly every other minute at hh:mm:03 (a probe at SCHED_RR 40 was not run for 90 ms then:
     # the whole VM stalls, above any priority): the platform saw "no heartbeat for 0.221 s" (deadman 0.1 s)
     # and the simulated stage "no request from the host for 0.105-0.160 s" (link timeout 0.1 s). So: deadmen
-    # of the moving actuators 0.5 s, the stage link 0.5 s with 0.25 s exchanges (2x the worst stall). Each
-    # service's own tests check these at production timing (tests/test_motors*.py, tests/test_platform.py).
+    # of the moving actuators 0.5 s (the stage's servo setpoint deadman too), the stage link 0.5 s with 0.25 s
+    # exchanges (2x the worst stall). Each service's own tests check these at production timing
+    # (tests/test_motors*.py, tests/test_platform*.py).
     "motors.toml": {"motors": {"deadman_s": 0.5}},
-    "platform.toml": {"platform": {"deadman_s": 0.5}, "backend": {"reply_timeout_s": 0.25}},
+    "platform.toml": {"platform": {"deadman_s": 0.5, "servo_timeout_s": 0.5}, "backend": {"reply_timeout_s": 0.25}},
     # The tool head runs at normal priority; its frames are not under test here.
     "vision.toml": {"vision": {"camera_rate_hz": 15.0}},
     "sim.toml": {"sim": {"stage": {"transfer_speed_mm_s": 400.0, "link_timeout_s": 0.5}}},

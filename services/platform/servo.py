@@ -7,6 +7,7 @@ import math
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import zenoh
 
@@ -62,6 +63,16 @@ def servo_limits(req: BaseRequest, p: PlatformParams) -> tuple[float, float]:
     return speed, travel
 
 
+def start_run(req: BaseRequest, p: PlatformParams, offset_mm: list[float], now: float) -> ServoRun:
+    """The run of an accepted servo request, holding `offset_mm` (where the stage is) until its first setpoint."""
+    if req.wait:
+        raise RequestFailed("bad_request", "servo runs until stopped: it cannot be waited for (wait=false)")
+    assert req.client is not None  # checked by the caller
+    speed, travel = servo_limits(req, p)
+    return ServoRun(req.id, req.client, (offset_mm[0], offset_mm[1], offset_mm[2]), speed, travel,
+                    p.servo_timeout_s, 1.0 / p.rate_hz, p.servo_wall_s, now)
+
+
 @dataclass
 class ServoRun:
     """One running servo motion: its limits, the newest setpoint, what was applied, the setpoint deadman."""
@@ -98,7 +109,7 @@ class ServoRun:
             return f"cmd_id {sp.cmd_id!r}, the running servo is {self.cmd_id!r}"
         if not all(math.isfinite(v) for v in (*sp.target_mm, *sp.velocity_mm_s)):
             return "non-finite target or velocity"
-        if self.setpoint is not None and (sp.seq, rx) <= (self.setpoint.seq, self.rx):
+        if self.setpoint is not None and sp.seq <= self.setpoint.seq:
             return f"seq {sp.seq} not newer than {self.setpoint.seq}"
         if self.setpoint is not None:
             self.max_gap_s = max(self.max_gap_s, rx - self.rx)
@@ -111,8 +122,15 @@ class ServoRun:
         self.dropped[key] = self.dropped.get(key, 0) + 1
 
     # --- the cycle ------------------------------------------------------------------------------
+    def deadman(self, now: float) -> str | None:
+        """The setpoint deadman: None while the newest setpoint is fresh enough, else why the servo stops."""
+        silent = self.silence(now)
+        if silent is None:
+            return None
+        return f"no setpoint on base/servo for {silent:.3f} s (servo_timeout_s {self.timeout_s})"
+
     def silence(self, now: float) -> float | None:
-        """The setpoint deadman: None while fresh enough, else the silence (s). Counted only while this
+        """The setpoint deadman's silence (s) once above the timeout, else None. Counted only while this
         loop runs, as services/common/deadman.Deadman does: a gap between two cycles longer than two
         periods (the whole process stalled, it could not have heard a setpoint either) counts two periods."""
         cap = 2.0 * self.cycle_s
@@ -162,6 +180,11 @@ class ServoRun:
             if self.setpoint is not None else False
         self.applied = (applied[0], applied[1], applied[2])
         return Servo(self.applied, (vel[0], vel[1], vel[2]), self.speed_mm_s)
+
+    def state_fields(self) -> dict[str, Any]:
+        """base/state's servo fields: the setpoint applied this cycle, the seq it came from, limited or not."""
+        return {"servo_target_mm": [round(x, 6) for x in self.applied],
+                "servo_seq": None if self.setpoint is None else self.setpoint.seq, "servo_limited": self.limited}
 
     def summary(self) -> str:
         dropped = ", ".join(f"{n} {k}" for k, n in sorted(self.dropped.items())) or "none"
