@@ -147,7 +147,8 @@ def test_setpoint_silence_stops_the_servo_within_its_timeout_and_a_stop_ramp(sta
 
         with servo(c, w, session, keys, ramp, speed_mm_s=20.0, travel_mm=20.0) as (cmd_id, stream, _):
             k = w.n(BaseState)
-            w.wait(BaseState, lambda s: s.velocity_mm_s[2] > 9.5, after=k)
+            half = stream.t0_ns + int(0.5e9)  # half a second of setpoints first, moving at 10 mm/s
+            w.wait(BaseState, lambda s: s.stamp_ns > half and s.velocity_mm_s[2] > 9.5, after=k)
             last = stream.silence()  # the client's heartbeat goes on: only the setpoints stop
             began = w.wait(BaseState, lambda s: s.stamp_ns > last and s.velocity_mm_s[2] < 9.0, after=k)
             stopped = w.wait(BaseState, lambda s: not s.moving and s.stamp_ns > last, after=k)
@@ -299,7 +300,7 @@ def test_sim_stage_servo_follows_within_its_limits_and_stops_on_link_silence():
             errs.append(st.offset()[0] - amp * math.sin(w_rad * (t + dt)))
     e = np.abs(errs)
     print(f"sim stage servo, 5 mm 0.3 Hz at 50 Hz setpoints: |error| mean {e.mean():.3f} mm, max {e.max():.3f} mm")
-    assert e.max() < 0.15
+    assert e.max() < 0.05
     assert max(speeds) <= 30.0 + 1e-9 and max(acc) <= SIM_STAGE.accel_mm_s2 * (1 + 1e-6)
     with pytest.raises(StageError) as ei:
         st.goto("home")

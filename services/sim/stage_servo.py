@@ -55,9 +55,10 @@ class ServoFollower:
         """Advance the drive state by dt seconds toward the (extrapolated) setpoint."""
         if dt <= 0.0:
             return
-        self._age_s += dt
+        # The target as of this step's start (its age then), met lookahead_s later (Ruckig counts from now).
         moving_on = self._age_s < self.extrapolate_s
-        ahead = min(self._age_s + self.lookahead_s, self.extrapolate_s + self.lookahead_s)
+        ahead = min(self._age_s, self.extrapolate_s) + self.lookahead_s
+        self._age_s += dt
         inp = self._inp
         inp.current_position = self.pos.tolist()
         inp.current_velocity = self.vel.tolist()
