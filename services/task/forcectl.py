@@ -103,6 +103,11 @@ class Command:
     decision: Decision
     reason: str
     predicted_n: float  # the force expected once every command sent is seen (the regulated value)
+    # The fed-forward mouth velocity of this cycle (mm/s): the velocity a servo setpoint should carry. The
+    # platform and the sim stage move a setpoint on along its velocity until the next one; along the mouth's
+    # (smooth) velocity that is right, along velocity_mm_s (the law's output, which jumps with every force
+    # reading) it overshoots each correction (docs/task-machine.md "Force regulation").
+    feedforward_mm_s: float = 0.0
 
 
 class ForceRegulator:
@@ -168,7 +173,7 @@ class ForceRegulator:
         self._check(t_ns, reading)
         v_target = self._law(reading, ff)
         self._move(v_target, ff, dt)
-        return Command(t_ns, self.depth_mm, self.velocity_mm_s, self.decision, self.reason, self._last_pred)
+        return Command(t_ns, self.depth_mm, self.velocity_mm_s, self.decision, self.reason, self._last_pred, ff)
 
     def _feedforward(self, t_ns: int, mouth_mm_s: float | None) -> float:
         """The tracked mouth velocity extrapolated to when this cycle's command moves the stage."""

@@ -21,7 +21,7 @@ class MouthTracking(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     # The noise of the positions given to `update` (one axis' std): the tool head's filtered track.
     position_std_mm: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] = 0.3
     # White-jerk density of the constant-acceleration model: larger follows a flinch sooner, passes more noise.
-    jerk_psd_mm2_s5: Annotated[float, msgspec.Meta(gt=0.0, le=1e9)] = 2000.0
+    jerk_psd_mm2_s5: Annotated[float, msgspec.Meta(gt=0.0, le=1e9)] = 500.0
     # The first update's velocity and acceleration uncertainty (a new track knows only where the mouth is).
     initial_velocity_std_mm_s: Annotated[float, msgspec.Meta(gt=0.0, le=1000.0)] = 20.0
     initial_accel_std_mm_s2: Annotated[float, msgspec.Meta(gt=0.0, le=10_000.0)] = 50.0
