@@ -38,16 +38,21 @@ from trial_report import plot_worst, runs_table, summary, table, write_json, wri
 DEFAULT_OUT = ROOT / "bench/results/trial"
 
 
+# The plotted states: the swab in the mouth, including a fault's stop and the withdrawal after it.
+MOUTH = ("sample", "retract", "aborting", "fault", "withdrawing")
+
+
 def _trace(data: dict[str, Any]) -> dict[str, Any]:
-    """The plotted part of a run: from the sample step to the end of the retract."""
+    """The plotted part of a run: from the sample step until the swab is out (the next step, or the run's end)."""
     tr = [(e["t_ns"], e["dest"]) for e in data["events"] if e["kind"] == "transition" and e["dest"]]
     t0 = next((t for t, d in tr if d == "sample"), None)
     if t0 is None:
         return {"t0_ns": 0, "world": [], "force": []}
-    t1 = next((t for t, d in tr if t > t0 and d not in ("sample", "retract")), 2**63 - 1)
+    t1 = next((t for t, d in tr if t > t0 and d not in MOUTH), 2**63 - 1)
     return {"t0_ns": t0, "world": [(r["t_ns"], r["force_n"], r["contact"]) for r in data["world"]
                                    if t0 <= r["t_ns"] < t1],
-            "force": [(t, f) for t, f in data["force"] if t0 <= t < t1]}
+            "force": [(t, f) for t, f in data["force"] if t0 <= t < t1],
+            "transitions": [(t, d) for t, d in tr if t0 < t < t1]}
 
 
 def run_trial(patients: list[Patient], out: Path, head_motion: bool = True,

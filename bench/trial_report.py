@@ -108,8 +108,8 @@ def badness(r: dict[str, Any]) -> tuple[int, float, float]:
 
 def plot_worst(rows: list[dict[str, Any]], traces: dict[str, dict[str, Any]], w: Window, out: Path, k: int
                ) -> list[Path]:
-    """Force over time (the true throat force and the tool head's reading) from the sample step to the end of the
-    retract, for the `k` worst runs; one PNG each."""
+    """Force over time (the true throat force and the tool head's reading) from the sample step until the swab is
+    out of the mouth, for the `k` worst runs; one PNG each, the run's transitions marked."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -129,6 +129,13 @@ def plot_worst(rows: list[dict[str, Any]], traces: dict[str, dict[str, Any]], w:
         if tr["force"]:
             ax.plot([(t - t0) * 1e-9 for t, _ in tr["force"]], [f for _, f in tr["force"]], lw=0.6, alpha=0.7,
                     label="tool head reading")
+        for t, d in tr.get("transitions", []):
+            ax.axvline((t - t0) * 1e-9, color="grey", lw=0.6, ls=":")
+            ax.annotate(d, ((t - t0) * 1e-9, 1.0), xycoords=("data", "axes fraction"), fontsize=7, rotation=90,
+                        va="top", ha="right", color="grey")
+        touch = [(t - t0) * 1e-9 for t, f, c in tr["world"] if c == THROAT and f > 0.0]
+        if touch:  # the contact and a little around it (a run's seek, dwell and withdrawal take ~30 s)
+            ax.set_xlim(max(0.0, touch[0] - 1.5), touch[-1] + 1.5)
         ax.set_xlabel("s from the start of the sample step")
         ax.set_ylabel("N")
         ax.set_title(f"{r['patient']}: {r['outcome']}, k {r['stiffness_n_per_mm']:.2f} N/mm, peak "
