@@ -7,6 +7,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from typing import Any
 
 import numpy as np
 import pytest
@@ -19,13 +20,37 @@ from services.interfaces.safety import EStop
 from services.platform.config import load_config as load_platform_config
 
 from .conftest import ROOT
-from .test_platform import PERIOD_S, SIM_STAGE, Client, Watch, stage, still
+from .test_platform import PERIOD_S, SIM_STAGE, Client, Rig, Watch, still
 
 pytestmark = pytest.mark.integration
 
 PLATFORM = load_platform_config(str(ROOT / "configs/platform.toml")).platform
 SERVO_TIMEOUT_S = PLATFORM.servo_timeout_s
 Target = Callable[[float], tuple[list[float], list[float]]]  # seconds since the stream began -> (target, velocity)
+
+
+class StageWatch(Watch):
+    """base/state and base/events only: decoding sim/world at 50 Hz too would compete (GIL) with this process's
+    heartbeat thread and setpoint stream, and a starved heartbeat trips the stage's deadman (0.1 s)."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys) -> None:
+        self.cv = threading.Condition()
+        self.items = {BaseState: [], BaseEvent: []}
+        self._subs = [
+            session.declare_subscriber(keys.base_state, lambda s: self._add(s, BaseState)),
+            session.declare_subscriber(keys.base_events, lambda s: self._add(s, BaseEvent)),
+        ]
+
+
+@contextmanager
+def stage(start_service: Any, session: zenoh.Session, keys: Keys) -> Iterator[Rig]:
+    w = StageWatch(session, keys)
+    c = Client(session, keys)
+    try:
+        yield Rig(c, w, start_service("sim"), start_service("platform"))
+    finally:
+        c.close()
+        w.close()
 
 
 class Stream:
@@ -328,3 +353,22 @@ def test_serial_backend_refuses_servo_as_unsupported(tmp_path):
     with pytest.raises(Refused) as ei:
         SerialStageBackend(cfg).send_command(Servo((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 10.0))
     assert ei.value.code == "unsupported" and "servo" in str(ei.value)
+
+
+def test_client_heartbeat_deadman_stops_a_servo_whose_setpoints_go_on(start_service, session, keys):
+    with stage(start_service, session, keys) as r:
+        c, w = r.c, r.w
+        c(BaseCmd.ENABLE)
+        with servo(c, w, session, keys, hold([0.0, 0.0, 1.0]), speed_mm_s=10.0) as (cmd_id, stream, _):
+            k = w.n(BaseState)
+            w.wait(BaseState, lambda s: s.offset_mm[2] > 0.5, after=k)
+            last = c.silence()  # the heartbeat stops; the setpoints go on
+            ev = done(w, cmd_id)
+            assert ev.reason is DoneReason.DEADMAN and "heartbeat" in ev.detail, ev
+            stopped = w.wait(BaseState, lambda s: not s.moving and s.stamp_ns > last, after=k)
+            print(f"last heartbeat -> servo at rest {(stopped.stamp_ns - last) / 1e6:.0f} ms: {ev.detail}")
+            assert stopped.status is BaseStatus.IDLE and stopped.servo_target_mm is None
+            n = w.n(BaseState)
+            w.wait(BaseState, lambda s: True, after=n + 5)
+            assert stream.sent[-1] > stopped.stamp_ns  # still streaming: the setpoints did not keep it going
+            assert not any(s.moving for s in w.since(BaseState, n))
