@@ -26,7 +26,7 @@ from services.interfaces.platform import (
 from .backends import Refused, StageBackend, StageCommand, StageReading, Stop
 from .config import PlatformParams
 from .requests import motion_command
-from .servo import ServoRun, SetpointSorter, servo_limits
+from .servo import ServoRun, SetpointSorter, start_run
 
 log = logging.getLogger(__name__)
 LATCHED = (BaseStatus.FAULT, BaseStatus.ESTOP)
@@ -135,12 +135,7 @@ class Controller:
             raise RequestFailed("no_client", f"{req.cmd.value} needs the commanding client's name (`client`)")
         run = None
         if req.cmd is BaseCmd.SERVO:
-            if req.wait:
-                raise RequestFailed("bad_request", "servo runs until stopped: it cannot be waited for (wait=false)")
-            speed, travel = servo_limits(req, self.p)
-            o = self.reading.offset_mm
-            run = ServoRun(req.id, req.client, (o[0], o[1], o[2]), speed, travel, self.p.servo_timeout_s,
-                           1.0 / self.p.rate_hz, self.p.servo_wall_s, self._now())
+            run = start_run(req, self.p, self.reading.offset_mm, self._now())
             command: StageCommand = run.command(self._now())  # hold where it is until the first setpoint
         else:
             command = motion_command(req, self.p)
@@ -233,9 +228,8 @@ class Controller:
         if running is None or sent:
             return
         now = self._now()
-        silent = running.silence(now)
-        if silent is not None:
-            why = f"no setpoint on base/servo for {silent:.3f} s (servo_timeout_s {self.p.servo_timeout_s})"
+        why = running.deadman(now)
+        if why is not None:
             log.warning("servo %s stops: %s", running.cmd_id, why)
             self._halt(DoneReason.DEADMAN, why)
             return
@@ -309,14 +303,12 @@ class Controller:
         r = self.reading
         m = self.motion
         run = self.servo if m is not None and m.cmd is BaseCmd.SERVO else None
+        servo = {} if run is None else run.state_fields()
         return BaseState(
             stamp_ns=stamp_ns, seq=seq, status=self.status, station=r.station, offset_mm=_round(r.offset_mm),
             velocity_mm_s=_round(r.velocity_mm_s), moving=r.moving, active_cmd_id=m.cmd_id if m else None,
             active_client=m.client if m else None, fault=self.fault, estop_ns=self.estop_ns,
-            backend=self.backend_name, connected=r.connected, rate_hz=rate_hz, overruns=overruns,
-            servo_target_mm=None if run is None else _round(list(run.applied)),
-            servo_seq=None if run is None or run.setpoint is None else run.setpoint.seq,
-            servo_limited=run is not None and run.limited,
+            backend=self.backend_name, connected=r.connected, rate_hz=rate_hz, overruns=overruns, **servo,
         )
 
 
