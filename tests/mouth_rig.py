@@ -48,11 +48,13 @@ class Head:
 
 
 class Stage:
-    """The sim stage's servo follower (services/sim/stage_servo.py's law): Ruckig online per physics step toward
-    the last setpoint moved on along its velocity for extrapolate_s, the stage's accel and jerk limits."""
+    """The sim stage's servo follower (services/sim/stage_servo.py's law, configs/sim.toml's values): Ruckig
+    online per physics step toward the last setpoint moved on along its velocity for extrapolate_s, met where
+    it will be lookahead_s on (at least that long: an intercept), the stage's accel and jerk limits."""
 
     def __init__(self, accel: float = 1000.0, jerk: float = 10000.0, speed: float = 30.0, dt: float = 0.01,
-                 extrapolate_s: float = 0.04, tau_s: float = 0.0, lag_s: float = 0.0) -> None:
+                 extrapolate_s: float = 0.05, lookahead_s: float = 0.04, tau_s: float = 0.0,
+                 lag_s: float = 0.0) -> None:
         self.otg = ruckig.Ruckig(3, dt)
         self.inp = ruckig.InputParameter(3)
         self.out = ruckig.OutputParameter(3)
@@ -62,19 +64,19 @@ class Stage:
         self.inp.target_acceleration = [0.0] * 3
         self.pos, self.vel, self.acc = np.zeros(3), np.zeros(3), np.zeros(3)
         self.target, self.target_vel, self.age, self.ex = np.zeros(3), np.zeros(3), 0.0, extrapolate_s
-        self.speed, self.dt, self.tau_s, self.lag_s = speed, dt, tau_s, lag_s
+        self.speed, self.dt, self.tau_s, self.lag_s, self.lookahead = speed, dt, tau_s, lag_s, lookahead_s
 
     def set(self, target: np.ndarray, vel: np.ndarray) -> None:
         self.target, self.target_vel, self.age = target.copy(), np.clip(vel, -self.speed, self.speed), 0.0
 
     def step(self) -> None:
-        self.age += self.dt
+        vel = self.target_vel if self.age < self.ex else np.zeros(3)
         ahead = min(self.age, self.ex)
+        self.age += self.dt
         inp = self.inp
         inp.current_position, inp.current_velocity = self.pos.tolist(), self.vel.tolist()
         inp.current_acceleration = self.acc.tolist()
         goal = self.target + self.target_vel * ahead
-        vel = self.target_vel if self.age < self.ex else np.zeros(3)
         if self.lag_s > 0.0:  # round A's plant (tests/test_forcectl.py): a first-order lag onto the target
             new = self.pos + (goal - self.pos) * (1.0 - math.exp(-self.dt / self.lag_s))
             self.vel, self.pos = (new - self.pos) / self.dt, new
@@ -83,8 +85,9 @@ class Stage:
             inp.control_interface = ruckig.ControlInterface.Velocity
             inp.target_velocity = np.clip(vel + (goal - self.pos) / self.tau_s, -self.speed, self.speed).tolist()
         else:
-            inp.target_position = goal.tolist()
+            inp.target_position = (goal + self.target_vel * self.lookahead).tolist()
             inp.target_velocity = vel.tolist()
+            inp.minimum_duration = self.lookahead
         self.otg.update(inp, self.out)
         self.pos = np.asarray(self.out.new_position)
         self.vel = np.asarray(self.out.new_velocity)

@@ -140,8 +140,8 @@ def _loop(k: float, seed: int, estimator: str, flinch: bool = False, **plant: ob
 
 def test_soft_wall_held_with_the_estimated_mouth() -> None:
     """0.3 N/mm, the head 5 mm at 0.3 Hz on every axis, the mouth from the modelled track through MouthMotion,
-    the stage as the sim builds it: contact within 4 s, no retract, never at the limit; measured 90-96 % in
-    the window, RMS 0.30-0.32 N, peak 1.28-1.32 N (stiffer walls: docs/task-machine.md, not held)."""
+    the stage as the sim builds it: contact within 4 s, no retract, never at the limit; measured 93-98 % in
+    the window, RMS 0.27-0.30 N, peak 1.24-1.37 N (stiffer walls: docs/task-machine.md, not held)."""
     for seed in (1, 2, 3):
         s = _loop(0.3, seed, "mouthmotion")
         assert s["t_contact"] < 4.0 and not s["retract"] and s["regulated_s"] > 14.0, s
