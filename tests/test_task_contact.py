@@ -24,6 +24,8 @@ from .task_station import OBJECTS, FakeStation, R, make, notes, start, transitio
 
 
 def regulated(**servo: Any) -> Any:
+    """The procedure in mode "regulated"; the track may be held for 1 s (the fake's camera always sees it)."""
+    servo.setdefault("track_hold_s", 1.0)
     p = load_procedure(str(ROOT / "configs/procedure.toml"))
     sv = msgspec.structs.replace(p.sample.servo, **servo)
     return msgspec.structs.replace(p, sample=msgspec.structs.replace(p.sample, mode="regulated", servo=sv))
@@ -289,8 +291,8 @@ def test_lost_contact_seeks_once_again_then_aborts(tmp_path: Path):
 
 
 def test_a_lost_track_holds_the_lateral_setpoint_then_aborts(tmp_path: Path):
-    """The track says `lost` for 0.4 s: the lateral setpoint holds, the force is still regulated, then the
-    loop follows again and completes. Lost for good: after track_hold_s the run aborts."""
+    """The track says `lost` for 0.4 s: the mouth's lateral following holds (the strokes go on), the force is
+    still regulated, then the loop follows again and completes. Lost for good: after track_hold_s, abort."""
     for span_s, done in ((0.4, True), (None, False)):
         lost: list[int] = []
 
@@ -305,7 +307,8 @@ def test_a_lost_track_holds_the_lateral_setpoint_then_aborts(tmp_path: Path):
         r, st, ss = _run(tmp_path / str(span_s), blink)
         assert any("holding the lateral setpoint" in n for n in notes(st)), notes(st)
         held = [s for _, s in ss.servo_log if lost[0] + 0.15e9 < s.stamp_ns < lost[0] + 0.35e9]
-        assert held and max(abs(s.target_mm[1] - held[0].target_mm[1]) for s in held) < 1e-9  # lateral frozen
+        # The following (x here: the strokes run along y) frozen while held.
+        assert held and max(abs(s.target_mm[0] - held[0].target_mm[0]) for s in held) < 1e-9
         if done:
             assert r.state == S.DONE, r.last_error
         else:

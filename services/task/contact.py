@@ -200,7 +200,7 @@ class Loop:
                 target_mm=[float(v) for v in target], velocity_mm_s=[float(v) for v in vel]))
             if done:
                 break
-        self.report()
+        self.report(last)
         yield from mv.base(r, "stop", motion=False)
         ev = yield Until(lambda w: servo_done(w, self.cmd_id), r.params.timeouts.query_s, "the servo's end")
         mv.mark(r, ev.stamp_ns)
@@ -239,7 +239,7 @@ class Loop:
             self.phase = "seek"
         depth, v_ax, done = cmd.depth_mm, cmd.velocity_mm_s, False
         if self.phase != "back":
-            self._strokes(f, cmd, t, dt, tracked=est is not None)
+            self._strokes(f, cmd, t, dt)
         if self.phase == "back":
             if f.force_n >= sp.force_limit_n:
                 raise StepFailed("over_force", f"force {f.force_n:.2f} N at the limit while backing off")
@@ -253,7 +253,8 @@ class Loop:
             v_ax = (depth - self._depth) / dt if dt > 0 else 0.0
             done = self.back_rel <= self.back_to
         self._depth = depth
-        want = self.lat if est is None else lateral(axis, self.d) + self.stroke_dir * self.stroke_mm
+        # Held (no usable track): the mouth's last displacement stays, the strokes go on about it.
+        want = lateral(axis, self.d) + self.stroke_dir * self.stroke_mm
         move = want - self.lat
         cap = sv.lateral_speed_mm_s * dt
         n = float(np.linalg.norm(move))
@@ -264,7 +265,7 @@ class Loop:
         target = self.home + axis * (self.depth0 + depth) + self.lat
         return target, axis * v_ax + v_lat, done
 
-    def _strokes(self, f: Any, cmd: Any, t: int, dt: float, tracked: bool) -> None:
+    def _strokes(self, f: Any, cmd: Any, t: int, dt: float) -> None:
         """Start the strokes once regulated at the setpoint; count each stroke's dwell while in contact."""
         sp, fc = self.sp, self.fc
         if cmd.decision is Decision.REGULATE and self.contact_ns is None:
@@ -275,8 +276,6 @@ class Loop:
         if self.phase != "strokes":
             return
         self.stats.append(float(f.force_n))
-        if not tracked:
-            return  # the lateral setpoint is held: no stroke moves, and none counts
         goal = sp.stroke_mm if self.stroke % 2 == 0 else 0.0
         step = self.r.params.motion.slow_speed_mm_s * dt
         self.stroke_mm += max(-step, min(step, goal - self.stroke_mm))
@@ -288,8 +287,10 @@ class Loop:
             if self.stroke >= sp.strokes:
                 self.phase = "back"
 
-    def report(self) -> None:
+    def report(self, t_ns: int) -> None:
         sp, fc, s = self.sp, self.fc, self.stats
+        if self.hold_since is not None:
+            self.held_s += (t_ns - self.hold_since) * 1e-9
         if not s:
             return
         inside = sum(sp.force_min_n <= x <= sp.force_max_n for x in s) / len(s)

@@ -93,15 +93,17 @@ class ServoLoop(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     # The fast guarded insertion (base_speed_mm_s) ends this short of the nominal wall; the regulator seeks on.
     seek_mm: NonNeg = 8.0
     # The stage's servo: every setpoint within this box (half-width per axis) around where the servo starts.
-    travel_mm: Annotated[float, msgspec.Meta(gt=0.0, le=100.0)] = 40.0
+    travel_mm: Annotated[float, msgspec.Meta(gt=0.0, le=100.0)] = 30.0
     # The lateral setpoint (the mouth's lateral motion plus the stroke) moves at most this fast.
     lateral_speed_mm_s: Pos = 25.0
     # A cycle at force stamp t uses the tracks published by t - track_margin_s (their delivery's bound): which
     # tracks a cycle sees then depends on stamps, not on arrival order (a replay feeds the same ones).
     track_margin_s: Annotated[float, msgspec.Meta(ge=0.0, le=0.5)] = 0.03
-    # Without a usable track (lost, or none fresh): hold the lateral setpoint, keep regulating the force, at
-    # most this long; then retract and abort.
-    track_hold_s: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] = 1.0
+    # Without a usable track (lost, or none fresh): hold the mouth's lateral following (the strokes go on),
+    # keep regulating the force (no feed-forward), at most this long; then retract and abort. Long enough for
+    # the whole contact: the tip camera loses the bite block's marker from ~80 mm past the entry on, so deep
+    # in the mouth the loop always holds (docs/task-machine.md "Regulated sampling").
+    track_hold_s: Annotated[float, msgspec.Meta(gt=0.0, le=30.0)] = 10.0
     # After the strokes: back off this far from the first contact, relative to the tracked mouth, before the
     # stage stops (more than the head's axial sway, so the wall cannot reach the stopped swab).
     standoff_mm: Pos = 15.0

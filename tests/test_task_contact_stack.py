@@ -1,0 +1,69 @@
+"""The regulated sampling end to end: the whole simulated stack (every service a process over Zenoh), the
+patient's head moving 5 mm at 0.3 Hz on every axis with the compliant wall and the load cell, tool/track on,
+the stage servoed by the task's force loop through the platform."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+
+from services.common.keys import Keys
+from services.common.messages import decode
+from services.interfaces.sim import WorldState
+from services.interfaces.task import TaskStateName as S
+
+from .stack_util import config_dir, start_run, watched_stack
+
+pytestmark = pytest.mark.integration
+
+# The force loop's staleness (a force reading older than max_age_s: retract) relaxed as the stack's other
+# deadmen are in tests/stack_util.py (a loaded 2-core VM stalls every process for 0.1-0.2 s now and then).
+LOOP = {"mode": "regulated", "strokes": 3, "dwell_s": 1.2, "force_control": {"max_age_s": 0.5}}
+MOVING = {
+    "procedure.toml": {"sample": LOOP},
+    "sim.toml": {"sim": {"patient": {
+        "motion": {"enabled": True, "seed": 3, "amplitude_mm": [5.0, 5.0, 5.0], "frequency_hz": [0.3, 0.3],
+                   "jerks_per_min": 0.0},
+        "wall": {"enabled": True}}, "force_sensor": {"enabled": True, "seed": 3}}},
+}
+
+
+@pytest.mark.parametrize("moving", [False, pytest.param(True, marks=pytest.mark.xfail(
+    reason="the tip camera loses the bite block's marker ~80 mm past the entry: during the contact the loop has "
+           "no track, so no feed-forward, and the regulator alone does not hold a wall moving 5 mm at 0.3 Hz "
+           "(measured: over-force, true peak 2.3 N; docs/task-machine.md 'Regulated sampling')", strict=False))],
+    ids=["still", "moving"])
+def test_regulated_sampling_on_a_moving_patient_end_to_end(tmp_path: Path, moving: bool):
+    """The run completes; while the swab touches the wall the true force (sim/world) never reaches the 2 N
+    limit; the force loop's own account (its note) and the simulator's say how well it held the setpoint; no
+    collision in the mouth. Still patient: passes. Moving: the known limit (xfail, below)."""
+    over = MOVING if moving else {"procedure.toml": MOVING["procedure.toml"],
+                                  "sim.toml": {"sim": {"patient": {"wall": {"enabled": True}}}}}
+    cfg = config_dir(tmp_path, over)
+    with watched_stack(cfg, tmp_path / "logs") as (_, _st, session, watch):
+        worlds: list[WorldState] = []
+        sub = session.declare_subscriber(Keys("swab").sim_world,
+                                         lambda s: worlds.append(decode(s.payload.to_bytes(), WorldState)))
+        try:
+            start_run(session, Keys("swab"))
+            watch.wait(lambda: watch.reached(S.SAMPLE), 120, "sampling")
+            at_sample = worlds[-1].collisions
+            watch.wait(lambda: watch.reached(S.INTO_TUBE) or watch.states[-1].state in (S.FAULT, S.IDLE), 120,
+                       "the sampling's end")
+            contact = [w.tool.force_n for w in worlds if w.base.station == "patient" and w.tool.force_n > 0.0]
+            after = worlds[-1].collisions
+            watch.wait(lambda: watch.states[-1].state in (S.DONE, S.FAULT, S.IDLE), 120, "the run's end")
+        finally:
+            sub.undeclare()
+    notes = [e.reason for e in watch.events if e.kind == "note"]
+    loop = [n for n in notes if n.startswith("regulated strokes")]
+    inside = sum(0.3 <= f <= 1.5 for f in contact) / max(1, len(contact))
+    rms = math.sqrt(sum((f - 0.8) ** 2 for f in contact) / max(1, len(contact)))
+    print(f"\nend to end: {watch.transitions()}\n  {loop}\n  sim truth at the patient: {len(contact)} samples "
+          f"in contact, {100 * inside:.1f} % in 0.3-1.5 N, RMS {rms:.3f} N about 0.8, "
+          f"peak {max(contact, default=0):.2f} N")
+    assert watch.states[-1].state == S.DONE, watch.last_error()
+    assert loop and max(contact) < 2.0
+    assert after == at_sample, worlds[-1].last_collision
