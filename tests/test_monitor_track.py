@@ -32,7 +32,7 @@ def track(i: int, state: TrackState, obj: str = "patient") -> Track:
                  velocity_mm_s=[30.0, 0.0, 0.0], position_std_mm=0.2, age_s=0.03, tracked_s=1.0)
 
 
-def test_tracks_are_drawn_at_10_hz_per_object_and_each_state_change_at_once(tmp_path):
+def test_tracks_are_drawn_at_10_hz_per_object_each_state_change_at_once_a_lost_one_once(tmp_path):
     path = tmp_path / "track.rrd"
     rec = rr.RecordingStream("cruciswab-test", recording_id="track")
     rec.set_sinks(rr.FileSink(str(path)))
@@ -48,7 +48,7 @@ def test_tracks_are_drawn_at_10_hz_per_object_and_each_state_change_at_once(tmp_
     assert r["world/robot/track/patient"] == 12
     assert r["world/robot/track/patient/velocity"] == 12
     assert [s for (s,) in column(path, "tool/track/patient", "StateChange:state")] == ["tracking", "coasting", "lost"]
-    assert r["world/robot/track/tube_rack"] == 12  # a lost track at the same 10 Hz, one state change
+    assert r["world/robot/track/tube_rack"] == 1  # a lost track (its last pose, repeated) drawn once
     assert len(column(path, "tool/track/tube_rack", "StateChange:state")) == 1
 
 

@@ -31,8 +31,8 @@ def tool_track(lg: MonitorLogger, msg: th.Track, stamp_ns: int) -> None:
     """The object's filtered position as a point coloured by its state, its velocity as an arrow, its state."""
     state = str(msg.state)
     last = lg._tracks.get(msg.object_id)
-    if last is not None and last[0] == state and 0 <= msg.stamp_ns - last[1] < PERIOD_NS:
-        return
+    if last is not None and last[0] == state and (state == "lost" or 0 <= msg.stamp_ns - last[1] < PERIOD_NS):
+        return  # a lost track repeats its last pose every frame: drawn once, when it is lost
     lg._tracks[msg.object_id] = (state, msg.stamp_ns)
     lg.time(msg.stamp_ns)
     p = pose4(msg.pose_base)[:3, 3]
