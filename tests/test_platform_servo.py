@@ -372,3 +372,32 @@ def test_client_heartbeat_deadman_stops_a_servo_whose_setpoints_go_on(start_serv
             w.wait(BaseState, lambda s: True, after=n + 5)
             assert stream.sent[-1] > stopped.stamp_ns  # still streaming: the setpoints did not keep it going
             assert not any(s.moving for s in w.since(BaseState, n))
+
+
+def test_sim_stage_servo_axes_independent_and_a_step_never_overshoots():
+    """In-process: one Ruckig per drive axis (a lateral step leaves the axial ramp alone) and the intercept
+    (a setpoint step is reached without passing it)."""
+    from services.sim.stage_servo import ServoFollower
+
+    def follower() -> ServoFollower:
+        return ServoFollower(np.zeros(3), SIM_STAGE.accel_mm_s2, SIM_STAGE.jerk_mm_s3, SIM_STAGE.servo_extrapolate_s,
+                             SIM_STAGE.servo_lookahead_s)
+
+    dt = 0.01
+    f, axial = follower(), []
+    for k in range(300):  # axis 0 ramps at 7 mm/s; at 1 s axis 1 steps 3 mm
+        t = k * dt
+        if k % 2 == 0:
+            f.set_target(np.array([7.0 * t, 3.0 if t >= 1.0 else 0.0, 0.0]), np.array([7.0, 0.0, 0.0]), 30.0)
+        f.step(dt)
+        if t >= 1.0:
+            axial.append(abs(f.pos[0] - 7.0 * (t + dt)))
+    assert max(axial) < 1e-3 and f.pos[1] == pytest.approx(3.0, abs=1e-3), (max(axial), f.pos)
+    for step in (0.2, 1.0, 3.0):
+        f, peak = follower(), 0.0
+        for k in range(300):
+            if k % 2 == 0:
+                f.set_target(np.array([0.0, 0.0, step]), np.zeros(3), 50.0)
+            f.step(dt)
+            peak = max(peak, f.pos[2])
+        assert peak <= step + 1e-9 and f.pos[2] == pytest.approx(step, abs=1e-6) and f.failures == 0

@@ -19,7 +19,7 @@ from .test_platform_controller import FakeStage
 
 P = PlatformParams()
 CYCLE = 1.0 / P.rate_hz
-HORIZON_S = 0.05 + 0.04  # the sim stage's servo_extrapolate_s + servo_lookahead_s (configs/sim.toml defaults)
+HORIZON_S = 0.05 + 0.06  # the sim stage's servo_extrapolate_s + servo_lookahead_s (configs/sim.toml defaults)
 
 
 def run(speed: float = 20.0, travel: float = 5.0, start: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> ServoRun:

@@ -72,7 +72,7 @@ class PlatformParams(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     servo_max_travel_mm: Annotated[float, msgspec.Meta(gt=0.0, le=100.0)] = 30.0
     # Toward a wall of its box the setpoint slows to (distance left) / servo_wall_s; at least the time the
     # stage controller moves a target on along its velocity ([sim.stage] servo_extrapolate_s + lookahead_s).
-    servo_wall_s: Annotated[float, msgspec.Meta(ge=0.01, le=1.0)] = 0.1
+    servo_wall_s: Annotated[float, msgspec.Meta(ge=0.01, le=1.0)] = 0.15
 
 
 class PlatformConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):

@@ -43,7 +43,7 @@ class StageParams(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     # (the host sends one per 20 ms cycle), then holds.
     servo_extrapolate_s: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.05
     # ... and each physics step plans to meet the target where it will be this much later (stage_servo.py).
-    servo_lookahead_s: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.04
+    servo_lookahead_s: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.06
 
     def limits(self) -> Limits:
         return Limits(self.accel_mm_s2, self.jerk_mm_s3, math.radians(self.yaw_rate_deg_s),
