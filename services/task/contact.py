@@ -237,7 +237,9 @@ class Loop:
             self.r.note(f"contact lost ({cmd.reason}): seeking again")
             self.reg = ForceRegulator(self.fc, sp.force_limit_n, t, cmd.depth_mm)
             self.phase = "seek"
-        depth, v_ax, done = cmd.depth_mm, cmd.velocity_mm_s, False
+        # The setpoint carries the mouth's velocity, not the law's: the platform and the stage move a setpoint
+        # on along its velocity, and the law's output jumps with every reading (docs/task-machine.md).
+        depth, v_ax, done = cmd.depth_mm, cmd.feedforward_mm_s, False
         if self.phase != "back":
             self._strokes(f, cmd, t, dt)
         if self.phase == "back":
