@@ -54,7 +54,7 @@ class Stage:
 
     def __init__(self, accel: float = 1000.0, jerk: float = 10000.0, speed: float = 30.0, dt: float = 0.01,
                  extrapolate_s: float = 0.05, lookahead_s: float = 0.04, tau_s: float = 0.0,
-                 lag_s: float = 0.0) -> None:
+                 lag_s: float = 0.0, per_axis: bool = False) -> None:
         self.otg = ruckig.Ruckig(3, dt)
         self.inp = ruckig.InputParameter(3)
         self.out = ruckig.OutputParameter(3)
@@ -62,6 +62,12 @@ class Stage:
         self.inp.max_jerk = [jerk] * 3
         self.inp.max_velocity = [speed] * 3
         self.inp.target_acceleration = [0.0] * 3
+        # per_axis: one single-axis Ruckig per drive (the sim's choice since its per-axis change), else one for all
+        self.per_axis = per_axis
+        self.axes = [(ruckig.Ruckig(1, dt), ruckig.InputParameter(1), ruckig.OutputParameter(1)) for _ in range(3)]
+        for _, inp, _ in self.axes:
+            inp.max_acceleration, inp.max_jerk, inp.max_velocity = [accel], [jerk], [speed]
+            inp.target_acceleration = [0.0]
         self.pos, self.vel, self.acc = np.zeros(3), np.zeros(3), np.zeros(3)
         self.target, self.target_vel, self.age, self.ex = np.zeros(3), np.zeros(3), 0.0, extrapolate_s
         self.speed, self.dt, self.tau_s, self.lag_s, self.lookahead = speed, dt, tau_s, lag_s, lookahead_s
@@ -84,6 +90,16 @@ class Stage:
         if self.tau_s > 0.0:  # velocity interface: the feed-forward plus a proportional pull onto the target
             inp.control_interface = ruckig.ControlInterface.Velocity
             inp.target_velocity = np.clip(vel + (goal - self.pos) / self.tau_s, -self.speed, self.speed).tolist()
+        elif self.per_axis:
+            aim = goal + self.target_vel * self.lookahead
+            for i, (otg, ai, ao) in enumerate(self.axes):
+                ai.current_position, ai.current_velocity = [self.pos[i]], [self.vel[i]]
+                ai.current_acceleration = [self.acc[i]]
+                ai.target_position, ai.target_velocity = [aim[i]], [vel[i]]
+                ai.minimum_duration = self.lookahead
+                otg.update(ai, ao)
+                self.pos[i], self.vel[i], self.acc[i] = ao.new_position[0], ao.new_velocity[0], ao.new_acceleration[0]
+            return
         else:
             inp.target_position = (goal + self.target_vel * self.lookahead).tolist()
             inp.target_velocity = vel.tolist()
@@ -128,9 +144,13 @@ class Loop:
     # What the task feeds MouthMotion: "track" (tool/track's pose taken back to its exposure), "raw" (the
     # exposure's detection, tool/detections).
     source: str = "track"
-    sync: bool = True  # the stage's Ruckig time-synchronises its axes (its default)
+    sync: bool = True  # (per_axis off) one Ruckig for the three axes time-synchronises them (its default)
     stage_tau_s: float = 0.0  # > 0: the stage follows with Ruckig's velocity interface (see Stage)
     stage_lag_s: float = 0.0  # > 0: round A's first-order stage instead of Ruckig
+    # The sim follower's intercept and one Ruckig per axis: configs/sim.toml's servo_lookahead_s and
+    # services/sim/stage_servo.py as HP reworks them this round (0.04 and one Ruckig for all at 49a7b9a).
+    stage_lookahead_s: float = 0.06
+    per_axis: bool = True
     physics_ms: int = 10  # the sim's physics step
     # The setpoint's axial velocity: "command" (the regulator's velocity) or "mouth" (the fed-forward mouth's)
     servo_velocity: str = "command"
@@ -142,7 +162,8 @@ class Loop:
         t0_ns = 1_000 * MS
         reg = ForceRegulator(cfg, self.limit_n, t0_ns - 20 * MS, 0.0)
         mm = MouthMotion(tcfg)
-        stage = Stage(tau_s=self.stage_tau_s, lag_s=self.stage_lag_s, dt=self.physics_ms * 1e-3)
+        stage = Stage(tau_s=self.stage_tau_s, lag_s=self.stage_lag_s, dt=self.physics_ms * 1e-3,
+                      lookahead_s=self.stage_lookahead_s, per_axis=self.per_axis)
         if not self.sync:
             stage.inp.synchronization = ruckig.Synchronization.No
         kf: ConstantVelocity | None = None

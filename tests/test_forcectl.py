@@ -299,3 +299,17 @@ def test_config_section_and_its_bounds() -> None:
         msgspec.convert({"lost_n": 0.4}, ForceControl)
     with pytest.raises(msgspec.ValidationError):
         msgspec.convert({"bandwidth_rad_s": -1.0}, ForceControl)
+
+
+def test_a_fast_rising_force_retracts_before_a_reading_reaches_the_limit() -> None:
+    """trend_horizon_s: a force climbing 20 N/s (a wall coming at the swab) is retracted from on the reading
+    that, with its rise over the horizon, reaches the limit; without it, only a reading at the limit does."""
+    rising = [0.0] * 3 + [0.8, 0.8, 1.2, 1.6, 1.85, 2.1]
+    on = _script(msgspec.structs.replace(ForceControl(), trend_horizon_s=0.05), rising)
+    off = _script(ForceControl(), rising)
+    k_on = next(i for i, c in enumerate(on) if c.decision is Decision.RETRACT)
+    k_off = next(i for i, c in enumerate(off) if c.decision is Decision.RETRACT)
+    assert rising[k_on] < 2.0 and "rising" in on[k_on].reason and k_off == len(rising) - 1 and k_on < k_off
+    steady = _script(msgspec.structs.replace(ForceControl(), trend_horizon_s=0.05),
+                     [0.0] * 3 + [0.8 + 0.05 * (-1) ** i for i in range(40)])
+    assert all(c.decision is not Decision.RETRACT for c in steady)  # noise is not a rise

@@ -140,8 +140,8 @@ def _loop(k: float, seed: int, estimator: str, flinch: bool = False, **plant: ob
 
 def test_soft_wall_held_with_the_estimated_mouth() -> None:
     """0.3 N/mm, the head 5 mm at 0.3 Hz on every axis, the mouth from the modelled track through MouthMotion,
-    the stage as the sim builds it: contact within 4 s, no retract, never at the limit; measured 93-98 % in
-    the window, RMS 0.27-0.30 N, peak 1.24-1.37 N (stiffer walls: docs/task-machine.md, not held)."""
+    the stage as the sim builds it: contact within 4 s, no retract, never at the limit; measured 96-100 % in
+    the window, RMS 0.23-0.24 N, peak 1.17-1.27 N (stiffer walls: docs/task-machine.md, not held)."""
     for seed in (1, 2, 3):
         s = _loop(0.3, seed, "mouthmotion")
         assert s["t_contact"] < 4.0 and not s["retract"] and s["regulated_s"] > 14.0, s
@@ -149,9 +149,9 @@ def test_soft_wall_held_with_the_estimated_mouth() -> None:
 
 
 @pytest.mark.parametrize("k", [0.3, 1.0, 3.0])
-def test_the_law_holds_every_wall_given_the_mouths_velocity_and_a_tracking_stage(k: float) -> None:
-    """What the regulator does with the true mouth velocity on a stage that tracks its setpoint (Ruckig's
-    velocity interface pulling onto the setpoint, 50 ms, axes independent): the targets at 0.3-3 N/mm."""
+def test_the_law_holds_every_wall_given_the_mouths_true_velocity(k: float) -> None:
+    """The regulator with the true mouth velocity, the same plant: the targets at 0.3-3 N/mm (measured
+    100 % in the window, RMS 0.06-0.09 N, peak 0.80-1.24 N). What is missing is the velocity, not the law."""
     for seed in (1, 2):
-        s = _loop(k, seed, "ideal", sync=False, stage_tau_s=0.05)
+        s = _loop(k, seed, "ideal")
         assert not s["retract"] and s["in_window"] >= 0.95 and s["rms"] <= 0.2 and s["peak"] < 1.5, s

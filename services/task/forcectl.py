@@ -61,6 +61,10 @@ class ForceControl(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     max_age_s: Annotated[float, msgspec.Meta(gt=0.0, le=1.0)] = 0.1
     retract_mm: Dist = 5.0
     retract_speed_mm_s: Speed = 20.0
+    # The force's own rise (least squares over the last 3 readings, rising only) extrapolated this far past
+    # the newest reading counts against the limit too: a wall coming at the swab (a flinch) is retracted from
+    # before a reading reaches the limit. 0: off (the readings and the commanded travel only).
+    trend_horizon_s: Delay = 0.0
 
     def __post_init__(self) -> None:
         if not self.lost_n < self.contact_n <= self.setpoint_n:
@@ -145,6 +149,7 @@ class ForceRegulator:
         # (t_ns, relative depth) of every command, as far back as a reading can be old.
         self._history: deque[tuple[int, float]] = deque([(start_ns, depth_mm)])
         self._track: deque[tuple[int, float]] = deque()  # (t_ns, tracked mouth velocity) for the acceleration
+        self._recent: deque[tuple[int, float]] = deque(maxlen=3)  # (stamp, force) of the last distinct readings
 
     def _rel_at(self, t_ns: int) -> float:
         """The relative depth commanded at t_ns (the last command at or before it)."""
@@ -244,6 +249,10 @@ class ForceRegulator:
         if pred >= self.limit_n:  # the commands already sent would cross the limit: back off now
             self._latch(Decision.RETRACT, f"predicted force {pred:.2f} N at or above the limit {self.limit_n} N")
             return self._law(reading, ff)
+        rising = self._trend(reading)
+        if rising >= self.limit_n:  # the wall comes at the swab faster than the law can follow
+            self._latch(Decision.RETRACT, f"force rising to {rising:.2f} N within {cfg.trend_horizon_s} s")
+            return self._law(reading, ff)
         if self.decision is Decision.SEEK:
             return ff + cfg.seek_speed_mm_s
         err = cfg.setpoint_n - pred
@@ -251,6 +260,18 @@ class ForceRegulator:
         self._prev_err = err
         ki = cfg.bandwidth_rad_s / k
         return ff + ki * err + cfg.proportional_s * ki * d_err
+
+    def _trend(self, reading: Reading) -> float:
+        """The newest reading plus its rise (least squares slope of the last 3, if rising) over the horizon."""
+        if not self._recent or self._recent[-1][0] != reading.stamp_ns:
+            self._recent.append((reading.stamp_ns, reading.force_n))
+        if self.cfg.trend_horizon_s <= 0.0 or len(self._recent) < 3:
+            return reading.force_n
+        ts = [(t - reading.stamp_ns) * 1e-9 for t, _ in self._recent]
+        tm, fm = sum(ts) / 3, sum(f for _, f in self._recent) / 3
+        sxx = sum((t - tm) ** 2 for t in ts)
+        slope = sum((t - tm) * (f - fm) for t, (_, f) in zip(ts, self._recent, strict=True)) / sxx if sxx else 0.0
+        return reading.force_n + max(0.0, slope) * self.cfg.trend_horizon_s
 
     def _fit_stiffness(self, reading: Reading, seen: float) -> None:
         # Only the climb from first contact (contact_n, well above the noise) counts: a noise reading above
