@@ -13,11 +13,13 @@ beside the targets and the issue's anchors to stdout, force-over-time plots of t
 
   .venv/bin/python bench/trial.py [--patients 50] [--seed 15] [--head-motion on|off] [--out bench/results/trial]
       [--set FILE.toml:TABLE.KEY=VALUE ...] [--plots 3] [--record] [--monitor] [--keep]
+  .venv/bin/python bench/trial.py --report bench/results/trial/trial.json   (the tables again, nothing run)
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shutil
 import sys
@@ -33,7 +35,15 @@ sys.path.insert(0, str(ROOT))  # this tree's services (and its services' process
 from benchutil import free_port  # noqa: E402
 from trial_metrics import Window, row  # noqa: E402
 from trial_patient import Patient, config_dir, draw, parse_set  # noqa: E402
-from trial_report import plot_worst, runs_table, summary, table, write_json, write_rows  # noqa: E402
+from trial_report import (  # noqa: E402
+    plot_worst,
+    runs_table,
+    stiffness_table,
+    summary,
+    table,
+    write_json,
+    write_rows,
+)
 
 DEFAULT_OUT = ROOT / "bench/results/trial"
 
@@ -104,6 +114,15 @@ def run_trial(patients: list[Patient], out: Path, head_motion: bool = True,
     return result
 
 
+def _print(res: dict[str, Any]) -> None:
+    s = summary(res["rows"])  # from the rows: a trial.json written before a summary field existed prints too
+    print(runs_table(res["rows"]))
+    print()
+    print(table(s, res["settings"]["window"]["limit_n"]))
+    print()
+    print(stiffness_table(s["by_stiffness"]))
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--patients", type=int, default=50, help="how many patients (default 50)")
@@ -119,7 +138,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--monitor", action="store_true", help="run the monitor too (to a .rrd in the temp dir)")
     ap.add_argument("--keep", action="store_true", help="keep every patient's configs and logs")
     ap.add_argument("--max-time", type=float, default=300.0, help="give up on a run after this many seconds")
+    ap.add_argument("--report", type=Path, metavar="TRIAL.json",
+                    help="print the tables of a finished trial, run nothing")
     a = ap.parse_args(argv)
+    if a.report is not None:
+        res = json.loads(a.report.read_text())
+        _print(res)
+        return 0
     try:
         extra = [parse_set(a.set)] if a.set else []
     except ValueError as exc:
@@ -128,9 +153,7 @@ def main(argv: list[str] | None = None) -> int:
     t = time.monotonic()
     res = run_trial(patients, a.out, a.head_motion == "on", extra, a.plots, a.record, a.monitor, a.keep,
                     a.max_time)
-    print(runs_table(res["rows"]))
-    print()
-    print(table(res["summary"], res["settings"]["window"]["limit_n"]))
+    _print(res)
     print(f"\n{len(patients)} patients in {time.monotonic() - t:.0f} s; rows in {a.out / 'trial.csv'} and "
           f"{a.out / 'trial.json'}" + (f"; plots {', '.join(res['plots'])}" if res["plots"] else ""))
     return 0

@@ -59,6 +59,7 @@ def summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
         "time_median_s": statistics.median(times) if times else None, "time_max_s": max(times, default=None),
         "track_p95_median_mm": statistics.median(track) if track else None,
         "patient_wall_median_s": statistics.median(r["wall_s"] + r["stack_up_s"] for r in rows) if rows else None,
+        "by_stiffness": by_stiffness(rows),
     }
 
 
@@ -98,6 +99,34 @@ def runs_table(rows: list[dict[str, Any]]) -> str:
                 _f(r["rms_error_n"], ".3f"), _f(r["peak_force_n"]), _f(r["track_p95_mm"]))
         out.append(" ".join(f"{v:>12}" for v in vals))
     return "\n".join(out)
+
+
+STIFFNESS_BINS = ((0.3, 1.0), (1.0, 2.0), (2.0, 3.0))  # N/mm: soft, middle, stiff walls
+
+
+def by_stiffness(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Success, in-window share (pooled), worst RMS and peak per wall-stiffness bin: where the regulation holds."""
+    out = []
+    for lo, hi in STIFFNESS_BINS:
+        rs = [r for r in rows if lo <= r["stiffness_n_per_mm"] < hi or (hi == STIFFNESS_BINS[-1][1]
+                                                                         and r["stiffness_n_per_mm"] == hi)]
+        c = [r for r in rs if r["in_window_pct"] is not None]
+        tot = sum(r["contact_s"] for r in c)
+        out.append({"k_n_per_mm": [lo, hi], "patients": len(rs), "success": sum(r["outcome"] == "success" for r in rs),
+                    "in_window_pooled_pct": sum(r["contact_s"] * r["in_window_pct"] for r in c) / tot if tot else None,
+                    "rms_max_n": max((r["rms_error_n"] for r in c), default=None),
+                    "peak_max_n": max((r["peak_force_n"] for r in rs), default=None)})
+    return out
+
+
+def stiffness_table(bins: list[dict[str, Any]]) -> str:
+    lines = ["| wall k (N/mm) | patients | success | in window (pooled) | worst RMS | highest peak |",
+             "|---|---|---|---|---|---|"]
+    for b in bins:
+        lo, hi = b["k_n_per_mm"]
+        lines.append(f"| {lo:g}-{hi:g} | {b['patients']} | {b['success']} | {_f(b['in_window_pooled_pct'], '.1f')} % | "
+                     f"{_f(b['rms_max_n'], '.3f')} N | {_f(b['peak_max_n'])} N |")
+    return "\n".join(lines)
 
 
 def badness(r: dict[str, Any]) -> tuple[int, float, float]:
