@@ -67,3 +67,50 @@ def test_regulated_sampling_on_a_moving_patient_end_to_end(tmp_path: Path, movin
     assert watch.states[-1].state == S.DONE, watch.last_error()
     assert loop and max(contact) < 2.0
     assert after == at_sample, worlds[-1].last_collision
+
+
+def test_a_recorded_regulated_run_replays_the_same_decisions(tmp_path: Path, start_service, session):
+    """A regulated run on a still patient, recorded (the runner's inputs, tool/track included, and outputs),
+    then replayed in lockstep into a fresh runner: the same transitions, commands and notes (the loop's own
+    account of the strokes included, floats and all)."""
+    from services.common.bus import BusConfig, open_session
+    from services.record.lockstep import Lockstep
+    from services.record.reader import read_recording
+    from services.record.recorder import Recorder
+
+    from .conftest import free_port
+    from .data.make_sessions import END, KEYS, SLOW_MOTORS
+    from .stack_util import Watch, up
+
+    over = {"procedure.toml": MOVING["procedure.toml"], "sim.toml": {"sim": {"patient": {"wall": {"enabled": True}}}}}
+    out = tmp_path / "regulated.mcap"
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    st = up(config_dir(tmp_path / "rec", SLOW_MOTORS, over,
+                       services=["sim", "platform", "kinematics", "motors", "vision", "task"]), ep, tmp_path / "logs")
+    rec_session = open_session(BusConfig(connect=[ep]))
+    keys = Keys("swab")
+    watch = Watch(rec_session, keys)
+    try:
+        with Recorder(rec_session, out, keys=[keys._k(k) for k in [*KEYS, "tool/track"]]):
+            start_run(rec_session, keys)
+            watch.wait(lambda: watch.reached(S.PREFLIGHT) and watch.transitions()[-1] in ("done", "idle", "fault")
+                       and watch.states[-1].state in END, 240, "the run to end")
+    finally:
+        watch.close()
+        rec_session.close()
+        st.stop()
+    assert watch.transitions()[-1] == "done", watch.last_error()
+    rec = read_recording(out)
+    assert rec.ok, rec.errors
+    cfg = config_dir(tmp_path / "replay", over,
+                     {"task.toml": {"task": {"clock": "sim", "future_s": 10.0, "stop_ack_s": 5.0}}})
+    start_service("kinematics", cfg / "kinematics.toml")
+    task = start_service("task", cfg / "task.toml")
+    # Paced (1x): a fast lockstep replay sends the inputs as fast as it can, and the message clock then ran
+    # 0.5 s past the newest force reading during the servo (the loop's staleness check retracted).
+    res = Lockstep(rec, session, speed=1.0, fast=False).run()
+    assert not res.mismatches, "\n".join(res.mismatches[:10]) + task.output()[-3000:]
+    assert res.barriers == len(res.recorded) > 20
+    loop = [e.reason for e in res.replayed if e.kind == "note" and (e.reason or "").startswith("regulated strokes")]
+    assert loop == [e.reason for e in res.recorded if e.kind == "note" and (e.reason or "").startswith("regulated")]
+    assert loop, "no regulated sampling in the replay"
