@@ -12,13 +12,14 @@ setpoint and peak, the bite block's tracking error. Rows go to OUT/trial.csv and
 beside the targets and the issue's anchors to stdout, force-over-time plots of the worst runs to OUT/*.png.
 
   .venv/bin/python bench/trial.py [--patients 50] [--seed 15] [--head-motion on|off] [--out bench/results/trial]
-      [--set FILE.toml:TABLE.KEY=VALUE ...] [--plots 3] [--record] [--monitor] [--keep]
+      [--set FILE.toml:TABLE.KEY=VALUE ...] [--plots 3] [--record] [--monitor] [--keep] [--raw]
   .venv/bin/python bench/trial.py --report bench/results/trial/trial.json   (the tables again, nothing run)
 """
 
 from __future__ import annotations
 
 import argparse
+import gzip
 import json
 import os
 import shutil
@@ -67,7 +68,8 @@ def _trace(data: dict[str, Any]) -> dict[str, Any]:
 
 def run_trial(patients: list[Patient], out: Path, head_motion: bool = True,
               extra: list[dict[str, dict[str, Any]]] | None = None, plots: int = 3, record: bool = False,
-              monitor: bool = False, keep: bool = False, max_time_s: float = 300.0) -> dict[str, Any]:
+              monitor: bool = False, keep: bool = False, max_time_s: float = 300.0, raw: bool = False
+              ) -> dict[str, Any]:
     """Every patient in turn; returns the result written to OUT/trial.json (rows, summary, settings)."""
     from trial_run import run_patient
 
@@ -96,6 +98,9 @@ def run_trial(patients: list[Patient], out: Path, head_motion: bool = True,
         r["exit_codes_ok"] = all(c == 0 for c in data["exit_codes"].values())
         rows.append(r)
         traces[p.name] = _trace(data)
+        if raw:  # everything collected, for a closer look (a few MB a patient)
+            with gzip.open(out / f"{p.name}.raw.json.gz", "wt") as f:
+                json.dump(data, f)
         print(f"  {p.name}: {r['outcome']} ({r['end_state']}) in {time.monotonic() - t:.0f} s wall, procedure "
               f"{r['procedure_s'] or 0:.1f} s, k {p.stiffness_n_per_mm:.2f} N/mm, peak {r['peak_force_n']:.2f} N"
               + (f", {r['error'][:100]}" if r["outcome"] != "success" else ""), file=sys.stderr, flush=True)
@@ -137,6 +142,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--record", action="store_true", help="record each run to OUT/<patient>.mcap")
     ap.add_argument("--monitor", action="store_true", help="run the monitor too (to a .rrd in the temp dir)")
     ap.add_argument("--keep", action="store_true", help="keep every patient's configs and logs")
+    ap.add_argument("--raw", action="store_true",
+                    help="write what each run left on the bus to OUT/<patient>.raw.json.gz")
     ap.add_argument("--max-time", type=float, default=300.0, help="give up on a run after this many seconds")
     ap.add_argument("--report", type=Path, metavar="TRIAL.json",
                     help="print the tables of a finished trial, run nothing")
@@ -152,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
     patients = [draw(a.seed, i) for i in range(a.first, a.first + a.patients)]
     t = time.monotonic()
     res = run_trial(patients, a.out, a.head_motion == "on", extra, a.plots, a.record, a.monitor, a.keep,
-                    a.max_time)
+                    a.max_time, a.raw)
     _print(res)
     print(f"\n{len(patients)} patients in {time.monotonic() - t:.0f} s; rows in {a.out / 'trial.csv'} and "
           f"{a.out / 'trial.json'}" + (f"; plots {', '.join(res['plots'])}" if res["plots"] else ""))

@@ -88,6 +88,19 @@ def peak_throat(world: list[dict[str, Any]]) -> float:
     return max((r["force_n"] for r in world if r["contact"] == THROAT), default=0.0)
 
 
+def state_at(tr: list[tuple[int, str, str]], t_ns: int) -> str | None:
+    """The runner's state at `t_ns`: the destination of the last transition before it."""
+    return next((d for t, d, _ in reversed(tr) if t <= t_ns), None)
+
+
+def peak_in(world: list[dict[str, Any]], tr: list[tuple[int, str, str]]) -> str | None:
+    """Where the run's peak throat force happened (e.g. `sample`, or `fault` after the stop)."""
+    rows = [r for r in world if r["contact"] == THROAT]
+    if not rows:
+        return None
+    return state_at(tr, max(rows, key=lambda r: r["force_n"])["t_ns"])
+
+
 def tracking_error(world: list[dict[str, Any]], tracks: list[dict[str, Any]], span: tuple[int, int] | None
                    ) -> dict[str, Any]:
     """The bite block's track (state `tracking`) against the true marker in the robot base frame at the track's
@@ -160,7 +173,7 @@ def row(data: dict[str, Any], w: Window) -> dict[str, Any]:
         "outcome": outcome(end, data["ending"], peak, w, swab, in_mouth), "end_state": end,
         "error": errors[-1] if errors else (tr[-1][2] if tr and end != "done" else ""),
         "procedure_s": total, "stack_up_s": data["up_s"], "wall_s": data["wall_s"],
-        "peak_force_n": peak, "peak_measured_n": max(meas, default=None),
+        "peak_force_n": peak, "peak_in": peak_in(world, tr), "peak_measured_n": max(meas, default=None),
         "sim_contact_s": swab["contact_s"] if swab else None, "sim_sampled": bool(swab and swab["sampled"]),
         "swab_status": swab["status"] if swab else None, "tube": swab["tube"] if swab else None,
         "decode_errors": data["decode_errors"],

@@ -91,12 +91,12 @@ def table(s: dict[str, Any], limit_n: float) -> str:
 
 def runs_table(rows: list[dict[str, Any]]) -> str:
     head = ("patient", "outcome", "k N/mm", "seal fails", "time s", "contact s", "in window %", "RMS N", "peak N",
-            "track p95 mm")
+            "peak in", "track p95 mm")
     out = [" ".join(f"{h:>12}" for h in head)]
     for r in rows:
         vals = (r["patient"], r["outcome"], _f(r["stiffness_n_per_mm"]), str(r["seal_failures"]),
                 _f(r["procedure_s"], ".1f"), _f(r["contact_s"], ".1f"), _f(r["in_window_pct"], ".1f"),
-                _f(r["rms_error_n"], ".3f"), _f(r["peak_force_n"]), _f(r["track_p95_mm"]))
+                _f(r["rms_error_n"], ".3f"), _f(r["peak_force_n"]), r.get("peak_in") or "-", _f(r["track_p95_mm"]))
         out.append(" ".join(f"{v:>12}" for v in vals))
     return "\n".join(out)
 
@@ -161,7 +161,7 @@ def plot_worst(rows: list[dict[str, Any]], traces: dict[str, dict[str, Any]], w:
         for t, d in tr.get("transitions", []):
             ax.axvline((t - t0) * 1e-9, color="grey", lw=0.6, ls=":")
             ax.annotate(d, ((t - t0) * 1e-9, 1.0), xycoords=("data", "axes fraction"), fontsize=7, rotation=90,
-                        va="top", ha="right", color="grey")
+                        va="top", ha="right", color="grey", annotation_clip=True)
         touch = [(t - t0) * 1e-9 for t, f, c in tr["world"] if c == THROAT and f > 0.0]
         if touch:  # the contact and a little around it (a run's seek, dwell and withdrawal take ~30 s)
             ax.set_xlim(max(0.0, touch[0] - 1.5), touch[-1] + 1.5)

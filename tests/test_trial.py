@@ -15,7 +15,7 @@ from .conftest import ROOT
 from .stack_util import FAST
 
 sys.path.insert(0, str(ROOT / "bench"))
-from trial_metrics import Window, force_stats, outcome
+from trial_metrics import Window, force_stats, outcome, peak_in
 from trial_patient import STIFFNESS_N_PER_MM, draw
 
 W = Window(force_min_n=0.3, force_max_n=1.5, limit_n=2.0, setpoint_n=0.8)
@@ -51,6 +51,8 @@ def test_force_statistics_and_outcomes():
     assert s["contact_s"] == pytest.approx(2.5)
     assert s["in_window_pct"] == pytest.approx(80.0)
     assert s["rms_error_n"] == pytest.approx((0.8**2 * 0.5 / 2.5) ** 0.5)
+    tr = [(0, "sample", ""), (2_900_000_000, "fault", "over-force")]  # the 1.6 N part comes after the fault
+    assert peak_in(world, tr) == "fault" and peak_in(world[:100], tr) == "sample"
     swab = {"sampled": True, "tube": "t1"}
     assert outcome("done", "ended", 1.6, W, swab, False) == "success"
     assert outcome("done", "ended", 2.0, W, swab, False) == "over_force"
