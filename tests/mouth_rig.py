@@ -135,7 +135,8 @@ class Loop:
     jitter_s: float = 0.003
     camera_noise_mm: float = 0.3
     track_latency_s: tuple[float, float] = (0.04, 0.07)
-    # "mouthmotion"; "ideal": the true mouth; "track": the tool head's velocity as it is (round A's finding)
+    # "mouthmotion"; "ideal": the true mouth; "track": the tool head's velocity as it is (round A's finding);
+    # "none": no track at all (the stack at depth: the tip camera has lost the bite block's marker)
     estimator: str = "mouthmotion"
     seed: int = 0
     duration_s: float = 20.0
@@ -242,6 +243,8 @@ class Loop:
                     v_ax = float(true_v[0])
                 elif self.estimator == "track":
                     v_ax = last_track + float(stage.vel[0])  # the base-frame track plus the stage's motion
+                elif self.estimator == "none":
+                    est, v_ax = None, None
                 else:
                     v_ax = None if est is None else est[1][0]
                 cmd = reg.step(t0_ns + t_ns, reading, v_ax)
@@ -254,7 +257,8 @@ class Loop:
                     vel = np.array([ax, v[1], v[2]])
                 else:
                     tgt = np.array([cmd.depth_mm, stage.pos[1], stage.pos[2]])
-                    vel = np.array([cmd.velocity_mm_s, 0.0, 0.0])
+                    ax = cmd.velocity_mm_s if self.servo_velocity == "command" else cmd.feedforward_mm_s
+                    vel = np.array([ax, 0.0, 0.0])
                 rows["lat_err"].append(float(np.linalg.norm(stage.pos[1:] - true_p[1:])))
                 rows["fm"].append(reading.force_n)
                 rows.setdefault("ct", []).append(t)

@@ -130,12 +130,16 @@ def test_velocity_is_smoother_than_the_tool_heads_track(source: str) -> None:
         assert v < 0.9 * track_v and v < 2.4 and p < 0.35, (v, p, track_v)
 
 
-def _loop(k: float, seed: int, estimator: str, flinch: bool = False, **plant: object) -> dict[str, float]:
+def _loop(k: float, seed: int, estimator: str, flinch: bool = False, design: float | None = None,
+          **plant: object) -> dict[str, float]:
     cfg = _config()
+    fc = cfg.sample.force_control
+    if design is not None:  # fixed gains for a stiffer wall than the population's (the stress sweep)
+        fc = msgspec.structs.replace(fc, design_stiffness_n_per_mm=design, min_stiffness_n_per_mm=design)
     head = Head(flinches=FLINCHES if flinch else [], phase_rad=(seed, 2.0 * seed, 3.0 * seed))
     loop = Loop(head, stiffness_n_per_mm=k, seed=seed, estimator=estimator, lead_s=0.0, servo_velocity="mouth",
                 **plant)  # type: ignore[arg-type]
-    return stats(loop.run(cfg.sample.force_control, cfg.sample.tracking))
+    return stats(loop.run(fc, cfg.sample.tracking))
 
 
 def test_soft_wall_held_with_the_estimated_mouth() -> None:
@@ -151,7 +155,26 @@ def test_soft_wall_held_with_the_estimated_mouth() -> None:
 @pytest.mark.parametrize("k", [0.3, 1.0, 3.0])
 def test_the_law_holds_every_wall_given_the_mouths_true_velocity(k: float) -> None:
     """The regulator with the true mouth velocity, the same plant: the targets at 0.3-3 N/mm (measured
-    100 % in the window, RMS 0.06-0.09 N, peak 0.80-1.24 N). What is missing is the velocity, not the law."""
+    100 % in the window, RMS 0.06-0.09 N, peak 0.80-1.24 N). What is missing is the velocity, not the law.
+    3 N/mm is above the population's design stiffness (1 N/mm): held with gains designed for it; with the
+    default gains (too high for it) it retracts, and the retract's back-off keeps it below the limit."""
     for seed in (1, 2):
-        s = _loop(k, seed, "ideal")
+        s = _loop(k, seed, "ideal", design=3.0 if k > 1.0 else None)
         assert not s["retract"] and s["in_window"] >= 0.95 and s["rms"] <= 0.2 and s["peak"] < 1.5, s
+        if k > 1.0:
+            assert _loop(k, seed, "ideal")["peak"] < 2.0
+
+
+@pytest.mark.parametrize("k", [0.1, 0.3, 1.0])
+def test_no_track_at_depth_scheduled_gains_and_a_safe_retract(k: float) -> None:
+    """The stack's case: the tip camera has lost the marker, so no feed-forward; the head moves 5 mm at 0.3 Hz
+    on every axis (9.4 mm/s along the axis). Gains on the fit's upper bound in [0.5, 1] N/mm with a second
+    integrator: measured (seeds 1-6) 0.1 N/mm 99-100 % in the window, RMS 0.24-0.27 N, peak <= 1.28 N;
+    0.3 N/mm 57-98 %, RMS 0.31-0.54 N, one seed of six retracts (a predicted force on the fit's high
+    stiffness); 1 N/mm mostly retracts (the stage's delay: ~60 ms at 9.4 mm/s is 0.6 N there). Every retract
+    backs off at once (18 mm at 30 mm/s): the true force never reaches the 2 N limit."""
+    for seed in (1, 2, 3):
+        s = _loop(k, seed, "none")
+        assert s["peak"] < 2.0, s
+        if k <= 0.1:
+            assert not s["retract"] and s["in_window"] >= 0.95 and s["rms"] <= 0.3, s

@@ -274,9 +274,10 @@ def test_silent_force_readings_retract_as_an_over_force(tmp_path: Path):
 
 
 def test_lost_contact_seeks_once_again_then_aborts(tmp_path: Path):
-    """The wall recedes 4 mm: contact lost, one re-seek finds it, the run completes. It recedes 40 mm: the
-    re-seek finds nothing within its travel, the run aborts (withdrawn, homed)."""
-    for shift, done in ((4.0, True), (40.0, False)):
+    """The wall recedes 10 mm (4 mm the loop now follows within lost_after_s): contact lost, one re-seek finds
+    it, the run completes. It recedes 40 mm: the re-seek finds nothing within its travel, the run aborts
+    (withdrawn, homed)."""
+    for shift, done in ((10.0, True), (40.0, False)):
         def recede(r: Any, st: FakeStation, ss: ServoStation, shift: float = shift) -> None:
             if in_contact(r, ss, 80):
                 ss.wall_shift_mm = shift

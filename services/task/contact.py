@@ -17,82 +17,20 @@ from typing import Any
 import numpy as np
 
 from services.interfaces.platform import BaseCmd, BaseEventKind, BaseReply, BaseRequest, BaseServo
-from services.interfaces.toolhead import TrackState
 
 from . import moves as mv
 from .context import RunContext
 from .forcectl import Decision, ForceRegulator, Reading
 from .guarded import guarded_path
-from .mouthmotion import MouthMotion
+from .mouthmotion import MouthFeed
 from .ops import Publish, Query, Step, StepFailed, Until, Wait
-from .world import History, Scan, World
+from .world import Scan, World
 
 log = logging.getLogger(__name__)
 
 TRACK = frozenset({"track"})  # the on-demand feed the loop reads (inputs.ON_DEMAND)
-
-
-def offset_at(hist: History, stamp_ns: int, station: str) -> np.ndarray | None:
-    """The stage offset at `stamp_ns` from base/state: linear between the states around it (the newest
-    when it is later than all, the oldest kept when earlier); None without a state at `station`."""
-    later = None
-    for i in range(len(hist) - 1, -1, -1):
-        s = hist[i]
-        if s.station != station:
-            continue
-        if s.stamp_ns <= stamp_ns:
-            o = np.asarray(s.offset_mm, dtype=float)
-            if later is None or later.stamp_ns == s.stamp_ns:
-                return o
-            f = (stamp_ns - s.stamp_ns) / (later.stamp_ns - s.stamp_ns)
-            return o + f * (np.asarray(later.offset_mm, dtype=float) - o)
-        later = s
-    return None if later is None else np.asarray(later.offset_mm, dtype=float)
-
-
-class MouthFeed:
-    """The tracked bite block in the station frame, fed to MouthMotion in order, up to each cycle's time.
-
-    A cycle at stamp t takes the tracks published by t - track_margin_s: which ones depends on stamps only
-    (tracks come from one publisher, in order), not on when they arrived against the force readings. Each
-    track's pose is taken back to its exposure (the tool head predicted it to its publish time with its own
-    velocity) and moved by the stage offset at that exposure (base/state): the station-frame position."""
-
-    def __init__(self, r: RunContext, since_ns: int) -> None:
-        sp = r.params.sample
-        assert r.mouth is not None
-        self.motion = MouthMotion(sp.tracking)
-        self.object_id, self.station = sp.object_id, r.mouth.station
-        self.margin_ns = round(sp.servo.track_margin_s * 1e9)
-        self.since_ns = since_ns
-        self.lost = False  # the newest track taken says `lost`
-        self.used = 0
-        self._seen = 0
-
-    def estimate(self, w: World, t_ns: int) -> tuple[np.ndarray, np.ndarray] | None:
-        cutoff = t_ns - self.margin_ns
-        for n, tr in w.track_hist.after(self._seen):
-            if tr.stamp_ns > cutoff:
-                break
-            self._seen = n
-            if tr.object_id != self.object_id or tr.stamp_ns < self.since_ns:
-                continue
-            if tr.state == TrackState.LOST:
-                if not self.lost:
-                    self.motion.reset()
-                self.lost = True
-                continue
-            self.lost = False
-            off = offset_at(w.base_hist, tr.measured_stamp_ns, self.station)
-            if off is None:
-                continue
-            h = (tr.stamp_ns - tr.measured_stamp_ns) * 1e-9
-            p = np.array([tr.pose_base[3], tr.pose_base[7], tr.pose_base[11]]) - np.asarray(tr.velocity_mm_s) * h
-            q = p + off
-            if self.motion.update(tr.measured_stamp_ns, (float(q[0]), float(q[1]), float(q[2]))):
-                self.used += 1
-        est = None if self.lost else self.motion.estimate(t_ns)
-        return None if est is None else (np.asarray(est[0]), np.asarray(est[1]))
+# After the escape's setpoint reached the retract depth, the stage (about 60-100 ms behind) gets this long to get there.
+ESCAPE_WAIT_S = 0.3
 
 
 def servo_done(w: World, cmd_id: str) -> Any:
@@ -122,6 +60,7 @@ def sample_regulated(r: RunContext) -> Step:
     r.entered = True  # from here on, any abort or fault first withdraws along the mouth axis
     axis = r.mouth.axis
     fast = sp.approach_mm + sp.nominal_depth_mm - sv.seek_mm
+    since = r.mark  # the mouth is tracked from the insertion's start
     hit = yield from guarded_path(r, mv.along(axis, [(fast, mo.base_speed_mm_s)]), "force_hist",
                                   lambda f: f.force_n >= fc.contact_n, "first contact", feeds=TRACK)
     if hit is not None:
@@ -133,14 +72,14 @@ def sample_regulated(r: RunContext) -> Step:
     mv.apply_base_reply(r, rep, "servo", motion=False)
     if rep.result != "accepted":
         raise StepFailed("base_interrupted", f"base servo answered {rep.result}")
-    loop = Loop(r, req.id)
+    loop = Loop(r, req.id, since)
     yield from loop.run()
 
 
 class Loop:
     """One servo motion: regulate, stroke, back off; fails the step on any decision that ends it."""
 
-    def __init__(self, r: RunContext, cmd_id: str) -> None:
+    def __init__(self, r: RunContext, cmd_id: str, since_ns: int) -> None:
         assert r.mouth is not None
         self.r, self.cmd_id, self.sp = r, cmd_id, r.params.sample
         self.fc, self.sv = self.sp.force_control, self.sp.servo
@@ -150,20 +89,25 @@ class Loop:
         self.depth0 = float(self.axis @ (r.base_offset - self.home))  # axial, where the servo starts
         self.lat = lateral(self.axis, r.base_offset - self.home)  # the lateral setpoint, from the axis
         self.reg = ForceRegulator(self.fc, self.sp.force_limit_n, self.t0, 0.0)
-        self.feed = MouthFeed(r, self.t0 - round(0.5e9))
+        # From the insertion's start: the tip camera loses the bite block's marker ~80 mm past the entry, before
+        # the servo starts (the tracks of the last 0.5 s before it are coasting or lost, none usable).
+        self.feed = MouthFeed(r, since_ns)
         self.ref = r.mouth_seen_mm
         self.d = np.zeros(3)  # the mouth's displacement from where it was located (held while not tracked)
         u = np.cross(self.axis, [0.0, 0.0, 1.0]) if abs(self.axis[2]) < 0.9 else np.cross(self.axis, [1.0, 0, 0])
         self.stroke_dir = u / np.linalg.norm(u)
         self.reseeks, self.held_s = 0, 0.0
         self.hold_since: int | None = None  # since when no usable track (the lateral setpoint held)
-        self.phase = "seek"  # seek (and regulate up to the setpoint), strokes, back
+        self.phase = "seek"  # seek (and regulate up to the setpoint), strokes, back; escape (the retract)
         self.contact_ns: int | None = None
         self.stroke, self.stroke_mm, self.dwell_s = 0, 0.0, 0.0
         self.back_rel: float | None = None  # the back-off's depth relative to the mouth, and its goal
         self.back_to = 0.0
         self._depth = 0.0  # the axial setpoint of the last cycle, from where the servo started
         self.stats: list[float] = []  # the readings during the strokes
+        self.why = ""  # the regulator's retract reason (phase "escape")
+        self.escape_ns: int | None = None
+        self.there_ns: int | None = None  # when the escape's setpoint reached the regulator's retract depth
 
     def run(self) -> Step:
         r, fc = self.r, self.fc
@@ -204,6 +148,10 @@ class Loop:
         yield from mv.base(r, "stop", motion=False)
         ev = yield Until(lambda w: servo_done(w, self.cmd_id), r.params.timeouts.query_s, "the servo's end")
         mv.mark(r, ev.stamp_ns)
+        if self.phase == "escape":
+            back = float(self.axis @ (self.r.base_offset - self.home)) - self.depth0 - self.reg.start_rel_mm
+            raise StepFailed("over_force", f"force loop retract: {self.why} (backed off on the servo; the stage "
+                             f"{-back:.1f} mm short of where the servo started)")
 
     def cycle(self, f: Any, dt: float) -> tuple[np.ndarray, np.ndarray, bool]:
         """One reading: the setpoint (stage offset), its velocity, and whether the back-off is complete."""
@@ -212,11 +160,13 @@ class Loop:
         if est is None:
             if self.hold_since is None:
                 self.hold_since = t
+                if self.feed.last is not None and self.ref is not None and not self.d.any():
+                    self.d = self.feed.last - self.ref  # held where the mouth was last seen
                 self.r.note(f"no usable track of {sp.object_id}: holding the lateral setpoint (at most "
-                            f"{sv.track_hold_s:g} s)")
+                            f"{sv.track_hold_s:g} s; {self.feed.why()})")
             elif (t - self.hold_since) * 1e-9 > sv.track_hold_s:
                 raise StepFailed("track_lost", f"no usable track of {sp.object_id} for {sv.track_hold_s:g} s "
-                                 f"({self.feed.used} tracked positions used; [vision.tracking] enabled?)")
+                                 f"({self.feed.why()})")
             ff = None
         else:
             if self.hold_since is not None:
@@ -228,8 +178,15 @@ class Loop:
             self.d = pos - self.ref
             ff = float(axis @ v)
         cmd = self.reg.step(t, Reading(t, float(f.force_n)), ff)
-        if cmd.decision is Decision.RETRACT and self.phase != "back":
-            raise StepFailed("over_force", f"force loop retract: {cmd.reason}")
+        # (While backing off after the strokes the regulator's own depth is not the setpoint: only the readings.)
+        if cmd.decision is Decision.RETRACT and self.phase not in ("escape", "back"):
+            # Back off at once on the servo itself (the regulator's retract: retract_mm at retract_speed_mm_s,
+            # faster than the head comes), then stop and take the over-force path (docs/safety.md).
+            self.phase, self.why, self.escape_ns = "escape", cmd.reason, t
+            self.r.note(f"force loop retract: {cmd.reason}; backing off {self.fc.retract_mm:g} mm at "
+                        f"{self.fc.retract_speed_mm_s:g} mm/s on the servo")
+        if self.phase == "escape":
+            return self._escape(cmd, t, dt)
         if cmd.decision is Decision.LOST_CONTACT and self.phase != "back":
             if self.reseeks:
                 raise StepFailed("lost_contact", f"contact lost again after a re-seek: {cmd.reason}")
@@ -266,6 +223,19 @@ class Loop:
         v_lat = move / dt if dt > 0 else np.zeros(3)
         target = self.home + axis * (self.depth0 + depth) + self.lat
         return target, axis * v_ax + v_lat, done
+
+    def _escape(self, cmd: Any, t: int, dt: float) -> tuple[np.ndarray, np.ndarray, bool]:
+        """The retract's back-off: the regulator's depth (latched RETRACT) at its velocity, lateral held; over once
+        the stage is there (or escape_wait_s after the setpoint got there: the stage's own lag)."""
+        axis = self.axis
+        self._depth = cmd.depth_mm
+        target = self.home + axis * (self.depth0 + cmd.depth_mm) + self.lat
+        there = self.reg.depth_mm - self.reg.mouth_mm <= self.reg.retract_to_mm + 1e-6
+        if there and self.there_ns is None:
+            self.there_ns = t
+        measured = float(axis @ (self.r.base_offset - target))
+        done = self.there_ns is not None and (measured <= 0.5 or (t - self.there_ns) * 1e-9 >= ESCAPE_WAIT_S)
+        return target, axis * cmd.velocity_mm_s, done
 
     def _strokes(self, f: Any, cmd: Any, t: int, dt: float) -> None:
         """Start the strokes once regulated at the setpoint; count each stroke's dwell while in contact."""

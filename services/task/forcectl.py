@@ -40,6 +40,9 @@ class ForceControl(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     bandwidth_rad_s: Annotated[float, msgspec.Meta(gt=0.0, le=50.0)] = 12.0
     # Proportional part, as a fraction of the integral gain's 1/bandwidth (a lead that damps the delayed loop).
     proportional_s: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.03
+    # A second integrator's corner (rad/s; 0: off): v += Ki * this * integral of the error (a type 2 loop: a wall
+    # moving at a steady speed leaves no steady force error, with no tracked mouth velocity).
+    second_integral_rad_s: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] = 0.0
     # The share of the tracked mouth velocity fed forward (1: follow the mouth exactly).
     feedforward: Annotated[float, msgspec.Meta(ge=0.0, le=1.5)] = 1.0
     max_feedforward_mm_s: Speed = 25.0
@@ -107,10 +110,8 @@ class Command:
     decision: Decision
     reason: str
     predicted_n: float  # the force expected once every command sent is seen (the regulated value)
-    # The fed-forward mouth velocity of this cycle (mm/s): the velocity a servo setpoint should carry. The
-    # platform and the sim stage move a setpoint on along its velocity until the next one; along the mouth's
-    # (smooth) velocity that is right, along velocity_mm_s (the law's output, which jumps with every force
-    # reading) it overshoots each correction (docs/task-machine.md "Force regulation").
+    # The fed-forward mouth velocity of this cycle (mm/s): what a servo setpoint should carry (the platform moves
+    # a setpoint on along it; along the law's jumpy velocity_mm_s it overshoots: docs/task-machine.md).
     feedforward_mm_s: float = 0.0
 
 
@@ -138,9 +139,9 @@ class ForceRegulator:
         self.start_rel_mm = depth_mm
         self.contact_rel_mm: float | None = None
         self.decision = Decision.SEEK
-        self.reason = ""
-        self.retract_to_mm = 0.0
+        self.reason, self.retract_to_mm = "", 0.0
         self._prev_err: float | None = None
+        self._ierr = 0.0  # the error's integral (N s) for second_integral_rad_s, while regulating
         self._low_since_ns: int | None = None
         self._last_stamp_ns: int | None = None
         self._last_pred = 0.0
@@ -259,7 +260,9 @@ class ForceRegulator:
         d_err = 0.0 if self._prev_err is None else (err - self._prev_err) / self.dt_s
         self._prev_err = err
         ki = cfg.bandwidth_rad_s / k
-        return ff + ki * err + cfg.proportional_s * ki * d_err
+        if (si := cfg.second_integral_rad_s) > 0.0:  # its share bounded by the speed limit (anti-windup)
+            self._ierr = max(-(cap := cfg.max_speed_mm_s / (ki * si)), min(cap, self._ierr + err * self.dt_s))
+        return ff + ki * (err + cfg.second_integral_rad_s * self._ierr) + cfg.proportional_s * ki * d_err
 
     def _trend(self, reading: Reading) -> float:
         """The newest reading plus its rise (least squares slope of the last 3, if rising) over the horizon."""
@@ -274,8 +277,7 @@ class ForceRegulator:
         return reading.force_n + max(0.0, slope) * self.cfg.trend_horizon_s
 
     def _fit_stiffness(self, reading: Reading, seen: float) -> None:
-        # Only the climb from first contact (contact_n, well above the noise) counts: a noise reading above
-        # lost_n before contact would fit a flat wall, and gains for one far too soft.
+        # Only the climb from first contact (contact_n, above the noise) counts: noise before it fits a flat wall.
         if self._fit is None or self.decision is not Decision.REGULATE or reading.stamp_ns == self._last_stamp_ns:
             return
         self._last_stamp_ns = reading.stamp_ns
@@ -291,9 +293,8 @@ class ForceRegulator:
             sxx = sum((x - xm) ** 2 for x, _ in self._fit)
             if sxx > 0.0:
                 slope = sum((x - xm) * (f - fm) for x, f in self._fit) / sxx
-                # The upper 2-sigma bound, not the slope: a stiffness taken too low makes the gains too high
-                # (unstable), one taken too high only slows the loop; a climb the moving wall disturbed
-                # (force and depth not on one line) stays near the design value.
+                # The upper 2-sigma bound, not the slope: too low a stiffness makes the gains too high (unstable),
+                # too high only slows the loop; a climb the moving wall disturbed stays near the design value.
                 resid = sum((f - fm - slope * (x - xm)) ** 2 for x, f in self._fit)
                 se = math.sqrt(resid / (n - 2) / sxx)
                 self.stiffness_n_per_mm = max(self.cfg.min_stiffness_n_per_mm,

@@ -1,12 +1,19 @@
-"""The mouth's motion for control: a constant-acceleration Kalman filter on tracked positions (pure, no I/O)."""
+"""The mouth's motion for control: a constant-acceleration Kalman filter on tracked positions, and its feed (pure)."""
 
 from __future__ import annotations
 
 import logging
 import math
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import msgspec
+import numpy as np
+
+from services.interfaces.toolhead import TrackState
+
+if TYPE_CHECKING:
+    from .context import RunContext
+    from .world import History, World
 
 log = logging.getLogger(__name__)
 
@@ -140,3 +147,80 @@ class MouthMotion:
     def velocity_std_mm_s(self) -> float:
         """One axis' std of the filtered velocity at the last update (the model's own figure)."""
         return math.sqrt(self._p[1][1]) if self._p else math.inf
+
+
+def offset_at(hist: History, stamp_ns: int, station: str) -> np.ndarray | None:
+    """The stage offset at `stamp_ns` from base/state: linear between the states around it (the newest
+    when it is later than all, the oldest kept when earlier); None without a state at `station`."""
+    later = None
+    for i in range(len(hist) - 1, -1, -1):
+        s = hist[i]
+        if s.station != station:
+            continue
+        if s.stamp_ns <= stamp_ns:
+            o = np.asarray(s.offset_mm, dtype=float)
+            if later is None or later.stamp_ns == s.stamp_ns:
+                return o
+            f = (stamp_ns - s.stamp_ns) / (later.stamp_ns - s.stamp_ns)
+            return o + f * (np.asarray(later.offset_mm, dtype=float) - o)
+        later = s
+    return None if later is None else np.asarray(later.offset_mm, dtype=float)
+
+
+class MouthFeed:
+    """The tracked bite block in the station frame, fed to MouthMotion in order, up to each cycle's time.
+
+    A cycle at stamp t takes the tracks published by t - track_margin_s: which ones depends on stamps only
+    (tracks come from one publisher, in order), not on when they arrived against the force readings. Each
+    track's pose is taken back to its exposure (the tool head predicted it to its publish time with its own
+    velocity) and moved by the stage offset at that exposure (base/state): the station-frame position."""
+
+    def __init__(self, r: RunContext, since_ns: int) -> None:
+        sp = r.params.sample
+        assert r.mouth is not None
+        self.motion = MouthMotion(sp.tracking)
+        self.object_id, self.station = sp.object_id, r.mouth.station
+        self.margin_ns = round(sp.servo.track_margin_s * 1e9)
+        self.since_ns = since_ns
+        self.lost = False  # the newest track taken says `lost`
+        self.used = 0
+        self.lost_ns: int | None = None  # the stamp of the first `lost` track of the newest loss
+        self.last: np.ndarray | None = None  # the mouth's position at the last track used before a loss
+        self._seen = 0
+
+    def estimate(self, w: World, t_ns: int) -> tuple[np.ndarray, np.ndarray] | None:
+        cutoff = t_ns - self.margin_ns
+        for n, tr in w.track_hist.after(self._seen):
+            if tr.stamp_ns > cutoff:
+                break
+            self._seen = n
+            if tr.object_id != self.object_id or tr.stamp_ns < self.since_ns:
+                continue
+            if tr.state == TrackState.LOST:
+                if not self.lost:
+                    held = self.motion.estimate(tr.measured_stamp_ns)
+                    if held is not None:
+                        self.last = np.asarray(held[0])
+                    self.motion.reset()
+                    self.lost_ns = tr.stamp_ns
+                self.lost = True
+                continue
+            self.lost = False
+            off = offset_at(w.base_hist, tr.measured_stamp_ns, self.station)
+            if off is None:
+                continue
+            h = (tr.stamp_ns - tr.measured_stamp_ns) * 1e-9
+            p = np.array([tr.pose_base[3], tr.pose_base[7], tr.pose_base[11]]) - np.asarray(tr.velocity_mm_s) * h
+            q = p + off
+            if self.motion.update(tr.measured_stamp_ns, (float(q[0]), float(q[1]), float(q[2]))):
+                self.used += 1
+        est = None if self.lost else self.motion.estimate(t_ns)
+        return None if est is None else (np.asarray(est[0]), np.asarray(est[1]))
+
+
+    def why(self) -> str:
+        """Why there is no estimate, for the notes: tracks used, the newest loss."""
+        if self.lost and self.lost_ns is not None:
+            return (f"{self.used} tracked positions used since the insertion began, then the tool head lost it "
+                    f"(at stamp {self.lost_ns}: the marker leaves the tip camera's view this deep)")
+        return f"{self.used} tracked positions used since the insertion began; [vision.tracking] enabled?"

@@ -43,9 +43,20 @@ def withdraw_move(r: RunContext) -> Step:
         r.entered = False
         return False
     back = m.approach_offset - offset
-    r.note(f"withdrawing: measured insertion {depth:.1f} mm past the entry; {float(np.linalg.norm(back)):.1f} mm "
-           f"back to the approach point at {sp.withdraw_speed_mm_s:g} mm/s")
-    yield from mv.base(r, "move", delta_mm=back, speed_mm_s=sp.withdraw_speed_mm_s)
+    n = float(np.linalg.norm(back))
+    fc = sp.force_control
+    # Regulated sampling (a moving head): the first retract_mm at retract_speed_mm_s, faster than the head
+    # comes, so that a head swaying toward the robot cannot catch the swab; once that far from where the wall
+    # was, no sway or flinch reaches it and the rest goes at withdraw_speed_mm_s (docs/safety.md "Withdrawal").
+    fast = min(n, fc.retract_mm) if sp.mode == "regulated" and depth > 0.0 else 0.0
+    r.note(f"withdrawing: measured insertion {depth:.1f} mm past the entry; {n:.1f} mm back to the approach "
+           f"point at {sp.withdraw_speed_mm_s:g} mm/s" + (f", the first {fast:.1f} at {fc.retract_speed_mm_s:g}"
+                                                           if fast > 0.0 else ""))
+    if fast > 0.0:
+        yield from mv.base(r, "move", delta_mm=back * (fast / n), speed_mm_s=fc.retract_speed_mm_s)
+        back = back * (1.0 - fast / n)
+    if fast < n:
+        yield from mv.base(r, "move", delta_mm=back, speed_mm_s=sp.withdraw_speed_mm_s)
     r.entered = False
     r.note(f"withdrawn: the tool point is {-m.insertion_mm(r.base_offset):.1f} mm in front of the mouth")
     return True
