@@ -30,15 +30,15 @@ MOVING = {
 }
 
 
-@pytest.mark.parametrize("moving", [False, pytest.param(True, marks=pytest.mark.xfail(
-    reason="the tip camera loses the bite block's marker ~80 mm past the entry: during the contact the loop has "
-           "no track, so no feed-forward, and the regulator alone does not hold a wall moving 5 mm at 0.3 Hz "
-           "(measured: over-force, true peak 2.3 N; docs/task-machine.md 'Regulated sampling')", strict=False))],
-    ids=["still", "moving"])
+@pytest.mark.parametrize("moving", [False, True], ids=["still", "moving"])
 def test_regulated_sampling_on_a_moving_patient_end_to_end(tmp_path: Path, moving: bool):
     """The run completes; while the swab touches the wall the true force (sim/world) never reaches the 2 N
     limit; the force loop's own account (its note) and the simulator's say how well it held the setpoint; no
-    collision in the mouth. Still patient: passes. Moving: the known limit (xfail, below)."""
+    collision in the mouth. Moving: the safety part is asserted as for the still patient; completing it is
+    marginal (an xfail when it aborts safely): no track during the contact (the tip camera loses the bite
+    block's marker ~80 mm past the entry), the regulator alone on its scheduled gains. Measured (round C,
+    3 runs): done (sim truth 97.6 % in the window, RMS 0.36 N, peak 1.43 N), and safe aborts (the loop's trend
+    retract backed off on the servo: true peak 1.84 N, never the limit; docs/task-machine.md)."""
     over = MOVING if moving else {"procedure.toml": MOVING["procedure.toml"],
                                   "sim.toml": {"sim": {"patient": {"wall": {"enabled": True}}}}}
     cfg = config_dir(tmp_path, over)
@@ -52,9 +52,12 @@ def test_regulated_sampling_on_a_moving_patient_end_to_end(tmp_path: Path, movin
             at_sample = worlds[-1].collisions
             watch.wait(lambda: watch.reached(S.INTO_TUBE) or watch.states[-1].state in (S.FAULT, S.IDLE), 120,
                        "the sampling's end")
-            contact = [w.tool.force_n for w in worlds if w.base.station == "patient" and w.tool.force_n > 0.0]
             after = worlds[-1].collisions
-            watch.wait(lambda: watch.states[-1].state in (S.DONE, S.FAULT, S.IDLE), 120, "the run's end")
+            watch.wait(lambda: watch.states[-1].state in (S.DONE, S.IDLE) or (
+                watch.states[-1].state == S.FAULT and "withdrawing" in watch.transitions()), 120, "the run's end")
+            # The whole run at the patient: a fault's back-off and withdrawal included (a moving head can
+            # press hardest after the stop: round B's finding).
+            contact = [w.tool.force_n for w in worlds if w.base.station == "patient" and w.tool.force_n > 0.0]
         finally:
             sub.undeclare()
     notes = [e.reason for e in watch.events if e.kind == "note"]
@@ -64,9 +67,13 @@ def test_regulated_sampling_on_a_moving_patient_end_to_end(tmp_path: Path, movin
     print(f"\nend to end: {watch.transitions()}\n  {loop}\n  sim truth at the patient: {len(contact)} samples "
           f"in contact, {100 * inside:.1f} % in 0.3-1.5 N, RMS {rms:.3f} N about 0.8, "
           f"peak {max(contact, default=0):.2f} N")
-    assert watch.states[-1].state == S.DONE, watch.last_error()
     assert loop and max(contact) < 2.0
     assert after == at_sample, worlds[-1].last_collision
+    if moving and watch.states[-1].state != S.DONE:
+        error = watch.last_error() or ""
+        assert "over_force: force loop retract" in error or "lost_contact" in error, error  # a safe abort
+        pytest.xfail(f"moving patient without a track at depth: aborted safely ({error})")
+    assert watch.states[-1].state == S.DONE, watch.last_error()
 
 
 def test_a_recorded_regulated_run_replays_the_same_decisions(tmp_path: Path, start_service, session):
