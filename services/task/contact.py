@@ -160,8 +160,8 @@ class Loop:
         if est is None:
             if self.hold_since is None:
                 self.hold_since = t
-                if self.feed.last is not None and self.ref is not None and not self.d.any():
-                    self.d = self.feed.last - self.ref  # held where the mouth was last seen
+                if (c := self.feed.centre()) is not None and self.ref is not None:
+                    self.d = c - self.ref  # held at the tracked sway's centre
                 self.r.note(f"no usable track of {sp.object_id}: holding the lateral setpoint (at most "
                             f"{sv.track_hold_s:g} s; {self.feed.why()})")
             elif (t - self.hold_since) * 1e-9 > sv.track_hold_s:

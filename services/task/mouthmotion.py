@@ -185,7 +185,7 @@ class MouthFeed:
         self.lost = False  # the newest track taken says `lost`
         self.used = 0
         self.lost_ns: int | None = None  # the stamp of the first `lost` track of the newest loss
-        self.last: np.ndarray | None = None  # the mouth's position at the last track used before a loss
+        self._sum, self._n = np.zeros(3), 0  # the positions used: their mean is the sway's centre
         self._seen = 0
 
     def estimate(self, w: World, t_ns: int) -> tuple[np.ndarray, np.ndarray] | None:
@@ -198,9 +198,6 @@ class MouthFeed:
                 continue
             if tr.state == TrackState.LOST:
                 if not self.lost:
-                    held = self.motion.estimate(tr.measured_stamp_ns)
-                    if held is not None:
-                        self.last = np.asarray(held[0])
                     self.motion.reset()
                     self.lost_ns = tr.stamp_ns
                 self.lost = True
@@ -214,9 +211,15 @@ class MouthFeed:
             q = p + off
             if self.motion.update(tr.measured_stamp_ns, (float(q[0]), float(q[1]), float(q[2]))):
                 self.used += 1
+                self._sum, self._n = self._sum + q, self._n + 1
         est = None if self.lost else self.motion.estimate(t_ns)
         return None if est is None else (np.asarray(est[0]), np.asarray(est[1]))
 
+
+    def centre(self) -> np.ndarray | None:
+        """The mean of the positions used (since the insertion began: 4-5 s, more than a 0.3 Hz sway's period):
+        where to hold without a track (the last position seen can be a whole sway off, the centre at most half)."""
+        return self._sum / self._n if self._n else None
 
     def why(self) -> str:
         """Why there is no estimate, for the notes: tracks used, the newest loss."""
