@@ -6,6 +6,7 @@ setpoints, whichever order the tracks arrive in within their margin."""
 
 from __future__ import annotations
 
+import itertools
 import math
 from pathlib import Path
 from typing import Any
@@ -260,6 +261,36 @@ def test_a_force_spike_withdraws_and_holds_for_a_rearm(tmp_path: Path):
     assert transitions(st)[-3:] == ["fault", "withdrawing", "fault"] and "sample" in transitions(st)
     assert r.cause is not None and r.cause.kind == "over_force", r.cause
     assert st.depth_mm() < 0 and ss.servo is None  # withdrawn out of the mouth, the servo ended
+
+
+def test_a_retract_backs_off_at_once_on_the_servo_then_the_over_force_path(tmp_path: Path):
+    """A force climbing 0.2 N a cycle (a wall coming at the swab): the loop's trend retract fires before a
+    reading reaches the limit; the very next setpoints back off along the axis at retract_speed_mm_s (30)
+    until retract_mm (18, relative to the mouth) behind where it began, with no stop in between; then the
+    servo stops and the over-force path withdraws (re-arm required)."""
+    fc = load_procedure(ROOT / "configs" / "procedure.toml").sample.force_control
+
+    def climb(r: Any, st: FakeStation, ss: ServoStation) -> None:
+        if any("force loop retract" in n for n in notes(st)):
+            ss.extra_n = 0.0
+        elif in_contact(r, ss, 60):
+            ss.extra_n += 0.2
+
+    r, st, ss = _run(tmp_path, climb)
+    assert r.cause is not None and r.cause.kind == "over_force" and "force loop retract" in r.cause.reason
+    assert "backed off on the servo" in r.cause.reason, r.cause.reason
+    assert transitions(st)[-3:] == ["fault", "withdrawing", "fault"] and st.depth_mm() < 0
+    assert max(f for _, f, _, _ in ss.truth) < 2.0
+    axis = r.ctx.mouth.axis
+    # Axial, relative to the head (the loop backs off relative to the tracked mouth).
+    sp = [(m.stamp_ns, float(axis @ (np.asarray(m.target_mm) - ss.head(m.stamp_ns))))
+          for state, m in ss.servo_log if state == "sample"]
+    last = [x for x in sp if x[0] >= sp[-1][0] - round(1.5e9)]  # the back-off is the loop's last second
+    k = int(np.argmax([d for _, d in last]))  # the deepest of them: where it begins
+    back = last[k:]
+    assert back[0][1] - back[-1][1] >= fc.retract_mm - 0.5, back[:3]
+    speeds = [(a[1] - b[1]) / ((b[0] - a[0]) * 1e-9) for a, b in itertools.pairwise(back) if b[0] > a[0]]
+    assert max(speeds) <= fc.retract_speed_mm_s * 1.05 and max(speeds) >= 0.9 * fc.retract_speed_mm_s, speeds
 
 
 def test_silent_force_readings_retract_as_an_over_force(tmp_path: Path):
