@@ -35,7 +35,7 @@ sys.path.insert(0, str(ROOT))  # this tree's services (and its services' process
 
 from benchutil import free_port  # noqa: E402
 from trial_metrics import Window, row  # noqa: E402
-from trial_patient import Patient, config_dir, draw, parse_set  # noqa: E402
+from trial_patient import STIFFNESS_N_PER_MM, Patient, config_dir, draw, parse_set  # noqa: E402
 from trial_report import (  # noqa: E402
     plot_worst,
     runs_table,
@@ -135,6 +135,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--first", type=int, default=0, help="index of the first patient (rerun one: --first 7 "
                     "--patients 1)")
     ap.add_argument("--head-motion", choices=["on", "off"], default="on")
+    ap.add_argument("--stiffness", type=float, nargs=2, default=list(STIFFNESS_N_PER_MM), metavar=("LO", "HI"),
+                    help="the wall stiffness range, N/mm, log-uniform (default %(default)s; the stress sweep: 1 3)")
     ap.add_argument("--set", action="append", default=[], metavar="FILE.toml:TABLE.KEY=VALUE",
                     help="a config value for every patient, e.g. procedure.toml:sample.strokes=1 (TOML value)")
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"output directory (default {DEFAULT_OUT})")
@@ -156,7 +158,7 @@ def main(argv: list[str] | None = None) -> int:
         extra = [parse_set(a.set)] if a.set else []
     except ValueError as exc:
         ap.error(str(exc))
-    patients = [draw(a.seed, i) for i in range(a.first, a.first + a.patients)]
+    patients = [draw(a.seed, i, tuple(a.stiffness)) for i in range(a.first, a.first + a.patients)]
     t = time.monotonic()
     res = run_trial(patients, a.out, a.head_motion == "on", extra, a.plots, a.record, a.monitor, a.keep,
                     a.max_time, a.raw)

@@ -24,8 +24,11 @@ PLACEMENT_MM = (3.0, 3.0, 2.0)
 PRETENSION_MM = 0.02
 BEND_GAIN = (0.0, 0.008)
 SAG_RAD_PER_M = (0.006, 0.018)
-# Posterior pharyngeal wall stiffness, log-uniform (tissue: 0.3-3 N/mm, docs/sim.md).
-STIFFNESS_N_PER_MM = (0.3, 3.0)
+# Posterior pharyngeal wall stiffness under the swab head, log-uniform. An estimate, not a measurement (docs/trial.md
+# "Wall stiffness"): flat-punch indentation k = 2 a E / (1 - nu^2) with the swab head's radius a ~ 1.3 mm and soft
+# tissue's modulus E ~ 20-100 kPa gives 0.07-0.35 N/mm; the thin layer over the spine stiffens it up to ~3x.
+# The stress sweep beyond it: `--stiffness 1 3`.
+STIFFNESS_N_PER_MM = (0.1, 1.0)
 # Grasps that fail to seal before one holds ([sim] seal_failures): mostly none; the procedure re-grasps twice
 # ([pick] retries = 2), so 1-2 are recovered and the run goes on.
 SEAL_FAILURES = ((0, 0.86), (1, 0.10), (2, 0.04))
@@ -68,14 +71,14 @@ class Patient:
         return d
 
 
-def draw(seed: int, index: int) -> Patient:
+def draw(seed: int, index: int, stiffness: tuple[float, float] = STIFFNESS_N_PER_MM) -> Patient:
     """Patient `index` of trial `seed`: its own generator, so any patient is drawn alone (a rerun of one)."""
     rng = np.random.default_rng([seed, index])
     place = {o: [round(float(rng.uniform(-a, a)), 3) for a in PLACEMENT_MM] for o in OBJECTS}
     pre = [round(float(x), 4) for x in rng.uniform(-PRETENSION_MM, PRETENSION_MM, 8)]
     bend = round(float(rng.uniform(*BEND_GAIN)), 5)
     sag = round(float(rng.uniform(*SAG_RAD_PER_M)), 5)
-    lo, hi = STIFFNESS_N_PER_MM
+    lo, hi = stiffness
     k = round(float(math.exp(rng.uniform(math.log(lo), math.log(hi)))), 3)
     u = float(rng.uniform())
     seal, acc = 0, 0.0

@@ -101,7 +101,7 @@ def runs_table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(out)
 
 
-STIFFNESS_BINS = ((0.3, 1.0), (1.0, 2.0), (2.0, 3.0))  # N/mm: soft, middle, stiff walls
+STIFFNESS_BINS = ((0.1, 0.3), (0.3, 1.0), (1.0, 3.0))  # N/mm: soft, the trial's stiff end, the stress sweep
 
 
 def by_stiffness(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:

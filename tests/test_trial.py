@@ -85,7 +85,7 @@ def test_two_seeded_patients_through_the_whole_procedure(tmp_path: Path):
     assert data["rows"][1]["seal_failures"] == 1
     assert data["summary"]["success"] == 2 and data["summary"]["over_force"] == 0
     assert len(data["plots"]) == 1 and Path(data["plots"][0]).stat().st_size > 10_000
-    assert "| success over 2 seeded patients |" in res.stdout and "| 1-2 | 2 | 2 |" in res.stdout
+    assert "| success over 2 seeded patients |" in res.stdout and "| 0.3-1 | 2 | 2 |" in res.stdout
     again = subprocess.run([sys.executable, str(ROOT / "bench/trial.py"), "--report", str(out / "trial.json")],
                            cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert again.returncode == 0 and "| success over 2 seeded patients |" in again.stdout, again.stderr
