@@ -23,12 +23,12 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(VENV)/bin/ruff check services tests bench
 	$(VENV)/bin/mypy
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q -n 2 tests
 
 # The suite on a busy machine: one CPU hog per core for the whole session (tests/conftest.py cpu_hog).
 .PHONY: test-hog
 test-hog: $(STAMP)
-	SWAB_CPU_HOG=1 $(PY) -m pytest -q tests
+	SWAB_CPU_HOG=1 $(PY) -m pytest -q -n 2 tests
 
 # The fault-injection matrix (issue 10): `make chaos` runs the quick preset (~10 min); the full matrix
 # (every service and the router, killed or frozen, at every step: ~2 h) is `$(PY) bench/chaos.py`.

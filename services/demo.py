@@ -8,9 +8,12 @@ import logging
 import socket
 import sys
 import time
+import tomllib
 import uuid
 from dataclasses import asdict
 from pathlib import Path
+
+import tomli_w
 
 from services.common import tls
 from services.common.bus import BusConfig, BusError, RequestError, open_session, request
@@ -38,6 +41,19 @@ HEAD_MOTION = {
     "sim.patient.wall.enabled": "true",
     "sim.force_sensor.enabled": "true",
 }
+
+
+def regulated_procedure(config_dir: str, out: Path) -> Path:
+    """The procedure of `config_dir` with the force-regulated sampling ([sample] mode = "regulated"), written to
+    `out`: a moving patient is sampled by the force loop (docs/task-machine.md "Regulated sampling"), a still one
+    by configs/ as they are (the guarded sampling its recordings hold)."""
+    task = tomllib.loads((Path(config_dir) / "task.toml").read_text())
+    src = Path(task["task"]["procedure"])
+    data = tomllib.loads(src.read_text())
+    data.setdefault("sample", {})["mode"] = "regulated"
+    path = out / "procedure.toml"
+    path.write_text(tomli_w.dumps(data))
+    return path
 
 
 def sim_args(head_motion: bool, seed: int) -> list[str]:
@@ -78,7 +94,9 @@ def main(argv: list[str] | None = None) -> int:
     rrd, mcap = out / "monitor.rrd", out / "session.mcap"
     extra = {
         "monitor": ["--save", str(rrd), "--recording-id", dir_id, *(["--serve"] if args.serve else [])],
-        "task": ["--set", f"task.ledger={ledger_path}", "--set", f"task.recording={mcap}"],
+        "task": ["--set", f"task.ledger={ledger_path}", "--set", f"task.recording={mcap}",
+                 *(["--set", f"task.procedure={regulated_procedure(args.config, out)}"]
+                   if args.head_motion == "on" else [])],
         "sim": sim_args(args.head_motion == "on", args.motion_seed),
     }
     try:

@@ -49,7 +49,8 @@ def cpu_hog() -> Iterator[None]:
     holds on a busy machine; stopped at the end, even on failure. Busy Python loops that also quit when pytest
     is gone (`SWAB_CPU_HOG=stress-ng`: `stress-ng --cpu N` instead)."""
     mode = os.environ.get("SWAB_CPU_HOG", "")
-    if mode in ("", "0"):
+    # Under pytest-xdist each worker is a session: the first one starts the hogs, so one per core in all.
+    if mode in ("", "0") or os.environ.get("PYTEST_XDIST_WORKER", "gw0") != "gw0":
         yield
         return
     n = os.cpu_count() or 1
