@@ -107,7 +107,7 @@ TOPICS: tuple[Topic, ...] = (
     Topic("motors/events", mot.MotorEvent, S, "motors", ("task", "monitor")),
     # base stage
     Topic("base/cmd", plat.BaseRequest, Q, "platform", ("task",), reply=plat.BaseReply,
-          doc="enable/disable/goto/move/stop/status; stops answered at rest"),
+          doc="enable/disable/goto/move/path/servo/stop/status; stops answered at rest"),
     Topic("base/state", plat.BaseState, S, "platform", ("task", "monitor"), delivery=D, rate_hz=50.0,
           doc="every control cycle's (50 Hz) while moving, stopping or changing; 10 Hz at rest"),
     Topic("base/events", plat.BaseEvent, S, "platform", ("task",)),
