@@ -44,3 +44,11 @@ def test_payloads_still_count() -> None:
     other = _cmd("swab/motors/cmd", "Trajectory", request='{"id": "c", "points": [1.0, 2.5]}')
     problems = compare([TRAJ], [other])
     assert problems and "points[1]" in problems[0]
+
+
+def test_an_optional_field_added_since_the_recording_is_the_same_only_while_null() -> None:
+    old = _cmd("swab/base/cmd", "BaseRequest", request='{"id": "d", "cmd": "goto"}')
+    null = _cmd("swab/base/cmd", "BaseRequest", request='{"id": "d", "cmd": "goto", "travel_mm": null}')
+    set_ = _cmd("swab/base/cmd", "BaseRequest", request='{"id": "d", "cmd": "goto", "travel_mm": 30.0}')
+    assert compare([old], [null]) == [] and compare([null], [old]) == []
+    assert compare([old], [set_]) and compare([set_], [old])

@@ -82,9 +82,10 @@ def test_regulated_sampling_on_a_moving_patient_end_to_end(tmp_path: Path, movin
 
 
 def test_a_recorded_regulated_run_replays_the_same_decisions(tmp_path: Path, start_service, session):
-    """A regulated run on a still patient, recorded (the runner's inputs, tool/track included, and outputs),
-    then replayed in lockstep into a fresh runner: the same transitions, commands and notes (the loop's own
-    account of the strokes included, floats and all)."""
+    """A regulated run on a MOVING patient (the head +-5 mm at 0.3 Hz, the wall, the load cell), recorded (the
+    runner's inputs, tool/track included, and outputs), then replayed in lockstep into a fresh runner: the same
+    transitions, commands and notes, however the live run ended (done, or a safe abort), the loop's own
+    account included: its readings' statistics and the SHA-256 of every setpoint it sent, bit for bit."""
     from services.common.bus import BusConfig, open_session
     from services.record.lockstep import Lockstep
     from services.record.reader import read_recording
@@ -94,7 +95,7 @@ def test_a_recorded_regulated_run_replays_the_same_decisions(tmp_path: Path, sta
     from .data.make_sessions import END, KEYS, SLOW_MOTORS
     from .stack_util import Watch, up
 
-    over = {"procedure.toml": MOVING["procedure.toml"], "sim.toml": {"sim": {"patient": {"wall": {"enabled": True}}}}}
+    over = MOVING
     out = tmp_path / "regulated.mcap"
     ep = f"tcp/127.0.0.1:{free_port()}"
     st = up(config_dir(tmp_path / "rec", SLOW_MOTORS, over,
@@ -111,7 +112,7 @@ def test_a_recorded_regulated_run_replays_the_same_decisions(tmp_path: Path, sta
         watch.close()
         rec_session.close()
         st.stop()
-    assert watch.transitions()[-1] == "done", watch.last_error()
+    assert "sample" in watch.transitions(), watch.last_error()
     rec = read_recording(out)
     assert rec.ok, rec.errors
     cfg = config_dir(tmp_path / "replay", over,
@@ -123,6 +124,11 @@ def test_a_recorded_regulated_run_replays_the_same_decisions(tmp_path: Path, sta
     res = Lockstep(rec, session, speed=1.0, fast=False).run()
     assert not res.mismatches, "\n".join(res.mismatches[:10]) + task.output()[-3000:]
     assert res.barriers == len(res.recorded) > 20
-    loop = [e.reason for e in res.replayed if e.kind == "note" and (e.reason or "").startswith("regulated strokes")]
-    assert loop == [e.reason for e in res.recorded if e.kind == "note" and (e.reason or "").startswith("regulated")]
-    assert loop, "no regulated sampling in the replay"
+
+    def loop_notes(events: list) -> list[str]:
+        return [e.reason for e in events
+                if e.kind == "note" and (e.reason or "").startswith(("regulated", "force loop"))]
+
+    loop = loop_notes(res.replayed)
+    assert loop == loop_notes(res.recorded)
+    assert loop and any("setpoints, sha256" in n or n.startswith("force loop") for n in loop), loop

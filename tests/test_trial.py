@@ -63,12 +63,17 @@ def test_force_statistics_and_outcomes():
 
 @pytest.mark.integration
 def test_two_seeded_patients_through_the_whole_procedure(tmp_path: Path):
-    """Patients 2 and 3 of seed 15 (walls 1.2 and 1.7 N/mm; patient 3's first grasp fails to seal), still heads,
-    the integration tests' faster procedure: both sampled and in a tube, rows and plots written."""
+    """Patients 2 and 3 of seed 15 (walls 0.40 and 0.56 N/mm; patient 3's first grasp fails to seal), still heads,
+    the integration tests' faster procedure with the force-regulated sampling (the trial's): both sampled and in
+    a tube, rows and plots written. Moving heads are the benchmark's (docs/trial.md: 85 % of them succeed
+    today, so two of them would not make a test that passes every time)."""
     assert draw(15, 3).seal_failures == 1
     out = tmp_path / "trial"
     cmd = [sys.executable, str(ROOT / "bench/trial.py"), "--seed", "15", "--first", "2", "--patients", "2",
-           "--head-motion", "off", "--plots", "1", "--out", str(out), "--max-time", "150"]
+           "--head-motion", "off", "--plots", "1", "--out", str(out), "--max-time", "150",
+           "--set", "procedure.toml:sample.mode=regulated",
+           # The loop's staleness relaxed as the stack's deadmen are for a loaded machine (tests/stack_util.FAST).
+           "--set", "procedure.toml:sample.force_control.max_age_s=0.5"]
     for s in _sets(FAST):
         cmd += ["--set", s]
     res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=280)

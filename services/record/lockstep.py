@@ -110,9 +110,12 @@ def _strip(x: Any) -> Any:
 
 def _close(a: Any, b: Any, tol: float, path: str = "$") -> str | None:
     if isinstance(a, dict) and isinstance(b, dict):
-        if a.keys() != b.keys():
+        # A key on one side only counts as the same when its value is null: an optional field added to the type
+        # since the recording (its default, None) changes nothing the runner decided.
+        extra = a.keys() ^ b.keys()
+        if any((a.get(k) if k in a else b.get(k)) is not None for k in extra):
             return f"{path}: keys {sorted(a)} != {sorted(b)}"
-        for k in a:
+        for k in a.keys() & b.keys():
             if (d := _close(a[k], b[k], tol, f"{path}.{k}")) is not None:
                 return d
         return None

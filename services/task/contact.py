@@ -10,8 +10,10 @@ that feeds the same inputs takes the same ones. The stage does every translation
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import math
+import struct
 from typing import Any
 
 import numpy as np
@@ -105,6 +107,8 @@ class Loop:
         self.back_to = 0.0
         self._depth = 0.0  # the axial setpoint of the last cycle, from where the servo started
         self.stats: list[float] = []  # the readings during the strokes
+        # Every setpoint sent, hashed: the loop's note carries it, so a replay proves the same setpoints bit for bit.
+        self.digest, self.sent = hashlib.sha256(), 0
         self.why = ""  # the regulator's retract reason (phase "escape")
         self.escape_ns: int | None = None
         self.there_ns: int | None = None  # when the escape's setpoint reached the regulator's retract depth
@@ -139,6 +143,8 @@ class Loop:
                 raise StepFailed("timeout", f"regulated sampling not done within {self.sv.timeout_s:.0f} s "
                                  f"(stroke {self.stroke} of {self.sp.strokes}, phase {self.phase})")
             target, vel, done = self.cycle(x, dt)
+            self.digest.update(struct.pack("<q6d", x.stamp_ns, *target, *vel))
+            self.sent += 1
             yield Publish(r.keys.base_servo, BaseServo(
                 stamp_ns=x.stamp_ns, seq=r.svc.seq(r.keys.base_servo), cmd_id=self.cmd_id, client=mv.CLIENT,
                 target_mm=[float(v) for v in target], velocity_mm_s=[float(v) for v in vel]))
@@ -269,4 +275,5 @@ class Loop:
         rms = math.sqrt(sum((x - fc.setpoint_n) ** 2 for x in s) / len(s))
         self.r.note(f"regulated strokes: {len(s)} readings, {100 * inside:.1f} % in {sp.force_min_n}-"
                     f"{sp.force_max_n} N, RMS {rms:.3f} N about {fc.setpoint_n} N, peak {max(s):.2f} N; "
-                    f"track held {self.held_s:.2f} s, {self.reseeks} re-seek(s)")
+                    f"track held {self.held_s:.2f} s, {self.reseeks} re-seek(s); {self.sent} setpoints, sha256 "
+                    f"{self.digest.hexdigest()[:16]}")
