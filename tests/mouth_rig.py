@@ -286,6 +286,6 @@ def stats(out: dict[str, np.ndarray], setpoint: float = 0.8, settle_s: float = 1
         "regulated_s": float(on.sum() * (out["t"][1] - out["t"][0])),
         "retract": float((out["dec"] == RETRACT).any()),
         "v_rms": float(np.sqrt(np.mean(v**2))) if v.size else math.inf,
-        "p_rms": float(np.sqrt(np.mean(out["p_err"][len(out["p_err"]) // 5:] ** 2))),
+        "p_rms": float(np.sqrt(np.mean(pe ** 2))) if (pe := out["p_err"][len(out["p_err"]) // 5:]).size else math.inf,
         "lat_max": float(out["lat_err"][len(out["lat_err"]) // 5:].max()),
     }
