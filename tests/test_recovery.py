@@ -65,6 +65,13 @@ class Latches:
             ok = self._cv.wait_for(lambda: len(self.latched) == 3 and all(self.latched.values()), timeout_s)
         assert ok, f"not every device latched the e-stop: {self.latched}"
 
+    def motors_after(self, k: int, timeout_s: float) -> list[MotorState]:
+        """The motor states received after the first `k`, waiting for at least one (the motors publish at
+        their rest rate: a busy machine may deliver none within a short query)."""
+        with self._cv:
+            self._cv.wait_for(lambda: len(self.motors) > k, timeout_s)
+            return self.motors[k:]
+
     def close(self) -> None:
         for s in self._subs:
             s.undeclare()
@@ -120,7 +127,7 @@ def test_estop_mid_run_refused_while_held_then_swab_rearm_and_a_full_run(stack) 
                 rep.message, (dev, rep.message)
             assert rep.latched_reason is not None and WORDS in rep.latched_reason, (dev, rep.latched_reason)
             assert not rep.moving, (dev, rep)
-        ms = latches.motors[k:]
+        ms = latches.motors_after(k, 5.0)
         assert ms and all(m.status is MotorStatus.ESTOP and all(x.velocity_mm_s == 0.0 for x in m.motors)
                           for m in ms), [m.status for m in ms]
         # The operator's tool sees the source still held and clears nothing (the devices' answers above are

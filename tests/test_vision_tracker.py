@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import math
 
+import cv2
 import numpy as np
+import pytest
 
 from services.station import geometry as g
 from services.vision.config import DetectorConfig, Intrinsics, MarkerConfig, RenderParams
@@ -22,6 +24,17 @@ def _pose(k: int, phase: float, range_mm: float) -> np.ndarray:
     t = 0.05 * k + phase
     R = g.rot_axis([math.sin(t), math.cos(t), 0.3], math.radians(25.0 * math.sin(1.3 * t))) @ FACING
     return g.transform(R, [60.0 * math.sin(t), 40.0 * math.cos(0.7 * t), range_mm + 30.0 * math.sin(0.5 * t)])
+
+
+@pytest.fixture(autouse=True)
+def _one_opencv_thread():
+    """As the tool head runs it (services/vision/service.py): ArUco's parallel candidate search with several
+    threads can keep a different one of two near candidates on a busy machine (seen under the CPU hog: one
+    corner 0.023 px off), which is not the windowed search's doing."""
+    before = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    yield
+    cv2.setNumThreads(before)
 
 
 def test_tracked_frames_match_full_frame_search_and_new_markers_are_found_within_full_every():
