@@ -65,7 +65,7 @@ def test_force_statistics_and_outcomes():
 def test_two_seeded_patients_through_the_whole_procedure(tmp_path: Path):
     """Patients 2 and 3 of seed 15 (walls 0.40 and 0.56 N/mm; patient 3's first grasp fails to seal), still heads,
     the integration tests' faster procedure with the force-regulated sampling (the trial's): both sampled and in
-    a tube, rows and plots written. Moving heads are the benchmark's (docs/trial.md: 85 % of them succeed
+    a tube, rows and plots written. Moving heads are the benchmark's (docs/trial.md: 82 % of them succeed
     today, so two of them would not make a test that passes every time)."""
     assert draw(15, 3).seal_failures == 1
     out = tmp_path / "trial"
