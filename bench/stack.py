@@ -32,12 +32,11 @@ import sys
 import tempfile
 import threading
 import time
-import tomllib
 import uuid
 from pathlib import Path
 from typing import Any
 
-from benchutil import free_port
+from benchutil import config_copy, free_port
 
 HERE = Path(__file__).resolve().parent
 MAIN = HERE.parent
@@ -54,33 +53,8 @@ TARGET_IDLE_PCT, TARGET_RUN_PCT, TARGET_MB = 25.0, 50.0, 500.0
 
 
 # --- child: one tree's stack, measured -------------------------------------------------------------
-def _merge(base: dict[str, Any], over: dict[str, Any]) -> None:
-    for k, v in over.items():
-        if isinstance(v, dict) and isinstance(base.get(k), dict):
-            _merge(base[k], v)
-        else:
-            base[k] = v
-
-
 def _config_dir(root: Path, tmp: Path) -> Path:
-    import tomli_w
-
-    d = tmp / "configs"
-    shutil.copytree(root / "configs", d)
-    ov: dict[str, dict[str, Any]] = {
-        "task.toml": {"task": {"ledger": str(tmp / "ledger.sqlite"), "procedure": str(d / "procedure.toml"),
-                               "pseudonym_key": str(tmp / "secrets/pseudonym.key")}},
-        "sim.toml": {"sim": {"station": str(d / "station.toml"), "robot": str(d / "robot.toml")}},
-    }
-    for f, t in MARGINS.items():
-        _merge(ov.setdefault(f, {}), t)
-    for f, t in ov.items():
-        data = tomllib.loads((d / f).read_text())
-        _merge(data, t)
-        (d / f).write_text(tomli_w.dumps(data))
-    return d
-
-
+    return config_copy(root, tmp, MARGINS)
 
 
 class Sampler:

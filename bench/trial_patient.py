@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import copy
 import math
-import shutil
 import tomllib
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -12,6 +11,7 @@ from typing import Any
 
 import numpy as np
 import tomli_w
+from benchutil import config_copy
 
 # The ranges every patient is drawn from (docs/trial.md explains each). Placement: each station object's offset
 # from its drawing in the simulator's world, per world axis (x, y, z), mm. The stage parks at the station's
@@ -110,32 +110,11 @@ def overlay(p: Patient, head_motion: bool) -> dict[str, dict[str, Any]]:
     }
 
 
-def merge(base: dict[str, Any], over: dict[str, Any]) -> None:
-    for k, v in over.items():
-        if isinstance(v, dict) and isinstance(base.get(k), dict):
-            merge(base[k], v)
-        else:
-            base[k] = copy.deepcopy(v)
-
-
 def config_dir(root: Path, tmp: Path, p: Patient, head_motion: bool, monitor: bool,
                extra: list[dict[str, dict[str, Any]]] | None = None) -> Path:
     """configs/ copied into `tmp` with the patient's overlay, the margins and `extra` merged in (in that order);
     the simulator's station.toml moves the objects; ledger and pseudonym key in `tmp`."""
-    d = tmp / "configs"
-    shutil.copytree(root / "configs", d)
-    ov: dict[str, dict[str, Any]] = {
-        "task.toml": {"task": {"ledger": str(tmp / "ledger.sqlite"), "procedure": str(d / "procedure.toml"),
-                               "pseudonym_key": str(tmp / "secrets/pseudonym.key")}},
-        "sim.toml": {"sim": {"station": str(d / "station.toml"), "robot": str(d / "robot.toml")}},
-    }
-    for o in (MARGINS, overlay(p, head_motion), *(extra or [])):
-        for f, t in o.items():
-            merge(ov.setdefault(f, {}), t)
-    for f, t in ov.items():
-        data = tomllib.loads((d / f).read_text())
-        merge(data, t)
-        (d / f).write_text(tomli_w.dumps(data))
+    d = config_copy(root, tmp, MARGINS, overlay(p, head_motion), *(extra or []))
     st = tomllib.loads((d / "station.toml").read_text())
     for obj, off in p.placement_mm.items():
         xyz = st[obj]["pose"]["xyz_mm"]
