@@ -208,10 +208,12 @@ def test_repeated_motor_states_reuse_the_state_and_unwatched_ones_are_caught_up(
         for k in range(50):
             pub.put(encode(_motor_state(m.cable_lengths(MODEL, third).tolist(), 300 + k, 7000 + k)))
             with cv:
-                if cv.wait_for(lambda: got, 0.2):
+                # The newest unwatched state (204) may be caught up first, as the subscription appears.
+                if cv.wait_for(lambda: any(s.source_seq >= 300 for s in got), 0.2):
                     break
-        assert got and got[0].source_seq >= 300, [s.source_seq for s in got]
-        np.testing.assert_allclose(got[0].alpha_rad, third, atol=1e-9)
+        fresh = [s for s in got if s.source_seq >= 300]
+        assert fresh and all(s.source_seq in (204, *range(300, 350)) for s in got), [s.source_seq for s in got]
+        np.testing.assert_allclose(fresh[0].alpha_rad, third, atol=1e-9)
     finally:
         sub.undeclare()
         pub.undeclare()
